@@ -1,0 +1,3 @@
+"""Baseline planners the paper compares against: ZMP Preview Control and linear MPC."""
+
+from . import linear_mpc as linear_mpc

@@ -1,0 +1,84 @@
+r"""Linear MPC of Wieber 2006, unconstrained, in closed form.
+
+Cart-table model at constant CoM height z_c: ZMP p_i = c_i - (z_c / g) c''_i, with the jerk
+preview of :mod:`jaxdmpc.preview`. Over N steps,
+
+.. math::
+
+    \min_U \; \tfrac12 \sum_{i=1}^N \|p_i - p^r_i\|^2 + \tfrac{r}{2} \sum_{i=0}^{N-1} \|u_i\|^2
+    \;\Rightarrow\; U^* = -(P^T P + r I)^{-1} P^T (P_x \hat c_k - P^r),
+
+with P = P^{pos}_u - (z_c/g) P^{acc}_u and P_x likewise (one matrix for both axes). Applied in
+receding horizon (first jerk only) it is Wieber's trajectory-free linear MPC without its ZMP
+constraints; with r = omega_u / (omega_b g^2) it minimises G^b at constant height, which makes
+it the DMPC's first guess (section III.C: "an admissible initial guess can be derived from an
+unconstrained implementation of a ZMP Preview controller").
+
+Units: z_c in m, r in (m / (m/s^3))^2 = s^6.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..preview import condensed_maps, integrator
+
+
+class LinearMPCSolution(NamedTuple):
+    """Attributes:
+    U: shape=(N, 2), optimal jerks.
+    zmp: shape=(N, 2), previewed ZMP.
+    """
+
+    U: jnp.ndarray
+    zmp: jnp.ndarray
+
+
+def zmp_maps(dt: float, n: int, z_c, g, dtype=jnp.float32):
+    """(P_x (n, 3), P (n, n)) mapping (state, jerks) to the previewed cart-table ZMP."""
+    m = condensed_maps(float(dt), int(n))
+    k = jnp.asarray(z_c, dtype) / jnp.asarray(g, dtype)
+    Px = jnp.asarray(m.x_pos, dtype) - k * jnp.asarray(m.x_acc, dtype)
+    Pu = jnp.asarray(m.u_pos, dtype) - k * jnp.asarray(m.u_acc, dtype)
+    return Px, Pu
+
+
+def solve(dt: float, c0: jnp.ndarray, zmp_ref: jnp.ndarray, z_c, r, g=9.81) -> LinearMPCSolution:
+    """Closed-form unconstrained linear MPC.
+
+    Args:
+      dt: sampling period, s (static).
+      c0: shape=(3, 2), measured CoM (pos, vel, acc) per axis.
+      zmp_ref: shape=(N, 2), reference ZMP at steps 1..N.
+      z_c: CoM height, m. r: jerk weight relative to the ZMP error weight. g: gravity.
+    """
+    n = zmp_ref.shape[0]
+    dtype = zmp_ref.dtype
+    Px, P = zmp_maps(dt, n, z_c, g, dtype)
+    hi = "highest"
+    free = jnp.dot(Px, jnp.asarray(c0, dtype), precision=hi)  # (n, 2)
+    H = jnp.dot(P.T, P, precision=hi) + jnp.asarray(r, dtype) * jnp.eye(n, dtype=dtype)
+    rhs = -jnp.dot(P.T, free - zmp_ref, precision=hi)
+    L = jnp.linalg.cholesky(H)
+    U = jax.scipy.linalg.cho_solve((L, True), rhs)
+    return LinearMPCSolution(U, free + jnp.dot(P, U, precision=hi))
+
+
+class LinearMPCState(NamedTuple):
+    """Receding-horizon state: x shape=(3, 2) CoM (pos, vel, acc) per axis."""
+
+    x: jnp.ndarray
+
+
+def step(dt: float, state: LinearMPCState, zmp_ref: jnp.ndarray, z_c, r, g=9.81):
+    """One receding-horizon step: solve, apply the first jerk. Returns (state, u, zmp)."""
+    sol = solve(dt, state.x, zmp_ref, z_c, r, g)
+    A, B = integrator(dt)
+    dtype = state.x.dtype
+    u = sol.U[0]
+    x = jnp.asarray(A, dtype) @ state.x + jnp.asarray(B, dtype)[:, None] * u[None, :]
+    zmp = x[0] - (z_c / g) * x[2]
+    return LinearMPCState(x), u, zmp

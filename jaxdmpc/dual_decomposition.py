@@ -1,0 +1,478 @@
+r"""The DMPC solve: problem (11a) by dual decomposition (12)-(14), then the torso stage (11b).
+
+Problem (12) gives the balance subproblem local copies: (U, Theta) for G^b over n_b steps and
+(Phi, V) for G^s over n_s steps, coupled on the first n = min(n_b, n_s) steps by
+Phi = U, Theta = V with multipliers phi, theta. Each iteration of Fig. 4 runs, in parallel,
+
+* (14a) one projected-gradient step on J^b = G^b(U, Theta) + theta^T Theta^n - phi^T U^n,
+* (14b) one projected-gradient step on J^s = G^s(Phi, V) + phi^T Phi^n - theta^T V^n,
+* (14c), (14d) the dual ascent phi += S_phi (Phi^n - U^n), theta += S_theta (Theta^n - V^n),
+
+each primal step in the metric of :mod:`jaxdmpc.preconditioning` (or the identity with
+``preconditioner="none"``), projected on constraint (2) by :func:`constraints.project_vertical`,
+with Armijo backtracking. The slippage step starts at most at 0.9 times the distance to the
+friction-cone boundary (:func:`objectives.cone_step_limit`), so h^s is never evaluated outside
+its domain. ``scheme="admm"`` adds rho/2 ||Phi - U||^2 + rho/2 ||Theta - V||^2 to both
+subproblems, runs them Gauss-Seidel (b then s), and uses the dual step rho.
+
+Iterations run in a ``lax.scan`` of ``max_iter`` steps; once the consensus residuals
+||Phi^n - U^n|| / ||U^n|| and ||Theta^n - V^n|| / ||V^n|| and both relative projected-gradient
+steps are below tolerance, the state freezes (jit- and vmap-friendly early stop). The returned
+(U, V) is the admissible solution ((U + Phi)/2, (V + Theta)/2) on the coupled steps, extended
+by the subproblem that owns the rest of the horizon, and projected on (2).
+
+First guess: the unconstrained linear MPC (:mod:`jaxdmpc.baselines.linear_mpc`) for U, the
+height-tracking LQ solution for V; or the shifted previous solution (:func:`warm_start`).
+Problem (11b) is a quadratic in W: it is solved exactly by one Newton step.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import objectives as obj
+from . import preconditioning
+from .baselines import linear_mpc
+from .constraints import project_vertical, vertical_violation
+from .preview import condensed_maps, preview
+from .problem import DMPCConfig, PreviewProblem
+
+CONSENSUS_FLOOR = 1e-3  # m/s^3: below this jerk norm a relative residual is taken absolute.
+ADMM_BALANCE = 10.0  # residual-balancing ratio that triggers a change of rho.
+ADMM_FACTOR = 2.0  # factor by which rho is raised or lowered.
+
+
+class DMPCState(NamedTuple):
+    """Iterate of problem (13).
+
+    Attributes:
+      U: shape=(n_b, 2), dtype=float. Theta: shape=(n_b,).
+      Phi: shape=(n_s, 2). V: shape=(n_s,).
+      phi: shape=(n, 2). theta: shape=(n,).
+      rho: shape=(), the augmented-Lagrangian penalty (``scheme="admm"``; adapted by residual
+        balancing), carried but unused by the paper's scheme.
+    """
+
+    U: jnp.ndarray
+    Theta: jnp.ndarray
+    Phi: jnp.ndarray
+    V: jnp.ndarray
+    phi: jnp.ndarray
+    theta: jnp.ndarray
+    rho: jnp.ndarray
+
+
+class IterationLog(NamedTuple):
+    """Per-iteration diagnostics, each shape=(max_iter,) (the material of Fig. 5 and 6).
+
+    Values after convergence repeat the converged iterate.
+
+    Attributes:
+      J_b, J_s: subproblem objectives (14a), (14b) after the step.
+      G_b, G_s: the regularised costs G^b, G^s after the step.
+      res_u: ||Phi^n - U^n|| / ||U^n||. res_v: ||Theta^n - V^n|| / ||V^n||.
+      step_b, step_s: accepted line-search step sizes.
+      ls_b, ls_s: objective evaluations of each line search (int32).
+      stat_b, stat_s: relative projected-gradient step (stationarity measure).
+    """
+
+    J_b: jnp.ndarray
+    J_s: jnp.ndarray
+    G_b: jnp.ndarray
+    G_s: jnp.ndarray
+    res_u: jnp.ndarray
+    res_v: jnp.ndarray
+    step_b: jnp.ndarray
+    step_s: jnp.ndarray
+    ls_b: jnp.ndarray
+    ls_s: jnp.ndarray
+    stat_b: jnp.ndarray
+    stat_s: jnp.ndarray
+
+
+class DMPCFlags(NamedTuple):
+    """Status flags, each shape=(), dtype=bool.
+
+    Attributes:
+      converged: tolerances met within max_iter.
+      measured_outside_cone: the measured (c'', z'') already violates F_t < mu F_n (eq. (6)
+        is undefined at step 0; the preview from step 1 is still kept inside).
+      nonfinite: a NaN or inf appeared; the returned trajectories are the first guess.
+      line_search_failed: some step found no sufficient decrease within ls_max halvings.
+      outside_cone: the returned (U, V) leaves the friction cone on the n_s steps.
+    """
+
+    converged: jnp.ndarray
+    measured_outside_cone: jnp.ndarray
+    nonfinite: jnp.ndarray
+    line_search_failed: jnp.ndarray
+    outside_cone: jnp.ndarray
+
+
+class DMPCSolution(NamedTuple):
+    """Result of :func:`solve`.
+
+    Attributes:
+      U: shape=(N, 2), CoM horizontal jerks. V: shape=(N,), CoM vertical jerks.
+      W: shape=(n_t, 2), torso jerks from (11b).
+      cost: shape=(), objective of (11a) at (U, V). cost_t: shape=(), G^t at (U, V, W).
+      iterations: shape=(), int32, iterations run before the stop (max_iter if none).
+      state: final :class:`DMPCState` (for :func:`warm_start`).
+      log: :class:`IterationLog`. flags: :class:`DMPCFlags`.
+    """
+
+    U: jnp.ndarray
+    V: jnp.ndarray
+    W: jnp.ndarray
+    cost: jnp.ndarray
+    cost_t: jnp.ndarray
+    iterations: jnp.ndarray
+    state: DMPCState
+    log: IterationLog
+    flags: DMPCFlags
+
+
+# ----------------------------------------------------------------------------- objectives
+def J_balance(cfg: DMPCConfig, p: PreviewProblem, U, Theta, phi, theta, Phi, V, rho=None):
+    """J^b of (14a) (plus the ADMM penalty); returns (J, G^b)."""
+    n = cfg.n_couple
+    G = obj.G_balance(cfg, p, U, Theta)
+    J = G + jnp.sum(theta * Theta[:n]) - jnp.sum(phi * U[:n])
+    if cfg.scheme == "admm":
+        J = J + 0.5 * rho * (jnp.sum((Phi[:n] - U[:n]) ** 2) + jnp.sum((Theta[:n] - V[:n]) ** 2))
+    return J, G
+
+
+def J_slippage(cfg: DMPCConfig, p: PreviewProblem, Phi, V, phi, theta, U, Theta, rho=None):
+    """J^s of (14b) (plus the ADMM penalty); returns (J, G^s)."""
+    n = cfg.n_couple
+    G = obj.G_slippage(cfg, p, Phi, V)
+    J = G + jnp.sum(phi * Phi[:n]) - jnp.sum(theta * V[:n])
+    if cfg.scheme == "admm":
+        J = J + 0.5 * rho * (jnp.sum((Phi[:n] - U[:n]) ** 2) + jnp.sum((Theta[:n] - V[:n]) ** 2))
+    return J, G
+
+
+# ----------------------------------------------------------------------------- one step
+class _Step(NamedTuple):
+    x: tuple
+    J: jnp.ndarray
+    G: jnp.ndarray
+    alpha: jnp.ndarray
+    evals: jnp.ndarray
+    stat: jnp.ndarray
+    failed: jnp.ndarray
+
+
+def _norm(*xs):
+    return jnp.sqrt(sum(jnp.sum(x * x) for x in xs))
+
+
+def _projected_step(fun, x, inv, project, cfg, alpha_cap) -> _Step:
+    """One scaled projected-gradient step on fun(h, v) -> (J, G), with Armijo backtracking.
+
+    x = (h, v): horizontal jerks (m, 2) and vertical jerks (m,); ``inv`` the inverse metric of
+    (h_x, h_y, v) stacked, shape=(3m, 3m); ``project`` applies constraint (2) to v.
+    """
+    h, v = x
+    m = v.shape[0]
+    (J0, G0), (gh, gv) = jax.value_and_grad(fun, argnums=(0, 1), has_aux=True)(h, v)
+    gflat = jnp.concatenate([gh[:, 0], gh[:, 1], gv])
+    d = -jnp.dot(inv, gflat, precision="highest")
+    dh = jnp.stack([d[:m], d[m : 2 * m]], axis=-1)
+    dv = d[2 * m :]
+    full_v = project(v + dv)
+    stat = _norm(dh, full_v - v) / jnp.maximum(_norm(h, v), CONSENSUS_FLOOR)
+    alpha0 = jnp.minimum(jnp.asarray(1.0, h.dtype), alpha_cap)
+
+    def trial(alpha):
+        th = h + alpha * dh
+        tv = project(v + alpha * dv)
+        Jt, Gt = fun(th, tv)
+        decrease = jnp.sum(gh * (th - h)) + jnp.sum(gv * (tv - v))
+        ok = jnp.isfinite(Jt) & (Jt <= J0 + cfg.ls_sigma * decrease)
+        return th, tv, Jt, Gt, ok
+
+    def cond(c):
+        k, _, ok = c
+        return (~ok) & (k < cfg.ls_max)
+
+    def body(c):
+        k, alpha, _ = c
+        alpha = alpha * cfg.ls_beta
+        return k + 1, alpha, trial(alpha)[4]
+
+    ok0 = trial(alpha0)[4]
+    k, alpha, ok = jax.lax.while_loop(cond, body, (jnp.int32(0), alpha0, ok0))
+    th, tv, Jt, Gt, _ = trial(alpha)
+    # No sufficient decrease: keep the iterate (a zero step is always admissible).
+    th = jnp.where(ok, th, h)
+    tv = jnp.where(ok, tv, v)
+    Jt = jnp.where(ok, Jt, J0)
+    Gt = jnp.where(ok, Gt, G0)
+    alpha = jnp.where(ok, alpha, 0.0)
+    return _Step((th, tv), Jt, Gt, alpha, k + 2, stat, ~ok)
+
+
+def _direction(inv, gh, gv):
+    m = gv.shape[0]
+    d = -jnp.dot(inv, jnp.concatenate([gh[:, 0], gh[:, 1], gv]), precision="highest")
+    return jnp.stack([d[:m], d[m : 2 * m]], axis=-1), d[2 * m :]
+
+
+# ----------------------------------------------------------------------------- first guess
+def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
+    """argmin_V H^z_{N}(V) + H^v_{N}(V): the height-tracking first guess, shape=(N,)."""
+    N, w, dtype = cfg.n_preview, p.weights, p.c0.dtype
+    m = condensed_maps(cfg.dt, N)
+    mats = [
+        (jnp.asarray(P, dtype), jnp.asarray(X, dtype))
+        for P, X in ((m.u_pos, m.x_pos), (m.u_vel, m.x_vel), (m.u_acc, m.x_acc))
+    ]
+    H = 2 * w.omega_v * jnp.eye(N, dtype=dtype)
+    rhs = jnp.zeros(N, dtype)
+    for j, (P, X) in enumerate(mats):
+        wj = w.Omega_z[j] ** 2
+        H = H + 2 * wj * jnp.dot(P.T, P, precision="highest")
+        free = jnp.dot(X, p.z0, precision="highest") - p.z_ref[:, j]
+        rhs = rhs - 2 * wj * jnp.dot(P.T, free, precision="highest")
+    H = H + 1e-9 * jnp.trace(H) / N * jnp.eye(N, dtype=dtype)
+    V = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(H), True), rhs)
+    return project_vertical(p.z0[2], V, cfg.dt, -w.gravity + cfg.accel_margin)
+
+
+def first_guess(cfg: DMPCConfig, p: PreviewProblem) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(U (N, 2), V (N,)): linear MPC at the measured height, and the height LQ."""
+    w = p.weights
+    r = w.omega_u / (w.omega_b * w.gravity**2)
+    U = linear_mpc.solve(cfg.dt, p.c0, p.zmp_ref, p.z0[0], r, w.gravity).U
+    return U, _height_lq(cfg, p)
+
+
+def _feasible_phi(cfg: DMPCConfig, p: PreviewProblem, Phi, V) -> jnp.ndarray:
+    """Pull Phi toward 'c'' = 0 from step 1' until (Phi, V) is inside the friction cone."""
+    w = p.weights
+    zero = jnp.zeros_like(Phi).at[0].set(-p.c0[2] / cfg.dt)
+    c_zero = preview(p.c0, zero, cfg.dt, cfg.preview_method)
+    z = preview(p.z0, V, cfg.dt, cfg.preview_method)
+    d = preview(jnp.zeros_like(p.c0), Phi - zero, cfg.dt, cfg.preview_method)
+    amax = obj.cone_step_limit(c_zero.acc, d.acc, z.acc, jnp.zeros_like(z.acc), w.mu, w.gravity)
+    t = jnp.where(amax > 1.0, 1.0, 0.9 * amax)
+    return zero + t * (Phi - zero)
+
+
+def init_state(cfg: DMPCConfig, p: PreviewProblem, U=None, V=None, phi=None, theta=None):
+    """Initial :class:`DMPCState` from a guess (U (N, 2), V (N,)); default :func:`first_guess`."""
+    if U is None or V is None:
+        U0, V0 = first_guess(cfg, p)
+        U = U0 if U is None else U
+        V = V0 if V is None else V
+    nb, ns, n = cfg.n_b, cfg.n_s, cfg.n_couple
+    lb = -p.weights.gravity + cfg.accel_margin
+    V = project_vertical(p.z0[2], V, cfg.dt, lb)
+    Phi = _feasible_phi(cfg, p, U[:ns], V[:ns])
+    dtype = p.c0.dtype
+    phi = jnp.zeros((n, 2), dtype) if phi is None else phi
+    theta = jnp.zeros((n,), dtype) if theta is None else theta
+    return DMPCState(U[:nb], V[:nb], Phi, V[:ns], phi, theta, jnp.asarray(p.weights.rho, dtype))
+
+
+def warm_start(cfg: DMPCConfig, p: PreviewProblem, previous: DMPCState, shift: int = 1):
+    """Initial state from the previous solution shifted by ``shift`` preview steps.
+
+    Jerks and multipliers move ``shift`` steps earlier and the tail is padded with zeros; the
+    slippage copy is pulled back inside the friction cone of the new measured state.
+    """
+
+    def sh(x):
+        pad = jnp.zeros((shift,) + x.shape[1:], x.dtype)
+        return jnp.concatenate([x[shift:], pad], axis=0)
+
+    prev = jax.tree.map(sh, previous._replace(rho=jnp.zeros((shift,), previous.U.dtype)))
+    lb = -p.weights.gravity + cfg.accel_margin
+    Theta = project_vertical(p.z0[2], prev.Theta, cfg.dt, lb)
+    V = project_vertical(p.z0[2], prev.V, cfg.dt, lb)
+    Phi = _feasible_phi(cfg, p, prev.Phi, V)
+    return DMPCState(prev.U, Theta, Phi, V, prev.phi, prev.theta, previous.rho)
+
+
+# ----------------------------------------------------------------------------- assembly
+def assemble(cfg: DMPCConfig, p: PreviewProblem, s: DMPCState):
+    """Admissible (U (N, 2), V (N,)) from an iterate: averages on the coupled steps."""
+    n = cfg.n_couple
+    U_adm = 0.5 * (s.U[:n] + s.Phi[:n])
+    V_adm = 0.5 * (s.Theta[:n] + s.V[:n])
+    if cfg.n_b >= cfg.n_s:
+        U = jnp.concatenate([U_adm, s.U[n:]], axis=0)
+        V = jnp.concatenate([V_adm, s.Theta[n:]], axis=0)
+    else:
+        U = jnp.concatenate([U_adm, s.Phi[n:]], axis=0)
+        V = jnp.concatenate([V_adm, s.V[n:]], axis=0)
+    V = project_vertical(p.z0[2], V, cfg.dt, -p.weights.gravity + cfg.accel_margin)
+    return U, V
+
+
+def torso_stage(cfg: DMPCConfig, p: PreviewProblem, U, V) -> jnp.ndarray:
+    """Problem (11b): W* = argmin_W G^t(U*, V*, W), exact (G^t is quadratic in W)."""
+    nt, w, dtype = cfg.n_t, p.weights, p.c0.dtype
+    m = condensed_maps(cfg.dt, nt)
+    Pp, Pv, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_vel, m.u_acc))
+    base = 2 * sum(
+        w.Omega_w[j] ** 2 * jnp.dot(P.T, P, precision="highest") for j, P in enumerate((Pp, Pv, Pa))
+    )
+    PaPa = jnp.dot(Pa.T, Pa, precision="highest")
+    hess = [base + 2 * w.omega_t * (w.inertia[ax] / w.mass) ** 2 * PaPa for ax in range(2)]
+    W0 = jnp.zeros((nt, 2), dtype)
+    g = jax.grad(lambda W: obj.G_tipover(cfg, p, U[:nt], V[:nt], W))(W0)
+    cols = [
+        jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(hess[ax]), True), -g[:, ax])
+        for ax in range(2)
+    ]
+    return jnp.stack(cols, axis=-1)
+
+
+# ----------------------------------------------------------------------------- the solve
+def _residuals(s: DMPCState, n: int):
+    ru = _norm(s.Phi[:n] - s.U[:n]) / jnp.maximum(_norm(s.U[:n]), CONSENSUS_FLOOR)
+    rv = _norm(s.Theta[:n] - s.V[:n]) / jnp.maximum(_norm(s.V[:n]), CONSENSUS_FLOOR)
+    return ru, rv
+
+
+def _metrics_at(cfg: DMPCConfig, p: PreviewProblem, s: DMPCState):
+    c_b = preview(p.c0, s.U, cfg.dt, cfg.preview_method)
+    z_b = preview(p.z0, s.Theta, cfg.dt, cfg.preview_method)
+    c_s = preview(p.c0, s.Phi, cfg.dt, cfg.preview_method)
+    z_s = preview(p.z0, s.V, cfg.dt, cfg.preview_method)
+    return preconditioning.build(cfg, p, c_b, z_b, c_s, z_s, s.rho)
+
+
+def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
+    """One iteration of Fig. 4. Returns (new state, per-iteration record, line-search failed)."""
+    n, w = cfg.n_couple, p.weights
+    lb = -w.gravity + cfg.accel_margin
+    proj = lambda V: project_vertical(p.z0[2], V, cfg.dt, lb)  # noqa: E731
+
+    fb = lambda U, T: J_balance(cfg, p, U, T, s.phi, s.theta, s.Phi, s.V, s.rho)  # noqa: E731
+    sb = _projected_step(
+        fb, (s.U, s.Theta), metrics.inv_b, proj, cfg, jnp.asarray(jnp.inf, p.c0.dtype)
+    )
+    U, Theta = sb.x
+    # ADMM runs the subproblems Gauss-Seidel; the paper's scheme runs them in parallel.
+    U_c, T_c = (U, Theta) if cfg.scheme == "admm" else (s.U, s.Theta)
+
+    fs = lambda F, V: J_slippage(cfg, p, F, V, s.phi, s.theta, U_c, T_c, s.rho)  # noqa: E731
+    # Largest step inside the friction cone along the (unprojected) scaled direction.
+    (_, _), (gP, gV) = jax.value_and_grad(fs, argnums=(0, 1), has_aux=True)(s.Phi, s.V)
+    dP, dV = _direction(metrics.inv_s, gP, gV)
+    c_now = preview(p.c0, s.Phi, cfg.dt, cfg.preview_method)
+    z_now = preview(p.z0, s.V, cfg.dt, cfg.preview_method)
+    zero3 = jnp.zeros((3,), p.c0.dtype)
+    dc = preview(jnp.zeros_like(p.c0), dP, cfg.dt, cfg.preview_method)
+    dz = preview(zero3, dV, cfg.dt, cfg.preview_method)
+    cap = 0.9 * obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
+    ss = _projected_step(fs, (s.Phi, s.V), metrics.inv_s, proj, cfg, cap)
+    Phi, V = ss.x
+
+    rho = s.rho
+    if cfg.scheme == "admm":
+        phi = s.phi + s.rho * (Phi[:n] - U[:n])
+        theta = s.theta + s.rho * (Theta[:n] - V[:n])
+        # Residual balancing (Boyd et al. 2011, sec. 3.4.1): keep primal and dual residuals
+        # within a factor ADMM_BALANCE of each other.
+        r_pri = _norm(Phi[:n] - U[:n], Theta[:n] - V[:n])
+        r_dual = s.rho * _norm(Phi[:n] - s.Phi[:n], V[:n] - s.V[:n])
+        if cfg.admm_adaptive:
+            rho = jnp.where(
+                r_pri > ADMM_BALANCE * r_dual,
+                rho * ADMM_FACTOR,
+                jnp.where(r_dual > ADMM_BALANCE * r_pri, rho / ADMM_FACTOR, rho),
+            )
+    else:
+        k = cfg.dual_step
+        phi = s.phi + k * jnp.dot(metrics.S_phi, Phi[:n] - U[:n], precision="highest")
+        theta = s.theta + k * jnp.dot(metrics.S_theta, Theta[:n] - V[:n], precision="highest")
+    new = DMPCState(U, Theta, Phi, V, phi, theta, rho)
+    ru, rv = _residuals(new, n)
+    rec = IterationLog(
+        sb.J, ss.J, sb.G, ss.G, ru, rv, sb.alpha, ss.alpha, sb.evals, ss.evals, sb.stat, ss.stat
+    )
+    return new, rec, sb.failed | ss.failed
+
+
+def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> DMPCSolution:
+    """Solve (11a) by dual decomposition, then (11b). Pure, jit-able (``cfg`` static), vmap-able.
+
+    Args:
+      cfg: static :class:`DMPCConfig`.
+      p: the :class:`PreviewProblem` (one instance; vmap for batches).
+      init: optional initial :class:`DMPCState` (e.g. from :func:`warm_start`); default the
+        linear-MPC first guess.
+    """
+    n, w = cfg.n_couple, p.weights
+    dtype = p.c0.dtype
+    s0 = init_state(cfg, p) if init is None else init
+
+    def body(metrics, carry):
+        s, done, k, failed = carry
+        new, rec, ls_fail = _iterate(cfg, p, metrics, s)
+        change = _norm(new.U - s.U, new.Theta - s.Theta, new.Phi - s.Phi, new.V - s.V) / (
+            jnp.maximum(_norm(new.U, new.Theta, new.Phi, new.V), CONSENSUS_FLOOR)
+        )
+        new = jax.tree.map(lambda a, b: jnp.where(done, a, b), s, new)
+        failed = failed | (ls_fail & ~done)
+        conv = (
+            (rec.res_u < cfg.tol_consensus)
+            & (rec.res_v < cfg.tol_consensus)
+            & (rec.stat_b < cfg.tol_stationarity)
+            & (rec.stat_s < cfg.tol_stationarity)
+            & (change < cfg.tol_stationarity)
+        )
+        k = jnp.where(done, k, k + 1)
+        return (new, done | conv, k, failed), rec
+
+    def block(carry, _):
+        # The metrics are refreshed at the start of every block of ``metric_period`` iterations.
+        metrics = _metrics_at(cfg, p, carry[0])
+        return jax.lax.scan(lambda c, _: body(metrics, c), carry, None, length=period)
+
+    period = cfg.metric_period
+    n_blocks = -(-cfg.max_iter // period)
+    carry0 = (s0, jnp.asarray(False), jnp.int32(0), jnp.asarray(False))
+    (s, done, k, ls_failed), log = jax.lax.scan(block, carry0, None, length=n_blocks)
+    log = jax.tree.map(lambda x: x.reshape((n_blocks * period,) + x.shape[2:])[: cfg.max_iter], log)
+    # Freeze the log after convergence so that it reads as the converged iterate.
+    idx = jnp.arange(cfg.max_iter)
+    last = jnp.maximum(k - 1, 0)
+    log = jax.tree.map(lambda x: jnp.where(idx < k, x, x[last]), log)
+
+    U, V = assemble(cfg, p, s)
+    U0, V0 = assemble(cfg, p, s0)
+    finite = jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(V))
+    U = jnp.where(finite, U, U0)
+    V = jnp.where(finite, V, V0)
+    W = torso_stage(cfg, p, U, V)
+    cost = obj.cost_11a(cfg, p, U, V)
+    cost_t = obj.G_tipover(cfg, p, U[: cfg.n_t], V[: cfg.n_t], W)
+    c_s = preview(p.c0, U[: cfg.n_s], cfg.dt, cfg.preview_method)
+    z_s = preview(p.z0, V[: cfg.n_s], cfg.dt, cfg.preview_method)
+    outside = ~jnp.all(obj.in_cone(c_s.acc, z_s.acc, w.mu, w.gravity))
+    measured_out = ~obj.in_cone(p.c0[2][None], p.z0[2][None], w.mu, w.gravity)[0]
+    nonfinite = (~finite) | ~jnp.isfinite(cost) & ~outside | ~jnp.all(jnp.isfinite(W))
+    flags = DMPCFlags(done, measured_out, nonfinite, ls_failed, outside)
+    del dtype, n
+    return DMPCSolution(U, V, W, cost, cost_t, k, s, log, flags)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def solve_jit(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None):
+    """``jax.jit(solve)`` with the config static."""
+    return solve(cfg, p, init)
+
+
+def constraint_violation(cfg: DMPCConfig, p: PreviewProblem, V) -> jnp.ndarray:
+    """Max violation of constraint (2) by V over its length (0 when satisfied)."""
+    return vertical_violation(p.z0[2], V, cfg.dt, -p.weights.gravity + cfg.accel_margin)

@@ -1,0 +1,299 @@
+r"""The DMPC problem data: static settings, traced weights, and one measured instance.
+
+Static (:class:`DMPCConfig`, hashable, part of the compiled program): the sampling period,
+the horizons n_b, n_s, n_t and the preview length N, iteration counts, the solver scheme.
+Traced (:class:`Weights`, :class:`PreviewProblem`): every weight, the friction estimate mu,
+mass, inertia, references and the measured state, so that a sweep ``vmap``-s over them
+without recompiling.
+
+Horizon rules (section IV.A): ``N = max(n_b, n_s)`` is the preview length of problem (11a);
+every horizon is at least 1 step; ``n_t <= N`` because the torso stage (11b) reads the first
+n_t steps of U*, V*.
+
+Units: dt in s; mass in kg; inertia in kg m^2; gravity in m/s^2; mu dimensionless.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import ConfigError, StateError
+
+Scheme = Literal["dual", "admm"]
+Preconditioner = Literal["gauss_newton", "none"]
+
+GRAVITY = 9.81
+
+
+@dataclasses.dataclass(frozen=True)
+class DMPCConfig:
+    """Static settings of the DMPC (compiled into the program).
+
+    Attributes:
+      dt: preview sampling period, s.
+      n_preview: N, the preview length of problem (11a), steps; must equal max(n_b, n_s).
+      n_b: horizon of the balance cost G^b (5), steps.
+      n_s: horizon of the slippage cost G^s (6), steps.
+      n_t: horizon of the tip-over cost G^t (4), steps; at most N.
+      max_iter: number of dual-decomposition iterations run by the ``lax.scan``.
+      scheme: ``"dual"`` (the paper's dual decomposition (13)) or ``"admm"`` (augmented
+        Lagrangian variant).
+      preconditioner: ``"gauss_newton"`` (scaled projected gradient, metric from the
+        Gauss-Newton curvature at the initial guess) or ``"none"`` (plain gradient, Fig. 4).
+      ls_max: maximum number of backtracking halvings per subproblem step.
+      ls_beta: backtracking factor.
+      ls_sigma: Armijo sufficient-decrease constant.
+      tol_consensus: stop when both relative consensus residuals are below this.
+      tol_stationarity: ... and both relative projected-gradient steps are below this.
+      accel_margin: constraint (2) is enforced as ``z'' >= -g + accel_margin`` (m/s^2), the
+        strict inequality made closed.
+      preview_method: ``"cumsum"`` or ``"dense"``, see :mod:`jaxdmpc.preview`.
+      metric_period: the scaled-gradient metrics are rebuilt every this many iterations
+        (1: every iteration, >= max_iter: once at the first guess).
+      dual_step: factor on the dual step of the paper's scheme (1: the dual Newton step).
+      admm_adaptive: adapt rho by residual balancing (``scheme="admm"``).
+    """
+
+    dt: float = 0.025
+    n_preview: int = 40
+    n_b: int = 40
+    n_s: int = 10
+    n_t: int = 10
+    max_iter: int = 30
+    scheme: Scheme = "admm"
+    preconditioner: Preconditioner = "gauss_newton"
+    ls_max: int = 12
+    ls_beta: float = 0.5
+    ls_sigma: float = 1e-4
+    tol_consensus: float = 1e-3
+    tol_stationarity: float = 1e-4
+    accel_margin: float = 0.5
+    preview_method: Literal["dense", "cumsum"] = "cumsum"
+    metric_period: int = 5
+    dual_step: float = 1.0
+    admm_adaptive: bool = False
+
+    def __post_init__(self):
+        _check(self.dt > 0 and math.isfinite(self.dt), "dmpc.dt", self.dt, "a finite period > 0 s")
+        for name in ("n_preview", "n_b", "n_s", "n_t", "max_iter", "ls_max", "metric_period"):
+            v = getattr(self, name)
+            _check(
+                isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                f"dmpc.{name}",
+                v,
+                "an integer >= 1",
+            )
+        N = self.n_preview
+        for name in ("n_b", "n_s", "n_t"):
+            v = getattr(self, name)
+            _check(v <= N, f"dmpc.{name}", v, f"a horizon <= n_preview = {N}")
+        _check(
+            max(self.n_b, self.n_s) == N,
+            "dmpc.n_preview",
+            N,
+            f"N = max(n_b, n_s) = {max(self.n_b, self.n_s)} (section IV.A)",
+        )
+        _check(self.scheme in ("dual", "admm"), "dmpc.scheme", self.scheme, "'dual' or 'admm'")
+        _check(
+            self.preconditioner in ("gauss_newton", "none"),
+            "dmpc.preconditioner",
+            self.preconditioner,
+            "'gauss_newton' or 'none'",
+        )
+        _check(
+            self.preview_method in ("dense", "cumsum"),
+            "dmpc.preview_method",
+            self.preview_method,
+            "'dense' or 'cumsum'",
+        )
+        _check(0 < self.ls_beta < 1, "dmpc.ls_beta", self.ls_beta, "a factor in (0, 1)")
+        _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")
+        for name in ("tol_consensus", "tol_stationarity"):
+            v = getattr(self, name)
+            _check(v > 0, f"dmpc.{name}", v, "a tolerance > 0")
+        _check(
+            0 <= self.accel_margin < GRAVITY,
+            "dmpc.accel_margin",
+            self.accel_margin,
+            f"a margin in [0, {GRAVITY}) m/s^2",
+        )
+
+    @property
+    def n_couple(self) -> int:
+        """n = min(n_b, n_s), the coupled part of the horizon (problem (12))."""
+        return min(self.n_b, self.n_s)
+
+    @classmethod
+    def from_seconds(cls, dt: float, t_b: float, t_s: float, t_t: float, **kw) -> DMPCConfig:
+        """Build a config from horizons in seconds (rounded to whole steps)."""
+        _check(dt > 0, "dmpc.dt", dt, "a period > 0 s")
+        n_b, n_s, n_t = (max(1, round(t / dt)) for t in (t_b, t_s, t_t))
+        return cls(dt=dt, n_preview=max(n_b, n_s), n_b=n_b, n_s=n_s, n_t=n_t, **kw)
+
+
+def _check(ok: bool, field: str, value, allowed: str) -> None:
+    if not ok:
+        raise ConfigError(field, value, allowed)
+
+
+class Weights(NamedTuple):
+    """Traced weights and physical parameters of problems (9)-(11).
+
+    Attributes:
+      omega_b: shape=(), weight of H^b, (m^2/s^2)^-2.
+      omega_s: shape=(), weight of H^s (dimensionless cost).
+      omega_t: shape=(), weight of H^t.
+      omega_u: shape=(), weight of H^u, per (m/s^3)^2.
+      omega_v: shape=(), weight of H^v.
+      Omega_z: shape=(3,), diagonal of Omega_z on (z - z_r, z' - z'_r, z'' - z''_r).
+      Omega_w: shape=(3,), diagonal of Omega_w on the torso state error, per axis.
+      mu: shape=(), the controller's friction estimate.
+      mass: shape=(), total mass M, kg.
+      inertia: shape=(2,), upper-body inertia (I_x, I_y) about the CoM, kg m^2.
+      gravity: shape=(), g, m/s^2.
+      rho: shape=(), augmented-Lagrangian penalty (used by ``scheme="admm"`` only).
+    """
+
+    omega_b: jnp.ndarray
+    omega_s: jnp.ndarray
+    omega_t: jnp.ndarray
+    omega_u: jnp.ndarray
+    omega_v: jnp.ndarray
+    Omega_z: jnp.ndarray
+    Omega_w: jnp.ndarray
+    mu: jnp.ndarray
+    mass: jnp.ndarray
+    inertia: jnp.ndarray
+    gravity: jnp.ndarray
+    rho: jnp.ndarray
+
+
+def default_weights(dtype=jnp.float32, **overrides) -> Weights:
+    """The library's nominal weights (paper's ratio omega_u / omega_b = 1e-6, mu = 0.5).
+
+    iCub values: mass 33.06 kg (the icub-models iCubGazeboV2_5 total), upper-body inertia
+    0.6 kg m^2 about the CoM (about 15 kg at 0.2 m).
+    """
+    base = dict(
+        omega_b=1.0,
+        omega_s=0.05,
+        omega_t=1.0,
+        omega_u=1e-6,
+        omega_v=1e-5,
+        Omega_z=(3.0, 1.0, 0.05),
+        Omega_w=(3.0, 1.0, 0.05),
+        mu=0.5,
+        mass=33.06,
+        inertia=(0.6, 0.6),
+        gravity=GRAVITY,
+        rho=3e-4,
+    )
+    for k in overrides:
+        if k not in base:
+            raise ConfigError(f"weights.{k}", overrides[k], f"one of {sorted(base)}")
+    base.update(overrides)
+    return Weights(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
+
+
+class PreviewProblem(NamedTuple):
+    """One measured instance of problem (9) at control step k.
+
+    Attributes:
+      c0: shape=(3, 2), measured CoM horizontal (position, velocity, acceleration) x (x, y).
+      z0: shape=(3,), measured CoM height (z, z', z'').
+      a0: shape=(3, 2), measured torso angles (a, a', a'') x (about x, about y), rad.
+      zmp_ref: shape=(N, 2), reference CoP p^r at preview steps 1..N, m.
+      z_ref: shape=(N, 3), reference height state z^r at steps 1..N.
+      a_ref: shape=(N, 3, 2), reference torso state a^r at steps 1..N (first n_t used).
+      weights: the :class:`Weights`.
+    """
+
+    c0: jnp.ndarray
+    z0: jnp.ndarray
+    a0: jnp.ndarray
+    zmp_ref: jnp.ndarray
+    z_ref: jnp.ndarray
+    a_ref: jnp.ndarray
+    weights: Weights
+
+
+def make_problem(
+    config: DMPCConfig,
+    c0,
+    z0,
+    zmp_ref,
+    *,
+    a0=None,
+    z_ref=None,
+    a_ref=None,
+    weights: Weights | None = None,
+    dtype=jnp.float32,
+) -> PreviewProblem:
+    """Assemble a :class:`PreviewProblem`, broadcasting constant references to N steps.
+
+    ``z_ref`` defaults to holding the measured height with zero rate; ``a_ref`` to upright.
+    """
+    N = config.n_preview
+    c0 = jnp.asarray(c0, dtype).reshape(3, 2)
+    z0 = jnp.asarray(z0, dtype).reshape(3)
+    a0 = jnp.zeros((3, 2), dtype) if a0 is None else jnp.asarray(a0, dtype).reshape(3, 2)
+    zmp_ref = jnp.broadcast_to(jnp.asarray(zmp_ref, dtype), (N, 2))
+    if z_ref is None:
+        z_ref = jnp.stack([z0[0], jnp.zeros_like(z0[0]), jnp.zeros_like(z0[0])])
+    z_ref = jnp.broadcast_to(jnp.asarray(z_ref, dtype), (N, 3))
+    a_ref = (
+        jnp.zeros((N, 3, 2), dtype)
+        if a_ref is None
+        else jnp.broadcast_to(jnp.asarray(a_ref, dtype), (N, 3, 2))
+    )
+    weights = default_weights(dtype) if weights is None else weights
+    return PreviewProblem(c0, z0, a0, zmp_ref, z_ref, a_ref, weights)
+
+
+def validate_problem(config: DMPCConfig, problem: PreviewProblem) -> None:
+    """Eager check of a concrete problem: shapes, finiteness and physical ranges.
+
+    Raises :class:`StateError` / :class:`ConfigError` naming the field. Not callable on
+    tracers; the jitted solver reports the same conditions as flags instead.
+    """
+    N = config.n_preview
+    shapes = dict(c0=(3, 2), z0=(3,), a0=(3, 2), zmp_ref=(N, 2), z_ref=(N, 3), a_ref=(N, 3, 2))
+    for name, shape in shapes.items():
+        arr = np.asarray(getattr(problem, name))
+        if arr.shape != shape:
+            raise StateError(f"problem.{name}", f"array of shape {arr.shape}", f"shape {shape}")
+        if not np.all(np.isfinite(arr)):
+            raise StateError(f"problem.{name}", arr.tolist(), "finite values (no NaN or inf)")
+    w = problem.weights
+    for name in Weights._fields:
+        arr = np.asarray(getattr(w, name))
+        if not np.all(np.isfinite(arr)):
+            raise ConfigError(f"weights.{name}", arr.tolist(), "finite values")
+    positive = ("omega_b", "omega_u", "mu", "mass", "gravity", "rho")
+    for name in positive:
+        v = float(np.asarray(getattr(w, name)))
+        if v <= 0:
+            raise ConfigError(f"weights.{name}", v, "a value > 0")
+    for name in ("omega_s", "omega_t", "omega_v"):
+        v = float(np.asarray(getattr(w, name)))
+        if v < 0:
+            raise ConfigError(f"weights.{name}", v, "a value >= 0")
+    for name in ("Omega_z", "Omega_w", "inertia"):
+        if np.any(np.asarray(getattr(w, name)) < 0):
+            raise ConfigError(
+                f"weights.{name}", np.asarray(getattr(w, name)).tolist(), "values >= 0"
+            )
+    g = float(np.asarray(w.gravity))
+    if float(problem.z0[0]) <= 0:
+        raise StateError("problem.z0[0]", float(problem.z0[0]), "a CoM height > 0 m")
+    if float(problem.z0[2]) <= -g + config.accel_margin:
+        raise StateError(
+            "problem.z0[2]",
+            float(problem.z0[2]),
+            f"a vertical acceleration > -g + margin = {-g + config.accel_margin} (constraint (2))",
+        )

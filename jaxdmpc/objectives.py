@@ -156,7 +156,7 @@ def G_tipover(cfg: DMPCConfig, p: PreviewProblem, U, V, W):
 
 
 def cost_11a(cfg: DMPCConfig, p: PreviewProblem, U: jnp.ndarray, V: jnp.ndarray):
-    """Objective of problem (11a): G^b(U^{n_b}, V^{n_b}) + G^s(U^{n_s}, V^{n_s}); U (N, 2), V (N,)."""
+    """Objective of (11a): G^b(U^{n_b}, V^{n_b}) + G^s(U^{n_s}, V^{n_s}); U (N, 2), V (N,)."""
     nb, ns = cfg.n_b, cfg.n_s
     return G_balance(cfg, p, U[:nb], V[:nb]) + G_slippage(cfg, p, U[:ns], V[:ns])
 

@@ -117,12 +117,12 @@ def _state(t: Trajectory) -> jnp.ndarray:
 
 def H_z(z: Trajectory, z_ref: jnp.ndarray, w: Weights) -> jnp.ndarray:
     """H^z: sum_i ||Omega_z (z_i - z^r_i)||^2 with z_ref shape=(n, 3)."""
-    return jnp.sum((w.Omega_z * (_state(z) - z_ref)) ** 2)
+    return jnp.sum((w.Omega_z[None] * (_state(z) - z_ref)) ** 2)
 
 
 def H_w(a: Trajectory, a_ref: jnp.ndarray, w: Weights) -> jnp.ndarray:
     """H^w: sum_i ||Omega_w (a_i - a^r_i)||^2 per axis, a_ref shape=(n, 3, 2)."""
-    return jnp.sum((w.Omega_w[:, None] * (_state(a) - a_ref)) ** 2)
+    return jnp.sum((w.Omega_w[None, :, None] * (_state(a) - a_ref)) ** 2)
 
 
 def G_balance(cfg: DMPCConfig, p: PreviewProblem, U: jnp.ndarray, V: jnp.ndarray):

@@ -100,11 +100,11 @@ def _preview_cumsum(x0: jnp.ndarray, jerks: jnp.ndarray, dt: float) -> Trajector
     p0, v0, a0 = x0[0], x0[1], x0[2]
     dtype = jerks.dtype
     dt = jnp.asarray(dt, dtype)
-    acc = a0 + dt * jnp.cumsum(jerks, axis=0)
+    acc = a0[None] + dt * jnp.cumsum(jerks, axis=0)
     acc_prev = jnp.concatenate([a0[None], acc[:-1]], axis=0)
-    vel = v0 + jnp.cumsum(dt * acc_prev + (dt * dt / 2) * jerks, axis=0)
+    vel = v0[None] + jnp.cumsum(dt * acc_prev + (dt * dt / 2) * jerks, axis=0)
     vel_prev = jnp.concatenate([v0[None], vel[:-1]], axis=0)
-    pos = p0 + jnp.cumsum(dt * vel_prev + (dt * dt / 2) * acc_prev + (dt**3 / 6) * jerks, axis=0)
+    pos = p0[None] + jnp.cumsum(dt * vel_prev + (dt * dt / 2) * acc_prev + (dt**3 / 6) * jerks, axis=0)
     return Trajectory(pos, vel, acc)
 
 

@@ -64,14 +64,14 @@ class DMPCConfig:
     n_b: int = 40
     n_s: int = 10
     n_t: int = 10
-    max_iter: int = 30
+    max_iter: int = 50
     scheme: Scheme = "admm"
     preconditioner: Preconditioner = "gauss_newton"
     ls_max: int = 12
     ls_beta: float = 0.5
     ls_sigma: float = 1e-4
     tol_consensus: float = 1e-3
-    tol_stationarity: float = 1e-4
+    tol_stationarity: float = 5e-4
     accel_margin: float = 0.5
     preview_method: Literal["dense", "cumsum"] = "cumsum"
     metric_period: int = 5

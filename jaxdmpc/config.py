@@ -1,0 +1,514 @@
+"""Scenario configuration: TOML files loaded into frozen dataclasses.
+
+A :class:`Config` has one section per idea, each a frozen dataclass that validates itself:
+
+==============  ==========================================================================
+``[dmpc]``      :class:`jaxdmpc.problem.DMPCConfig`, the static DMPC settings
+``[weights]``   :class:`WeightsConfig`, the traced weights (:class:`jaxdmpc.problem.Weights`)
+``[walk]``      :class:`jaxdmpc.gait.WalkPlan`, the footstep plan
+``[zmp_preview]`` :class:`ZMPPreviewConfig`, the Kajita baseline's weights and preview
+``[scenario]``  :class:`ScenarioConfig`, CoM height, true floor friction, pushes
+``[run]``       :class:`RunConfig`, which planners run and the random seed
+==============  ==========================================================================
+
+Layers, later ones win key by key: the embedded ``jaxdmpc/configs/default.toml`` (every key
+spelled out), then an optional user file (it may set only some keys), then command-line
+overrides ``section.key=value`` whose value is read as a TOML value (a bare word that is not
+TOML is taken as a string: ``dmpc.scheme=dual``). An array of tables such as
+``[[scenario.pushes]]`` is replaced as a whole.
+
+Every bad input raises :class:`jaxdmpc.errors.ConfigError` naming the dotted field, the
+value seen and what is allowed: unknown sections or keys (listing the valid ones), wrong
+types (``bool`` is not an ``int``; an ``int`` is accepted for a ``float``; floats must be
+finite), and the range checks of each dataclass.
+
+:func:`dump_toml` writes a canonical TOML text that :func:`loads_config` reads back to an
+equal :class:`Config`; :func:`config_hash` hashes that text for checkpoint compatibility.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.resources
+import json
+import math
+import os
+import tomllib
+import typing
+from collections.abc import Mapping, Sequence
+from numbers import Real
+from typing import Any, ClassVar, Literal
+
+import jax.numpy as jnp
+
+from .errors import ConfigError
+from .gait import WalkPlan
+from .problem import DMPCConfig, Weights, default_weights
+
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+"""Planner names accepted in ``run.planners``."""
+
+_DEFAULT_RESOURCE = "configs/default.toml"
+
+
+def _real(field: str, value: Any, *, low: float | None = None, strict: bool = True) -> None:
+    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if strict else value >= low
+    if not ok:
+        bound = "" if low is None else f" {'>' if strict else '>='} {low}"
+        raise ConfigError(field, value, f"a finite real number{bound}")
+
+
+def _reals(field: str, value: Any, n: int, *, low: float, strict: bool) -> tuple[float, ...]:
+    ok = isinstance(value, tuple | list) and len(value) == n
+    ok = ok and all(
+        isinstance(v, Real) and not isinstance(v, bool) and math.isfinite(v) for v in value
+    )
+    ok = ok and all(v > low if strict else v >= low for v in value)
+    if not ok:
+        rel = ">" if strict else ">="
+        raise ConfigError(field, value, f"an array of {n} finite real numbers {rel} {low}")
+    return tuple(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class WeightsConfig:
+    """The traced weights of problems (9)-(11); see :class:`jaxdmpc.problem.Weights`.
+
+    Defaults are those of :func:`jaxdmpc.problem.default_weights`. Units: ``mass`` kg,
+    ``inertia`` (I_x, I_y) kg m^2 about the CoM, ``gravity`` m/s^2; ``mu`` is the
+    controller's friction estimate (the true floor friction is ``scenario.mu``).
+    """
+
+    omega_b: float = 1.0
+    omega_s: float = 0.05
+    omega_t: float = 1.0
+    omega_u: float = 1e-6
+    omega_v: float = 1e-5
+    Omega_z: tuple[float, float, float] = (3.0, 1.0, 0.05)
+    Omega_w: tuple[float, float, float] = (3.0, 1.0, 0.05)
+    mu: float = 0.5
+    mass: float = 33.06
+    inertia: tuple[float, float] = (0.6, 0.6)
+    gravity: float = 9.81
+    rho: float = 3e-4
+
+    _POSITIVE: ClassVar[tuple[str, ...]] = ("omega_b", "omega_u", "mu", "mass", "gravity", "rho")
+
+    def __post_init__(self):
+        for f in ("omega_b", "omega_s", "omega_t", "omega_u", "omega_v", "mu", "mass"):
+            _real(f"weights.{f}", getattr(self, f), low=0.0, strict=f in self._POSITIVE)
+        for f in ("gravity", "rho"):
+            _real(f"weights.{f}", getattr(self, f), low=0.0, strict=f in self._POSITIVE)
+        for f, n in (("Omega_z", 3), ("Omega_w", 3), ("inertia", 2)):
+            v = _reals(f"weights.{f}", getattr(self, f), n, low=0.0, strict=False)
+            object.__setattr__(self, f, v)
+
+    def to_weights(self, dtype=jnp.float32) -> Weights:
+        """The :class:`jaxdmpc.problem.Weights` arrays, of ``dtype``."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return default_weights(dtype, **fields)
+
+
+@dataclasses.dataclass(frozen=True)
+class ZMPPreviewConfig:
+    """Weights of the ZMP preview baseline (Z2) and its preview span.
+
+    Attributes:
+      q_e: weight on the ZMP error, per m^2.
+      r: weight on the jerk increment, per (m/s^3)^2.
+      preview: preview span N_L * dt, s (at least one sample of ``dmpc.dt``).
+    """
+
+    q_e: float = 1.0
+    r: float = 1e-6
+    preview: float = 1.0
+
+    def __post_init__(self):
+        for f in ("q_e", "r", "preview"):
+            _real(f"zmp_preview.{f}", getattr(self, f), low=0.0, strict=True)
+
+    def n_preview(self, dt: float) -> int:
+        """N_L, the preview length in samples of period ``dt`` (s): round(preview / dt)."""
+        _real("zmp_preview.dt", dt, low=0.0, strict=True)
+        return max(1, round(self.preview / dt))
+
+
+@dataclasses.dataclass(frozen=True)
+class Push:
+    """A constant external force on the CoM over ``[t, t + duration)``.
+
+    Attributes:
+      t: start time, s (>= 0).
+      duration: s (> 0).
+      force: (F_x, F_y, F_z) in the world frame, N (scaled by ``scenario.push_amplitude``).
+    """
+
+    t: float
+    duration: float
+    force: tuple[float, float, float]
+
+    _ERROR_PREFIX: ClassVar[str] = "push"
+
+    def __post_init__(self):
+        _real("push.t", self.t, low=0.0, strict=False)
+        _real("push.duration", self.duration, low=0.0, strict=True)
+        force = self.force
+        ok = isinstance(force, tuple | list) and len(force) == 3
+        ok = ok and all(
+            isinstance(v, Real) and not isinstance(v, bool) and math.isfinite(v) for v in force
+        )
+        if not ok:
+            raise ConfigError("push.force", force, "an array of 3 finite forces (N)")
+        object.__setattr__(self, "force", tuple(force))
+
+
+def _fig9_pushes() -> tuple[Push, ...]:
+    # The paper's Fig. 9: a lateral push, then a forward one.
+    return (
+        Push(t=2.0, duration=0.1, force=(0.0, 40.0, 0.0)),
+        Push(t=3.0, duration=0.1, force=(40.0, 0.0, 0.0)),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioConfig:
+    """The simulated world.
+
+    Attributes:
+      duration: simulated span, s; 0 means the walk's duration (``WalkPlan.duration``).
+      com_height: nominal CoM height z_c, m (> 0).
+      mu: the true floor friction coefficient (> 0); the controller's estimate is
+        ``weights.mu``.
+      push_amplitude: factor on every push force (>= 0; 0 switches pushes off).
+      pushes: the :class:`Push` profile.
+    """
+
+    duration: float = 0.0
+    com_height: float = 0.53
+    mu: float = 0.5
+    push_amplitude: float = 1.0
+    pushes: tuple[Push, ...] = dataclasses.field(default_factory=_fig9_pushes)
+
+    def __post_init__(self):
+        _real("scenario.duration", self.duration, low=0.0, strict=False)
+        _real("scenario.com_height", self.com_height, low=0.0, strict=True)
+        _real("scenario.mu", self.mu, low=0.0, strict=True)
+        _real("scenario.push_amplitude", self.push_amplitude, low=0.0, strict=False)
+        pushes = self.pushes
+        if not (isinstance(pushes, tuple | list) and all(isinstance(p, Push) for p in pushes)):
+            raise ConfigError("scenario.pushes", pushes, "an array of Push tables")
+        object.__setattr__(self, "pushes", tuple(pushes))
+
+    def resolved_duration(self, walk: WalkPlan) -> float:
+        """The simulated span, s: ``duration``, or ``walk.duration`` when it is 0."""
+        return self.duration if self.duration > 0 else walk.duration
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """What a run does.
+
+    Attributes:
+      planners: the planners to run, each one of :data:`PLANNERS`, without repeats.
+      seed: seed of the run's ``jax.random`` key (integer >= 0).
+    """
+
+    planners: tuple[str, ...] = PLANNERS
+    seed: int = 0
+
+    def __post_init__(self):
+        p = self.planners
+        ok = isinstance(p, tuple | list) and len(p) >= 1 and len(set(p)) == len(p)
+        if not (ok and all(isinstance(x, str) and x in PLANNERS for x in p)):
+            raise ConfigError(
+                "run.planners", p, f"a non-empty array without repeats of {list(PLANNERS)}"
+            )
+        object.__setattr__(self, "planners", tuple(p))
+        s = self.seed
+        if not (isinstance(s, int) and not isinstance(s, bool) and s >= 0):
+            raise ConfigError("run.seed", s, "an integer >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """The whole scenario; sections as in the module docstring."""
+
+    dmpc: DMPCConfig = dataclasses.field(default_factory=DMPCConfig)
+    weights: WeightsConfig = dataclasses.field(default_factory=WeightsConfig)
+    walk: WalkPlan = dataclasses.field(default_factory=WalkPlan)
+    zmp_preview: ZMPPreviewConfig = dataclasses.field(default_factory=ZMPPreviewConfig)
+    scenario: ScenarioConfig = dataclasses.field(default_factory=ScenarioConfig)
+    run: RunConfig = dataclasses.field(default_factory=RunConfig)
+
+    def __post_init__(self):
+        for name, tp in typing.get_type_hints(type(self)).items():
+            v = getattr(self, name)
+            if not isinstance(v, tp):
+                raise ConfigError(name, v, f"a {tp.__name__}")
+        dt = self.dmpc.dt
+        if self.zmp_preview.preview < dt:
+            raise ConfigError(
+                "zmp_preview.preview",
+                self.zmp_preview.preview,
+                f"a span >= dmpc.dt = {dt} s (at least one preview sample)",
+            )
+
+
+# --- reading -----------------------------------------------------------------------------
+
+
+def _describe(tp: Any) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is float:
+        return "a finite float (an integer is accepted)"
+    if tp is int:
+        return "an integer"
+    if tp is bool:
+        return "a boolean (true or false)"
+    if tp is str:
+        return "a string"
+    if origin is Literal:
+        return f"one of {list(args)}"
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"an array of {_plural(args[0])}"
+        return f"an array of {len(args)} {_plural(args[0])}"
+    if dataclasses.is_dataclass(tp):
+        return f"a table with keys {[f.name for f in dataclasses.fields(tp)]}"
+    return repr(tp)
+
+
+def _plural(tp: Any) -> str:
+    if dataclasses.is_dataclass(tp):
+        return f"tables with keys {[f.name for f in dataclasses.fields(tp)]}"
+    return {float: "floats", int: "integers", str: "strings", bool: "booleans"}.get(tp, str(tp))
+
+
+def _scalar(field: str, value: Any, tp: Any) -> Any:
+    """``value`` checked against a scalar type; ``_BAD`` if it does not fit."""
+    if tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            if math.isfinite(value):
+                return float(value)
+        return _BAD
+    if tp is int:
+        return value if isinstance(value, int) and not isinstance(value, bool) else _BAD
+    if tp is bool:
+        return value if isinstance(value, bool) else _BAD
+    if tp is str:
+        return value if isinstance(value, str) else _BAD
+    if typing.get_origin(tp) is Literal:
+        return value if isinstance(value, str) and value in typing.get_args(tp) else _BAD
+    raise TypeError(f"{field}: unsupported config type {tp!r}")
+
+
+_BAD = object()
+
+
+def _convert(field: str, value: Any, tp: Any) -> Any:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, field)
+    if origin is tuple:
+        variadic = len(args) == 2 and args[1] is Ellipsis
+        if not isinstance(value, list | tuple) or (not variadic and len(value) != len(args)):
+            raise ConfigError(field, value, _describe(tp))
+        elems = [args[0]] * len(value) if variadic else list(args)
+        if dataclasses.is_dataclass(args[0]):
+            return tuple(
+                _convert(f"{field}[{i}]", v, t)
+                for i, (v, t) in enumerate(zip(value, elems, strict=True))
+            )
+        out = tuple(_scalar(field, v, t) for v, t in zip(value, elems, strict=True))
+        if any(v is _BAD for v in out):
+            raise ConfigError(field, value, _describe(tp))
+        return out
+    out = _scalar(field, value, tp)
+    if out is _BAD:
+        raise ConfigError(field, value, _describe(tp))
+    return out
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    """An instance of dataclass ``cls`` from the table ``data``; fields named ``prefix.key``."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    name = (lambda k: f"{prefix}.{k}") if prefix else (lambda k: k)
+    if not isinstance(data, Mapping):
+        raise ConfigError(prefix or "config", data, _describe(cls))
+    for key in data:
+        if key not in fields:
+            raise ConfigError(name(key), data[key], f"one of {list(fields)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {k: _convert(name(k), v, hints[k]) for k, v in data.items()}
+    for f in fields.values():
+        missing = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if missing and f.name not in kwargs:
+            raise ConfigError(name(f.name), None, f"a required key: {_describe(hints[f.name])}")
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        own = getattr(cls, "_ERROR_PREFIX", None)
+        if own and prefix and e.field.startswith(own + "."):
+            field = prefix + e.field[len(own) :]
+            raise ConfigError(field, e.value, e.allowed) from e
+        raise
+
+
+def config_from_dict(data: Mapping[str, Any]) -> Config:
+    """Validate a nested mapping (sections of keys) into a :class:`Config`.
+
+    Missing sections and keys take the dataclass defaults (which equal the embedded
+    default file).
+    """
+    return _build(Config, data, "")
+
+
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in base.items()}
+    for k, v in top.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k].update(v)
+        else:
+            out[k] = v
+    return out
+
+
+def _parse_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(source, str(e), "valid TOML") from e
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``"section.key=value"`` -> ``(section, key, value)``, the value read as TOML.
+
+    A value that is not valid TOML is taken as a string (``dmpc.scheme=dual``).
+    """
+    allowed = "'section.key=value', e.g. 'dmpc.n_s=12' or 'run.planners=[\"dmpc\"]'"
+    if not isinstance(text, str) or "=" not in text:
+        raise ConfigError("--set", text, allowed)
+    key, raw = (s.strip() for s in text.split("=", 1))
+    parts = key.split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError("--set", text, allowed)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return parts[0], parts[1], value
+
+
+def default_toml() -> str:
+    """The text of the embedded ``jaxdmpc/configs/default.toml``."""
+    return importlib.resources.files("jaxdmpc").joinpath(_DEFAULT_RESOURCE).read_text("utf-8")
+
+
+def loads_config(
+    text: str | None = None, overrides: Sequence[str] = (), *, source: str = "config"
+) -> Config:
+    """Like :func:`load_config`, from TOML ``text`` (None: the embedded default only).
+
+    ``source`` names the text in a TOML syntax error.
+    """
+    data = _parse_toml(default_toml(), f"jaxdmpc/{_DEFAULT_RESOURCE}")
+    if text is not None:
+        data = _merge(data, _parse_toml(text, source))
+    if isinstance(overrides, str):
+        overrides = (overrides,)
+    for item in overrides:
+        section, key, value = parse_override(item)
+        data = _merge(data, {section: {key: value}})
+    return config_from_dict(data)
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None, overrides: Sequence[str] = ()
+) -> Config:
+    """Load a :class:`Config`: the embedded default, then the file at ``path``, then overrides.
+
+    Args:
+      path: a TOML file setting any subset of the keys; None for the embedded default.
+      overrides: ``"section.key=value"`` strings (``--set`` on the command line).
+
+    Raises:
+      ConfigError: an unreadable file, bad TOML, a malformed override (field ``"--set"``),
+        an unknown section or key, a wrong type, or an out-of-range value.
+    """
+    text = None
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                text = fh.read().decode("utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError("config", os.fspath(path), f"a readable UTF-8 TOML file ({e})") from e
+    return loads_config(text, overrides, source=os.fspath(path) if path is not None else "config")
+
+
+# --- writing -----------------------------------------------------------------------------
+
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    """``cfg`` as nested dicts of plain values (tuples become lists), as TOML would read it."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple | list):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(cfg)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return "%.6g" % v  # shortest text that reads back to the same double
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, Mapping):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and len(v) > 0 and all(isinstance(x, Mapping) for x in v)
+
+
+def dump_toml(cfg: Config) -> str:
+    """Canonical TOML text of ``cfg`` (fixed key order, no comments).
+
+    ``loads_config(dump_toml(cfg)) == cfg``.
+    """
+    lines: list[str] = []
+    for section, table in config_to_dict(cfg).items():
+        lines.append(f"[{section}]")
+        arrays = {k: v for k, v in table.items() if _is_table_array(v)}
+        for k, v in table.items():
+            if k not in arrays:
+                lines.append(f"{k} = {_toml_value(v)}")
+        for k, rows in arrays.items():
+            for row in rows:
+                lines.append("")
+                lines.append(f"[[{section}.{k}]]")
+                lines.extend(f"{rk} = {_toml_value(rv)}" for rk, rv in row.items())
+        lines.append("")
+    return "\n".join(lines)
+
+
+def config_hash(cfg: Config) -> str:
+    """First 16 hex digits of the sha256 of :func:`dump_toml` (checkpoint compatibility)."""
+    return hashlib.sha256(dump_toml(cfg).encode("utf-8")).hexdigest()[:16]

@@ -1,0 +1,324 @@
+"""TOML configuration layer of jaxdmpc.config: defaults, merging, overrides, errors, dumps."""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import tomllib
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxdmpc import config as C
+from jaxdmpc.errors import ConfigError
+from jaxdmpc.gait import WalkPlan
+from jaxdmpc.problem import DMPCConfig, default_weights
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TOP_DEFAULT = REPO / "configs" / "default.toml"
+PAPER = REPO / "configs" / "paper_horizons.toml"
+
+
+def _write(tmp_path: pathlib.Path, text: str) -> pathlib.Path:
+    path = tmp_path / "cfg.toml"
+    path.write_text(text)
+    return path
+
+
+def _raises(field: str, *, text: str | None = None, overrides=()) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        C.loads_config(text, overrides)
+    assert info.value.field == field, str(info.value)
+    assert field in str(info.value)
+    return info.value
+
+
+# --- defaults ------------------------------------------------------------------------------
+
+
+def test_default_equals_dataclass_defaults():
+    cfg = C.load_config()
+    assert cfg == C.Config()
+    assert cfg.dmpc == DMPCConfig()
+    assert cfg.walk == WalkPlan()
+    assert cfg.scenario.pushes == (
+        C.Push(t=2.0, duration=0.1, force=(0.0, 40.0, 0.0)),
+        C.Push(t=3.0, duration=0.1, force=(40.0, 0.0, 0.0)),
+    )
+    assert cfg.run.planners == ("dmpc", "zmp_preview", "linear_mpc")
+
+
+def test_default_file_spells_out_every_key():
+    raw = tomllib.loads(C.default_toml())
+    assert raw == C.config_to_dict(C.Config())
+    for section, table in raw.items():
+        for key, value in table.items():
+            if key != "pushes":  # an array of tables; its keys are checked by the equality
+                expected = type(C.config_to_dict(C.Config())[section][key])
+                assert type(value) is expected, f"{section}.{key}: write {expected.__name__}"
+
+
+def test_default_file_has_a_comment_per_key():
+    for line in C.default_toml().splitlines():
+        s = line.strip()
+        if s and not s.startswith(("#", "[")):
+            assert "#" in s, f"no comment (units) on: {line!r}"
+
+
+def test_top_level_default_equals_embedded():
+    assert TOP_DEFAULT.read_text() == C.default_toml()
+    assert C.load_config(TOP_DEFAULT) == C.load_config()
+
+
+def test_weights_config_matches_default_weights():
+    got = C.WeightsConfig().to_weights(jnp.float32)
+    want = default_weights(jnp.float32)
+    for name, a, b in zip(want._fields, got, want, strict=True):
+        assert a.dtype == b.dtype == jnp.float32, name
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+
+
+def test_paper_horizons_file():
+    cfg = C.load_config(PAPER)
+    d = cfg.dmpc
+    assert (d.dt, d.n_preview, d.n_b, d.n_s, d.n_t) == (0.025, 40, 40, 10, 10)
+    assert d.n_b * d.dt == pytest.approx(1.0) and d.n_s * d.dt == pytest.approx(0.25)
+    assert cfg.weights == C.WeightsConfig() and cfg.scenario == C.ScenarioConfig()
+
+
+# --- merging and overrides -----------------------------------------------------------------
+
+
+def test_partial_file_merges_over_default(tmp_path):
+    path = _write(tmp_path, "[dmpc]\nn_s = 12\n\n[scenario]\nmu = 0.3\n")
+    cfg = C.load_config(path)
+    assert cfg.dmpc == dataclasses.replace(DMPCConfig(), n_s=12)
+    assert cfg.scenario == dataclasses.replace(C.ScenarioConfig(), mu=0.3)
+    assert cfg.weights == C.WeightsConfig() and cfg.run == C.RunConfig()
+
+
+def test_file_pushes_replace_the_list(tmp_path):
+    text = "[[scenario.pushes]]\nt = 1\nduration = 0.2\nforce = [0, -30, 0]\n"
+    cfg = C.load_config(_write(tmp_path, text))
+    assert cfg.scenario.pushes == (C.Push(1.0, 0.2, (0.0, -30.0, 0.0)),)
+    assert isinstance(cfg.scenario.pushes[0].t, float)
+    assert C.loads_config("[scenario]\npushes = []\n").scenario.pushes == ()
+
+
+def test_overrides_with_types(tmp_path):
+    cfg = C.load_config(
+        _write(tmp_path, "[dmpc]\nn_s = 20\n"),
+        [
+            "dmpc.n_s=12",
+            "scenario.mu=0.3",
+            'run.planners=["dmpc"]',
+            "weights.Omega_z=[1,1,0.1]",
+            "dmpc.scheme=dual",
+            "dmpc.admm_adaptive=true",
+            "weights.mass = 30",
+            "scenario.pushes=[{t=0.5, duration=0.05, force=[1, 2, 3]}]",
+        ],
+    )
+    assert cfg.dmpc.n_s == 12  # the override wins over the file
+    assert cfg.scenario.mu == 0.3
+    assert cfg.run.planners == ("dmpc",)
+    assert cfg.weights.Omega_z == (1.0, 1.0, 0.1)
+    assert all(isinstance(v, float) for v in cfg.weights.Omega_z)
+    assert cfg.dmpc.scheme == "dual" and cfg.dmpc.admm_adaptive is True
+    assert cfg.weights.mass == 30.0 and isinstance(cfg.weights.mass, float)
+    assert cfg.scenario.pushes == (C.Push(0.5, 0.05, (1.0, 2.0, 3.0)),)
+
+
+def test_later_override_wins():
+    assert C.loads_config(None, ["dmpc.n_s=12", "dmpc.n_s=11"]).dmpc.n_s == 11
+
+
+@pytest.mark.parametrize("bad", ["dmpc.n_s", "n_s=3", "dmpc.n_s.x=3", ".n_s=3", "dmpc.=3"])
+def test_malformed_override(bad):
+    err = _raises("--set", overrides=[bad])
+    assert err.value == bad
+
+
+# --- errors --------------------------------------------------------------------------------
+
+
+def test_unknown_section():
+    err = _raises("dmcp", text="[dmcp]\nn_s = 3\n")
+    for name in ("dmpc", "weights", "walk", "zmp_preview", "scenario", "run"):
+        assert name in err.allowed
+    _raises("foo", overrides=["foo.bar=1"])
+
+
+def test_unknown_key():
+    err = _raises("dmpc.n_z", overrides=["dmpc.n_z=3"])
+    assert "one of" in err.allowed and "'n_s'" in err.allowed and "'n_preview'" in err.allowed
+    assert "dmpc.n_z" in str(err) and "'n_t'" in str(err)
+    err = _raises("scenario.pushes[0].magnitude", text=(
+        "[[scenario.pushes]]\nt = 1.0\nduration = 0.1\nforce = [0, 1, 0]\nmagnitude = 3\n"
+    ))  # fmt: skip
+    assert "'force'" in err.allowed
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ('dmpc.n_s="10"', "dmpc.n_s"),  # a string for an int
+        ("dmpc.n_s=10.0", "dmpc.n_s"),  # a float for an int
+        ("dmpc.max_iter=true", "dmpc.max_iter"),  # bool is not an int
+        ("dmpc.dt=true", "dmpc.dt"),  # ... nor a float
+        ("dmpc.dt=fast", "dmpc.dt"),  # a bare word is a string
+        ("dmpc.dt=nan", "dmpc.dt"),  # floats must be finite
+        ("dmpc.admm_adaptive=1", "dmpc.admm_adaptive"),
+        ("dmpc.scheme=3", "dmpc.scheme"),
+        ("dmpc.scheme=newton", "dmpc.scheme"),
+        ("weights.Omega_z=[1, 1]", "weights.Omega_z"),
+        ('weights.Omega_z=[1, "a", 0]', "weights.Omega_z"),
+        ("weights.Omega_z=1.0", "weights.Omega_z"),
+        ("run.planners=dmpc", "run.planners"),  # a string, not an array of strings
+        ("run.seed=1.5", "run.seed"),
+        ("scenario.pushes=3", "scenario.pushes"),
+        ("scenario.pushes=[3]", "scenario.pushes[0]"),
+        ("scenario.pushes=[{t=1, duration=0.1}]", "scenario.pushes[0].force"),
+    ],
+)
+def test_wrong_type(override, field):
+    _raises(field, overrides=[override])
+
+
+def test_wrong_type_message_names_expected_type():
+    err = _raises("dmpc.n_s", overrides=['dmpc.n_s="10"'])
+    assert err.value == "10" and "integer" in err.allowed
+    err = _raises("dmpc.dt", overrides=["dmpc.dt=true"])
+    assert "float" in err.allowed
+
+
+def test_section_must_be_a_table():
+    _raises("dmpc", text="dmpc = 3\n")
+
+
+@pytest.mark.parametrize(
+    "overrides, field",
+    [
+        (["dmpc.n_s=50"], "dmpc.n_s"),  # n_s > n_preview = 40
+        (["dmpc.dt=0"], "dmpc.dt"),
+        (["dmpc.dt=-0.01"], "dmpc.dt"),
+        (["dmpc.n_b=30"], "dmpc.n_preview"),  # N != max(n_b, n_s)
+        (["weights.mu=0"], "weights.mu"),
+        (["weights.mu=-0.5"], "weights.mu"),
+        (["weights.omega_s=-1"], "weights.omega_s"),
+        (["weights.inertia=[0.6, -0.1]"], "weights.inertia"),
+        (["scenario.mu=0"], "scenario.mu"),
+        (["scenario.com_height=0"], "scenario.com_height"),
+        (["scenario.duration=-1"], "scenario.duration"),
+        (["scenario.push_amplitude=-1"], "scenario.push_amplitude"),
+        (["zmp_preview.preview=0"], "zmp_preview.preview"),
+        (["zmp_preview.preview=0.01"], "zmp_preview.preview"),  # < dmpc.dt: no sample
+        (["zmp_preview.r=0"], "zmp_preview.r"),
+        (["walk.double_support_ratio=1"], "walk.double_support_ratio"),
+        (["walk.n_steps=-1"], "walk.n_steps"),
+        (['run.planners=["dmpc", "mpc"]'], "run.planners"),
+        (["run.planners=[]"], "run.planners"),
+        (['run.planners=["dmpc", "dmpc"]'], "run.planners"),
+        (["run.seed=-1"], "run.seed"),
+        (["scenario.pushes=[{t=1, duration=0, force=[0, 1, 0]}]"], "scenario.pushes[0].duration"),
+        (
+            [
+                "scenario.pushes=[{t=0, duration=1, force=[0, 1, 0]}, {t=-1, duration=1, force=[0, 1, 0]}]"
+            ],  # noqa: E501
+            "scenario.pushes[1].t",
+        ),
+    ],
+)
+def test_out_of_range(overrides, field):
+    _raises(field, overrides=overrides)
+
+
+def test_bad_planner_lists_choices():
+    err = _raises("run.planners", overrides=['run.planners=["mpc"]'])
+    for name in C.PLANNERS:
+        assert name in err.allowed
+
+
+def test_bad_file(tmp_path):
+    path = _write(tmp_path, "[dmpc\nn_s = 3\n")
+    with pytest.raises(ConfigError) as info:
+        C.load_config(path)
+    assert info.value.field == str(path)
+    with pytest.raises(ConfigError):
+        C.load_config(tmp_path / "missing.toml")
+
+
+def test_direct_construction_validates():
+    with pytest.raises(ConfigError, match="push.duration"):
+        C.Push(t=0.0, duration=0.0, force=(0.0, 0.0, 0.0))
+    with pytest.raises(ConfigError, match="weights.rho"):
+        C.WeightsConfig(rho=0.0)
+    with pytest.raises(ConfigError, match="scenario.pushes"):
+        C.ScenarioConfig(pushes=((1.0, 0.1, (0.0, 0.0, 0.0)),))
+    with pytest.raises(ConfigError, match="walk"):
+        C.Config(walk=DMPCConfig())
+
+
+def test_helpers():
+    cfg = C.Config()
+    assert cfg.zmp_preview.n_preview(cfg.dmpc.dt) == 40
+    assert cfg.scenario.resolved_duration(cfg.walk) == cfg.walk.duration
+    assert dataclasses.replace(cfg.scenario, duration=2.5).resolved_duration(cfg.walk) == 2.5
+
+
+# --- dump, round trip, hash ----------------------------------------------------------------
+
+
+def test_dump_round_trip_default_and_edited():
+    for cfg in (
+        C.Config(),
+        C.loads_config(None, ["dmpc.scheme=dual", "scenario.pushes=[]", 'run.planners=["dmpc"]']),
+        C.load_config(PAPER, ["weights.omega_u=1.2345678901234567e-7", "walk.step_length=-0.02"]),
+    ):
+        text = C.dump_toml(cfg)
+        assert C.loads_config(text) == cfg
+        assert C.config_from_dict(tomllib.loads(text)) == cfg
+        assert C.dump_toml(C.loads_config(text)) == text
+
+
+def test_dump_escapes_strings():
+    assert tomllib.loads("v = " + C._toml_value('a"b\\c\n\u00e9'))["v"] == 'a"b\\c\n\u00e9'
+
+
+_pos = st.floats(min_value=1e-6, max_value=1e6, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    mass=_pos,
+    mu=_pos,
+    omega_z=st.tuples(_pos, _pos, st.floats(0.0, 1e3)),
+    step_length=st.floats(-1.0, 1.0),
+    n_steps=st.integers(0, 30),
+    force=st.tuples(*[st.floats(-1e4, 1e4)] * 3),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_round_trip_hypothesis(mass, mu, omega_z, step_length, n_steps, force, seed):
+    base = C.Config()
+    cfg = dataclasses.replace(
+        base,
+        weights=dataclasses.replace(base.weights, mass=mass, mu=mu, Omega_z=omega_z),
+        walk=dataclasses.replace(base.walk, step_length=step_length, n_steps=n_steps),
+        scenario=dataclasses.replace(base.scenario, mu=mu, pushes=(C.Push(0.5, 0.1, force),)),
+        run=dataclasses.replace(base.run, seed=seed),
+    )
+    back = C.loads_config(C.dump_toml(cfg))
+    assert back == cfg
+    assert C.config_hash(back) == C.config_hash(cfg)
+
+
+def test_config_hash():
+    h = C.config_hash(C.Config())
+    assert len(h) == 16 and int(h, 16) >= 0
+    assert C.config_hash(C.load_config()) == h  # equal configs, equal hashes
+    assert C.config_hash(C.load_config(TOP_DEFAULT)) == h
+    for override in ("dmpc.n_s=11", "scenario.mu=0.3000001", "run.seed=1", "dmpc.scheme=dual"):
+        assert C.config_hash(C.loads_config(None, [override])) != h, override

@@ -1,0 +1,128 @@
+"""Objectives (4)-(6), regularisers and costs (9): gradients against finite differences.
+
+Finite differences run in float64 (x64 enabled per test): central differences with step
+h = 1e-6 on costs of order 1e-2..1 give ~1e-9 truncation + rounding error, far below the
+FD_RTOL tolerance, while float32 could not resolve them at all.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from known_problems import walking_problem
+
+import jaxdmpc as jd
+from jaxdmpc import objectives as obj
+from jaxdmpc.preview import preview
+
+FD_STEP = 1e-6
+FD_RTOL = 1e-5  # relative to the gradient's norm
+FD_ATOL = 1e-8  # times (1 + |f|): rounding of f over 2 h, ~1e-16 |f| / 1e-6
+
+
+def _fd_check(f, x, rng, n_dirs=6):
+    g = jax.grad(f)(x)
+    gn = float(jnp.linalg.norm(g))
+    for _ in range(n_dirs):
+        d = jnp.asarray(rng.normal(size=x.shape))
+        d = d / jnp.linalg.norm(d)
+        fd = (f(x + FD_STEP * d) - f(x - FD_STEP * d)) / (2 * FD_STEP)
+        tol = FD_RTOL * gn + FD_ATOL * (1 + abs(float(f(x))))
+        assert abs(float(fd) - float(jnp.vdot(g, d))) <= tol, (fd, g @ d)
+
+
+def _setup(push=(0.0, 0.3)):
+    cfg = jd.DMPCConfig()
+    p = walking_problem(cfg, push, dtype=jnp.float64)
+    U, V = jd.dual_decomposition.first_guess(cfg, p)
+    # Move away from the linear-MPC optimum, where the gradient of G^b would vanish.
+    rng = np.random.default_rng(7)
+    U = U * (1 + 0.1 * jnp.asarray(rng.normal(size=U.shape)))
+    V = V + 0.2 * jnp.asarray(rng.normal(size=V.shape))
+    U = U.at[: cfg.n_s].set(jd.dual_decomposition._feasible_phi(cfg, p, U[: cfg.n_s], V[: cfg.n_s]))
+    return cfg, p, U, V
+
+
+@pytest.mark.parametrize("push", [(0.0, 0.0), (0.0, 0.3), (0.4, -0.2)])
+def test_cost_gradients_match_finite_differences(push):
+    with jax.enable_x64(True):
+        cfg, p, U, V = _setup(push)
+        rng = np.random.default_rng(0)
+        nb, ns, nt = cfg.n_b, cfg.n_s, cfg.n_t
+        W = jnp.asarray(rng.normal(size=(nt, 2)))
+        _fd_check(lambda u: obj.G_balance(cfg, p, u.reshape(nb, 2), V[:nb]), U[:nb].ravel(), rng)
+        _fd_check(lambda v: obj.G_balance(cfg, p, U[:nb], v), V[:nb], rng)
+        _fd_check(lambda u: obj.G_slippage(cfg, p, u.reshape(ns, 2), V[:ns]), U[:ns].ravel(), rng)
+        _fd_check(lambda v: obj.G_slippage(cfg, p, U[:ns], v), V[:ns], rng)
+        _fd_check(lambda w: obj.G_tipover(cfg, p, U[:nt], V[:nt], w.reshape(nt, 2)), W.ravel(), rng)
+        _fd_check(lambda v: obj.G_tipover(cfg, p, U[:nt], v, W), V[:nt], rng)
+        N = cfg.n_preview
+        _fd_check(lambda x: obj.cost_11a(cfg, p, x[: 2 * N].reshape(N, 2), x[2 * N :]),
+                  jnp.concatenate([U.ravel(), V]), rng)
+
+
+def test_balance_reduces_to_cart_table_zmp_at_constant_height():
+    """h^b (5) with z'' = 0 equals g^2 ||p^r - (c - z c''/g)||^2 (the Kajita ZMP objective)."""
+    with jax.enable_x64(True):
+        cfg, p, U, _ = _setup()
+        V = jnp.zeros(cfg.n_b)
+        c = preview(p.c0, U[: cfg.n_b], cfg.dt)
+        z = preview(p.z0, V, cfg.dt)
+        g = p.weights.gravity
+        zmp = c.pos - z.pos[:, None] * c.acc / g
+        expected = g**2 * jnp.sum((p.zmp_ref[: cfg.n_b] - zmp) ** 2, axis=-1)
+        np.testing.assert_allclose(obj.h_balance(c, z, p.zmp_ref[: cfg.n_b], g), expected,
+                                   rtol=1e-9, atol=1e-15)
+
+
+def test_tipover_equals_balance_without_rotation_and_momentum_sign():
+    with jax.enable_x64(True):
+        cfg, p, U, V = _setup()
+        n = cfg.n_t
+        c = preview(p.c0, U[:n], cfg.dt)
+        z = preview(p.z0, V[:n], cfg.dt)
+        zero = jnp.zeros((n, 2))
+        np.testing.assert_allclose(obj.h_tipover(c, z, zero, p.zmp_ref[:n], p.weights),
+                                   obj.h_balance(c, z, p.zmp_ref[:n], p.weights.gravity))
+        # eq. (3): Hdot_y = I_y a''_y enters the x-row with +, Hdot_x the y-row with -.
+        w = p.weights
+        a = jnp.zeros((n, 2)).at[:, 1].set(1.0)
+        r = obj.tipover_residual(c, z, a, p.zmp_ref[:n], w) - obj.zmp_residual(
+            c, z, p.zmp_ref[:n], w.gravity)
+        np.testing.assert_allclose(r[:, 0], w.inertia[1] / w.mass)
+        np.testing.assert_allclose(r[:, 1], 0.0)
+
+
+def test_slippage_barrier_domain():
+    mu, g = 0.5, 9.81
+    c_acc = jnp.array([[0.0, 0.0], [1.0, 0.0], [4.9, 0.0], [5.0, 0.0], [3.0, 4.0]])
+    z_acc = jnp.zeros(5)
+    h = obj.h_slippage(c_acc, z_acc, mu, g)
+    assert float(h[0]) == 0.0
+    assert np.isfinite(np.asarray(h[:3])).all()
+    assert np.isinf(np.asarray(h[3:])).all()  # F_t >= mu F_n: outside the domain
+    grads = jax.grad(lambda c: jnp.sum(jnp.where(jnp.isfinite(obj.h_slippage(c, z_acc, mu, g)),
+                                                 obj.h_slippage(c, z_acc, mu, g), 0.0)))(c_acc)
+    assert np.isfinite(np.asarray(grads)).all()  # never NaN, also outside
+    # eq. (6) from the forces of eq. (1); the printed form loses ~1e-5 to cancellation in
+    # float32 (which is why the library evaluates -log1p(-F_t^2 / (mu F_n)^2) instead).
+    M = 33.0
+    Fn, Ft = M * (g + z_acc[1]), M * jnp.linalg.norm(c_acc[1])
+    np.testing.assert_allclose(h[1], -jnp.log(mu**2 * Fn**2 - Ft**2) + jnp.log(mu**2 * Fn**2),
+                               rtol=1e-4)
+
+
+def test_cone_step_limit_is_the_boundary():
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        for _ in range(20):
+            a = jnp.asarray(rng.normal(size=(5, 2)))
+            s = jnp.asarray(rng.normal(size=5))
+            b = jnp.asarray(rng.normal(size=(5, 2)) * 5)
+            e = jnp.asarray(rng.normal(size=5) * 5)
+            alpha = float(obj.cone_step_limit(a, b, s, e, 0.5, 9.81))
+            assert alpha > 0
+            assert bool(jnp.all(obj.in_cone(a + 0.999 * alpha * b, s + 0.999 * alpha * e, 0.5, 9.81)))
+            if np.isfinite(alpha):
+                assert not bool(jnp.all(obj.in_cone(a + 1.001 * alpha * b, s + 1.001 * alpha * e,
+                                                    0.5, 9.81)))

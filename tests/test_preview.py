@@ -1,0 +1,65 @@
+"""Preview model (section III.B) against its own recurrence and between the two evaluations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdmpc.preview import condensed_maps, integrator, jerks_from_accelerations, preview
+
+# float32 cumulative sums over 40 steps: a few ulps of the largest partial sum.
+F32_TOL = 2e-5
+
+
+def _recurrence(x0, u, dt):
+    A, B = integrator(dt)
+    x = np.array(x0, float)
+    out = []
+    for uk in u:
+        x = A @ x + B[:, None] * uk[None]
+        out.append(x.copy())
+    return np.stack(out)  # (n, 3, axes)
+
+
+@pytest.mark.parametrize("method", ["dense", "cumsum"])
+def test_preview_matches_recurrence(method):
+    rng = np.random.default_rng(0)
+    x0 = rng.normal(size=(3, 2))
+    u = rng.normal(size=(40, 2)) * 10
+    ref = _recurrence(x0, u, 0.025)
+    with jax.enable_x64(True):
+        t = preview(jnp.asarray(x0), jnp.asarray(u), 0.025, method)
+        got = np.stack([np.asarray(t.pos), np.asarray(t.vel), np.asarray(t.acc)], axis=1)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_dense_equals_cumsum_float32():
+    rng = np.random.default_rng(1)
+    x0 = jnp.asarray(rng.normal(size=(3,)), jnp.float32)
+    u = jnp.asarray(rng.normal(size=(40,)) * 10, jnp.float32)
+    a, b = preview(x0, u, 0.025, "dense"), preview(x0, u, 0.025, "cumsum")
+    for f in ("pos", "vel", "acc"):
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        assert np.max(np.abs(x - y)) <= F32_TOL * (1 + np.max(np.abs(x)))
+
+
+def test_condensed_maps_are_lower_triangular_toeplitz():
+    m = condensed_maps(0.01, 12)
+    for P in (m.u_pos, m.u_vel, m.u_acc):
+        assert np.allclose(np.triu(P, 1), 0)
+        for k in range(1, 12):
+            assert np.allclose(np.diag(P, -k), np.diag(P, -k)[0])
+
+
+def test_jerks_from_accelerations_inverts_preview():
+    rng = np.random.default_rng(2)
+    with jax.enable_x64(True):
+        x0 = jnp.asarray(rng.normal(size=(3,)))
+        u = jnp.asarray(rng.normal(size=(20,)))
+        acc = preview(x0, u, 0.02).acc
+        np.testing.assert_allclose(jerks_from_accelerations(x0[2], acc, 0.02), u, atol=1e-9)
+
+
+def test_bad_method_is_rejected():
+    with pytest.raises(ValueError, match="preview method"):
+        preview(jnp.zeros(3), jnp.zeros(4), 0.1, "fft")

@@ -474,7 +474,7 @@ def _toml_value(v: Any) -> str:
             return "nan"
         if math.isinf(v):
             return "inf" if v > 0 else "-inf"
-        return "%.6g" % v  # shortest text that reads back to the same double
+        return repr(v)  # shortest text that reads back to the same double
     if isinstance(v, str):
         return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
     if isinstance(v, list | tuple):

@@ -199,6 +199,9 @@ def test_section_must_be_a_table():
     _raises("dmpc", text="dmpc = 3\n")
 
 
+_PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
+
+
 @pytest.mark.parametrize(
     "overrides, field",
     [
@@ -224,12 +227,7 @@ def test_section_must_be_a_table():
         (['run.planners=["dmpc", "dmpc"]'], "run.planners"),
         (["run.seed=-1"], "run.seed"),
         (["scenario.pushes=[{t=1, duration=0, force=[0, 1, 0]}]"], "scenario.pushes[0].duration"),
-        (
-            [
-                "scenario.pushes=[{t=0, duration=1, force=[0, 1, 0]}, {t=-1, duration=1, force=[0, 1, 0]}]"
-            ],  # noqa: E501
-            "scenario.pushes[1].t",
-        ),
+        ([f"scenario.pushes=[{_PUSH}, {_PUSH.replace('t=0', 't=-1')}]"], "scenario.pushes[1].t"),
     ],
 )
 def test_out_of_range(overrides, field):

@@ -85,7 +85,7 @@ class WeightsConfig:
     omega_b: float = 1.0
     omega_s: float = 0.05
     omega_t: float = 1.0
-    omega_u: float = 1e-6
+    omega_u: float = 9.62e-5
     omega_v: float = 1e-5
     Omega_z: tuple[float, float, float] = (3.0, 1.0, 0.05)
     Omega_w: tuple[float, float, float] = (3.0, 1.0, 0.05)
@@ -93,7 +93,7 @@ class WeightsConfig:
     mass: float = 33.06
     inertia: tuple[float, float] = (0.6, 0.6)
     gravity: float = 9.81
-    rho: float = 3e-4
+    rho: float = 1e-4
 
     _POSITIVE: ClassVar[tuple[str, ...]] = ("omega_b", "omega_u", "mu", "mass", "gravity", "rho")
 

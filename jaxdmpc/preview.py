@@ -104,7 +104,9 @@ def _preview_cumsum(x0: jnp.ndarray, jerks: jnp.ndarray, dt: float) -> Trajector
     acc_prev = jnp.concatenate([a0[None], acc[:-1]], axis=0)
     vel = v0[None] + jnp.cumsum(dt * acc_prev + (dt * dt / 2) * jerks, axis=0)
     vel_prev = jnp.concatenate([v0[None], vel[:-1]], axis=0)
-    pos = p0[None] + jnp.cumsum(dt * vel_prev + (dt * dt / 2) * acc_prev + (dt**3 / 6) * jerks, axis=0)
+    pos = p0[None] + jnp.cumsum(
+        dt * vel_prev + (dt * dt / 2) * acc_prev + (dt**3 / 6) * jerks, axis=0
+    )
     return Trajectory(pos, vel, acc)
 
 

@@ -174,7 +174,14 @@ class Weights(NamedTuple):
 
 
 def default_weights(dtype=jnp.float32, **overrides) -> Weights:
-    """The library's nominal weights (paper's ratio omega_u / omega_b = 1e-6, mu = 0.5).
+    """The library's nominal weights (mu = 0.5 as in the paper).
+
+    omega_u / omega_b = 1e-6 g^2 = 9.62e-5: the paper sets the jerk regularisation "to the same
+    order of magnitude as in the ZMP Preview Control problem, that is 1e-6". Kajita's ratio
+    R/Q = 1e-6 weighs the ZMP error in m; h^b (5) weighs it times (g + z''), about g, so the
+    same ratio in h^b's units is 1e-6 g^2. The literal 1e-6 (R/Q = 1e-8 in ZMP units) makes
+    the receding-horizon loop diverge within the first step, for the linear MPC as for the
+    DMPC, in float64 as in float32 (measured; see BENCHMARKS.md).
 
     iCub values: mass 33.06 kg (the icub-models iCubGazeboV2_5 total), upper-body inertia
     0.6 kg m^2 about the CoM (about 15 kg at 0.2 m).
@@ -183,7 +190,7 @@ def default_weights(dtype=jnp.float32, **overrides) -> Weights:
         omega_b=1.0,
         omega_s=0.05,
         omega_t=1.0,
-        omega_u=1e-6,
+        omega_u=9.62e-5,
         omega_v=1e-5,
         Omega_z=(3.0, 1.0, 0.05),
         Omega_w=(3.0, 1.0, 0.05),
@@ -191,7 +198,7 @@ def default_weights(dtype=jnp.float32, **overrides) -> Weights:
         mass=33.06,
         inertia=(0.6, 0.6),
         gravity=GRAVITY,
-        rho=3e-4,
+        rho=1e-4,
     )
     for k in overrides:
         if k not in base:

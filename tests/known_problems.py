@@ -12,8 +12,13 @@ import numpy as np
 
 import jaxdmpc as jd
 
-PUSHES = {"nominal": (0.0, 0.0), "lateral_0.3": (0.0, 0.3), "lateral_0.6": (0.0, 0.6),
-          "longitudinal_0.4": (0.4, 0.0), "diagonal": (-0.3, -0.4)}
+PUSHES = {
+    "nominal": (0.0, 0.0),
+    "lateral_0.3": (0.0, 0.3),
+    "lateral_0.6": (0.0, 0.6),
+    "longitudinal_0.4": (0.4, 0.0),
+    "diagonal": (-0.3, -0.4),
+}
 
 
 def walking_reference(cfg: jd.DMPCConfig) -> np.ndarray:

@@ -57,8 +57,11 @@ def test_cost_gradients_match_finite_differences(push):
         _fd_check(lambda w: obj.G_tipover(cfg, p, U[:nt], V[:nt], w.reshape(nt, 2)), W.ravel(), rng)
         _fd_check(lambda v: obj.G_tipover(cfg, p, U[:nt], v, W), V[:nt], rng)
         N = cfg.n_preview
-        _fd_check(lambda x: obj.cost_11a(cfg, p, x[: 2 * N].reshape(N, 2), x[2 * N :]),
-                  jnp.concatenate([U.ravel(), V]), rng)
+        _fd_check(
+            lambda x: obj.cost_11a(cfg, p, x[: 2 * N].reshape(N, 2), x[2 * N :]),
+            jnp.concatenate([U.ravel(), V]),
+            rng,
+        )
 
 
 def test_balance_reduces_to_cart_table_zmp_at_constant_height():
@@ -71,8 +74,9 @@ def test_balance_reduces_to_cart_table_zmp_at_constant_height():
         g = p.weights.gravity
         zmp = c.pos - z.pos[:, None] * c.acc / g
         expected = g**2 * jnp.sum((p.zmp_ref[: cfg.n_b] - zmp) ** 2, axis=-1)
-        np.testing.assert_allclose(obj.h_balance(c, z, p.zmp_ref[: cfg.n_b], g), expected,
-                                   rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(
+            obj.h_balance(c, z, p.zmp_ref[: cfg.n_b], g), expected, rtol=1e-9, atol=1e-15
+        )
 
 
 def test_tipover_equals_balance_without_rotation_and_momentum_sign():
@@ -82,13 +86,16 @@ def test_tipover_equals_balance_without_rotation_and_momentum_sign():
         c = preview(p.c0, U[:n], cfg.dt)
         z = preview(p.z0, V[:n], cfg.dt)
         zero = jnp.zeros((n, 2))
-        np.testing.assert_allclose(obj.h_tipover(c, z, zero, p.zmp_ref[:n], p.weights),
-                                   obj.h_balance(c, z, p.zmp_ref[:n], p.weights.gravity))
+        np.testing.assert_allclose(
+            obj.h_tipover(c, z, zero, p.zmp_ref[:n], p.weights),
+            obj.h_balance(c, z, p.zmp_ref[:n], p.weights.gravity),
+        )
         # eq. (3): Hdot_y = I_y a''_y enters the x-row with +, Hdot_x the y-row with -.
         w = p.weights
         a = jnp.zeros((n, 2)).at[:, 1].set(1.0)
         r = obj.tipover_residual(c, z, a, p.zmp_ref[:n], w) - obj.zmp_residual(
-            c, z, p.zmp_ref[:n], w.gravity)
+            c, z, p.zmp_ref[:n], w.gravity
+        )
         np.testing.assert_allclose(r[:, 0], w.inertia[1] / w.mass)
         np.testing.assert_allclose(r[:, 1], 0.0)
 
@@ -101,15 +108,21 @@ def test_slippage_barrier_domain():
     assert float(h[0]) == 0.0
     assert np.isfinite(np.asarray(h[:3])).all()
     assert np.isinf(np.asarray(h[3:])).all()  # F_t >= mu F_n: outside the domain
-    grads = jax.grad(lambda c: jnp.sum(jnp.where(jnp.isfinite(obj.h_slippage(c, z_acc, mu, g)),
-                                                 obj.h_slippage(c, z_acc, mu, g), 0.0)))(c_acc)
+    grads = jax.grad(
+        lambda c: jnp.sum(
+            jnp.where(
+                jnp.isfinite(obj.h_slippage(c, z_acc, mu, g)), obj.h_slippage(c, z_acc, mu, g), 0.0
+            )
+        )
+    )(c_acc)
     assert np.isfinite(np.asarray(grads)).all()  # never NaN, also outside
     # eq. (6) from the forces of eq. (1); the printed form loses ~1e-5 to cancellation in
     # float32 (which is why the library evaluates -log1p(-F_t^2 / (mu F_n)^2) instead).
     M = 33.0
     Fn, Ft = M * (g + z_acc[1]), M * jnp.linalg.norm(c_acc[1])
-    np.testing.assert_allclose(h[1], -jnp.log(mu**2 * Fn**2 - Ft**2) + jnp.log(mu**2 * Fn**2),
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+        h[1], -jnp.log(mu**2 * Fn**2 - Ft**2) + jnp.log(mu**2 * Fn**2), rtol=1e-4
+    )
 
 
 def test_cone_step_limit_is_the_boundary():
@@ -122,7 +135,10 @@ def test_cone_step_limit_is_the_boundary():
             e = jnp.asarray(rng.normal(size=5) * 5)
             alpha = float(obj.cone_step_limit(a, b, s, e, 0.5, 9.81))
             assert alpha > 0
-            assert bool(jnp.all(obj.in_cone(a + 0.999 * alpha * b, s + 0.999 * alpha * e, 0.5, 9.81)))
+            assert bool(
+                jnp.all(obj.in_cone(a + 0.999 * alpha * b, s + 0.999 * alpha * e, 0.5, 9.81))
+            )
             if np.isfinite(alpha):
-                assert not bool(jnp.all(obj.in_cone(a + 1.001 * alpha * b, s + 1.001 * alpha * e,
-                                                    0.5, 9.81)))
+                assert not bool(
+                    jnp.all(obj.in_cone(a + 1.001 * alpha * b, s + 1.001 * alpha * e, 0.5, 9.81))
+                )

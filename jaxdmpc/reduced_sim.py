@@ -1,0 +1,207 @@
+r"""Closed loop on the reduced models: each planner drives the previewed dynamics it plans with.
+
+The plant is the set of jerk-driven triple integrators of section III.B (CoM horizontal c, CoM
+height z, torso angles a), integrated exactly at the planner period dt, plus an external
+force F(t) on the CoM (the push on the waist, applied at the CoM so it exerts no moment):
+
+  c_{k+1} = c_k + dt c'_k + dt^2/2 (a^c_k + F_k/M) + dt^3/6 u_k,
+  c'_{k+1} = c'_k + dt (a^c_k + F_k/M) + dt^2/2 u_k,   a^c_{k+1} = a^c_k + dt u_k,
+
+a^c the commanded acceleration; the measured acceleration is a^c + F/M. The ground reaction
+is F_c = M (c'' , z'' + g) - F_ext; from it and the momentum equation (3) with
+Hdot_G = (I_x a''_x, I_y a''_y) the CoP and the required friction follow:
+
+  p_x = c_x - (z F_cx + Hdot_y) / F_cz,  p_y = c_y - (z F_cy - Hdot_x) / F_cz,
+  nu = ||F_c,xy|| / F_cz.
+
+This is the comparison of the paper's Fig. 10-13 without the whole-body controller: what each
+planner asks of the contact when its own model is exact. Planners (Fig. 7):
+
+* ``zmp_preview``: Kajita's preview control on (c); height held by a stiff jerk PD on z;
+  torso not controlled (a stays upright).
+* ``linear_mpc``: Wieber's unconstrained linear MPC on (c); height and torso as above.
+* ``dmpc``: the DMPC of :mod:`jaxdmpc.dual_decomposition`, warm-started from the shifted
+  previous solution, gives (u, v, w).
+
+One rollout is a ``lax.scan`` over control steps, written for one robot (vmap for batches).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import dual_decomposition as dd
+from .baselines import linear_mpc, zmp_preview
+from .gait import preview_window
+from .preview import integrator
+from .problem import DMPCConfig, PreviewProblem, Weights
+
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+# Poles of the height-holding jerk PD (rad/s): a triple pole at -HEIGHT_POLE, "stiff" relative
+# to the 0.2-0.8 s of a step, slow enough to be stable with a zero-order hold at 25 ms.
+HEIGHT_POLE = 8.0
+
+
+class PlantState(NamedTuple):
+    """Reduced-model plant. c: shape=(3, 2) (pos, vel, commanded acc); z: shape=(3,);
+    a: shape=(3, 2) torso (angle, rate, acc)."""
+
+    c: jnp.ndarray
+    z: jnp.ndarray
+    a: jnp.ndarray
+
+
+class StepRecord(NamedTuple):
+    """Per control step, each with leading shape (T,).
+
+    c: (T, 3, 2) measured CoM state; z: (T, 3); a: (T, 3, 2); cop: (T, 2); zmp_ref: (T, 2);
+    nu: (T,) required friction; force: (T, 3) push; iterations: (T,) DMPC iterations (0 for
+    the baselines); flags: (T, 5) DMPC flags (converged, measured_outside_cone, nonfinite,
+    line_search_failed, outside_cone); log: DMPC IterationLog per step (T, max_iter) or None.
+    """
+
+    c: jnp.ndarray
+    z: jnp.ndarray
+    a: jnp.ndarray
+    cop: jnp.ndarray
+    zmp_ref: jnp.ndarray
+    nu: jnp.ndarray
+    force: jnp.ndarray
+    iterations: jnp.ndarray
+    flags: jnp.ndarray
+    log: dd.IterationLog | None
+
+
+def measured(s: PlantState, force: jnp.ndarray, mass) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Measured (c (3, 2), z (3,)): the acceleration includes the push."""
+    c = s.c.at[2].add(force[:2] / mass)
+    z = s.z.at[2].add(force[2] / mass)
+    return c, z
+
+
+def contact(c, z, a, force, w: Weights):
+    """(CoP (2,), nu ()) from the measured state and the push, see the module docstring."""
+    F = w.mass * jnp.concatenate([c[2], (z[2] + w.gravity)[None]]) - force
+    hx, hy = w.inertia[0] * a[2, 0], w.inertia[1] * a[2, 1]
+    Fz = jnp.maximum(F[2], 1e-6)
+    px = c[0, 0] - (z[0] * F[0] + hy) / Fz
+    py = c[0, 1] - (z[0] * F[1] - hx) / Fz
+    nu = jnp.linalg.norm(F[:2]) / Fz
+    return jnp.stack([px, py]), nu
+
+
+def _integrate(x, u, f_over_m, dt):
+    A, B = integrator(dt)
+    A = jnp.asarray(A, x.dtype)
+    B = jnp.asarray(B, x.dtype)
+    shape = (3,) + (1,) * (x.ndim - 1)
+    Bu = B.reshape(shape) * u[None]
+    d = jnp.asarray([dt * dt / 2, dt, 0.0], x.dtype).reshape(shape) * f_over_m[None]
+    return jnp.tensordot(A, x, axes=1) + Bu + d
+
+
+def height_pd(z, z_ref, dt):
+    """Jerk of the stiff height PD (triple pole at -HEIGHT_POLE)."""
+    p = HEIGHT_POLE
+    k = jnp.asarray([p**3, 3 * p**2, 3 * p], z.dtype)
+    return -(k[0] * (z[0] - z_ref) + k[1] * z[1] + k[2] * z[2])
+
+
+def rollout(
+    planner: str,
+    cfg: DMPCConfig,
+    weights: Weights,
+    zmp_ref: jnp.ndarray,
+    forces: jnp.ndarray,
+    c0: jnp.ndarray,
+    z_ref: float,
+    zmp_gains: zmp_preview.ZMPPreviewGains | None = None,
+    lmpc_r: float = 1e-6,
+    keep_log: bool = False,
+) -> StepRecord:
+    """Closed-loop rollout of one planner on the reduced model.
+
+    Args:
+      planner: one of :data:`PLANNERS` (static).
+      cfg: DMPC settings; ``cfg.dt`` is the control period of every planner (static).
+      weights: the :class:`Weights` (mass, inertia, mu estimate, DMPC weights).
+      zmp_ref: shape=(T + N, 2), ZMP reference sampled at dt (padded at the end).
+      forces: shape=(T, 3), push force on the CoM at each step, N.
+      c0: shape=(3, 2), initial CoM state. z_ref: CoM height reference, m.
+      zmp_gains: preview-control gains (``planner="zmp_preview"``), designed at cfg.dt.
+      lmpc_r: jerk weight of the linear MPC relative to the ZMP error.
+      keep_log: also return the DMPC IterationLog of every step.
+    """
+    dt, N = cfg.dt, cfg.n_preview
+    dtype = zmp_ref.dtype
+    T = forces.shape[0]
+    w = weights
+    z0 = jnp.asarray([z_ref, 0.0, 0.0], dtype)
+    plant0 = PlantState(jnp.asarray(c0, dtype), z0, jnp.zeros((3, 2), dtype))
+    a_ref = jnp.zeros((N, 3, 2), dtype)
+    zr = jnp.broadcast_to(jnp.asarray([z_ref, 0.0, 0.0], dtype), (N, 3))
+
+    if planner == "dmpc":
+        p0 = PreviewProblem(plant0.c, z0, plant0.a, zmp_ref[1 : N + 1], zr, a_ref, w)
+        ctrl0 = dd.init_state(cfg, p0)
+    elif planner == "zmp_preview":
+        if zmp_gains is None:
+            raise ValueError("planner 'zmp_preview' needs zmp_gains")
+        win = preview_window(zmp_ref, 0, zmp_gains.n_preview, include_current=True)
+        ctrl0 = zmp_preview.init(plant0.c, zmp_gains, win)
+    elif planner == "linear_mpc":
+        ctrl0 = jnp.zeros((), dtype)
+    else:
+        raise ValueError(f"planner = {planner!r} is invalid: one of {PLANNERS}")
+
+    def body(carry, k):
+        plant, ctrl = carry
+        f = forces[k]
+        c_m, z_m = measured(plant, f, w.mass)
+        ref = preview_window(zmp_ref, k, N)
+        iters = jnp.int32(0)
+        flags = jnp.zeros((5,), bool)
+        log = None
+        if planner == "dmpc":
+            p = PreviewProblem(c_m, z_m, plant.a, ref, zr, a_ref, w)
+            init = dd.warm_start(cfg, p, ctrl, 1)
+            sol = dd.solve(cfg, p, init)
+            u, v, wj = sol.U[0], sol.V[0], sol.W[0]
+            ctrl = sol.state
+            iters = sol.iterations
+            flags = jnp.stack(list(sol.flags))
+            log = sol.log if keep_log else None
+        elif planner == "zmp_preview":
+            win = preview_window(zmp_ref, k, zmp_gains.n_preview, include_current=True)
+            ctrl, u, _ = zmp_preview.step(zmp_gains, ctrl._replace(x=c_m), win)
+            v = height_pd(z_m, z_ref, dt)
+            wj = jnp.zeros((2,), dtype)
+        else:
+            u = linear_mpc.solve(dt, c_m, ref, z_ref, lmpc_r, w.gravity).U[0]
+            v = height_pd(z_m, z_ref, dt)
+            wj = jnp.zeros((2,), dtype)
+        cop, nu = contact(c_m, z_m, plant.a, f, w)
+        fm = f / w.mass
+        new = PlantState(
+            _integrate(plant.c, u, fm[:2], dt),
+            _integrate(plant.z, v, fm[2], dt),
+            _integrate(plant.a, wj, jnp.zeros((2,), dtype), dt),
+        )
+        rec = StepRecord(c_m, z_m, plant.a, cop, zmp_ref[k], nu, f, iters, flags, log)
+        return (new, ctrl), rec
+
+    _, recs = jax.lax.scan(body, (plant0, ctrl0), jnp.arange(T))
+    return recs
+
+
+def push_forces(t: np.ndarray, pushes, amplitude: float) -> np.ndarray:
+    """Sample a list of rectangular pushes (t, duration, force (3,)) at times t, shape=(T, 3)."""
+    F = np.zeros((len(t), 3))
+    for p in pushes:
+        on = (t >= p.t) & (t < p.t + p.duration)
+        F[on] += amplitude * np.asarray(p.force, float)
+    return F

@@ -1,0 +1,204 @@
+"""The dual decomposition (12)-(14) against the centralized solve, constraint (2), JAX hygiene.
+
+The centralized references (damped Newton in float64, and IPOPT in test_casadi_reference.py)
+solve exactly the same problem (11a). The DMPC runs in float32, its production dtype.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from known_problems import PUSHES, walking_problem
+
+import jaxdmpc as jd
+from jaxdmpc import centralized
+from jaxdmpc import dual_decomposition as dd
+from jaxdmpc.errors import ConfigError, StateError
+
+# float32 DMPC against the float64 optimum: the objective is flat (omega_u-sized curvature)
+# along the divergent mode, so 1e-4 relative is what float32 iterates resolve.
+OBJECTIVE_RTOL = 1e-4
+CONSENSUS_TOL = 1e-3  # the issue's target for ||Phi - U|| / ||U|| and ||Theta - V|| / ||V||
+
+
+@pytest.fixture(scope="module")
+def central_costs():
+    cfg = jd.DMPCConfig()
+    with jax.enable_x64(True):
+        return {
+            name: float(
+                centralized.solve_jit(cfg, walking_problem(cfg, push, jnp.float64), "11a", 200).cost
+            )
+            for name, push in PUSHES.items()
+        }
+
+
+# The paper's dual scheme is checked on the nominal state only: on pushed states it does not
+# converge within max_iter (measured in BENCHMARKS.md), which is why ADMM is the default.
+CASES = [(n, "admm") for n in PUSHES] + [("nominal", "dual")]
+
+
+@pytest.mark.parametrize("name, scheme", CASES)
+def test_distributed_matches_centralized(name, scheme, central_costs):
+    cfg = jd.DMPCConfig(scheme=scheme)
+    sol = jd.solve_jit(cfg, walking_problem(cfg, PUSHES[name]))
+    ref = central_costs[name]
+    assert bool(sol.flags.converged)
+    assert abs(float(sol.cost) - ref) <= OBJECTIVE_RTOL * abs(ref), (float(sol.cost), ref)
+    last = int(sol.iterations) - 1
+    assert float(sol.log.res_u[last]) < CONSENSUS_TOL
+    assert float(sol.log.res_v[last]) < CONSENSUS_TOL
+    assert not bool(sol.flags.nonfinite) and not bool(sol.flags.outside_cone)
+
+
+def test_paper_convergence_claim_nominal():
+    """Paper, section IV.C: fewer than 30 descent iterations on the nominal walking state."""
+    cfg = jd.DMPCConfig()  # paper's horizons: n_b = 1.0 s, n_s = n_t = 0.25 s at dt = 25 ms
+    assert (cfg.n_b * cfg.dt, cfg.n_s * cfg.dt, cfg.n_t * cfg.dt) == (1.0, 0.25, 0.25)
+    for scheme in ("admm", "dual"):
+        sol = jd.solve_jit(
+            dataclasses.replace(cfg, scheme=scheme), walking_problem(cfg, PUSHES["nominal"])
+        )
+        assert bool(sol.flags.converged) and int(sol.iterations) < 30, (scheme, sol.iterations)
+
+
+def test_full_problem_9_is_close_to_sequential_split():
+    """(11) is 'not strictly equivalent' to (9); the gap is small when H^t is a refinement."""
+    cfg = jd.DMPCConfig()
+    with jax.enable_x64(True):
+        p = walking_problem(cfg, PUSHES["lateral_0.3"], jnp.float64)
+        full = centralized.solve_jit(cfg, p, "9", 200)
+        split = jd.solve_jit(cfg, p)
+        seq = float(split.cost + split.cost_t)
+        assert float(full.cost) <= seq * (1 + 1e-9)
+        assert seq - float(full.cost) <= 0.05 * float(full.cost)
+
+
+def test_torso_stage_is_the_exact_minimiser():
+    cfg = jd.DMPCConfig()
+    with jax.enable_x64(True):
+        p = walking_problem(cfg, PUSHES["diagonal"], jnp.float64)
+        sol = jd.solve_jit(cfg, p)
+        g = jax.grad(
+            lambda W: jd.objectives.G_tipover(cfg, p, sol.U[: cfg.n_t], sol.V[: cfg.n_t], W)
+        )(sol.W)
+        assert float(jnp.max(jnp.abs(g))) < 1e-9
+        assert float(jnp.max(jnp.abs(sol.W))) > 0  # the torso does move under a push
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    vy=st.floats(-1.0, 1.0),
+    vx=st.floats(-1.0, 1.0),
+    zdd=st.floats(-9.0, 5.0),
+    zd=st.floats(-0.5, 0.5),
+    ay=st.floats(-3.0, 3.0),
+    z=st.floats(0.3, 0.8),
+)
+def test_constraint_2_holds_on_every_returned_trajectory(vy, vx, zdd, zd, ay, z):
+    cfg = jd.DMPCConfig(max_iter=20)
+    c0 = [[0.0, 0.0], [0.1 + vx, vy], [0.0, ay]]
+    p = jd.make_problem(cfg, c0, [z, zd, zdd], np.zeros((cfg.n_preview, 2)), z_ref=[0.53, 0.0, 0.0])
+    sol = _solve_small(cfg, p)
+    lb = -p.weights.gravity + cfg.accel_margin
+    acc = jd.constraints.vertical_accelerations(p.z0[2], sol.V, cfg.dt)
+    assert float(jnp.min(acc)) >= float(lb) - 1e-4 * 9.81  # float32 cumsum rounding
+    assert np.isfinite(np.asarray(sol.U)).all() and np.isfinite(np.asarray(sol.V)).all()
+
+
+_solve_small = jax.jit(dd.solve, static_argnums=0)
+
+
+def test_projector_properties():
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        V = jnp.asarray(rng.normal(size=30) * 200)
+        lb = -9.81 + 0.5
+        P = jd.constraints.project_vertical(0.3, V, 0.025, lb)
+        acc = jd.constraints.vertical_accelerations(0.3, P, 0.025)
+        assert float(acc.min()) >= lb - 1e-12
+        np.testing.assert_allclose(jd.constraints.project_vertical(0.3, P, 0.025, lb), P)
+        feas = jnp.zeros(30)
+        np.testing.assert_allclose(jd.constraints.project_vertical(0.3, feas, 0.025, lb), feas)
+
+
+def test_state_keeps_dtype_and_shape_through_jit_scan_vmap():
+    cfg = jd.DMPCConfig(max_iter=8)
+    probs = [walking_problem(cfg, push) for push in PUSHES.values()]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *probs)
+    sols = jax.jit(jax.vmap(lambda p: dd.solve(cfg, p)))(batch)
+    single = dd.solve_jit(cfg, probs[1])
+    for a, b in zip(jax.tree.leaves(sols), jax.tree.leaves(single), strict=True):
+        assert a.shape == (len(probs),) + b.shape and a.dtype == b.dtype
+    np.testing.assert_allclose(sols.U[1], single.U, rtol=1e-4, atol=1e-4)
+    # warm start keeps the state's structure; the scan over control steps sees a fixed type.
+    s0 = single.state
+    s1 = dd.warm_start(cfg, probs[1], s0, 1)
+    assert jax.tree.structure(s0) == jax.tree.structure(s1)
+    for a, b in zip(jax.tree.leaves(s0), jax.tree.leaves(s1), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    assert sols.log.J_b.shape == (len(probs), cfg.max_iter)
+    assert sols.U.dtype == jnp.float32
+
+
+def test_vmap_over_weights_and_mu_without_recompiling():
+    cfg = jd.DMPCConfig(max_iter=10)
+    base = walking_problem(cfg, PUSHES["lateral_0.3"])
+    mus = jnp.array([0.3, 0.5, 0.8], jnp.float32)
+    batch = jax.vmap(lambda m: base._replace(weights=base.weights._replace(mu=m)))(mus)
+    f = jax.jit(jax.vmap(lambda p: dd.solve(cfg, p)))
+    sols = f(batch)
+    costs = np.asarray(sols.cost)
+    assert costs[0] > costs[1] > costs[2]  # less friction: a costlier slippage term
+
+
+def test_nan_state_is_flagged_not_propagated():
+    cfg = jd.DMPCConfig(max_iter=5)
+    p = walking_problem(cfg)
+    p = p._replace(c0=p.c0.at[1, 0].set(jnp.nan))
+    sol = dd.solve_jit(cfg, p)
+    assert bool(sol.flags.nonfinite)
+    with pytest.raises(StateError, match="problem.c0"):
+        jd.validate_problem(cfg, p)
+
+
+def test_measured_state_outside_cone_is_reported():
+    cfg = jd.DMPCConfig(max_iter=10)
+    p = jd.make_problem(cfg, [[0, 0], [0, 0], [6.0, 0.0]], [0.53, 0, 0], np.zeros((40, 2)))
+    sol = dd.solve_jit(cfg, p)
+    assert bool(sol.flags.measured_outside_cone)
+    # the preview from step 1 is pulled back inside the cone: the barrier stays finite
+    assert not bool(sol.flags.outside_cone) and np.isfinite(float(sol.cost))
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(n_s=50), "dmpc.n_s"),
+        (dict(n_t=41), "dmpc.n_t"),
+        (dict(dt=0.0), "dmpc.dt"),
+        (dict(dt=-0.01), "dmpc.dt"),
+        (dict(n_b=20, n_s=10), "dmpc.n_preview"),
+        (dict(scheme="newton"), "dmpc.scheme"),
+        (dict(max_iter=0), "dmpc.max_iter"),
+    ],
+)
+def test_bad_config_names_the_field(kwargs, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        jd.DMPCConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "field, value", [("mu", 0.0), ("mu", -0.5), ("mass", 0.0), ("omega_b", -1.0)]
+)
+def test_bad_weights_name_the_field(field, value):
+    cfg = jd.DMPCConfig()
+    p = walking_problem(cfg, **{field: value})
+    with pytest.raises(ConfigError, match=f"weights.{field}"):
+        jd.validate_problem(cfg, p)
+    with pytest.raises(ConfigError, match="weights.nope"):
+        jd.default_weights(nope=1.0)

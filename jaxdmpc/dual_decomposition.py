@@ -172,22 +172,21 @@ def _norm(*xs):
     return jnp.sqrt(sum(jnp.sum(x * x) for x in xs))
 
 
-def _projected_step(fun, x, inv, project, cfg, alpha_cap) -> _Step:
+def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
     """One scaled projected-gradient step on fun(h, v) -> (J, G), with Armijo backtracking.
 
-    x = (h, v): horizontal jerks (m, 2) and vertical jerks (m,); ``inv`` the inverse metric of
-    (h_x, h_y, v) stacked, shape=(3m, 3m); ``project`` applies constraint (2) to v.
+    x = (h, v): horizontal jerks (m, 2) and vertical jerks (m,); ``direction(gh, gv)`` the
+    scaled descent direction; ``project`` applies constraint (2) to v; ``cap(dh, dv)`` an
+    upper bound on the step (the friction-cone boundary), or None.
     """
     h, v = x
-    m = v.shape[0]
     (J0, G0), (gh, gv) = jax.value_and_grad(fun, argnums=(0, 1), has_aux=True)(h, v)
-    gflat = jnp.concatenate([gh[:, 0], gh[:, 1], gv])
-    d = -jnp.dot(inv, gflat, precision="highest")
-    dh = jnp.stack([d[:m], d[m : 2 * m]], axis=-1)
-    dv = d[2 * m :]
+    dh, dv = direction(gh, gv)
     full_v = project(v + dv)
     stat = _norm(dh, full_v - v) / jnp.maximum(_norm(h, v), CONSENSUS_FLOOR)
-    alpha0 = jnp.minimum(jnp.asarray(1.0, h.dtype), alpha_cap)
+    alpha0 = jnp.asarray(1.0, h.dtype)
+    if cap is not None:
+        alpha0 = jnp.minimum(alpha0, cap(dh, dv))
 
     def trial(alpha):
         th = h + alpha * dh
@@ -216,12 +215,6 @@ def _projected_step(fun, x, inv, project, cfg, alpha_cap) -> _Step:
     Gt = jnp.where(ok, Gt, G0)
     alpha = jnp.where(ok, alpha, 0.0)
     return _Step((th, tv), Jt, Gt, alpha, k + 2, stat, ~ok)
-
-
-def _direction(inv, gh, gv):
-    m = gv.shape[0]
-    d = -jnp.dot(inv, jnp.concatenate([gh[:, 0], gh[:, 1], gv]), precision="highest")
-    return jnp.stack([d[:m], d[m : 2 * m]], axis=-1), d[2 * m :]
 
 
 # ----------------------------------------------------------------------------- first guess
@@ -342,12 +335,12 @@ def _residuals(s: DMPCState, n: int):
     return ru, rv
 
 
-def _metrics_at(cfg: DMPCConfig, p: PreviewProblem, s: DMPCState):
+def _metrics_at(cfg: DMPCConfig, p: PreviewProblem, s: DMPCState, Hz):
     c_b = preview(p.c0, s.U, cfg.dt, cfg.preview_method)
     z_b = preview(p.z0, s.Theta, cfg.dt, cfg.preview_method)
     c_s = preview(p.c0, s.Phi, cfg.dt, cfg.preview_method)
     z_s = preview(p.z0, s.V, cfg.dt, cfg.preview_method)
-    return preconditioning.build(cfg, p, c_b, z_b, c_s, z_s, s.rho)
+    return preconditioning.build(cfg, p, c_b, z_b, c_s, z_s, s.rho, Hz)
 
 
 def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
@@ -358,23 +351,34 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
 
     fb = lambda U, T: J_balance(cfg, p, U, T, s.phi, s.theta, s.Phi, s.V, s.rho)  # noqa: E731
     sb = _projected_step(
-        fb, (s.U, s.Theta), metrics.inv_b, proj, cfg, jnp.asarray(jnp.inf, p.c0.dtype)
+        fb,
+        (s.U, s.Theta),
+        lambda gU, gT: preconditioning.balance_direction(metrics, gU, gT),
+        proj,
+        cfg,
     )
     U, Theta = sb.x
     # ADMM runs the subproblems Gauss-Seidel; the paper's scheme runs them in parallel.
     U_c, T_c = (U, Theta) if cfg.scheme == "admm" else (s.U, s.Theta)
 
     fs = lambda F, V: J_slippage(cfg, p, F, V, s.phi, s.theta, U_c, T_c, s.rho)  # noqa: E731
-    # Largest step inside the friction cone along the (unprojected) scaled direction.
-    (_, _), (gP, gV) = jax.value_and_grad(fs, argnums=(0, 1), has_aux=True)(s.Phi, s.V)
-    dP, dV = _direction(metrics.inv_s, gP, gV)
     c_now = preview(p.c0, s.Phi, cfg.dt, cfg.preview_method)
     z_now = preview(p.z0, s.V, cfg.dt, cfg.preview_method)
-    zero3 = jnp.zeros((3,), p.c0.dtype)
-    dc = preview(jnp.zeros_like(p.c0), dP, cfg.dt, cfg.preview_method)
-    dz = preview(zero3, dV, cfg.dt, cfg.preview_method)
-    cap = 0.9 * obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
-    ss = _projected_step(fs, (s.Phi, s.V), metrics.inv_s, proj, cfg, cap)
+
+    def cap(dP, dV):
+        # Largest step inside the friction cone along the (unprojected) scaled direction.
+        dc = preview(jnp.zeros_like(p.c0), dP, cfg.dt, cfg.preview_method)
+        dz = preview(jnp.zeros_like(p.z0), dV, cfg.dt, cfg.preview_method)
+        return 0.9 * obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
+
+    ss = _projected_step(
+        fs,
+        (s.Phi, s.V),
+        lambda gP, gV: preconditioning.slippage_direction(metrics, gP, gV),
+        proj,
+        cfg,
+        cap,
+    )
     Phi, V = ss.x
 
     rho = s.rho
@@ -436,10 +440,11 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
 
     def block(carry, _):
         # The metrics are refreshed at the start of every block of ``metric_period`` iterations.
-        metrics = _metrics_at(cfg, p, carry[0])
+        metrics = _metrics_at(cfg, p, carry[0], Hz)
         return jax.lax.scan(lambda c, _: body(metrics, c), carry, None, length=period)
 
     period = cfg.metric_period
+    Hz = preconditioning.height_tracking_hessian(cfg, p)
     n_blocks = -(-cfg.max_iter // period)
     carry0 = (s0, jnp.asarray(False), jnp.int32(0), jnp.asarray(False))
     (s, done, k, ls_failed), log = jax.lax.scan(block, carry0, None, length=n_blocks)

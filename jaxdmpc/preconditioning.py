@@ -33,16 +33,27 @@ JITTER = 1e-7  # relative to the mean diagonal; float32 Cholesky of 40x40 stays 
 
 
 class Metrics(NamedTuple):
-    """Inverse metrics and dual steps.
+    """Factored metrics and dual steps.
+
+    The balance metric [[A, 0, B_x], [0, A, B_y], [B_x^T, B_y^T, C]] over (U_x, U_y, Theta) is
+    kept as Cholesky factors of A and of its Schur complement S = C - sum B^T A^-1 B, so that a
+    direction costs three triangular-solve pairs of size n_b; the slippage metric is block
+    diagonal (Phi_x, Phi_y share M_P).
 
     Attributes:
-      inv_b: shape=(3 n_b, 3 n_b), inverse metric of (U_x, U_y, Theta) stacked.
-      inv_s: shape=(3 n_s, 3 n_s), inverse metric of (Phi_x, Phi_y, V) stacked.
-      S_phi: shape=(n, n), dual step for phi (both axes). S_theta: shape=(n, n), for theta.
+      L_A: shape=(n_b, n_b). AiB: shape=(2, n_b, n_b), A^-1 B_x and A^-1 B_y.
+      B: shape=(2, n_b, n_b), B_x and B_y. L_S: shape=(n_b, n_b).
+      L_P: shape=(n_s, n_s). L_V: shape=(n_s, n_s).
+      S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
+        for ``scheme="admm"``, whose dual step is rho).
     """
 
-    inv_b: jnp.ndarray
-    inv_s: jnp.ndarray
+    L_A: jnp.ndarray
+    AiB: jnp.ndarray
+    B: jnp.ndarray
+    L_S: jnp.ndarray
+    L_P: jnp.ndarray
+    L_V: jnp.ndarray
     S_phi: jnp.ndarray
     S_theta: jnp.ndarray
 
@@ -51,17 +62,24 @@ def _dot(a, b):
     return jnp.dot(a, b, precision="highest")
 
 
-def _spd_inverse(M: jnp.ndarray) -> jnp.ndarray:
+def _chol(M: jnp.ndarray) -> jnp.ndarray:
     n = M.shape[0]
     M = 0.5 * (M + M.T)
     M = M + JITTER * jnp.trace(M) / n * jnp.eye(n, dtype=M.dtype)
-    L = jnp.linalg.cholesky(M)
-    return jax.scipy.linalg.cho_solve((L, True), jnp.eye(n, dtype=M.dtype))
+    return jnp.linalg.cholesky(M)
 
 
-def _couple_penalty(n_total: int, n: int, rho, dtype):
+def _cho(L, b):
+    return jax.scipy.linalg.cho_solve((L, True), b)
+
+
+def _spd_inverse(M: jnp.ndarray) -> jnp.ndarray:
+    return _cho(_chol(M), jnp.eye(M.shape[0], dtype=M.dtype))
+
+
+def _couple(n_total: int, n: int, rho, dtype):
     d = jnp.concatenate([jnp.ones(n, dtype), jnp.zeros(n_total - n, dtype)])
-    return jnp.diag(jnp.tile(rho * d, 3))
+    return jnp.diag(rho * d)
 
 
 def slippage_curvature(c_acc, z_acc, mu, g):
@@ -75,8 +93,16 @@ def slippage_curvature(c_acc, z_acc, mu, g):
     return k_c, k_z
 
 
-def balance_gauss_newton(cfg, p, c: Trajectory, z: Trajectory) -> jnp.ndarray:
-    """Gauss-Newton Hessian of G^b in (U_x, U_y, Theta), shape=(3 n_b, 3 n_b).
+def height_tracking_hessian(cfg, p) -> jnp.ndarray:
+    """Hessian of H^z_{n_b} in Theta (constant), shape=(n_b, n_b)."""
+    w = p.weights
+    m = condensed_maps(cfg.dt, cfg.n_b)
+    Ps = [jnp.asarray(x, p.c0.dtype) for x in (m.u_pos, m.u_vel, m.u_acc)]
+    return sum(2 * w.Omega_z[j] ** 2 * _dot(P.T, P) for j, P in enumerate(Ps))
+
+
+def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz):
+    """Gauss-Newton Hessian blocks (A, (B_x, B_y), C) of G^b in (U_x, U_y, Theta).
 
     G^b is a nonlinear least squares: omega_b ||r||^2 + omega_u ||U||^2 + ||Omega_z dz||^2 with
     r_i = (g + z''_i)(p^r_i - c_i) + z_i c''_i. Its Jacobian blocks are
@@ -87,50 +113,74 @@ def balance_gauss_newton(cfg, p, c: Trajectory, z: Trajectory) -> jnp.ndarray:
     dtype = p.c0.dtype
     nb = cfg.n_b
     m = condensed_maps(cfg.dt, nb)
-    Pp, Pv, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_vel, m.u_acc))
-    g = w.gravity
-    J = -(g + z.acc)[:, None] * Pp + z.pos[:, None] * Pa
+    Pp, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_acc))
+    J = -(w.gravity + z.acc)[:, None] * Pp + z.pos[:, None] * Pa
     A = 2 * w.omega_b * _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=dtype)
-    C = sum(2 * w.Omega_z[j] ** 2 * _dot(P.T, P) for j, P in enumerate((Pp, Pv, Pa)))
+    C = Hz
     Bs = []
     for ax in range(2):
         K = (p.zmp_ref[:nb, ax] - c.pos[:, ax])[:, None] * Pa + c.acc[:, ax][:, None] * Pp
         C = C + 2 * w.omega_b * _dot(K.T, K)
         Bs.append(2 * w.omega_b * _dot(J.T, K))
-    Z = jnp.zeros_like(A)
-    return jnp.block([[A, Z, Bs[0]], [Z, A, Bs[1]], [Bs[0].T, Bs[1].T, C]])
+    return A, jnp.stack(Bs), C
 
 
-def slippage_metric(cfg, p, c: Trajectory, z: Trajectory) -> jnp.ndarray:
-    """Curvature metric of G^s in (Phi_x, Phi_y, V), shape=(3 n_s, 3 n_s), block diagonal."""
+def slippage_blocks(cfg, p, c: Trajectory, z: Trajectory):
+    """Curvature metrics (M_P, M_V) of G^s in Phi (each axis) and V, shape=(n_s, n_s) each."""
     w = p.weights
-    dtype = p.c0.dtype
     ns = cfg.n_s
-    Pa = jnp.asarray(condensed_maps(cfg.dt, ns).u_acc, dtype)
+    Pa = jnp.asarray(condensed_maps(cfg.dt, ns).u_acc, p.c0.dtype)
     k_c, k_z = slippage_curvature(c.acc, z.acc, w.mu, w.gravity)
     M_P = _dot(Pa.T, (w.omega_s * k_c)[:, None] * Pa)
-    M_V = _dot(Pa.T, (w.omega_s * k_z)[:, None] * Pa) + 2 * w.omega_v * jnp.eye(ns, dtype=dtype)
-    Z = jnp.zeros_like(M_P)
-    return jnp.block([[M_P, Z, Z], [Z, M_P, Z], [Z, Z, M_V]])
+    M_V = _dot(Pa.T, (w.omega_s * k_z)[:, None] * Pa) + 2 * w.omega_v * jnp.eye(ns, dtype=Pa.dtype)
+    return M_P, M_V
 
 
 def build(
-    cfg, p, c_b: Trajectory, z_b: Trajectory, c_s: Trajectory, z_s: Trajectory, rho
+    cfg, p, c_b: Trajectory, z_b: Trajectory, c_s: Trajectory, z_s: Trajectory, rho, Hz
 ) -> Metrics:
     """Metrics at an iterate: previews of (U, Theta) over n_b and (Phi, V) over n_s."""
     dtype = p.c0.dtype
     nb, ns, n = cfg.n_b, cfg.n_s, cfg.n_couple
     if cfg.preconditioner == "none":
-        M_b, M_s = jnp.eye(3 * nb, dtype=dtype), jnp.eye(3 * ns, dtype=dtype)
+        A, B, C = jnp.eye(nb, dtype=dtype), jnp.zeros((2, nb, nb), dtype), jnp.eye(nb, dtype=dtype)
+        M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
-        M_b = balance_gauss_newton(cfg, p, c_b, z_b)
-        M_s = slippage_metric(cfg, p, c_s, z_s)
+        A, B, C = balance_blocks(cfg, p, c_b, z_b, Hz)
+        M_P, M_V = slippage_blocks(cfg, p, c_s, z_s)
     if cfg.scheme == "admm":
-        M_b = M_b + _couple_penalty(nb, n, rho, dtype)
-        M_s = M_s + _couple_penalty(ns, n, rho, dtype)
-    inv_b, inv_s = _spd_inverse(M_b), _spd_inverse(M_s)
-    iU = 0.5 * (inv_b[:n, :n] + inv_b[nb : nb + n, nb : nb + n])
-    iT = inv_b[2 * nb : 2 * nb + n, 2 * nb : 2 * nb + n]
-    iP = 0.5 * (inv_s[:n, :n] + inv_s[ns : ns + n, ns : ns + n])
-    iV = inv_s[2 * ns : 2 * ns + n, 2 * ns : 2 * ns + n]
-    return Metrics(inv_b, inv_s, _spd_inverse(iU + iP), _spd_inverse(iT + iV))
+        A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
+        M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
+    L_A = _chol(A)
+    AiB = jax.vmap(lambda b: _cho(L_A, b))(B)
+    S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
+    L_S = _chol(S)
+    L_P, L_V = _chol(M_P), _chol(M_V)
+    if cfg.scheme == "admm":
+        S_phi = S_theta = jnp.zeros((n, n), dtype)
+    else:
+        # n x n blocks of the inverse metrics: the dual step is their harmonic sum's inverse.
+        E = jnp.eye(nb, n, dtype=dtype)
+        Si_E = _cho(L_S, E)  # S^-1 E
+        iT = Si_E[:n]
+        iA = _cho(L_A, E)[:n]
+        iU = sum(iA + _dot(AiB[ax][:n], _cho(L_S, AiB[ax][:n].T)) for ax in range(2))
+        iU = 0.5 * iU
+        Es = jnp.eye(ns, n, dtype=dtype)
+        iP, iV = _cho(L_P, Es)[:n], _cho(L_V, Es)[:n]
+        S_phi, S_theta = _spd_inverse(iU + iP), _spd_inverse(iT + iV)
+    return Metrics(L_A, AiB, B, L_S, L_P, L_V, S_phi, S_theta)
+
+
+def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):
+    """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,)."""
+    a = _cho(m.L_A, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y in one solve
+    rhs = gT - sum(_dot(m.B[ax].T, a[:, ax]) for ax in range(2))
+    dT = _cho(m.L_S, rhs)
+    dU = a - jnp.stack([_dot(m.AiB[ax], dT) for ax in range(2)], axis=-1)
+    return -dU, -dT
+
+
+def slippage_direction(m: Metrics, gP: jnp.ndarray, gV: jnp.ndarray):
+    """-M_s^-1 (gP, gV); gP shape=(n_s, 2), gV shape=(n_s,)."""
+    return -_cho(m.L_P, gP), -_cho(m.L_V, gV)

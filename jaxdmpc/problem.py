@@ -73,7 +73,7 @@ class DMPCConfig:
     tol_consensus: float = 1e-3
     tol_stationarity: float = 5e-4
     accel_margin: float = 0.5
-    preview_method: Literal["dense", "cumsum"] = "cumsum"
+    preview_method: Literal["dense", "cumsum"] = "dense"
     metric_period: int = 5
     dual_step: float = 1.0
     admm_adaptive: bool = False

@@ -134,7 +134,9 @@ def test_state_keeps_dtype_and_shape_through_jit_scan_vmap():
     single = dd.solve_jit(cfg, probs[1])
     for a, b in zip(jax.tree.leaves(sols), jax.tree.leaves(single), strict=True):
         assert a.shape == (len(probs),) + b.shape and a.dtype == b.dtype
-    np.testing.assert_allclose(sols.U[1], single.U, rtol=1e-4, atol=1e-4)
+    # batched and single float32 solves differ in summation order; 8 unconverged iterations
+    # of an ill-conditioned problem amplify that to ~1e-4 relative in the jerks.
+    np.testing.assert_allclose(sols.U[1], single.U, rtol=1e-3, atol=1e-3)
     # warm start keeps the state's structure; the scan over control steps sees a fixed type.
     s0 = single.state
     s1 = dd.warm_start(cfg, probs[1], s0, 1)

@@ -1,0 +1,49 @@
+"""Batched solves that never hang on the CPU.
+
+``jax.jit(jax.vmap(...))`` of code with batched LAPACK calls (Cholesky, triangular solves)
+deadlocks on the 2-core CPU machines with jaxlib 0.10.2 once the batch is large (measured: a
+vmap of 256 DMPC solves hung in 1 of 1 runs; 64 MJX steps in 5 of 6, see shared/DESIGN.md).
+Chunks of CPU_CHUNK instances, each chunk ``vmap``-ed and the chunks run by ``lax.map``,
+complete. On accelerators the whole batch is one ``vmap``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+CPU_CHUNK = 16  # largest vmap width seen to complete every time on the 2-core CPU
+
+
+def default_chunk(backend: str | None = None) -> int | None:
+    """CPU_CHUNK on the CPU backend, None (one vmap) elsewhere."""
+    return CPU_CHUNK if (backend or jax.default_backend()) == "cpu" else None
+
+
+def chunked_vmap(fun, chunk: int | None):
+    """``vmap(fun)`` over the leading axis, run as ``lax.map`` over chunks of ``chunk``.
+
+    The batch is padded to a multiple of ``chunk`` by repeating its last element and the
+    padding is dropped from the result. ``chunk=None`` is a plain ``vmap``.
+    """
+    vfun = jax.vmap(fun)
+    if chunk is None:
+        return vfun
+
+    @functools.wraps(fun)
+    def run(batch):
+        n = jax.tree.leaves(batch)[0].shape[0]
+        n_chunks = -(-n // chunk)
+        pad = n_chunks * chunk - n
+
+        def split(x):
+            if pad:
+                x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)
+            return x.reshape((n_chunks, chunk) + x.shape[1:])
+
+        out = jax.lax.map(vfun, jax.tree.map(split, batch))
+        return jax.tree.map(lambda y: y.reshape((n_chunks * chunk,) + y.shape[2:])[:n], out)
+
+    return run

@@ -1,0 +1,177 @@
+"""``jaxdmpc bench solver``: the DMPC against CasADi + IPOPT on problem (11a), and throughput.
+
+Part 1, same problem, same states, one run: for every state of
+:data:`jaxdmpc.benchmarks.states.PUSHES`, the median wall time of one jitted DMPC solve
+(float32, ``block_until_ready``) and of one IPOPT solve of the sparse multiple-shooting NLP
+(:mod:`jaxdmpc.casadi_reference`, built once, timed around the IPOPT call alone), their ratio,
+and the relative objective gap (both solutions evaluated with ``cost_11a`` in float64).
+
+Part 2, batched throughput: ``jax.vmap`` of the solve over random pushed states (on the CPU
+in chunks of :data:`jaxdmpc.batching.CPU_CHUNK`, the guard against the batched-LAPACK
+deadlock), solves per second per batch size, for each preview evaluation.
+
+Prints a table and writes JSON with the machine, versions and date.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import dual_decomposition as dd
+from .. import objectives as obj
+from ..batching import chunked_vmap, default_chunk
+from ..problem import DMPCConfig
+from .states import PUSHES, random_pushed_problems, walking_problem
+
+
+def _median_time(f, *args, repeats: int) -> float:
+    jax.block_until_ready(f(*args))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def _cost64(cfg, name, U, V) -> float:
+    with jax.enable_x64(True):
+        p = walking_problem(cfg, PUSHES[name], jnp.float64)
+        return float(obj.cost_11a(cfg, p, jnp.asarray(U, jnp.float64), jnp.asarray(V, jnp.float64)))
+
+
+def machine() -> dict:
+    dev = jax.devices()[0]
+    return {
+        "platform": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "n_devices": jax.device_count(),
+        "cpu": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+    }
+
+
+def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
+    from ..casadi_reference import IpoptReference
+
+    ref = IpoptReference(cfg)
+    solve = jax.jit(lambda p: dd.solve(cfg, p))
+    rows = []
+    for name, push in PUSHES.items():
+        p = walking_problem(cfg, push)
+        t_dmpc = _median_time(solve, p, repeats=repeats)
+        sol = solve(p)
+        with jax.enable_x64(True):
+            p64 = walking_problem(cfg, push, jnp.float64)
+            ip = [ref.solve(p64) for _ in range(max(3, repeats // 2))]
+        t_ip = float(np.median([r.solve_time_s for r in ip]))
+        c_dmpc = _cost64(cfg, name, sol.U, sol.V)
+        c_ip = float(ip[0].cost_jax)
+        rows.append(
+            {
+                "state": name,
+                "dmpc_ms": 1e3 * t_dmpc,
+                "ipopt_ms": 1e3 * t_ip,
+                "speedup": t_ip / t_dmpc,
+                "dmpc_iterations": int(sol.iterations),
+                "dmpc_converged": bool(sol.flags.converged),
+                "ipopt_iterations": int(ip[0].iterations),
+                "ipopt_status": ip[0].status,
+                "dmpc_cost": c_dmpc,
+                "ipopt_cost": c_ip,
+                "objective_gap_rel": (c_dmpc - c_ip) / abs(c_ip),
+            }
+        )
+    return rows
+
+
+def throughput(cfg: DMPCConfig, batch_sizes, methods, repeats: int) -> list[dict]:
+    rows = []
+    for method in methods:
+        c = dataclasses.replace(cfg, preview_method=method)
+        f = jax.jit(chunked_vmap(lambda p, c=c: dd.solve(c, p).U, default_chunk()))
+        for b in batch_sizes:
+            batch = random_pushed_problems(c, b, seed=b)
+            t = _median_time(f, batch, repeats=max(3, repeats // 4))
+            rows.append(
+                {
+                    "method": method,
+                    "batch": b,
+                    "seconds": t,
+                    "solves_per_s": b / t,
+                    "us_per_solve": 1e6 * t / b,
+                }
+            )
+    return rows
+
+
+def main(
+    out: str = "bench_solver.json",
+    batch_sizes=None,
+    repeats: int = 20,
+    ipopt: bool = True,
+    methods=("cumsum", "dense"),
+) -> dict:
+    cfg = DMPCConfig()
+    if batch_sizes is None:
+        gpu = jax.default_backend() != "cpu"
+        batch_sizes = [1024, 8192, 65536, 262144] if gpu else [1, 16, 64, 256, 1024]
+    result = {
+        "benchmark": "solver",
+        "date": datetime.date.today().isoformat(),
+        "machine": machine(),
+        "config": dataclasses.asdict(cfg),
+    }
+    print(
+        f"# jaxdmpc bench solver on {result['machine']['device']} "
+        f"({result['machine']['platform']}), jax {jax.__version__}"
+    )
+    print(
+        f"# problem (11a): n_b={cfg.n_b} n_s={cfg.n_s} n_t={cfg.n_t} dt={cfg.dt} "
+        f"scheme={cfg.scheme} max_iter={cfg.max_iter}"
+    )
+    if ipopt:
+        rows = compare_ipopt(cfg, repeats)
+        result["ipopt"] = rows
+        print("\n| state | DMPC ms | IPOPT ms | speed-up | DMPC it | IPOPT it | gap (rel) |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(
+                f"| {r['state']} | {r['dmpc_ms']:.3f} | {r['ipopt_ms']:.3f} | "
+                f"{r['speedup']:.1f}x | {r['dmpc_iterations']} | {r['ipopt_iterations']} | "
+                f"{r['objective_gap_rel']:.1e} |"
+            )
+        result["median_speedup"] = float(np.median([r["speedup"] for r in rows]))
+        result["max_abs_gap"] = float(np.max([abs(r["objective_gap_rel"]) for r in rows]))
+        print(
+            f"\nmedian speed-up {result['median_speedup']:.1f}x, max |gap| "
+            f"{result['max_abs_gap']:.1e}"
+        )
+    rows = throughput(cfg, batch_sizes, methods, repeats)
+    result["throughput"] = rows
+    print("\n| preview | batch | solves/s | us/solve |")
+    print("|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['method']} | {r['batch']} | {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} |"
+        )
+    if ipopt:
+        best = min(r["us_per_solve"] for r in rows) * 1e-3
+        ip = float(np.median([r["ipopt_ms"] for r in result["ipopt"]]))
+        result["batched_speedup_vs_ipopt"] = ip / best
+        print(f"\nbest batched time per solve {best:.4f} ms: {ip / best:.0f}x IPOPT's median")
+    with open(out, "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"\nwrote {out}")
+    return result

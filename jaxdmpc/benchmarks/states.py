@@ -1,0 +1,50 @@
+"""Benchmark and test states of problem (11a): the nominal walking state and pushed variants.
+
+A push is a CoM velocity increment in m/s; 0.6 m/s lateral moves the capture point about
+0.14 m, beyond the iCub sole's half-width: a strong push.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..problem import DMPCConfig, default_weights, make_problem
+
+PUSHES = {
+    "nominal": (0.0, 0.0),
+    "lateral_0.3": (0.0, 0.3),
+    "lateral_0.6": (0.0, 0.6),
+    "longitudinal_0.4": (0.4, 0.0),
+    "diagonal": (-0.3, -0.4),
+}
+
+
+def walking_reference(cfg: DMPCConfig) -> np.ndarray:
+    """A ZMP reference in the middle of a walk: the support moves to the left foot at step 20."""
+    N = cfg.n_preview
+    i = np.arange(N)
+    zref = np.zeros((N, 2))
+    zref[:, 0] = 0.0225 * i * cfg.dt / 0.3
+    zref[:, 1] = np.where(i < 20, 0.0, 0.068)
+    return zref
+
+
+def walking_problem(cfg: DMPCConfig, push=(0.0, 0.0), dtype=jnp.float32, **weights):
+    """The walking state of :func:`walking_reference` with a CoM velocity increment ``push``."""
+    c0 = np.array([[0.0, 0.0], [0.1, 0.05], [0.0, 0.0]])
+    c0[1] += np.asarray(push)
+    w = default_weights(dtype, **weights)
+    return make_problem(cfg, c0, [0.53, 0.0, 0.0], walking_reference(cfg), weights=w, dtype=dtype)
+
+
+def random_pushed_problems(cfg: DMPCConfig, n: int, seed: int = 0, dtype=jnp.float32):
+    """n walking states with pushes drawn uniformly in a disc of 0.6 m/s, stacked for vmap."""
+    rng = np.random.default_rng(seed)
+    r = 0.6 * np.sqrt(rng.uniform(size=n))
+    a = rng.uniform(0, 2 * np.pi, size=n)
+    base = walking_problem(cfg, dtype=dtype)
+    dv = jnp.asarray(np.stack([r * np.cos(a), r * np.sin(a)], -1), dtype)
+    import jax
+
+    return jax.vmap(lambda d: base._replace(c0=base.c0.at[1].add(d)))(dv)

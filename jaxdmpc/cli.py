@@ -1,0 +1,167 @@
+"""Command line: ``jaxdmpc run | bench | plot | config``.
+
+* ``jaxdmpc run [CONFIG] [--set key=value ...] [--out DIR]``: the main job on a scenario
+  (default: the embedded one), see :mod:`jaxdmpc.comparison`.
+* ``jaxdmpc bench solver [--out FILE]``: DMPC against CasADi + IPOPT, and batched throughput.
+* ``jaxdmpc plot convergence [CONFIG] [--push VX VY] [--out PNG]``: Fig. 5-6 for one state.
+* ``jaxdmpc config [CONFIG] [--set ...]``: print the resolved configuration as TOML.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from .errors import JaxdmpcError
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "config",
+        nargs="?",
+        default=None,
+        help="scenario TOML (default: the embedded default scenario)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set dmpc.n_s=12 (repeatable)",
+    )
+
+
+def _cmd_run(args) -> int:
+    from . import comparison
+    from .config import load_config
+
+    cfg = load_config(args.config, args.overrides)
+    summary = comparison.run(cfg, args.out, progress=not args.no_progress)
+    print(f"wrote {os.path.join(args.out, 'report.md')} and summary.json")
+    for planner, m in summary["metrics"].items():
+        print(
+            f"  {planner:12s} CoP RMS {1000 * m['cop_rms']:6.2f} mm  critical "
+            f"{1000 * m['cop_rms_critical']:6.2f} mm  max nu {m['nu_max']:.3f}  "
+            f"CoM height range {1000 * m['com_height_range']:.1f} mm"
+        )
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from .benchmarks import solver
+
+    if args.what == "solver":
+        solver.main(
+            out=args.out,
+            batch_sizes=args.batch_sizes,
+            repeats=args.repeats,
+            ipopt=not args.no_ipopt,
+            methods=args.methods,
+        )
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import dual_decomposition as dd
+    from . import gait, plotting
+    from .config import load_config
+    from .problem import make_problem
+
+    cfg = load_config(args.config, args.overrides)
+    dmpc = cfg.dmpc
+    ref = gait.zmp_reference(cfg.walk, dmpc.dt)
+    k = min(int(round(args.time / dmpc.dt)), len(ref.t) - 1)
+    window = gait.preview_window(jnp.asarray(ref.zmp, jnp.float32), k, dmpc.n_preview)
+    c0 = np.zeros((3, 2))
+    c0[0] = ref.zmp[k]
+    c0[1] = np.asarray(args.push)
+    p = make_problem(
+        dmpc, c0, [cfg.scenario.com_height, 0.0, 0.0], window, weights=cfg.weights.to_weights()
+    )
+    sol = dd.solve_jit(dmpc, p)
+    path = plotting.convergence(
+        sol.log,
+        args.out,
+        int(sol.iterations),
+        title=f"state at t = {k * dmpc.dt:.2f} s, push v = {args.push}"
+        f" m/s: {int(sol.iterations)} iterations",
+    )
+    print(f"wrote {path}: {int(sol.iterations)} iterations, converged={bool(sol.flags.converged)}")
+    return 0
+
+
+def _cmd_config(args) -> int:
+    from .config import dump_toml, load_config
+
+    sys.stdout.write(dump_toml(load_config(args.config, args.overrides)))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="jaxdmpc", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run the main job (pushed walk, DMPC against baselines)")
+    _add_config_args(r)
+    r.add_argument("--out", default="out", help="output folder (default: out)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_run)
+
+    b = sub.add_parser("bench", help="benchmarks that print a table and write JSON")
+    b.add_argument("what", choices=["solver"], help="which benchmark")
+    b.add_argument("--out", default="bench_solver.json", help="JSON file to write")
+    b.add_argument(
+        "--batch-sizes",
+        type=int,
+        nargs="+",
+        default=None,
+        help="batch sizes of the throughput table (default depends on the device)",
+    )
+    b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
+    b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
+    b.add_argument(
+        "--methods",
+        nargs="+",
+        default=["cumsum", "dense"],
+        choices=["cumsum", "dense"],
+        help="preview evaluations to compare",
+    )
+    b.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("plot", help="figures")
+    p.add_argument("what", choices=["convergence"], help="Fig. 5-6 for one state")
+    _add_config_args(p)
+    p.add_argument("--time", type=float, default=2.0, help="walk time of the state, s")
+    p.add_argument(
+        "--push",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.3),
+        metavar=("VX", "VY"),
+        help="CoM velocity of the state, m/s",
+    )
+    p.add_argument("--out", default="convergence.png", help="PNG to write")
+    p.set_defaults(func=_cmd_plot)
+
+    c = sub.add_parser("config", help="print the resolved configuration")
+    _add_config_args(c)
+    c.set_defaults(func=_cmd_config)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except JaxdmpcError as e:
+        print(f"jaxdmpc: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

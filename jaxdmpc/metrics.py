@@ -1,0 +1,78 @@
+r"""Figures of merit of a rollout (the paper's section V.B), computed with numpy on the host.
+
+* CoP tracking: RMS of ||p - p^r|| over the run, and the max and RMS inside the critical
+  windows [t_push, t_push + CRITICAL_WINDOW] after each push onset (Fig. 10-11).
+* Required friction nu = F_t / F_n (Fig. 12): max and its time series; ``slip_time`` the time
+  with nu above the true floor friction mu (the contact would slide).
+* CoM height range (Fig. 13).
+* Tip-over: the CoP demanded outside the support polygon (sole rectangles of half-size
+  SOLE_HALF around each stance foot; in double support their bounding box), max distance and
+  time spent outside.
+* Solver health: DMPC iterations, non-converged steps, NaN flags.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .gait import LEFT, RIGHT, ZMPReference
+
+CRITICAL_WINDOW = 0.6  # s after each push onset: the paper's critical intervals (~2.0 s, 3.0 s)
+SOLE_HALF = (0.08, 0.036)  # m, half-size of the iCub sole box (icub-models iCubGazeboV2_5)
+
+
+def support_box(ref: ZMPReference, k: np.ndarray):
+    """(center (T, 2), half (T, 2)) of the support rectangle at steps k."""
+    half = np.asarray(SOLE_HALF)
+    phase = ref.phase[k]
+    left, right = ref.left[k], ref.right[k]
+    lo = np.where(
+        (phase == LEFT)[:, None],
+        left - half,
+        np.where((phase == RIGHT)[:, None], right - half, np.minimum(left, right) - half),
+    )
+    hi = np.where(
+        (phase == LEFT)[:, None],
+        left + half,
+        np.where((phase == RIGHT)[:, None], right + half, np.maximum(left, right) + half),
+    )
+    return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+
+def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: float) -> dict:
+    """Metrics of one rollout as a JSON-ready dict (floats and ints only)."""
+    cop = np.asarray(rec.cop, float)
+    zr = np.asarray(rec.zmp_ref, float)
+    nu = np.asarray(rec.nu, float)
+    z = np.asarray(rec.z, float)[:, 0]
+    T = cop.shape[0]
+    t = np.arange(T) * dt
+    err = np.linalg.norm(cop - zr, axis=-1)
+    crit = np.zeros(T, bool)
+    for tp in push_times:
+        crit |= (t >= tp) & (t < tp + CRITICAL_WINDOW)
+    center, half = support_box(ref, np.minimum(np.arange(T), len(ref.t) - 1))
+    out = np.linalg.norm(np.maximum(np.abs(cop - center) - half, 0.0), axis=-1)
+    finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
+    flags = np.asarray(rec.flags)
+    iters = np.asarray(rec.iterations)
+    m = {
+        "cop_rms": float(np.sqrt(np.mean(err**2))),
+        "cop_max": float(np.max(err)),
+        "cop_rms_critical": float(np.sqrt(np.mean(err[crit] ** 2))) if crit.any() else 0.0,
+        "cop_max_critical": float(np.max(err[crit])) if crit.any() else 0.0,
+        "nu_max": float(np.max(nu)),
+        "nu_max_critical": float(np.max(nu[crit])) if crit.any() else 0.0,
+        "slip_time": float(np.sum(nu > mu_true) * dt),
+        "com_height_min": float(np.min(z)),
+        "com_height_max": float(np.max(z)),
+        "com_height_range": float(np.ptp(z)),
+        "cop_outside_support_max": float(np.max(out)),
+        "cop_outside_support_time": float(np.sum(out > 1e-4) * dt),
+        "finite": finite,
+        "solver_iterations_mean": float(np.mean(iters)),
+        "solver_iterations_max": int(np.max(iters)),
+        "solver_not_converged_steps": int(np.sum(iters > 0) - np.sum(flags[:, 0])),
+        "solver_nonfinite_steps": int(np.sum(flags[:, 2])),
+    }
+    return m

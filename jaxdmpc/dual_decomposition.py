@@ -197,24 +197,24 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
         return th, tv, Jt, Gt, ok
 
     def cond(c):
-        k, _, ok = c
-        return (~ok) & (k < cfg.ls_max)
+        k, _, t = c
+        return (~t[4]) & (k < cfg.ls_max)
 
     def body(c):
         k, alpha, _ = c
         alpha = alpha * cfg.ls_beta
-        return k + 1, alpha, trial(alpha)[4]
+        return k + 1, alpha, trial(alpha)
 
-    ok0 = trial(alpha0)[4]
-    k, alpha, ok = jax.lax.while_loop(cond, body, (jnp.int32(0), alpha0, ok0))
-    th, tv, Jt, Gt, _ = trial(alpha)
+    k, alpha, (th, tv, Jt, Gt, ok) = jax.lax.while_loop(
+        cond, body, (jnp.int32(0), alpha0, trial(alpha0))
+    )
     # No sufficient decrease: keep the iterate (a zero step is always admissible).
     th = jnp.where(ok, th, h)
     tv = jnp.where(ok, tv, v)
     Jt = jnp.where(ok, Jt, J0)
     Gt = jnp.where(ok, Gt, G0)
     alpha = jnp.where(ok, alpha, 0.0)
-    return _Step((th, tv), Jt, Gt, alpha, k + 2, stat, ~ok)
+    return _Step((th, tv), Jt, Gt, alpha, k + 1, stat, ~ok)
 
 
 # ----------------------------------------------------------------------------- first guess
@@ -360,6 +360,11 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
     U, Theta = sb.x
     # ADMM runs the subproblems Gauss-Seidel; the paper's scheme runs them in parallel.
     U_c, T_c = (U, Theta) if cfg.scheme == "admm" else (s.U, s.Theta)
+    if cfg.scheme == "admm" and cfg.admm_relaxation != 1.0:
+        # Over-relaxation (Boyd et al. 2011, sec. 3.4.3) of the copies the slippage block sees.
+        a = cfg.admm_relaxation
+        U_c = U_c.at[:n].set(a * U[:n] + (1 - a) * s.Phi[:n])
+        T_c = T_c.at[:n].set(a * Theta[:n] + (1 - a) * s.V[:n])
 
     fs = lambda F, V: J_slippage(cfg, p, F, V, s.phi, s.theta, U_c, T_c, s.rho)  # noqa: E731
     c_now = preview(p.c0, s.Phi, cfg.dt, cfg.preview_method)
@@ -383,8 +388,8 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
 
     rho = s.rho
     if cfg.scheme == "admm":
-        phi = s.phi + s.rho * (Phi[:n] - U[:n])
-        theta = s.theta + s.rho * (Theta[:n] - V[:n])
+        phi = s.phi + s.rho * (Phi[:n] - U_c[:n])
+        theta = s.theta + s.rho * (T_c[:n] - V[:n])
         # Residual balancing (Boyd et al. 2011, sec. 3.4.1): keep primal and dual residuals
         # within a factor ADMM_BALANCE of each other.
         r_pri = _norm(Phi[:n] - U[:n], Theta[:n] - V[:n])
@@ -421,13 +426,14 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
     s0 = init_state(cfg, p) if init is None else init
 
     def body(metrics, carry):
-        s, done, k, failed = carry
+        s, done, k, failed, it = carry
         new, rec, ls_fail = _iterate(cfg, p, metrics, s)
+        frozen = done | (it >= cfg.max_iter)  # the last block may overrun max_iter
         change = _norm(new.U - s.U, new.Theta - s.Theta, new.Phi - s.Phi, new.V - s.V) / (
             jnp.maximum(_norm(new.U, new.Theta, new.Phi, new.V), CONSENSUS_FLOOR)
         )
-        new = jax.tree.map(lambda a, b: jnp.where(done, a, b), s, new)
-        failed = failed | (ls_fail & ~done)
+        new = jax.tree.map(lambda a, b: jnp.where(frozen, a, b), s, new)
+        failed = failed | (ls_fail & ~frozen)
         conv = (
             (rec.res_u < cfg.tol_consensus)
             & (rec.res_v < cfg.tol_consensus)
@@ -435,20 +441,41 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
             & (rec.stat_s < cfg.tol_stationarity)
             & (change < cfg.tol_stationarity)
         )
-        k = jnp.where(done, k, k + 1)
-        return (new, done | conv, k, failed), rec
+        k = jnp.where(frozen, k, k + 1)
+        return (new, done | (conv & ~frozen), k, failed, it + 1), rec
 
-    def block(carry, _):
-        # The metrics are refreshed at the start of every block of ``metric_period`` iterations.
-        metrics = _metrics_at(cfg, p, carry[0], Hz)
-        return jax.lax.scan(lambda c, _: body(metrics, c), carry, None, length=period)
+    def block(carry):
+        # The metrics are refreshed at the start of every block of ``metric_period`` iterations;
+        # blocks stop once every instance (of a vmapped batch too) has converged.
+        inner, logbuf, b = carry
+        metrics = _metrics_at(cfg, p, inner[0], Hz)
+        inner, rec = jax.lax.scan(lambda c, _: body(metrics, c), inner, None, length=period)
+        logbuf = jax.tree.map(
+            lambda buf, r: jax.lax.dynamic_update_slice_in_dim(buf, r, b * period, axis=0),
+            logbuf,
+            rec,
+        )
+        return inner, logbuf, b + 1
+
+    def more(carry):
+        inner, _, b = carry
+        return (~inner[1]) & (b < n_blocks)
 
     period = cfg.metric_period
-    Hz = preconditioning.height_tracking_hessian(cfg, p)
     n_blocks = -(-cfg.max_iter // period)
-    carry0 = (s0, jnp.asarray(False), jnp.int32(0), jnp.asarray(False))
-    (s, done, k, ls_failed), log = jax.lax.scan(block, carry0, None, length=n_blocks)
-    log = jax.tree.map(lambda x: x.reshape((n_blocks * period,) + x.shape[2:])[: cfg.max_iter], log)
+    Hz = preconditioning.height_tracking_hessian(cfg, p)
+    carry0 = (s0, jnp.asarray(False), jnp.int32(0), jnp.asarray(False), jnp.int32(0))
+    zero = jnp.zeros((n_blocks * period,), dtype)
+    logbuf0 = IterationLog(
+        *(
+            zero if f not in ("ls_b", "ls_s") else zero.astype(jnp.int32)
+            for f in IterationLog._fields
+        )
+    )
+    (s, done, k, ls_failed, _), log, _ = jax.lax.while_loop(
+        more, block, (carry0, logbuf0, jnp.int32(0))
+    )
+    log = jax.tree.map(lambda x: x[: cfg.max_iter], log)
     # Freeze the log after convergence so that it reads as the converged iterate.
     idx = jnp.arange(cfg.max_iter)
     last = jnp.maximum(k - 1, 0)

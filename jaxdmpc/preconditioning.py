@@ -40,20 +40,24 @@ class Metrics(NamedTuple):
     direction costs three triangular-solve pairs of size n_b; the slippage metric is block
     diagonal (Phi_x, Phi_y share M_P).
 
+    The factors are turned into explicit inverses once per refresh, so that each iteration's
+    directions are matrix-vector products (batched GEMV on accelerators, no triangular solves
+    in the hot loop).
+
     Attributes:
-      L_A: shape=(n_b, n_b). AiB: shape=(2, n_b, n_b), A^-1 B_x and A^-1 B_y.
-      B: shape=(2, n_b, n_b), B_x and B_y. L_S: shape=(n_b, n_b).
-      L_P: shape=(n_s, n_s). L_V: shape=(n_s, n_s).
+      iA: shape=(n_b, n_b), A^-1. AiB: shape=(2, n_b, n_b), A^-1 B_x and A^-1 B_y.
+      B: shape=(2, n_b, n_b), B_x and B_y. iS: shape=(n_b, n_b), S^-1.
+      iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
     """
 
-    L_A: jnp.ndarray
+    iA: jnp.ndarray
     AiB: jnp.ndarray
     B: jnp.ndarray
-    L_S: jnp.ndarray
-    L_P: jnp.ndarray
-    L_V: jnp.ndarray
+    iS: jnp.ndarray
+    iP: jnp.ndarray
+    iV: jnp.ndarray
     S_phi: jnp.ndarray
     S_theta: jnp.ndarray
 
@@ -169,18 +173,28 @@ def build(
         Es = jnp.eye(ns, n, dtype=dtype)
         iP, iV = _cho(L_P, Es)[:n], _cho(L_V, Es)[:n]
         S_phi, S_theta = _spd_inverse(iU + iP), _spd_inverse(iT + iV)
-    return Metrics(L_A, AiB, B, L_S, L_P, L_V, S_phi, S_theta)
+    eye = lambda m: jnp.eye(m, dtype=dtype)  # noqa: E731
+    return Metrics(
+        _cho(L_A, eye(nb)),
+        AiB,
+        B,
+        _cho(L_S, eye(nb)),
+        _cho(L_P, eye(ns)),
+        _cho(L_V, eye(ns)),
+        S_phi,
+        S_theta,
+    )
 
 
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):
     """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,)."""
-    a = _cho(m.L_A, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y in one solve
+    a = _dot(m.iA, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y
     rhs = gT - sum(_dot(m.B[ax].T, a[:, ax]) for ax in range(2))
-    dT = _cho(m.L_S, rhs)
+    dT = _dot(m.iS, rhs)
     dU = a - jnp.stack([_dot(m.AiB[ax], dT) for ax in range(2)], axis=-1)
     return -dU, -dT
 
 
 def slippage_direction(m: Metrics, gP: jnp.ndarray, gV: jnp.ndarray):
     """-M_s^-1 (gP, gV); gP shape=(n_s, 2), gV shape=(n_s,)."""
-    return -_cho(m.L_P, gP), -_cho(m.L_V, gV)
+    return -_dot(m.iP, gP), -_dot(m.iV, gV)

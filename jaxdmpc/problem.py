@@ -57,6 +57,7 @@ class DMPCConfig:
         (1: every iteration, >= max_iter: once at the first guess).
       dual_step: factor on the dual step of the paper's scheme (1: the dual Newton step).
       admm_adaptive: adapt rho by residual balancing (``scheme="admm"``).
+      admm_relaxation: over-relaxation factor of ADMM, in (0, 2); 1 is plain ADMM.
     """
 
     dt: float = 0.025
@@ -77,6 +78,7 @@ class DMPCConfig:
     metric_period: int = 5
     dual_step: float = 1.0
     admm_adaptive: bool = False
+    admm_relaxation: float = 1.5
 
     def __post_init__(self):
         _check(self.dt > 0 and math.isfinite(self.dt), "dmpc.dt", self.dt, "a finite period > 0 s")
@@ -110,6 +112,12 @@ class DMPCConfig:
             "dmpc.preview_method",
             self.preview_method,
             "'dense' or 'cumsum'",
+        )
+        _check(
+            0 < self.admm_relaxation < 2,
+            "dmpc.admm_relaxation",
+            self.admm_relaxation,
+            "a factor in (0, 2)",
         )
         _check(0 < self.ls_beta < 1, "dmpc.ls_beta", self.ls_beta, "a factor in (0, 1)")
         _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")

@@ -11,8 +11,18 @@ from jaxdmpc.cli import main
 
 def test_run_writes_summary_report_and_figures(tmp_path):
     out = tmp_path / "out"
-    rc = main(["run", "--out", str(out), "--no-progress", "--set", "walk.n_steps=2",
-               "--set", "scenario.pushes=[{t=1.2, duration=0.1, force=[0.0, 60.0, 0.0]}]"])
+    rc = main(
+        [
+            "run",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--set",
+            "walk.n_steps=2",
+            "--set",
+            "scenario.pushes=[{t=1.2, duration=0.1, force=[0.0, 60.0, 0.0]}]",
+        ]
+    )
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert set(s["metrics"]) == {"dmpc", "zmp_preview", "linear_mpc"}
@@ -21,8 +31,15 @@ def test_run_writes_summary_report_and_figures(tmp_path):
     # the push is seen: critical-window error above the whole-run RMS for every planner
     assert all(m["cop_max_critical"] >= m["cop_rms"] for m in s["metrics"].values())
     assert s["metrics"]["zmp_preview"]["com_height_range"] < 1e-6  # height held by the PD
-    for f in ["report.md", "cop_x.png", "cop_y.png", "nu.png", "com_height.png",
-              "convergence.png", "config.toml"]:
+    for f in [
+        "report.md",
+        "cop_x.png",
+        "cop_y.png",
+        "nu.png",
+        "com_height.png",
+        "convergence.png",
+        "config.toml",
+    ]:
         assert (out / f).stat().st_size > 0, f
     assert "0.34" in (out / "report.md").read_text()  # the paper's figure is shown beside ours
 
@@ -46,6 +63,7 @@ def test_plot_convergence(tmp_path, capsys):
 
 @pytest.mark.parametrize("args", [["--help"], ["run", "--help"], ["bench", "--help"]])
 def test_help(args):
-    r = subprocess.run([sys.executable, "-m", "jaxdmpc.cli", *args], capture_output=True,
-                       text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "jaxdmpc.cli", *args], capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0 and "usage" in r.stdout

@@ -38,6 +38,7 @@ from . import objectives as obj
 from . import preconditioning
 from .baselines import linear_mpc
 from .constraints import project_vertical, vertical_violation
+from .linalg import spd_solve
 from .preview import condensed_maps, preview
 from .problem import DMPCConfig, PreviewProblem
 
@@ -233,8 +234,7 @@ def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
         H = H + 2 * wj * jnp.dot(P.T, P, precision="highest")
         free = jnp.dot(X, p.z0, precision="highest") - p.z_ref[:, j]
         rhs = rhs - 2 * wj * jnp.dot(P.T, free, precision="highest")
-    H = H + 1e-9 * jnp.trace(H) / N * jnp.eye(N, dtype=dtype)
-    V = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(H), True), rhs)
+    V = spd_solve(H, rhs)
     return project_vertical(p.z0[2], V, cfg.dt, -w.gravity + cfg.accel_margin)
 
 
@@ -321,10 +321,7 @@ def torso_stage(cfg: DMPCConfig, p: PreviewProblem, U, V) -> jnp.ndarray:
     hess = [base + 2 * w.omega_t * (w.inertia[ax] / w.mass) ** 2 * PaPa for ax in range(2)]
     W0 = jnp.zeros((nt, 2), dtype)
     g = jax.grad(lambda W: obj.G_tipover(cfg, p, U[:nt], V[:nt], W))(W0)
-    cols = [
-        jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(hess[ax]), True), -g[:, ax])
-        for ax in range(2)
-    ]
+    cols = [spd_solve(hess[ax], -g[:, ax]) for ax in range(2)]
     return jnp.stack(cols, axis=-1)
 
 

@@ -16,33 +16,30 @@ first guess, computed once per solve from the condensed maps (:mod:`jaxdmpc.prev
 For ``scheme="admm"`` each metric gains rho on its coupled entries. The same matrices give the
 dual step S = ([M_U^-1]_nn + [M_Phi^-1]_nn)^-1 (and likewise for theta), the Newton step of the
 dual function when the subproblems are quadratic. A small Tikhonov term (``JITTER`` times the
-mean diagonal) keeps each metric positive definite.
+mean diagonal, :mod:`jaxdmpc.linalg`) keeps each metric positive definite.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
+from .linalg import spd_inverse
 from .objectives import friction_ratio_sq
 from .preview import Trajectory, condensed_maps
-
-JITTER = 1e-7  # relative to the mean diagonal; float32 Cholesky of 40x40 stays accurate.
 
 
 class Metrics(NamedTuple):
     """Factored metrics and dual steps.
 
     The balance metric [[A, 0, B_x], [0, A, B_y], [B_x^T, B_y^T, C]] over (U_x, U_y, Theta) is
-    kept as Cholesky factors of A and of its Schur complement S = C - sum B^T A^-1 B, so that a
-    direction costs three triangular-solve pairs of size n_b; the slippage metric is block
-    diagonal (Phi_x, Phi_y share M_P).
+    kept as the inverses of A and of its Schur complement S = C - sum B^T A^-1 B, so that a
+    direction costs a few n_b x n_b products; the slippage metric is block diagonal (Phi_x,
+    Phi_y share M_P).
 
-    The factors are turned into explicit inverses once per refresh, so that each iteration's
-    directions are matrix-vector products (batched GEMV on accelerators, no triangular solves
-    in the hot loop).
+    The inverses are formed once per refresh (:func:`jaxdmpc.linalg.spd_inverse`), so that
+    each iteration's directions are matrix-vector products.
 
     Attributes:
       iA: shape=(n_b, n_b), A^-1. AiB: shape=(2, n_b, n_b), A^-1 B_x and A^-1 B_y.
@@ -66,19 +63,7 @@ def _dot(a, b):
     return jnp.dot(a, b, precision="highest")
 
 
-def _chol(M: jnp.ndarray) -> jnp.ndarray:
-    n = M.shape[0]
-    M = 0.5 * (M + M.T)
-    M = M + JITTER * jnp.trace(M) / n * jnp.eye(n, dtype=M.dtype)
-    return jnp.linalg.cholesky(M)
-
-
-def _cho(L, b):
-    return jax.scipy.linalg.cho_solve((L, True), b)
-
-
-def _spd_inverse(M: jnp.ndarray) -> jnp.ndarray:
-    return _cho(_chol(M), jnp.eye(M.shape[0], dtype=M.dtype))
+_spd_inverse = spd_inverse
 
 
 def _couple(n_total: int, n: int, rho, dtype):
@@ -155,35 +140,20 @@ def build(
     if cfg.scheme == "admm":
         A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
-    L_A = _chol(A)
-    AiB = jax.vmap(lambda b: _cho(L_A, b))(B)
+    iA = _spd_inverse(A)
+    AiB = jnp.stack([_dot(iA, B[ax]) for ax in range(2)])
     S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
-    L_S = _chol(S)
-    L_P, L_V = _chol(M_P), _chol(M_V)
+    iS = _spd_inverse(S)
+    iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
         S_phi = S_theta = jnp.zeros((n, n), dtype)
     else:
         # n x n blocks of the inverse metrics: the dual step is their harmonic sum's inverse.
-        E = jnp.eye(nb, n, dtype=dtype)
-        Si_E = _cho(L_S, E)  # S^-1 E
-        iT = Si_E[:n]
-        iA = _cho(L_A, E)[:n]
-        iU = sum(iA + _dot(AiB[ax][:n], _cho(L_S, AiB[ax][:n].T)) for ax in range(2))
+        iU = sum(iA[:n, :n] + _dot(AiB[ax][:n], _dot(iS, AiB[ax][:n].T)) for ax in range(2))
         iU = 0.5 * iU
-        Es = jnp.eye(ns, n, dtype=dtype)
-        iP, iV = _cho(L_P, Es)[:n], _cho(L_V, Es)[:n]
-        S_phi, S_theta = _spd_inverse(iU + iP), _spd_inverse(iT + iV)
-    eye = lambda m: jnp.eye(m, dtype=dtype)  # noqa: E731
-    return Metrics(
-        _cho(L_A, eye(nb)),
-        AiB,
-        B,
-        _cho(L_S, eye(nb)),
-        _cho(L_P, eye(ns)),
-        _cho(L_V, eye(ns)),
-        S_phi,
-        S_theta,
-    )
+        S_phi = _spd_inverse(iU + iP[:n, :n])
+        S_theta = _spd_inverse(iS[:n, :n] + iV[:n, :n])
+    return Metrics(iA, AiB, B, iS, iP, iV, S_phi, S_theta)
 
 
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):

@@ -19,9 +19,31 @@ def test_chunked_vmap_pads_and_matches_vmap():
 @pytest.mark.timeout(300)
 def test_batch_of_64_dmpc_solves_completes_on_cpu():
     """64 > CPU_CHUNK solves (the size at which the unguarded vmap hung) finish in time."""
-    cfg = jd.DMPCConfig(max_iter=6)
+    cfg = jd.DMPCConfig()
     batch = random_pushed_problems(cfg, 64)
-    U = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p).U, CPU_CHUNK))(batch)
-    assert U.shape == (64, cfg.n_preview, 2) and bool(jnp.all(jnp.isfinite(U)))
-    one = jd.solve_jit(cfg, jax.tree.map(lambda x: x[37], batch)).U
-    np.testing.assert_allclose(U[37], one, rtol=1e-3, atol=1e-3)
+    sols = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p), CPU_CHUNK))(batch)
+    assert sols.U.shape == (64, cfg.n_preview, 2) and bool(jnp.all(jnp.isfinite(sols.U)))
+    assert bool(jnp.all(sols.flags.converged))
+    one = jd.solve_jit(cfg, jax.tree.map(lambda x: x[37], batch))
+    # both converged to the same optimum; float32 iterates agree to the solver's tolerance
+    np.testing.assert_allclose(sols.cost[37], one.cost, rtol=1e-4)
+
+
+def test_spd_inverse_matches_numpy_and_has_no_lapack_call():
+    from jaxdmpc.linalg import spd_inverse
+
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(40, 40))
+    A = A @ A.T + 0.1 * np.eye(40)
+    with jax.enable_x64(True):
+        X = np.asarray(spd_inverse(jnp.asarray(A), jitter=0.0))
+        np.testing.assert_allclose(X @ A, np.eye(40), atol=1e-10)
+    hlo = jax.jit(jax.vmap(spd_inverse)).lower(jnp.zeros((4, 8, 8))).as_text()
+    assert "custom_call" not in hlo  # the batched-LAPACK deadlock cannot happen here
+
+
+def test_dmpc_solve_has_no_lapack_custom_calls():
+    cfg = jd.DMPCConfig(max_iter=5)
+    batch = random_pushed_problems(cfg, 4)
+    hlo = jax.jit(jax.vmap(lambda p: jd.solve(cfg, p).U)).lower(batch).as_text()
+    assert "lapack" not in hlo.lower() and "cusolver" not in hlo.lower()

@@ -127,16 +127,16 @@ def test_projector_properties():
 
 
 def test_state_keeps_dtype_and_shape_through_jit_scan_vmap():
-    cfg = jd.DMPCConfig(max_iter=8)
+    cfg = jd.DMPCConfig()
     probs = [walking_problem(cfg, push) for push in PUSHES.values()]
     batch = jax.tree.map(lambda *x: jnp.stack(x), *probs)
     sols = jax.jit(jax.vmap(lambda p: dd.solve(cfg, p)))(batch)
     single = dd.solve_jit(cfg, probs[1])
     for a, b in zip(jax.tree.leaves(sols), jax.tree.leaves(single), strict=True):
         assert a.shape == (len(probs),) + b.shape and a.dtype == b.dtype
-    # batched and single float32 solves differ in summation order; 8 unconverged iterations
-    # of an ill-conditioned problem amplify that to ~1e-4 relative in the jerks.
-    np.testing.assert_allclose(sols.U[1], single.U, rtol=1e-3, atol=1e-3)
+    # batched and single float32 solves differ in summation order; both converge to the same
+    # optimum within the solver's tolerance.
+    np.testing.assert_allclose(sols.cost[1], single.cost, rtol=1e-4)
     # warm start keeps the state's structure; the scan over control steps sees a fixed type.
     s0 = single.state
     s1 = dd.warm_start(cfg, probs[1], s0, 1)

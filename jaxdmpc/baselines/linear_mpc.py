@@ -21,9 +21,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
+from ..linalg import spd_solve
 from ..preview import condensed_maps, integrator
 
 
@@ -62,8 +62,7 @@ def solve(dt: float, c0: jnp.ndarray, zmp_ref: jnp.ndarray, z_c, r, g=9.81) -> L
     free = jnp.dot(Px, jnp.asarray(c0, dtype), precision=hi)  # (n, 2)
     H = jnp.dot(P.T, P, precision=hi) + jnp.asarray(r, dtype) * jnp.eye(n, dtype=dtype)
     rhs = -jnp.dot(P.T, free - zmp_ref, precision=hi)
-    L = jnp.linalg.cholesky(H)
-    U = jax.scipy.linalg.cho_solve((L, True), rhs)
+    U = spd_solve(H, rhs)
     return LinearMPCSolution(U, free + jnp.dot(P, U, precision=hi))
 
 

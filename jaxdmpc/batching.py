@@ -35,6 +35,8 @@ def chunked_vmap(fun, chunk: int | None):
     @functools.wraps(fun)
     def run(batch):
         n = jax.tree.leaves(batch)[0].shape[0]
+        if n <= chunk:
+            return vfun(batch)
         n_chunks = -(-n // chunk)
         pad = n_chunks * chunk - n
 

@@ -1,0 +1,205 @@
+"""The iCub MuJoCo model: sizes, contacts, MJX against MuJoCo C, friction batches, MJCF export.
+
+CPU-sized: one jitted PD step (≈ 15 s to compile) serves the MJX-vs-C comparison and the
+single-instance references of the friction batch; the vmapped step is the only other compile.
+MJX's own code broadcasts implicitly, so its calls are traced under
+``jax.numpy_rank_promotion("allow")`` while conftest.py keeps "raise" for everything else.
+"""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from jaxdmpc.errors import ConfigError
+from jaxdmpc.sim import icub
+
+ICUB_MASS = 33.06  # kg, DESIGN.md (sum of the URDF link masses)
+MASS_RTOL = 0.01
+N_STEPS = 200  # 0.4 s at 2 ms
+# PD gains that hold the standing pose in both simulators. kd is bounded by explicit Euler:
+# kd * dt / M_ii < 2, and the lightest joint (neck yaw) has M_ii ≈ 6.4e-3 kg m², so kd = 2
+# (kd dt / M_ii = 0.6); kp = 300 N m/rad keeps the robot up for 3 s (kp = 100 lets it fall).
+KP, KD = 300.0, 2.0
+# MJX (float32) against MuJoCo C (float64), same options, same PD law, 200 steps: measured
+# max |Δqpos| = 7.3e-6 (joint angles, rad; base position 4.8e-7 m), growing to 3.9e-5 by
+# step 400 as round-off is amplified by contact dynamics. 1e-4 is a ~14x margin over the
+# measurement; a modelling difference (a missing actuator, another integrator or solver
+# setting) shows within a few steps at > 1e-3.
+MJX_QPOS_ATOL = 1e-4
+# A batch instance must reproduce the single-instance step with the same μ up to float32
+# round-off between a vmapped and an unbatched XLA program (batched and unbatched
+# factorisations, 4 solver iterations): measured max |Δqvel| = 1.8e-5 after one step, while
+# the two μ instances differ by ~2e-3; 1e-4 separates the two with margin on both sides.
+BATCH_QVEL_ATOL = 1e-4  # rad/s (m/s for the base)
+BATCH_QPOS_ATOL = 1e-6  # rad (m): one 2 ms step of BATCH_QVEL_ATOL, plus float32 round-off
+
+
+@pytest.fixture(scope="module")
+def model() -> mujoco.MjModel:
+    return icub.build_icub()
+
+
+@pytest.fixture(scope="module")
+def standing(model: mujoco.MjModel) -> np.ndarray:
+    return icub.standing_qpos(model)
+
+
+def _pd_ctrl(qpos, qvel, qref):
+    return KP * (qref - qpos[7:]) - KD * qvel[6:]
+
+
+@jax.jit
+def _pd_step(mx: mjx.Model, dx: mjx.Data, qref: jax.Array) -> mjx.Data:
+    with jax.numpy_rank_promotion("allow"):
+        return mjx.step(mx, dx.replace(ctrl=_pd_ctrl(dx.qpos, dx.qvel, qref)))
+
+
+def test_sizes_and_names(model: mujoco.MjModel):
+    assert (model.nq, model.nv, model.nu) == (39, 38, 32)
+    assert model.body_mass.sum() == pytest.approx(ICUB_MASS, rel=MASS_RTOL)
+    hinges = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == 3]
+    assert [model.actuator(a).name for a in range(model.nu)] == hinges
+    assert np.all(model.actuator_trnid[:, 0] == [model.joint(n).id for n in hinges])
+    lo, hi = model.actuator_ctrlrange.T
+    assert np.all(lo == -hi) and np.all(hi > 0) and np.all(hi < icub.PLACEHOLDER_EFFORT)
+    assert model.actuator_ctrlrange[model.actuator("l_knee").id, 1] == 37.0  # from the URDF
+    assert model.body(icub.WAIST_BODY).id == model.jnt_bodyid[model.joint(icub.FREE_JOINT).id]
+    assert model.site_bodyid[model.site(icub.WAIST_SITE).id] == model.body(icub.WAIST_BODY).id
+    assert model.body(icub.TORSO_BODY).id > 0
+    for geom, body in zip(icub.SOLE_GEOMS, icub.FOOT_BODIES, strict=True):
+        g = model.geom(geom)
+        assert model.body(g.bodyid[0]).name == body
+        np.testing.assert_allclose(g.size, icub.SOLE_HALF_SIZE)
+    floor = model.geom(icub.FLOOR_GEOM)
+    assert floor.friction[0] == 0.5
+    assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert model.opt.timestep == 0.002
+    assert model.nmesh > 30  # meshes are kept for drawing
+
+
+def test_only_soles_touch_the_floor(model: mujoco.MjModel, standing: np.ndarray):
+    ct, ca = model.geom_contype, model.geom_conaffinity
+    pairs = {
+        frozenset((model.geom(a).name, model.geom(b).name))
+        for a, b in itertools.combinations(range(model.ngeom), 2)
+        if (ct[a] & ca[b]) or (ct[b] & ca[a])
+    }
+    assert pairs == {frozenset((icub.FLOOR_GEOM, sole)) for sole in icub.SOLE_GEOMS}
+    mesh = model.geom_type == mujoco.mjtGeom.mjGEOM_MESH
+    assert mesh.sum() > 30 and not ct[mesh].any() and not ca[mesh].any()
+
+    data = mujoco.MjData(model)
+    data.qpos[:] = standing
+    mujoco.mj_forward(model, data)
+    assert data.ncon == 8  # 4 box corners per sole
+    floor = model.geom(icub.FLOOR_GEOM).id
+    soles = {model.geom(n).id for n in icub.SOLE_GEOMS}
+    for c in data.contact[: data.ncon]:
+        assert floor in (c.geom1, c.geom2) and ({c.geom1, c.geom2} - {floor}) <= soles
+        assert -1e-3 < c.dist <= 0.0
+
+
+def test_standing_pose_is_upright_and_flat(model: mujoco.MjModel, standing: np.ndarray):
+    data = mujoco.MjData(model)
+    data.qpos[:] = standing
+    mujoco.mj_kinematics(model, data)
+    np.testing.assert_allclose(standing[3:7], [1.0, 0.0, 0.0, 0.0])
+    assert standing[model.joint("l_knee").qposadr[0]] == pytest.approx(-icub.KNEE_BEND)
+    for name in icub.SOLE_GEOMS:
+        z_axis = data.geom_xmat[model.geom(name).id].reshape(3, 3)[:, 2]
+        assert abs(abs(z_axis[2]) - 1.0) < 1e-6  # sole parallel to the floor
+    hinges = model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE
+    q = standing[model.jnt_qposadr[hinges]]
+    lo, hi = model.jnt_range[hinges].T
+    assert np.all((lo <= q) & (q <= hi))
+
+
+@pytest.mark.timeout(300)
+def test_mjx_step_matches_mujoco_c(model: mujoco.MjModel, standing: np.ndarray):
+    assert not jax.config.jax_enable_x64  # float32 MJX against float64 C
+    data = mujoco.MjData(model)
+    data.qpos[:] = standing
+    mx = mjx.put_model(model)
+    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(standing, jnp.float32))
+    qref = jnp.asarray(standing[7:], jnp.float32)
+    c_traj, mjx_traj = [], []
+    for _ in range(N_STEPS):
+        data.ctrl[:] = _pd_ctrl(data.qpos, data.qvel, standing[7:])
+        mujoco.mj_step(model, data)
+        dx = _pd_step(mx, dx, qref)
+        c_traj.append(data.qpos.copy())
+        mjx_traj.append(dx.qpos)
+    mjx_traj = np.asarray(jnp.stack(mjx_traj))
+    c_traj = np.stack(c_traj)
+    assert dx.qpos.dtype == jnp.float32
+    deviation = np.abs(mjx_traj - c_traj).max()
+    print(f"MJX vs C, {N_STEPS} steps: max |dqpos| = {deviation:.2e}")
+    assert deviation < MJX_QPOS_ATOL
+    # The comparison is meaningful only if the robot stood: still upright, on 8 contacts.
+    assert data.ncon == 8 and abs(data.qpos[2] - standing[2]) < 0.01
+
+
+@pytest.mark.timeout(300)
+def test_friction_batch_vmaps_over_mu(model: mujoco.MjModel, standing: np.ndarray):
+    mx = mjx.put_model(model)
+    floor = icub.floor_geom_id(mx)
+    mus = jnp.array([0.2, 0.8])
+    batched, in_axes = icub.friction_batch(mx, mus)
+    assert batched.geom_friction.shape == (2, model.ngeom, 3)
+    np.testing.assert_allclose(batched.geom_friction[:, floor, 0], mus)
+    others = np.delete(np.asarray(batched.geom_friction), floor, axis=1)
+    np.testing.assert_array_equal(others[0], others[1])
+    assert in_axes.geom_friction == 0 and in_axes.body_mass is None
+
+    qvel = np.zeros(model.nv)
+    qvel[0] = 1.0  # a sliding start, so that the floor friction matters in one step
+    dx = mjx.make_data(mx).replace(
+        qpos=jnp.asarray(standing, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)
+    )
+    qref = jnp.asarray(standing[7:], jnp.float32)
+    step = jax.jit(jax.vmap(_pd_step, in_axes=(in_axes, None, None)))
+    out = step(batched, dx, qref)
+    assert out.qvel.shape == (2, model.nv)
+    assert np.abs(out.qvel[0] - out.qvel[1]).max() > 10 * BATCH_QVEL_ATOL  # μ is felt
+    for i, mu in enumerate(np.asarray(mus)):
+        single = mx.tree_replace({"geom_friction": mx.geom_friction.at[floor, 0].set(mu)})
+        ref = _pd_step(single, dx, qref)  # the same jitted function: no recompile
+        np.testing.assert_allclose(out.qvel[i], ref.qvel, rtol=0, atol=BATCH_QVEL_ATOL)
+        np.testing.assert_allclose(out.qpos[i], ref.qpos, rtol=0, atol=BATCH_QPOS_ATOL)
+
+
+def test_friction_batch_rejects_non_vector(model: mujoco.MjModel):
+    with pytest.raises(ConfigError, match="mus"):
+        icub.friction_batch(mjx.put_model(model), jnp.ones((2, 2)))
+
+
+def test_save_mjcf_round_trip(model: mujoco.MjModel, tmp_path):
+    edited = icub.build_icub(friction=0.3)
+    edited.geom_friction[edited.geom(icub.FLOOR_GEOM).id, 0] = 0.7  # kept by copy_back
+    path = tmp_path / "icub.xml"
+    icub.save_mjcf(edited, path)
+    loaded = mujoco.MjModel.from_xml_path(str(path))
+    assert (loaded.nq, loaded.nv, loaded.nu) == (model.nq, model.nv, model.nu)
+    assert (loaded.ngeom, loaded.nmesh) == (model.ngeom, model.nmesh)
+    # to_xml writes masses with 6 significant digits
+    assert loaded.body_mass.sum() == pytest.approx(model.body_mass.sum(), rel=1e-6)
+    assert loaded.geom(icub.FLOOR_GEOM).friction[0] == pytest.approx(0.7)
+    np.testing.assert_array_equal(loaded.actuator_ctrlrange, model.actuator_ctrlrange)
+
+
+def test_robot_names_and_errors():
+    robots = icub.available_robots()
+    assert icub.DEFAULT_ROBOT in robots and "iCubGazeboV2_7" in robots
+    with pytest.raises(ConfigError, match="iCubGazeboV2_5"):
+        icub.build_icub("iCubNowhere")
+    with pytest.raises(ConfigError, match="friction"):
+        icub.build_icub(friction=0.0)
+    with pytest.raises(ConfigError, match="timestep"):
+        icub.build_icub(timestep=-1.0)
+    config = icub.default_config()
+    assert (config.robot, config.friction, config.timestep) == (icub.DEFAULT_ROBOT, 0.5, 0.002)

@@ -1,8 +1,10 @@
 """The iCub MuJoCo model: sizes, contacts, MJX against MuJoCo C, friction batches, MJCF export.
 
-CPU-sized: one jitted PD step (≈ 15 s to compile) serves the MJX-vs-C comparison and the
-single-instance references of the friction batch; the vmapped step is the only other compile.
-MJX's own code broadcasts implicitly, so its calls are traced under
+CPU-sized: MJX costs ≈ 15-50 s to compile per jitted function on 2 cores, so one function is
+compiled, a PD-held ``mjx.step`` vmapped over a batch of 2 floor frictions
+(:func:`icub.friction_batch`), and both MJX tests use it: the MJX-vs-C test runs it with
+μ = 0.5 twice (instance 0 against C, instance 1 must equal instance 0), the friction test with
+two different μ. MJX's own code broadcasts implicitly, so its calls are traced under
 ``jax.numpy_rank_promotion("allow")`` while conftest.py keeps "raise" for everything else.
 """
 
@@ -21,22 +23,21 @@ from jaxdmpc.sim import icub
 ICUB_MASS = 33.06  # kg, DESIGN.md (sum of the URDF link masses)
 MASS_RTOL = 0.01
 N_STEPS = 200  # 0.4 s at 2 ms
+BATCH = 2  # two μ per call: the one compiled shape
 # PD gains that hold the standing pose in both simulators. kd is bounded by explicit Euler:
 # kd * dt / M_ii < 2, and the lightest joint (neck yaw) has M_ii ≈ 6.4e-3 kg m², so kd = 2
 # (kd dt / M_ii = 0.6); kp = 300 N m/rad keeps the robot up for 3 s (kp = 100 lets it fall).
 KP, KD = 300.0, 2.0
 # MJX (float32) against MuJoCo C (float64), same options, same PD law, 200 steps: measured
-# max |Δqpos| = 7.3e-6 (joint angles, rad; base position 4.8e-7 m), growing to 3.9e-5 by
-# step 400 as round-off is amplified by contact dynamics. 1e-4 is a ~14x margin over the
-# measurement; a modelling difference (a missing actuator, another integrator or solver
-# setting) shows within a few steps at > 1e-3.
+# max |Δqpos| = 1.0e-5 rad with this vmapped step (7.3e-6 unbatched; base position 4.8e-7 m),
+# growing to 3.9e-5 by step 400 as contact dynamics amplify round-off. 1e-4 is a ~10x margin
+# over the measurement; a modelling difference (a missing actuator, another integrator or
+# solver setting) shows within a few steps at > 1e-3.
 MJX_QPOS_ATOL = 1e-4
-# A batch instance must reproduce the single-instance step with the same μ up to float32
-# round-off between a vmapped and an unbatched XLA program (batched and unbatched
-# factorisations, 4 solver iterations): measured max |Δqvel| = 1.8e-5 after one step, while
-# the two μ instances differ by ~2e-3; 1e-4 separates the two with margin on both sides.
-BATCH_QVEL_ATOL = 1e-4  # rad/s (m/s for the base)
-BATCH_QPOS_ATOL = 1e-6  # rad (m): one 2 ms step of BATCH_QVEL_ATOL, plus float32 round-off
+# Instances of one batch must not interact: instance i of a mixed-μ batch against instance i
+# of a batch holding μ_i twice is the same arithmetic, so only exact float32 ties are
+# expected; 1e-6 allows for a different reduction order. The two μ instances differ by ~2e-3.
+BATCH_ATOL = 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -49,14 +50,42 @@ def standing(model: mujoco.MjModel) -> np.ndarray:
     return icub.standing_qpos(model)
 
 
+@pytest.fixture(scope="module")
+def mx(model: mujoco.MjModel) -> mjx.Model:
+    return mjx.put_model(model)
+
+
 def _pd_ctrl(qpos, qvel, qref):
     return KP * (qref - qpos[7:]) - KD * qvel[6:]
 
 
-@jax.jit
 def _pd_step(mx: mjx.Model, dx: mjx.Data, qref: jax.Array) -> mjx.Data:
     with jax.numpy_rank_promotion("allow"):
         return mjx.step(mx, dx.replace(ctrl=_pd_ctrl(dx.qpos, dx.qvel, qref)))
+
+
+@pytest.fixture(scope="module")
+def batched_step(mx: mjx.Model):
+    """``(mus (2,), data batched over 2, qref) -> data``: the one compiled MJX function."""
+    _, in_axes = icub.friction_batch(mx, jnp.zeros(BATCH))
+    step = jax.jit(jax.vmap(_pd_step, in_axes=(in_axes, 0, None)))
+
+    device = jax.devices()[0]
+
+    def run(mus, dx, qref):
+        batched, _ = icub.friction_batch(mx, mus)
+        # Commit every input to one device: a mix of committed (put_model, step outputs) and
+        # uncommitted (make_data, jnp) arrays gives another compile key, i.e. a recompile.
+        return step(*jax.device_put((batched, dx, qref), device))
+
+    return run
+
+
+def _batch_data(mx: mjx.Model, qpos: np.ndarray, qvel: np.ndarray | None = None) -> mjx.Data:
+    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos, jnp.float32))
+    if qvel is not None:
+        dx = dx.replace(qvel=jnp.asarray(qvel, jnp.float32))
+    return jax.tree_util.tree_map(lambda x: jnp.stack([x] * BATCH), dx)
 
 
 def test_sizes_and_names(model: mujoco.MjModel):
@@ -120,24 +149,25 @@ def test_standing_pose_is_upright_and_flat(model: mujoco.MjModel, standing: np.n
 
 
 @pytest.mark.timeout(300)
-def test_mjx_step_matches_mujoco_c(model: mujoco.MjModel, standing: np.ndarray):
+def test_mjx_step_matches_mujoco_c(model, standing, mx, batched_step):
     assert not jax.config.jax_enable_x64  # float32 MJX against float64 C
     data = mujoco.MjData(model)
     data.qpos[:] = standing
-    mx = mjx.put_model(model)
-    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(standing, jnp.float32))
+    dx = _batch_data(mx, standing)
+    mus = jnp.full(BATCH, model.geom(icub.FLOOR_GEOM).friction[0])
     qref = jnp.asarray(standing[7:], jnp.float32)
     c_traj, mjx_traj = [], []
     for _ in range(N_STEPS):
         data.ctrl[:] = _pd_ctrl(data.qpos, data.qvel, standing[7:])
         mujoco.mj_step(model, data)
-        dx = _pd_step(mx, dx, qref)
+        dx = batched_step(mus, dx, qref)
         c_traj.append(data.qpos.copy())
         mjx_traj.append(dx.qpos)
-    mjx_traj = np.asarray(jnp.stack(mjx_traj))
+    mjx_traj = np.asarray(jnp.stack(mjx_traj))  # (N_STEPS, BATCH, nq)
     c_traj = np.stack(c_traj)
     assert dx.qpos.dtype == jnp.float32
-    deviation = np.abs(mjx_traj - c_traj).max()
+    np.testing.assert_array_equal(mjx_traj[:, 1], mjx_traj[:, 0])  # same μ, same trajectory
+    deviation = np.abs(mjx_traj[:, 0] - c_traj).max()
     print(f"MJX vs C, {N_STEPS} steps: max |dqpos| = {deviation:.2e}")
     assert deviation < MJX_QPOS_ATOL
     # The comparison is meaningful only if the robot stood: still upright, on 8 contacts.
@@ -145,37 +175,33 @@ def test_mjx_step_matches_mujoco_c(model: mujoco.MjModel, standing: np.ndarray):
 
 
 @pytest.mark.timeout(300)
-def test_friction_batch_vmaps_over_mu(model: mujoco.MjModel, standing: np.ndarray):
-    mx = mjx.put_model(model)
+def test_friction_batch_vmaps_over_mu(model, standing, mx, batched_step):
     floor = icub.floor_geom_id(mx)
     mus = jnp.array([0.2, 0.8])
     batched, in_axes = icub.friction_batch(mx, mus)
-    assert batched.geom_friction.shape == (2, model.ngeom, 3)
+    assert batched.geom_friction.shape == (BATCH, model.ngeom, 3)
     np.testing.assert_allclose(batched.geom_friction[:, floor, 0], mus)
     others = np.delete(np.asarray(batched.geom_friction), floor, axis=1)
     np.testing.assert_array_equal(others[0], others[1])
+    np.testing.assert_array_equal(others[0], np.delete(np.asarray(mx.geom_friction), floor, 0))
     assert in_axes.geom_friction == 0 and in_axes.body_mass is None
 
     qvel = np.zeros(model.nv)
     qvel[0] = 1.0  # a sliding start, so that the floor friction matters in one step
-    dx = mjx.make_data(mx).replace(
-        qpos=jnp.asarray(standing, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32)
-    )
+    dx = _batch_data(mx, standing, qvel)
     qref = jnp.asarray(standing[7:], jnp.float32)
-    step = jax.jit(jax.vmap(_pd_step, in_axes=(in_axes, None, None)))
-    out = step(batched, dx, qref)
-    assert out.qvel.shape == (2, model.nv)
-    assert np.abs(out.qvel[0] - out.qvel[1]).max() > 10 * BATCH_QVEL_ATOL  # μ is felt
+    out = batched_step(mus, dx, qref)
+    assert out.qvel.shape == (BATCH, model.nv)
+    assert np.abs(out.qvel[0] - out.qvel[1]).max() > 100 * BATCH_ATOL  # μ is felt
     for i, mu in enumerate(np.asarray(mus)):
-        single = mx.tree_replace({"geom_friction": mx.geom_friction.at[floor, 0].set(mu)})
-        ref = _pd_step(single, dx, qref)  # the same jitted function: no recompile
-        np.testing.assert_allclose(out.qvel[i], ref.qvel, rtol=0, atol=BATCH_QVEL_ATOL)
-        np.testing.assert_allclose(out.qpos[i], ref.qpos, rtol=0, atol=BATCH_QPOS_ATOL)
+        ref = batched_step(jnp.full(BATCH, mu), dx, qref)  # μ_i in both instances
+        np.testing.assert_allclose(out.qvel[i], ref.qvel[0], rtol=0, atol=BATCH_ATOL)
+        np.testing.assert_allclose(out.qpos[i], ref.qpos[0], rtol=0, atol=BATCH_ATOL)
 
 
-def test_friction_batch_rejects_non_vector(model: mujoco.MjModel):
+def test_friction_batch_rejects_non_vector(mx):
     with pytest.raises(ConfigError, match="mus"):
-        icub.friction_batch(mjx.put_model(model), jnp.ones((2, 2)))
+        icub.friction_batch(mx, jnp.ones((2, 2)))
 
 
 def test_save_mjcf_round_trip(model: mujoco.MjModel, tmp_path):

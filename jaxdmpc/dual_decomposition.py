@@ -138,24 +138,30 @@ class DMPCSolution(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- objectives
-def J_balance(cfg: DMPCConfig, p: PreviewProblem, U, Theta, phi, theta, Phi, V, rho=None):
-    """J^b of (14a) (plus the ADMM penalty); returns (J, G^b)."""
+def _consensus_terms(cfg: DMPCConfig, U, Theta, Phi, V, phi, theta, rho):
+    """phi^T (Phi - U) + theta^T (Theta - V) on the coupled steps, plus the ADMM penalty.
+
+    The Lagrangian's coupling terms of (12); each subproblem (13a), (13b) keeps the part that
+    depends on its own variables (the other part is a constant there).
+    """
     n = cfg.n_couple
-    G = obj.G_balance(cfg, p, U, Theta)
-    J = G + jnp.sum(theta * Theta[:n]) - jnp.sum(phi * U[:n])
+    dU, dV = Phi[:n] - U[:n], Theta[:n] - V[:n]
+    terms = jnp.sum(phi * dU) + jnp.sum(theta * dV)
     if cfg.scheme == "admm":
-        J = J + 0.5 * rho * (jnp.sum((Phi[:n] - U[:n]) ** 2) + jnp.sum((Theta[:n] - V[:n]) ** 2))
-    return J, G
+        terms = terms + 0.5 * rho * (jnp.sum(dU**2) + jnp.sum(dV**2))
+    return terms
+
+
+def J_balance(cfg: DMPCConfig, p: PreviewProblem, U, Theta, phi, theta, Phi, V, rho=None):
+    """J^b of (14a) (plus the ADMM penalty), up to a constant in (U, Theta); returns (J, G^b)."""
+    G = obj.G_balance(cfg, p, U, Theta)
+    return G + _consensus_terms(cfg, U, Theta, Phi, V, phi, theta, rho), G
 
 
 def J_slippage(cfg: DMPCConfig, p: PreviewProblem, Phi, V, phi, theta, U, Theta, rho=None):
-    """J^s of (14b) (plus the ADMM penalty); returns (J, G^s)."""
-    n = cfg.n_couple
+    """J^s of (14b) (plus the ADMM penalty), up to a constant in (Phi, V); returns (J, G^s)."""
     G = obj.G_slippage(cfg, p, Phi, V)
-    J = G + jnp.sum(phi * Phi[:n]) - jnp.sum(theta * V[:n])
-    if cfg.scheme == "admm":
-        J = J + 0.5 * rho * (jnp.sum((Phi[:n] - U[:n]) ** 2) + jnp.sum((Theta[:n] - V[:n]) ** 2))
-    return J, G
+    return G + _consensus_terms(cfg, U, Theta, Phi, V, phi, theta, rho), G
 
 
 # ----------------------------------------------------------------------------- one step

@@ -13,8 +13,8 @@ class JaxdmpcError(Exception):
     """Base class of every error raised by jaxdmpc."""
 
 
-class ConfigError(JaxdmpcError, ValueError):
-    """A configuration value or key is invalid.
+class FieldError(JaxdmpcError, ValueError):
+    """A named input has an invalid value.
 
     Args:
       field: dotted name of the offending field (``"dmpc.n_s"``).
@@ -29,14 +29,12 @@ class ConfigError(JaxdmpcError, ValueError):
         super().__init__(f"{field} = {value!r} is invalid: {allowed}")
 
 
-class StateError(JaxdmpcError, ValueError):
-    """A measured state or reference handed to a solver is unusable (NaN, wrong shape)."""
+class ConfigError(FieldError):
+    """A configuration value or key is invalid."""
 
-    def __init__(self, field: str, value: Any, allowed: str):
-        self.field = field
-        self.value = value
-        self.allowed = allowed
-        super().__init__(f"{field} = {value!r} is invalid: {allowed}")
+
+class StateError(FieldError):
+    """A measured state or reference handed to a solver is unusable (NaN, wrong shape)."""
 
 
 class SolverError(JaxdmpcError, RuntimeError):

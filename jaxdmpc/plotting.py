@@ -23,10 +23,12 @@ def convergence(log, path: str, iterations: int | None = None, title: str = "") 
     it = np.arange(1, k + 1)
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     ax[0].plot(it, np.asarray(log.J_b)[:k], "x-", color="tab:blue", label="$J^b$")
-    ax[0].plot(it, np.asarray(log.J_s)[:k], "o-", color="tab:red", mfc="none", label="$J^s$")
     ax[0].set_xlabel("iteration")
-    ax[0].set_ylabel("objective")
-    ax[0].legend()
+    ax[0].set_ylabel("$J^b$", color="tab:blue")
+    # J^s is one to two orders of magnitude smaller than J^b: its own axis.
+    twin = ax[0].twinx()
+    twin.plot(it, np.asarray(log.J_s)[:k], "o-", color="tab:red", mfc="none", label="$J^s$")
+    twin.set_ylabel("$J^s$", color="tab:red")
     ax[0].set_title("Fig. 5: subproblem objectives")
     ax[1].semilogy(
         it,

@@ -15,9 +15,12 @@ friction-cone boundary (:func:`objectives.cone_step_limit`), so h^s is never eva
 its domain. ``scheme="admm"`` adds rho/2 ||Phi - U||^2 + rho/2 ||Theta - V||^2 to both
 subproblems, runs them Gauss-Seidel (b then s), and uses the dual step rho.
 
-Iterations run in a ``lax.scan`` of ``max_iter`` steps; once the consensus residuals
-||Phi^n - U^n|| / ||U^n|| and ||Theta^n - V^n|| / ||V^n|| and both relative projected-gradient
-steps are below tolerance, the state freezes (jit- and vmap-friendly early stop). The returned
+Iterations run in ``lax.scan`` blocks of ``metric_period`` (the metrics are rebuilt at each
+block) inside a ``lax.while_loop`` over at most ``max_iter`` iterations; once the consensus
+residuals ||Phi^n - U^n|| / ||U^n|| and ||Theta^n - V^n|| / ||V^n||, both relative
+projected-gradient steps and the relative change of the iterate are below tolerance, the state
+freezes, and the loop ends when every instance of a vmapped batch has (jit- and vmap-friendly
+early stop). The returned
 (U, V) is the admissible solution ((U + Phi)/2, (V + Theta)/2) on the coupled steps, extended
 by the subproblem that owns the rest of the horizon, and projected on (2).
 
@@ -424,7 +427,7 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
       init: optional initial :class:`DMPCState` (e.g. from :func:`warm_start`); default the
         linear-MPC first guess.
     """
-    n, w = cfg.n_couple, p.weights
+    w = p.weights
     dtype = p.c0.dtype
     s0 = init_state(cfg, p) if init is None else init
 
@@ -496,9 +499,9 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
     z_s = preview(p.z0, V[: cfg.n_s], cfg.dt, cfg.preview_method)
     outside = ~jnp.all(obj.in_cone(c_s.acc, z_s.acc, w.mu, w.gravity))
     measured_out = ~obj.in_cone(p.c0[2][None], p.z0[2][None], w.mu, w.gravity)[0]
-    nonfinite = (~finite) | ~jnp.isfinite(cost) & ~outside | ~jnp.all(jnp.isfinite(W))
+    # An infinite cost outside the cone is reported as outside_cone, not as a NaN.
+    nonfinite = (~finite) | (~jnp.isfinite(cost) & ~outside) | ~jnp.all(jnp.isfinite(W))
     flags = DMPCFlags(done, measured_out, nonfinite, ls_failed, outside)
-    del dtype, n
     return DMPCSolution(U, V, W, cost, cost_t, k, s, log, flags)
 
 

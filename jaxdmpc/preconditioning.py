@@ -1,8 +1,8 @@
 r"""Metrics for the scaled projected gradient of the four subproblems (14).
 
 The balance objective is, for a fixed height trajectory, a least-squares in the horizontal
-jerks whose Hessian has a condition number above 1e8 (the divergent mode of the cart-table
-model is seen only by H^u, omega_u / omega_b = 1e-6). A plain gradient step cannot converge
+jerks whose Hessian has a condition number above 1e6 (the divergent mode of the cart-table
+model is seen mostly by H^u, omega_u / omega_b ~ 1e-4). A plain gradient step cannot converge
 in the paper's "fewer than 30 iterations" on it; a step in the metric of the Gauss-Newton
 curvature can. Each metric below is the Gauss-Newton Hessian of its subproblem's cost at the
 first guess, computed once per solve from the condensed maps (:mod:`jaxdmpc.preview`):

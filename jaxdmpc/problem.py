@@ -75,7 +75,7 @@ class DMPCConfig:
     tol_stationarity: float = 5e-4
     accel_margin: float = 0.5
     preview_method: Literal["dense", "cumsum"] = "dense"
-    metric_period: int = 5
+    metric_period: int = 3
     dual_step: float = 1.0
     admm_adaptive: bool = False
     admm_relaxation: float = 1.5

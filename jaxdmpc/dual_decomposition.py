@@ -48,6 +48,9 @@ from .problem import DMPCConfig, PreviewProblem
 CONSENSUS_FLOOR = 1e-3  # m/s^3: below this jerk norm a relative residual is taken absolute.
 ADMM_BALANCE = 10.0  # residual-balancing ratio that triggers a change of rho.
 ADMM_FACTOR = 2.0  # factor by which rho is raised or lowered.
+# The slippage step starts at this fraction of the distance to the friction-cone boundary, so
+# that h^s (6) is finite at the first trial and a halving never crosses the boundary.
+CONE_STEP_FRACTION = 0.9
 
 
 class DMPCState(NamedTuple):
@@ -380,7 +383,8 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
         # Largest step inside the friction cone along the (unprojected) scaled direction.
         dc = preview(jnp.zeros_like(p.c0), dP, cfg.dt, cfg.preview_method)
         dz = preview(jnp.zeros_like(p.z0), dV, cfg.dt, cfg.preview_method)
-        return 0.9 * obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
+        limit = obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
+        return CONE_STEP_FRACTION * limit
 
     ss = _projected_step(
         fs,

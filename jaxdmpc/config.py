@@ -44,7 +44,7 @@ import jax.numpy as jnp
 
 from .errors import ConfigError
 from .gait import WalkPlan
-from .problem import DMPCConfig, Weights, default_weights
+from .problem import NOMINAL_WEIGHTS, DMPCConfig, Weights, default_weights
 
 PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 """Planner names accepted in ``run.planners``."""
@@ -82,18 +82,18 @@ class WeightsConfig:
     controller's friction estimate (the true floor friction is ``scenario.mu``).
     """
 
-    omega_b: float = 1.0
-    omega_s: float = 0.05
-    omega_t: float = 1.0
-    omega_u: float = 9.62e-5
-    omega_v: float = 1e-5
-    Omega_z: tuple[float, float, float] = (3.0, 1.0, 0.05)
-    Omega_w: tuple[float, float, float] = (3.0, 1.0, 0.05)
-    mu: float = 0.5
-    mass: float = 33.06
-    inertia: tuple[float, float] = (0.6, 0.6)
-    gravity: float = 9.81
-    rho: float = 1e-4
+    omega_b: float = NOMINAL_WEIGHTS["omega_b"]
+    omega_s: float = NOMINAL_WEIGHTS["omega_s"]
+    omega_t: float = NOMINAL_WEIGHTS["omega_t"]
+    omega_u: float = NOMINAL_WEIGHTS["omega_u"]
+    omega_v: float = NOMINAL_WEIGHTS["omega_v"]
+    Omega_z: tuple[float, float, float] = NOMINAL_WEIGHTS["Omega_z"]
+    Omega_w: tuple[float, float, float] = NOMINAL_WEIGHTS["Omega_w"]
+    mu: float = NOMINAL_WEIGHTS["mu"]
+    mass: float = NOMINAL_WEIGHTS["mass"]
+    inertia: tuple[float, float] = NOMINAL_WEIGHTS["inertia"]
+    gravity: float = NOMINAL_WEIGHTS["gravity"]
+    rho: float = NOMINAL_WEIGHTS["rho"]
 
     _POSITIVE: ClassVar[tuple[str, ...]] = ("omega_b", "omega_u", "mu", "mass", "gravity", "rho")
 

@@ -297,7 +297,9 @@ def warm_start(cfg: DMPCConfig, p: PreviewProblem, previous: DMPCState, shift: i
         pad = jnp.zeros((shift,) + x.shape[1:], x.dtype)
         return jnp.concatenate([x[shift:], pad], axis=0)
 
-    prev = jax.tree.map(sh, previous._replace(rho=jnp.zeros((shift,), previous.U.dtype)))
+    prev = previous._replace(
+        **{f: sh(getattr(previous, f)) for f in DMPCState._fields if f != "rho"}
+    )
     lb = -p.weights.gravity + cfg.accel_margin
     Theta = project_vertical(p.z0[2], prev.Theta, cfg.dt, lb)
     V = project_vertical(p.z0[2], prev.V, cfg.dt, lb)

@@ -181,6 +181,23 @@ class Weights(NamedTuple):
     rho: jnp.ndarray
 
 
+# The one source of the nominal weights (config.WeightsConfig takes its defaults from here).
+NOMINAL_WEIGHTS = {
+    "omega_b": 1.0,
+    "omega_s": 0.05,
+    "omega_t": 1.0,
+    "omega_u": 9.62e-5,
+    "omega_v": 1e-5,
+    "Omega_z": (3.0, 1.0, 0.05),
+    "Omega_w": (3.0, 1.0, 0.05),
+    "mu": 0.5,
+    "mass": 33.06,
+    "inertia": (0.6, 0.6),
+    "gravity": GRAVITY,
+    "rho": 1e-4,
+}
+
+
 def default_weights(dtype=jnp.float32, **overrides) -> Weights:
     """The library's nominal weights (mu = 0.5 as in the paper).
 
@@ -194,20 +211,7 @@ def default_weights(dtype=jnp.float32, **overrides) -> Weights:
     iCub values: mass 33.06 kg (the icub-models iCubGazeboV2_5 total), upper-body inertia
     0.6 kg m^2 about the CoM (about 15 kg at 0.2 m).
     """
-    base = dict(
-        omega_b=1.0,
-        omega_s=0.05,
-        omega_t=1.0,
-        omega_u=9.62e-5,
-        omega_v=1e-5,
-        Omega_z=(3.0, 1.0, 0.05),
-        Omega_w=(3.0, 1.0, 0.05),
-        mu=0.5,
-        mass=33.06,
-        inertia=(0.6, 0.6),
-        gravity=GRAVITY,
-        rho=1e-4,
-    )
+    base = dict(NOMINAL_WEIGHTS)
     for k in overrides:
         if k not in base:
             raise ConfigError(f"weights.{k}", overrides[k], f"one of {sorted(base)}")

@@ -36,11 +36,11 @@ import numpy as np
 
 from . import dual_decomposition as dd
 from .baselines import linear_mpc, zmp_preview
+from .config import PLANNERS
 from .gait import preview_window
 from .preview import integrator
 from .problem import DMPCConfig, PreviewProblem, Weights
 
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 # Poles of the height-holding jerk PD (rad/s): a triple pole at -HEIGHT_POLE, "stiff" relative
 # to the 0.2-0.8 s of a step, slow enough to be stable with a zero-order hold at 25 ms.
 HEIGHT_POLE = 8.0

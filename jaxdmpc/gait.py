@@ -263,6 +263,14 @@ def zmp_reference(plan: WalkPlan, dt: float, duration: float | None = None) -> Z
     return ZMPReference(t, zmp, phase, left, right, swing, swing_phase)
 
 
+def sample(plan: WalkPlan, t_array) -> ZMPReference:
+    """The walk (G2)-(G3) at arbitrary times ``t_array`` (s, 1-D), e.g. a preview grid that
+    starts between samples. Same fields as :func:`zmp_reference`."""
+    t = _times(t_array)
+    zmp, phase, left, right, swing, swing_phase, _ = _evaluate(plan, t)
+    return ZMPReference(t, zmp, phase, left, right, swing, swing_phase)
+
+
 def swing_foot_position(plan: WalkPlan, t_array, lift_height: float = 0.03) -> np.ndarray:
     """Swing-foot position (G3): shape=(T, 3), (x, y, z) in m at times ``t_array`` (s).
 

@@ -1,0 +1,555 @@
+r"""The pushed-walking iCub in MJX under a planner and the whole-body QP (Fig. 7), one ``lax.scan``.
+
+Time has two rates. The physics and the whole-body controller run every ``physics_dt``
+(MuJoCo's ``timestep``, 2 ms by default); the planner every ``planner_period`` (10 ms, a
+whole number of physics steps). The rollout is a scan over planner periods whose body is a
+scan over the physics steps of one period, so that under ``vmap`` nothing is computed for a
+planner that is not due (a ``lax.cond`` would run both branches).
+
+One physics step is ``mjx.step`` cut in two at the control input (same calls, same order):
+``fwd_position`` + ``fwd_velocity`` of the current state (kinematics, mass matrix, bias,
+contacts), then the measurement and the controller, then ``fwd_actuation`` +
+``fwd_acceleration`` + the constraint solver + ``euler`` with the controller's torques and the
+push on the waist (``xfrc_applied``). The contact forces measured at a step are those the
+constraint solver applied in the previous one (a force sensor's one-sample delay).
+
+Planners (Fig. 7), each giving over the coming period a CoM and torso reference as a cubic in
+the time since the planner ran, :math:`x(\tau) = x_0 + \dot x_0\tau + \ddot x_0\tau^2/2 +
+j\tau^3/6`:
+
+* ``dmpc``: problem (11a) and the torso stage (11b) from the *measured* CoM, height and torso
+  state (:mod:`jaxdmpc.dual_decomposition`), warm-started from the previous solution; the
+  reference starts at the measured state with the first jerks (u, v, w). CoM height and
+  torso orientation are tracked as top-priority tasks.
+* ``zmp_preview``: Kajita's preview control designed at the planner period, run on its own
+  cart-table state (a pattern generator, as in [2]; the robot's state enters only through
+  the whole-body controller's CoM feedback). Height: a constant reference under a stiff PD
+  (``wbc.kp_height``); torso: posture task only.
+* ``linear_mpc``: Wieber's unconstrained MPC from the measured CoM state, height and torso as
+  for ``zmp_preview``.
+
+Failures are caught, flagged per step and handled in defined safe modes, never propagated:
+
+* whole-body QP non-finite → joint PD to the standing posture for that step (``wbc_failed``);
+* planner non-finite → the reference holds the measured state with zero jerk
+  (``planner_failed``);
+* non-finite physics state → the state freezes at the last finite one and the rollout is
+  marked ``stopped`` for good;
+* a fall (CoM below ``fall_height_ratio`` of its nominal height, or torso tilt beyond
+  ``fall_tilt``) is recorded with its time; the simulation goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from .. import dual_decomposition as dd
+from .. import gait, wbc
+from ..baselines import linear_mpc, zmp_preview
+from ..config import PLANNERS
+from ..errors import ConfigError
+from ..problem import DMPCConfig, PreviewProblem, Weights
+from . import icub, measure
+
+GRAVITY = 9.81
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """The MJX simulation and the closed loop's timing (static).
+
+    Attributes:
+      robot: an ``icub-models`` robot name.
+      physics_dt: physics and whole-body-controller period, s (> 0).
+      planner_period: planner period, s; a whole multiple of ``physics_dt``.
+      lift_height: swing-foot lift, m (>= 0).
+      fall_height_ratio: a fall is the CoM below this share of its nominal height, in (0, 1).
+      fall_tilt: ... or the torso tilted by more than this, rad (> 0).
+      safe_kp, safe_kd: joint PD of the safe mode, N·m/rad and N·m·s/rad.
+    """
+
+    robot: str = icub.DEFAULT_ROBOT
+    physics_dt: float = 0.002
+    planner_period: float = 0.01
+    lift_height: float = 0.03
+    fall_height_ratio: float = 0.7
+    fall_tilt: float = 0.7
+    safe_kp: float = 100.0
+    safe_kd: float = 5.0
+
+    def __post_init__(self):
+        for name in ("physics_dt", "planner_period", "fall_tilt", "safe_kp", "safe_kd"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"sim.{name}", v, "a finite number > 0")
+        if not (isinstance(self.lift_height, int | float) and self.lift_height >= 0):
+            raise ConfigError("sim.lift_height", self.lift_height, "a height >= 0 m")
+        if not 0 < self.fall_height_ratio < 1:
+            raise ConfigError("sim.fall_height_ratio", self.fall_height_ratio, "in (0, 1)")
+        ratio = self.planner_period / self.physics_dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ConfigError(
+                "sim.planner_period",
+                self.planner_period,
+                f"a whole multiple (>= 1) of sim.physics_dt = {self.physics_dt} s",
+            )
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per planner period."""
+        return int(round(self.planner_period / self.physics_dt))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Robot:
+    """A built iCub with its standing pose (host side; hashable by identity).
+
+    model: the ``MjModel``; mjx_model: its ``mjx.put_model``; idx: :class:`RobotIndex`;
+    qpos0: standing configuration (nq,); q_posture: its joint angles (nu,);
+    torso_nominal, foot_nominal: chest (3, 3) and sole (2, 3, 3) orientations standing;
+    sole_height: sole-centre height standing, m; com0: standing CoM (3,), m.
+    """
+
+    model: mujoco.MjModel
+    mjx_model: object
+    idx: measure.RobotIndex
+    qpos0: np.ndarray
+    q_posture: np.ndarray
+    torso_nominal: np.ndarray
+    foot_nominal: np.ndarray
+    sole_height: float
+    com0: np.ndarray
+
+    def __hash__(self):
+        return id(self)
+
+
+def standing_pose(model: mujoco.MjModel, com_height: float) -> np.ndarray:
+    """Standing qpos facing +x (base yawed by pi), sole centres' midpoint at the origin, knee
+    bend chosen by bisection so that the CoM is at ``com_height`` (m)."""
+    d = mujoco.MjData(model)
+
+    def pose(bend):
+        q = icub.standing_qpos(model, bend)
+        q[3:7] = [0.0, 0.0, 0.0, 1.0]  # yaw pi: the iCub's root x points backwards
+        d.qpos[:] = q
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_comPos(model, d)
+        return q, d.subtree_com[0].copy()
+
+    lo, hi = 0.0, 1.2
+    q, com = pose(lo)
+    if com[2] < com_height:
+        raise ConfigError(
+            "scenario.com_height", com_height, f"at most the straight-leg CoM height {com[2]:.3f} m"
+        )
+    q_hi, com_hi = pose(hi)
+    if com_hi[2] > com_height:
+        raise ConfigError(
+            "scenario.com_height", com_height, f"at least {com_hi[2]:.3f} m (knees bent 1.2 rad)"
+        )
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        _, com = pose(mid)
+        lo, hi = (mid, hi) if com[2] > com_height else (lo, mid)
+    q, _ = pose(0.5 * (lo + hi))
+    d.qpos[:] = q
+    mujoco.mj_kinematics(model, d)
+    soles = [d.geom_xpos[model.geom(g).id] for g in icub.SOLE_GEOMS]
+    q[0:2] -= 0.5 * (soles[0][:2] + soles[1][:2])
+    return q
+
+
+def make_robot(cfg: SimConfig, com_height: float, mu: float = 0.5) -> Robot:
+    """Build the iCub (floor friction ``mu``), its standing pose at ``com_height``, for MJX."""
+    from mujoco import mjx
+
+    model = icub.build_icub(cfg.robot, friction=mu, timestep=cfg.physics_dt)
+    q0 = standing_pose(model, com_height)
+    d = mujoco.MjData(model)
+    d.qpos[:] = q0
+    mujoco.mj_forward(model, d)
+    idx = measure.robot_index(model)
+    return Robot(
+        model=model,
+        mjx_model=mjx.put_model(model),
+        idx=idx,
+        qpos0=q0,
+        q_posture=q0[idx.actuated_qpos].copy(),
+        torso_nominal=d.xmat[idx.torso_body].reshape(3, 3).copy(),
+        foot_nominal=np.stack([d.xmat[b].reshape(3, 3) for b in idx.foot_bodies]),
+        sole_height=float(np.mean([d.geom_xpos[g][2] for g in idx.sole_geoms])),
+        com0=d.subtree_com[0].copy(),
+    )
+
+
+class Schedule(NamedTuple):
+    """Everything time-dependent of one rollout, sampled on the host (arrays; vmap-able).
+
+    T physics steps, J = T / substeps planner periods.
+    stance: (T, 2) bool planned stance (left, right); swing: (T, 2, 3, 3) sole-centre
+    (pos, vel, acc); zmp: (T, 2) ZMP reference; push: (T, 3) waist force, N;
+    preview: (J, N, 2) ZMP reference on the DMPC's preview grid after each planner instant;
+    zmp_planner: (J + N_L + 1, 2) the reference at the planner period (ZMP preview control).
+    """
+
+    stance: jnp.ndarray
+    swing: jnp.ndarray
+    zmp: jnp.ndarray
+    push: jnp.ndarray
+    preview: jnp.ndarray
+    zmp_planner: jnp.ndarray
+
+
+def push_profile(t: np.ndarray, pushes, amplitude: float) -> np.ndarray:
+    """Rectangular pushes (t, duration, force) sampled at t, shape=(T, 3), N."""
+    F = np.zeros((len(t), 3))
+    for p in pushes:
+        on = (t >= p.t - 1e-9) & (t < p.t + p.duration - 1e-9)
+        F[on] += amplitude * np.asarray(p.force, float)
+    return F
+
+
+def make_schedule(
+    plan: gait.WalkPlan,
+    sim: SimConfig,
+    dmpc: DMPCConfig,
+    robot: Robot,
+    duration: float,
+    pushes=(),
+    push_amplitude: float = 1.0,
+    zmp_preview_steps: int = 100,
+) -> Schedule:
+    """Sample the walk and the pushes for a rollout of ``duration`` s (rounded down to whole
+    planner periods)."""
+    n_sub = sim.substeps
+    J = int(math.floor(duration / sim.planner_period + 1e-9))
+    if J < 1:
+        raise ConfigError("scenario.duration", duration, f">= one planner period {sim.planner_period} s")
+    T = J * n_sub
+    dt = sim.physics_dt
+    t = np.arange(T + 2) * dt
+    ref = gait.sample(plan, t)
+    stance = np.stack([ref.swing_foot != gait.LEFT, ref.swing_foot != gait.RIGHT], -1)
+    pos = np.zeros((T + 2, 2, 3))
+    pos[:, 0, :2], pos[:, 1, :2] = ref.left, ref.right
+    lift = 64.0 * sim.lift_height * ref.swing_phase**3 * (1.0 - ref.swing_phase) ** 3
+    pos[:, 0, 2] = np.where(ref.swing_foot == gait.LEFT, lift, 0.0)
+    pos[:, 1, 2] = np.where(ref.swing_foot == gait.RIGHT, lift, 0.0)
+    pos[..., 2] += robot.sole_height
+    vel = np.gradient(pos, dt, axis=0)
+    acc = np.gradient(vel, dt, axis=0)
+    swing = np.stack([pos, vel, acc], axis=2)[:T]  # (T, 2, 3, 3)
+    tp = np.arange(J) * sim.planner_period
+    grid = tp[:, None] + dmpc.dt * np.arange(1, dmpc.n_preview + 1)[None]
+    preview = gait.sample(plan, grid.reshape(-1)).zmp.reshape(J, dmpc.n_preview, 2)
+    tz = np.arange(J + zmp_preview_steps + 1) * sim.planner_period
+    zmp_planner = gait.sample(plan, tz).zmp
+    f = jnp.float32
+    return Schedule(
+        stance=jnp.asarray(stance[:T]),
+        swing=jnp.asarray(swing, f),
+        zmp=jnp.asarray(ref.zmp[:T], f),
+        push=jnp.asarray(push_profile(t[:T], pushes, push_amplitude), f),
+        preview=jnp.asarray(preview, f),
+        zmp_planner=jnp.asarray(zmp_planner, f),
+    )
+
+
+class StepRecord(NamedTuple):
+    """Per physics step (leading axis T): com (T, 3, 3); torso (T, 2) tilt angles (x, y), rad;
+    cop (T, 2); nu (T,); fz (T,); foot_force (T, 2, 3); contact (T, 2) contact mask of the
+    QP; foot_vel (T, 2, 3); tau (T, nu); wbc_converged, wbc_failed (T,) bool; wbc_iterations
+    (T,) int; push (T, 3); fallen, stopped (T,) bool (sticky)."""
+
+    com: jnp.ndarray
+    torso: jnp.ndarray
+    cop: jnp.ndarray
+    nu: jnp.ndarray
+    fz: jnp.ndarray
+    foot_force: jnp.ndarray
+    contact: jnp.ndarray
+    foot_vel: jnp.ndarray
+    tau: jnp.ndarray
+    wbc_converged: jnp.ndarray
+    wbc_failed: jnp.ndarray
+    wbc_iterations: jnp.ndarray
+    push: jnp.ndarray
+    fallen: jnp.ndarray
+    stopped: jnp.ndarray
+
+
+class PlanRecord(NamedTuple):
+    """Per planner period (leading axis J): iterations (J,) int; flags (J, 5) DMPC flags
+    (converged, measured_outside_cone, nonfinite, line_search_failed, outside_cone);
+    failed (J,) bool; log: the DMPC IterationLog (J, max_iter) or None."""
+
+    iterations: jnp.ndarray
+    flags: jnp.ndarray
+    failed: jnp.ndarray
+    log: dd.IterationLog | None
+
+
+class Rollout(NamedTuple):
+    steps: StepRecord
+    plans: PlanRecord
+
+
+class _Segment(NamedTuple):
+    """A planner's reference over one period: start states and jerks (cubic in tau)."""
+
+    c: jnp.ndarray  # (3, 2)
+    u: jnp.ndarray  # (2,)
+    z: jnp.ndarray  # (3,)
+    v: jnp.ndarray  # ()
+    a: jnp.ndarray  # (3, 2) torso angles (x, y)
+    w: jnp.ndarray  # (2,)
+
+
+def _cubic(x0, j, tau):
+    """(pos, vel, acc) at tau of a state (3, ...) under constant jerk j."""
+    p = x0[0] + x0[1] * tau + 0.5 * x0[2] * tau**2 + j * tau**3 / 6.0
+    v = x0[1] + x0[2] * tau + 0.5 * j * tau**2
+    a = x0[2] + j * tau
+    return jnp.stack([p, v, a])
+
+
+def torso_tilt(robot_torso_nominal, meas: measure.Measurement, qacc):
+    """Torso (angle, rate, acc) about world x, y: shape=(3, 2), from the chest rotation."""
+    e = wbc.rotation_log(meas.torso_rot @ jnp.asarray(robot_torso_nominal).T)
+    acc = meas.J_torso @ qacc + meas.dJdq_torso
+    return jnp.stack([e[:2], meas.torso_omega[:2], acc[:2]])
+
+
+def _with_rank_promotion(fn):
+    def wrapped(*a, **k):
+        with jax.numpy_rank_promotion("allow"):
+            return fn(*a, **k)
+
+    return wrapped
+
+
+def _finish_step(m, d, tau, push, waist):
+    """Second half of mjx.step with the controller's torques and the push applied."""
+    from mujoco import mjx
+    from mujoco.mjx._src import solver as mjx_solver
+
+    xfrc = jnp.zeros_like(d.xfrc_applied).at[waist, :3].set(push)
+    d = d.replace(ctrl=tau.astype(d.ctrl.dtype), xfrc_applied=xfrc)
+    d = mjx.fwd_actuation(m, d)
+    d = mjx.fwd_acceleration(m, d)
+    d = mjx_solver.solve(m, d)
+    d = mjx.euler(m, d)
+    d = mjx.fwd_position(m, d)
+    d = mjx.fwd_velocity(m, d)
+    return d
+
+
+def initial_data(robot: Robot, mjx_model=None):
+    """mjx.Data at the standing pose after a full forward (contacts and forces present)."""
+    from mujoco import mjx
+
+    m = robot.mjx_model if mjx_model is None else mjx_model
+    with jax.numpy_rank_promotion("allow"):
+        d = mjx.make_data(robot.model).replace(qpos=jnp.asarray(robot.qpos0, jnp.float32))
+        d = mjx.forward(m, d)
+    return d
+
+
+def _finite_tree(tree):
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves))
+
+
+def rollout(
+    planner: str,
+    robot: Robot,
+    sim: SimConfig,
+    wbc_cfg: wbc.WBCConfig,
+    dmpc_cfg: DMPCConfig,
+    weights: Weights,
+    schedule: Schedule,
+    z_ref: float,
+    mjx_model=None,
+    zmp_gains: zmp_preview.ZMPPreviewGains | None = None,
+    lmpc_r: float = 1e-6,
+    keep_log: bool = False,
+) -> Rollout:
+    """One closed-loop rollout (pure JAX; jit it, vmap it over ``schedule``, ``weights`` and
+    ``mjx_model`` fields such as ``geom_friction``).
+
+    Args:
+      planner: one of :data:`PLANNERS` (static).
+      robot, sim, wbc_cfg, dmpc_cfg: static settings.
+      weights: DMPC weights (traced; ``weights.mu`` is the planner's friction estimate).
+      schedule: from :func:`make_schedule`.
+      z_ref: nominal CoM height, m.
+      mjx_model: the MJX model to step (default ``robot.mjx_model``); pass a friction batch
+        member to vary the floor.
+      zmp_gains: preview gains designed at ``sim.planner_period`` (``zmp_preview``).
+      lmpc_r: jerk weight of the linear MPC.
+      keep_log: keep the DMPC's per-iteration log of every planner call.
+    """
+    if planner not in PLANNERS:
+        raise ConfigError("planner", planner, f"one of {PLANNERS}")
+    if planner == "zmp_preview" and zmp_gains is None:
+        raise ConfigError("zmp_gains", None, "preview gains for planner 'zmp_preview'")
+    return _with_rank_promotion(_rollout)(
+        planner, robot, sim, wbc_cfg, dmpc_cfg, weights, schedule, z_ref, mjx_model,
+        zmp_gains, lmpc_r, keep_log,
+    )  # fmt: skip
+
+
+def _rollout(
+    planner, robot, sim, wbc_cfg, dmpc_cfg, weights, schedule, z_ref, mjx_model, zmp_gains,
+    lmpc_r, keep_log,
+):  # fmt: skip
+    m = robot.mjx_model if mjx_model is None else mjx_model
+    idx = robot.idx
+    f32 = jnp.float32
+    n_sub = sim.substeps
+    J = schedule.preview.shape[0]
+    N = dmpc_cfg.n_preview
+    Tp = sim.planner_period
+    q_post = jnp.asarray(robot.q_posture, f32)
+    torso_nom = jnp.asarray(robot.torso_nominal, f32)
+    foot_nom = jnp.asarray(robot.foot_nominal, f32)
+    zr = jnp.broadcast_to(jnp.asarray([z_ref, 0.0, 0.0], f32), (N, 3))
+    a_ref = jnp.zeros((N, 3, 2), f32)
+    zero_contact = (jnp.zeros((2, 3), f32), jnp.zeros((2,), f32), jnp.zeros((), f32))
+
+    d0 = initial_data(robot, m)
+    meas0 = measure.measure(idx, d0, d0.qacc)
+
+    def problem(meas, qacc, k):
+        c = meas.com[:, :2]
+        z = meas.com[:, 2]
+        a = torso_tilt(torso_nom, meas, qacc)
+        return PreviewProblem(c, z, a, schedule.preview[k], zr, a_ref, weights), c, z, a
+
+    # ----- planner state
+    if planner == "dmpc":
+        p0, *_ = problem(meas0, d0.qacc, 0)
+        ctrl0 = dd.init_state(dmpc_cfg, p0)
+    elif planner == "zmp_preview":
+        win0 = gait.preview_window(schedule.zmp_planner, 0, zmp_gains.n_preview, include_current=True)
+        ctrl0 = zmp_preview.init(meas0.com[:, :2], zmp_gains, win0)
+    else:
+        ctrl0 = jnp.zeros((), f32)
+
+    def plan(ctrl, meas, qacc, k):
+        p, c, z, a = problem(meas, qacc, k)
+        iters = jnp.int32(0)
+        flags = jnp.zeros((5,), bool)
+        log = None
+        if planner == "dmpc":
+            sol = dd.solve(dmpc_cfg, p, dd.warm_start(dmpc_cfg, p, ctrl, 0))
+            seg = _Segment(c, sol.U[0], z, sol.V[0], a, sol.W[0])
+            ok = _finite_tree((sol.U[0], sol.V[0], sol.W[0])) & ~sol.flags.nonfinite
+            ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), sol.state, ctrl)
+            iters, flags = sol.iterations, jnp.stack(list(sol.flags))
+            log = sol.log if keep_log else None
+        elif planner == "zmp_preview":
+            win = gait.preview_window(schedule.zmp_planner, k, zmp_gains.n_preview, include_current=True)
+            nxt, u, _ = zmp_preview.step(zmp_gains, ctrl, win)
+            zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
+            seg = _Segment(ctrl.x, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32))
+            ok = _finite_tree(nxt)
+            ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
+        else:
+            u = linear_mpc.solve(dmpc_cfg.dt, c, schedule.preview[k], z_ref, lmpc_r, weights.gravity).U[0]
+            zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
+            seg = _Segment(c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32))
+            ok = _finite_tree(u)
+        hold = _Segment(c, jnp.zeros((2,), f32), z, jnp.zeros((), f32), a, jnp.zeros((2,), f32))
+        seg = jax.tree.map(lambda s, h: jnp.where(ok, s, h), seg, hold)
+        return ctrl, seg, (iters, flags, ~ok, log)
+
+    torso_weight = jnp.asarray(1.0 if planner == "dmpc" else 0.0, f32)
+    if planner == "dmpc":
+        gains = jnp.asarray([[wbc_cfg.kp_com] * 3, [wbc_cfg.kd_com] * 3], f32)
+    else:
+        gains = jnp.asarray(
+            [[wbc_cfg.kp_com, wbc_cfg.kp_com, wbc_cfg.kp_height],
+             [wbc_cfg.kd_com, wbc_cfg.kd_com, wbc_cfg.kd_height]], f32
+        )  # fmt: skip
+
+    def physics(carry, i):
+        d, meas, seg, status = carry
+        fallen, stopped = status
+        k = i  # global physics step
+        tau_p = (k % n_sub).astype(f32) * sim.physics_dt
+        com_ref = jnp.concatenate(
+            [_cubic(seg.c, seg.u, tau_p), _cubic(seg.z[:, None], seg.v[None], tau_p)], axis=1
+        )
+        a_xy = _cubic(seg.a, seg.w, tau_p)
+        torso_ref = jnp.concatenate([a_xy, jnp.zeros((3, 1), f32)], axis=1)
+        tgt = wbc.Targets(
+            com=com_ref,
+            torso=torso_ref,
+            torso_weight=torso_weight,
+            stance=schedule.stance[k],
+            swing=schedule.swing[k],
+            com_gains=gains,
+            torso_nominal=torso_nom,
+            foot_nominal=foot_nom,
+        )
+        res = wbc.solve(wbc_cfg, idx, meas, tgt, q_post)
+        qj = meas.q[idx.actuated_qpos]
+        safe_tau = jnp.clip(
+            sim.safe_kp * (q_post - qj) - sim.safe_kd * meas.qd[idx.actuated_dofs],
+            -idx.torque_limit,
+            idx.torque_limit,
+        )
+        wbc_failed = ~res.finite
+        tau = jnp.where(wbc_failed, safe_tau, res.tau)
+        d_new = _finish_step(m, d, tau, schedule.push[k], idx.waist_body)
+        ok = _finite_tree((d_new.qpos, d_new.qvel, d_new.qacc)) & ~stopped
+        d_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), d_new, d)
+        stopped = stopped | ~ok
+        meas_new = measure.measure(idx, d_new, d_new.qacc)
+        meas_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), meas_new, meas)
+        tilt = torso_tilt(torso_nom, meas_new, d_new.qacc)[0]
+        fell = (meas_new.com[0, 2] < sim.fall_height_ratio * z_ref) | (
+            jnp.linalg.norm(tilt) > sim.fall_tilt
+        )
+        fallen = fallen | fell
+        rec = StepRecord(
+            com=meas.com,
+            torso=torso_tilt(torso_nom, meas, d.qacc)[0],
+            cop=meas.cop,
+            nu=meas.nu,
+            fz=meas.fz,
+            foot_force=meas.foot_force,
+            contact=res.contact,
+            foot_vel=meas.foot_vel[:, :3],
+            tau=tau,
+            wbc_converged=res.converged,
+            wbc_failed=wbc_failed,
+            wbc_iterations=res.iterations,
+            push=schedule.push[k],
+            fallen=fallen,
+            stopped=stopped,
+        )
+        return (d_new, meas_new, seg, (fallen, stopped)), rec
+
+    def period(carry, j):
+        d, meas, ctrl, status = carry
+        ctrl, seg, prec = plan(ctrl, meas, d.qacc, j)
+        steps = j * n_sub + jnp.arange(n_sub)
+        (d, meas, _, status), recs = jax.lax.scan(physics, (d, meas, seg, status), steps)
+        return (d, meas, ctrl, status), (recs, prec)
+
+    status0 = (jnp.zeros((), bool), jnp.zeros((), bool))
+    del zero_contact
+    _, (recs, precs) = jax.lax.scan(period, (d0, meas0, ctrl0, status0), jnp.arange(J))
+    steps = jax.tree.map(lambda x: x.reshape((J * n_sub,) + x.shape[2:]), recs)
+    iters, flags, failed, log = precs
+    return Rollout(steps, PlanRecord(iters, flags, failed, log))

@@ -1,0 +1,286 @@
+r"""What the controllers measure on the MJX iCub: CoM, feet, torso, dynamics, contact forces.
+
+Everything here reads an ``mjx.Data`` on which ``fwd_position`` and ``fwd_velocity`` ran for
+the current (q, q̇) (see :func:`jaxdmpc.sim.closed_loop.physics_step`), and is a pure JAX
+function of it, ``vmap``-able over environments.
+
+Jacobians follow MuJoCo's ``mj_jac`` / ``mj_jacDot`` (and MJX's ``support.jac`` /
+``support.jac_dot``): for a point p on body b,
+
+.. math::
+
+    J_p = \big[\,\mathrm{cdof}_{lin} + \mathrm{cdof}_{ang}\times(p - c_{root})\,\big]\,
+          \mathbb{1}[\text{dof is an ancestor of } b],\qquad
+    J_r = \mathrm{cdof}_{ang}\,\mathbb{1}[\cdot],                                  \tag{M1}
+
+with the same expression in ``cdof_dot`` (and the body's spatial velocity) for
+:math:`\dot J\dot q`. MJX computes the ancestor mask by a scan over the body tree on every
+call; here it is a static numpy table built once per model (:class:`RobotIndex`), so that all
+the bodies' Jacobians (for the CoM) come from one broadcast expression.
+
+* CoM (M2): :math:`c = \sum_b m_b x_b / M`, :math:`J_c = \sum_b m_b J_p(x_b, b) / M`,
+  :math:`\dot J_c \dot q` likewise, with :math:`x_b` the body CoM ``xipos``.
+* Feet: the sole-box centre (geom ``*_sole_box``) and the orientation of the ankle body that
+  carries it; 6-D Jacobian rows (linear; angular), world frame.
+* Torso: the ``chest`` body orientation; its angular Jacobian.
+* Dynamics: :math:`M(q)\ddot q + h = S^\top\tau + J^\top f`, with
+  :math:`h = ` ``qfrc_bias`` :math:`-` ``qfrc_passive`` (Coriolis, gravity, joint damping).
+* Contact forces: MuJoCo's pyramidal-cone rows decoded per contact (4 rows for condim 3:
+  :math:`f_n = \sum_i p_i`, :math:`f_{t,j} = (p_{2j} - p_{2j+1})\mu_j`) and rotated to the
+  world; per foot the total force and the CoP on the floor, and for the whole robot the CoP
+  and the required friction :math:`\nu = \lVert F_{xy}\rVert / F_z` (Fig. 12).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from . import icub
+
+CONTACT_FORCE_MIN = 1.0  # N: a foot with less normal force than this is "not in contact"
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotIndex:
+    """Static indices of an iCub model (numpy, built once from the ``MjModel``).
+
+    Attributes:
+      nv, nu: velocity and actuator dimensions.
+      ancestors: shape=(nbody, nv) bool, dof j moves body b.
+      body_mass: shape=(nbody,) kg; total_mass: kg.
+      foot_bodies: shape=(2,) body ids (left, right); sole_geoms: shape=(2,) geom ids.
+      torso_body: the ``chest`` body id. waist_body: ``root_link`` id.
+      actuated_dofs: shape=(nu,) dof index of each actuator's joint; actuated_qpos: its
+        qpos index.
+      torque_limit: shape=(nu,) N·m, the actuators' ctrlrange.
+      quat_dofs: shape=(nv,) bool, the free joint's rotational dofs (MuJoCo's quaternion case
+        of ``mj_jacDot``).
+      contact_efc: shape=(ncon,) first efc row of each contact; contact_dim: condim.
+    """
+
+    nv: int
+    nu: int
+    ancestors: np.ndarray
+    body_mass: np.ndarray
+    total_mass: float
+    foot_bodies: np.ndarray
+    sole_geoms: np.ndarray
+    torso_body: int
+    waist_body: int
+    actuated_dofs: np.ndarray
+    actuated_qpos: np.ndarray
+    torque_limit: np.ndarray
+    quat_dofs: np.ndarray
+    dof_bodyid: np.ndarray
+    body_rootid: np.ndarray
+
+    def __hash__(self):  # static argument of jitted functions: identity is enough
+        return id(self)
+
+    def __eq__(self, other):
+        return self is other
+
+
+def robot_index(model: mujoco.MjModel) -> RobotIndex:
+    """The :class:`RobotIndex` of a :func:`jaxdmpc.sim.icub.build_icub` model."""
+    nb, nv = model.nbody, model.nv
+    anc = np.zeros((nb, nv), bool)
+    for b in range(nb):
+        chain, x = set(), b
+        while x > 0:
+            chain.add(x)
+            x = model.body_parentid[x]
+        anc[b] = np.isin(model.dof_bodyid, list(chain))
+    jnt = model.dof_jntid
+    is_free = model.jnt_type[jnt] == mujoco.mjtJoint.mjJNT_FREE
+    quat = is_free & (np.arange(nv) >= model.jnt_dofadr[jnt] + 3)
+    act_jnt = model.actuator_trnid[:, 0]
+    return RobotIndex(
+        nv=nv,
+        nu=model.nu,
+        ancestors=anc,
+        body_mass=model.body_mass.copy(),
+        total_mass=float(model.body_mass.sum()),
+        foot_bodies=np.asarray([model.body(b).id for b in icub.FOOT_BODIES]),
+        sole_geoms=np.asarray([model.geom(g).id for g in icub.SOLE_GEOMS]),
+        torso_body=model.body(icub.TORSO_BODY).id,
+        waist_body=model.body(icub.WAIST_BODY).id,
+        actuated_dofs=model.jnt_dofadr[act_jnt].copy(),
+        actuated_qpos=model.jnt_qposadr[act_jnt].copy(),
+        torque_limit=model.actuator_ctrlrange[:, 1].copy(),
+        quat_dofs=quat,
+        dof_bodyid=model.dof_bodyid.copy(),
+        body_rootid=model.body_rootid.copy(),
+    )
+
+
+class Measurement(NamedTuple):
+    """Measured quantities of one robot (world frame; shapes for nv = 38).
+
+    com: (3, 3) CoM (position, velocity, acceleration), m, m/s, m/s².
+    J_com: (3, nv); dJdq_com: (3,) :math:`\dot J_c \dot q`.
+    foot_pos: (2, 3) sole centres (left, right); foot_rot: (2, 3, 3); foot_vel: (2, 6)
+    (linear; angular); J_foot: (2, 6, nv); dJdq_foot: (2, 6).
+    torso_rot: (3, 3); torso_omega: (3,); J_torso: (3, nv); dJdq_torso: (3,).
+    M: (nv, nv) joint-space inertia; h: (nv,) bias minus passive forces.
+    q: (nv + 1,) qpos; qd: (nv,) qvel.
+    foot_force: (2, 3) total contact force on each sole, N (world); in_contact: (2,) bool.
+    cop: (2,) CoP of the whole contact, m (the CoM's ground projection when airborne); nu: ()
+    required friction (0 when airborne); fz: () total normal force, N.
+    """
+
+    com: jnp.ndarray
+    J_com: jnp.ndarray
+    dJdq_com: jnp.ndarray
+    foot_pos: jnp.ndarray
+    foot_rot: jnp.ndarray
+    foot_vel: jnp.ndarray
+    J_foot: jnp.ndarray
+    dJdq_foot: jnp.ndarray
+    torso_rot: jnp.ndarray
+    torso_omega: jnp.ndarray
+    J_torso: jnp.ndarray
+    dJdq_torso: jnp.ndarray
+    M: jnp.ndarray
+    h: jnp.ndarray
+    q: jnp.ndarray
+    qd: jnp.ndarray
+    foot_force: jnp.ndarray
+    in_contact: jnp.ndarray
+    cop: jnp.ndarray
+    nu: jnp.ndarray
+    fz: jnp.ndarray
+
+
+def point_jacobians(idx: RobotIndex, d, points, bodies):
+    """(M1) for P points: (J_p (P, 3, nv), J_r (P, 3, nv), dJ_p q̇ (P, 3), dJ_r q̇ (P, 3)).
+
+    Args:
+      idx: the model's :class:`RobotIndex`; d: an ``mjx.Data`` after ``fwd_velocity``.
+      points: shape=(P, 3) world points; bodies: static int array (P,) of their bodies.
+    """
+    bodies = np.asarray(bodies)
+    mask = jnp.asarray(idx.ancestors[bodies], d.cdof.dtype)  # (P, nv)
+    root = d.subtree_com[idx.body_rootid[bodies]]
+    off = points - root  # (P, 3)
+    ang, lin = d.cdof[:, :3], d.cdof[:, 3:]  # (nv, 3)
+    jp = lin[None] + jnp.cross(ang[None], off[:, None, :])  # (P, nv, 3)
+    jp = jp * mask[..., None]
+    jr = ang[None] * mask[..., None]
+    # mj_jacDot: cdof_dot, with the free joint's rotational dofs differentiated with the
+    # current body velocity; the point's velocity term cdof x v_point.
+    cvel = d.cvel[bodies]  # (P, 6)
+    pvel = cvel[:, 3:] - jnp.cross(off, cvel[:, :3])  # (P, 3)
+    cdd = d.cdof_dot
+    dof_cvel = d.cvel[idx.dof_bodyid]  # (nv, 6)
+    quat = jnp.asarray(idx.quat_dofs)[:, None]
+    # motion cross product cvel x cdof (MuJoCo's mju_crossMotion)
+    w, v = dof_cvel[:, :3], dof_cvel[:, 3:]
+    cross_ang = jnp.cross(w, ang)
+    cross_lin = jnp.cross(w, lin) + jnp.cross(v, ang)
+    cdd = jnp.where(quat, jnp.concatenate([cross_ang, cross_lin], -1), cdd)
+    dang, dlin = cdd[:, :3], cdd[:, 3:]
+    jpd = dlin[None] + jnp.cross(dang[None], off[:, None, :]) + jnp.cross(ang[None], pvel[:, None])
+    jpd = jpd * mask[..., None]
+    jrd = dang[None] * mask[..., None]
+    qd = d.qvel
+    return (
+        jnp.swapaxes(jp, 1, 2),
+        jnp.swapaxes(jr, 1, 2),
+        jnp.einsum("pvk,v->pk", jpd, qd),
+        jnp.einsum("pvk,v->pk", jrd, qd),
+    )
+
+
+def contact_forces(idx: RobotIndex, d):
+    """Per contact: (world force (ncon, 3), position (ncon, 3), foot (ncon,) 0 left / 1 right /
+    -1 neither). Inactive contacts have zero force."""
+    c = d._impl.contact
+    efc = np.asarray(c.efc_address)
+    if efc.size == 0:
+        z = jnp.zeros((0, 3), d.qvel.dtype)
+        return z, z, jnp.zeros((0,), jnp.int32)
+    if not np.all(np.asarray(c.dim) == 3):
+        raise ValueError("contact_forces: every sole contact must have condim 3")
+    rows = d._impl.efc_force[efc[:, None] + np.arange(4)[None]]  # (ncon, 4)
+    active = jnp.asarray(efc >= 0)[:, None]
+    fn = rows.sum(-1)
+    ft = jnp.stack([rows[:, 0] - rows[:, 1], rows[:, 2] - rows[:, 3]], -1) * c.friction[:, :2]
+    local = jnp.concatenate([fn[:, None], ft], -1) * active
+    world = jnp.einsum("ci,cij->cj", local, c.frame)
+    g = c.geom[:, 1]
+    foot = jnp.where(g == idx.sole_geoms[0], 0, jnp.where(g == idx.sole_geoms[1], 1, -1))
+    foot = jnp.where(c.geom[:, 0] == idx.sole_geoms[0], 0, foot)
+    foot = jnp.where(c.geom[:, 0] == idx.sole_geoms[1], 1, foot)
+    return world, c.pos, foot
+
+
+def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
+    """The :class:`Measurement` of ``d`` (after ``fwd_position`` and ``fwd_velocity``).
+
+    ``qacc_prev`` (nv,) is the last physics step's joint acceleration, from which the CoM
+    acceleration :math:`J_c\ddot q + \dot J_c\dot q` is estimated.
+    """
+    nb = idx.body_mass.shape[0]
+    bodies = np.arange(1, nb)
+    mass = jnp.asarray(idx.body_mass[1:], d.qvel.dtype)
+    jp, _, jpd, _ = point_jacobians(idx, d, d.xipos[1:], bodies)
+    M_tot = idx.total_mass
+    com = jnp.einsum("b,bk->k", mass, d.xipos[1:]) / M_tot
+    J_com = jnp.einsum("b,bkv->kv", mass, jp) / M_tot
+    dJdq_com = jnp.einsum("b,bk->k", mass, jpd) / M_tot
+    qd = d.qvel
+    com_state = jnp.stack([com, J_com @ qd, J_com @ qacc_prev + dJdq_com])
+
+    fb = idx.foot_bodies
+    fpos = d.geom_xpos[idx.sole_geoms]
+    fjp, fjr, fjpd, fjrd = point_jacobians(idx, d, fpos, fb)
+    J_foot = jnp.concatenate([fjp, fjr], axis=1)  # (2, 6, nv)
+    dJdq_foot = jnp.concatenate([fjpd, fjrd], axis=1)
+    tb = np.asarray([idx.torso_body])
+    _, tjr, _, tjrd = point_jacobians(idx, d, d.xpos[tb], tb)
+
+    M = d._impl.M
+    if M.ndim != 2:
+        raise ValueError("measure: needs the dense mass matrix (build_icub sets jacobian=dense)")
+    h = d.qfrc_bias - d.qfrc_passive
+
+    force, pos, foot = contact_forces(idx, d)
+    foot_force = jnp.stack([jnp.sum(force * (foot == i)[:, None], 0) for i in range(2)])
+    fz_c = force[:, 2]
+    fz = jnp.sum(fz_c)
+    safe = jnp.maximum(fz, 1e-6)
+    cop = jnp.einsum("c,ck->k", fz_c, pos[:, :2]) / safe
+    # Airborne (no foot in contact): the CoP is undefined; report the CoM's ground projection
+    # and nu = 0, and let the fall detector of the closed loop flag the rollout.
+    airborne = fz <= CONTACT_FORCE_MIN
+    cop = jnp.where(airborne, com[:2], cop)
+    nu = jnp.where(airborne, 0.0, jnp.linalg.norm(jnp.sum(force[:, :2], 0)) / safe)
+    return Measurement(
+        com=com_state,
+        J_com=J_com,
+        dJdq_com=dJdq_com,
+        foot_pos=fpos,
+        foot_rot=d.xmat[fb],
+        foot_vel=jnp.einsum("fkv,v->fk", J_foot, qd),
+        J_foot=J_foot,
+        dJdq_foot=dJdq_foot,
+        torso_rot=d.xmat[idx.torso_body],
+        torso_omega=tjr[0] @ qd,
+        J_torso=tjr[0],
+        dJdq_torso=tjrd[0],
+        M=M,
+        h=h,
+        q=d.qpos,
+        qd=qd,
+        foot_force=foot_force,
+        in_contact=foot_force[:, 2] > CONTACT_FORCE_MIN,
+        cop=cop,
+        nu=nu,
+        fz=fz,
+    )

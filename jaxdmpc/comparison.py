@@ -1,9 +1,12 @@
 """The main job: the pushed walk of the default scenario under each planner, with a report.
 
-Until the MJX iCub closed loop exists, the plant is the reduced model of
-:mod:`jaxdmpc.reduced_sim`. For every planner of ``run.planners`` one jitted rollout runs;
-``summary.json`` holds every metric per planner, ``report.md`` shows them beside the paper's
-figures of merit, and the PNG figures follow Fig. 5-6 and 10-13.
+``run.plant = "mjx"`` (default): the iCub in MJX under the whole-body QP, each planner in the
+closed loop of :mod:`jaxdmpc.sim.closed_loop` (the paper's section V). ``run.plant =
+"reduced"``: each planner drives its own previewed dynamics (:mod:`jaxdmpc.reduced_sim`).
+For every planner of ``run.planners`` one jitted rollout runs; ``summary.json`` holds every
+metric per planner, ``report.md`` shows them beside the paper's figures of merit, and the PNG
+figures follow Fig. 5-6 and 10-13 (and Fig. 8 as a snapshot strip when MuJoCo can render
+offscreen).
 """
 
 from __future__ import annotations
@@ -75,6 +78,10 @@ def run_planner(cfg: Config, planner: str, ref, forces, c0, keep_log: bool = Tru
 
 def run(cfg: Config, out_dir: str, progress: bool = True) -> dict:
     """Run every planner of the config, write figures, summary.json and report.md."""
+    if cfg.run.plant == "mjx":
+        from . import mjx_comparison
+
+        return mjx_comparison.run(cfg, out_dir, progress)
     os.makedirs(out_dir, exist_ok=True)
     ref, t, forces, c0 = prepare(cfg)
     dt = cfg.dmpc.dt
@@ -132,6 +139,10 @@ def _gain(a: float, b: float) -> str:
 
 
 def report(summary: dict) -> str:
+    if summary.get("plant_kind") == "mjx":
+        from . import mjx_comparison
+
+        return mjx_comparison.report(summary)
     m = summary["metrics"]
     rows = ["| metric | " + " | ".join(m) + " |", "|---|" + "---|" * len(m)]
     keys = [

@@ -8,7 +8,9 @@ A :class:`Config` has one section per idea, each a frozen dataclass that validat
 ``[walk]``      :class:`jaxdmpc.gait.WalkPlan`, the footstep plan
 ``[zmp_preview]`` :class:`ZMPPreviewConfig`, the Kajita baseline's weights and preview
 ``[scenario]``  :class:`ScenarioConfig`, CoM height, true floor friction, pushes
-``[run]``       :class:`RunConfig`, which planners run and the random seed
+``[sim]``       :class:`jaxdmpc.sim.settings.SimConfig`, the MJX iCub and the loop's periods
+``[wbc]``       :class:`jaxdmpc.wbc.WBCConfig`, the whole-body QP's gains and weights
+``[run]``       :class:`RunConfig`, plant, planners and the random seed
 ==============  ==========================================================================
 
 Layers, later ones win key by key: the embedded ``jaxdmpc/configs/default.toml`` (every key
@@ -45,6 +47,8 @@ import jax.numpy as jnp
 from .errors import ConfigError
 from .gait import WalkPlan
 from .problem import NOMINAL_WEIGHTS, DMPCConfig, Weights, default_weights
+from .sim.settings import SimConfig
+from .wbc import WBCConfig
 
 PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 """Planner names accepted in ``run.planners``."""
@@ -212,10 +216,14 @@ class RunConfig:
     """What a run does.
 
     Attributes:
+      plant: ``"mjx"``, the iCub in MJX under the whole-body controller
+        (:mod:`jaxdmpc.sim.closed_loop`), or ``"reduced"``, each planner driving its own
+        previewed dynamics (:mod:`jaxdmpc.reduced_sim`).
       planners: the planners to run, each one of :data:`PLANNERS`, without repeats.
       seed: seed of the run's ``jax.random`` key (integer >= 0).
     """
 
+    plant: Literal["mjx", "reduced"] = "mjx"
     planners: tuple[str, ...] = PLANNERS
     seed: int = 0
 
@@ -241,6 +249,8 @@ class Config:
     walk: WalkPlan = dataclasses.field(default_factory=WalkPlan)
     zmp_preview: ZMPPreviewConfig = dataclasses.field(default_factory=ZMPPreviewConfig)
     scenario: ScenarioConfig = dataclasses.field(default_factory=ScenarioConfig)
+    sim: SimConfig = dataclasses.field(default_factory=SimConfig)
+    wbc: WBCConfig = dataclasses.field(default_factory=WBCConfig)
     run: RunConfig = dataclasses.field(default_factory=RunConfig)
 
     def __post_init__(self):

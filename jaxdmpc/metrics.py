@@ -76,3 +76,75 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
         "solver_nonfinite_steps": int(np.sum(flags[:, 2])),
     }
     return m
+
+
+def closed_loop_metrics(
+    roll, zmp_ref: np.ndarray, ref: ZMPReference, dt: float, push_times, mu_true: float,
+    com_height: float,
+) -> dict:
+    """Metrics of one MJX rollout (:class:`jaxdmpc.sim.closed_loop.Rollout`, numpy leaves).
+
+    Beyond :func:`rollout_metrics`' figures of merit: foot slip (distance travelled by each
+    sole while it carries more than ``CONTACT_FORCE_MIN`` N, m), fall and survival time,
+    whole-body QP health (non-converged and failed steps) and the stop flag. Metrics of a
+    walk that fell are computed over its survival span only, so that a fall does not show
+    up as a CoP "tracking error" of a robot lying on the floor.
+    """
+    s = roll.steps
+    T = s.cop.shape[0]
+    t = np.arange(T) * dt
+    fallen = np.asarray(s.fallen, bool)
+    stopped = np.asarray(s.stopped, bool)
+    alive = ~(fallen | stopped)
+    n_alive = int(np.argmin(alive)) if not alive.all() else T
+    span = slice(0, max(n_alive, 1))
+    cop = np.asarray(s.cop, float)[span]
+    zr = np.asarray(zmp_ref, float)[:T][span]
+    nu = np.asarray(s.nu, float)[span]
+    z = np.asarray(s.com, float)[span, 0, 2]
+    tt = t[span]
+    err = np.linalg.norm(cop - zr, axis=-1)
+    crit = np.zeros(tt.shape, bool)
+    for tp in push_times:
+        crit |= (tt >= tp) & (tt < tp + CRITICAL_WINDOW)
+    center, half = support_box(ref, np.minimum(np.arange(len(tt)), len(ref.t) - 1))
+    out = np.linalg.norm(np.maximum(np.abs(cop - center) - half, 0.0), axis=-1)
+    ff = np.asarray(s.foot_force, float)[span]
+    loaded = ff[..., 2] > 1.0  # (T, 2)
+    fv = np.asarray(s.foot_vel, float)[span, :, :2]
+    slip = np.sum(np.linalg.norm(fv, axis=-1) * loaded, axis=0) * dt  # (2,)
+    settle = tt >= 0.1  # the first 0.1 s: the soles settle into the floor
+    plans = roll.plans
+    iters = np.asarray(plans.iterations)
+    flags = np.asarray(plans.flags)
+    finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
+    crit_any = bool(crit.any())
+    return {
+        "fallen": bool(fallen.any()),
+        "fall_time": float(t[np.argmax(fallen)]) if fallen.any() else None,
+        "survival_time": float(n_alive * dt),
+        "stopped": bool(stopped.any()),
+        "cop_rms": float(np.sqrt(np.mean(err[settle] ** 2))) if settle.any() else 0.0,
+        "cop_max": float(np.max(err[settle])) if settle.any() else 0.0,
+        "cop_rms_critical": float(np.sqrt(np.mean(err[crit] ** 2))) if crit_any else 0.0,
+        "cop_max_critical": float(np.max(err[crit])) if crit_any else 0.0,
+        "nu_max": float(np.max(nu[settle])) if settle.any() else 0.0,
+        "nu_max_critical": float(np.max(nu[crit])) if crit_any else 0.0,
+        "slip_time": float(np.sum(nu[settle] > mu_true) * dt),
+        "foot_slip_left": float(slip[0]),
+        "foot_slip_right": float(slip[1]),
+        "com_height_min": float(np.min(z)),
+        "com_height_max": float(np.max(z)),
+        "com_height_range": float(np.ptp(z[settle])) if settle.any() else 0.0,
+        "com_height_nominal": float(com_height),
+        "cop_outside_support_max": float(np.max(out)),
+        "cop_outside_support_time": float(np.sum(out > 1e-3) * dt),
+        "wbc_not_converged_steps": int(np.sum(~np.asarray(s.wbc_converged, bool)[span])),
+        "wbc_failed_steps": int(np.sum(np.asarray(s.wbc_failed, bool))),
+        "planner_failed_calls": int(np.sum(np.asarray(plans.failed, bool))),
+        "solver_iterations_mean": float(np.mean(iters)),
+        "solver_iterations_max": int(np.max(iters)),
+        "solver_not_converged_steps": int(np.sum(iters > 0) - np.sum(flags[:, 0])),
+        "solver_nonfinite_steps": int(np.sum(flags[:, 2])),
+        "finite": finite,
+    }

@@ -188,7 +188,11 @@ NOMINAL_WEIGHTS = {
     "omega_t": 1.0,
     "omega_u": 9.62e-5,
     "omega_v": 1e-5,
-    "Omega_z": (3.0, 1.0, 0.05),
+    # (30, 10, 0.5): with (3, 1, 0.05) the height is so free that, from a CoM at rest 26 mm
+    # off the ZMP reference, the optimum of (11a) rides the unstable mode of the ZMP dynamics
+    # (first jerk of the wrong sign, CoM leaving the support within the preview) and the
+    # MJX iCub fell within 1.5 s; ten times stiffer, it walks (README, "Weights").
+    "Omega_z": (30.0, 10.0, 0.5),
     "Omega_w": (3.0, 1.0, 0.05),
     "mu": 0.5,
     "mass": 33.06,

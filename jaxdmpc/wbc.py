@@ -85,7 +85,9 @@ class WBCConfig:
     """Gains and weights of the whole-body QP (static; see the module docstring).
 
     Gains are in 1/s² (``kp_*``) and 1/s (``kd_*``); weights are relative (dimensionless).
-    ``mu_hat`` is the controller's friction estimate (the true floor may differ).
+    The controller's friction estimate is not here: it is traced (``mu_hat`` of
+    :func:`build_qp`, in the closed loop ``weights.mu``, the one the DMPC uses), so that a
+    sweep can ``vmap`` over it.
     """
 
     w_com: float = 100.0
@@ -106,7 +108,6 @@ class WBCConfig:
     kp_posture: float = 10.0
     kd_posture: float = 6.0
     kd_contact: float = 5.0
-    mu_hat: float = 0.5
     tol: float = 1e-4  # KKT residual of the scaled QP judged converged
     max_iter: int = 12  # interior-point iterations (fixed)
 
@@ -119,7 +120,7 @@ class WBCConfig:
                 continue
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)):
                 raise ConfigError(f"wbc.{f.name}", v, "a finite real number")
-            strict = f.name in ("mu_hat", "tol", "w_com", "w_qdd", "w_force", "w_slack")
+            strict = f.name in ("tol", "w_com", "w_qdd", "w_force", "w_slack")
             if v < 0 or (strict and v == 0):
                 raise ConfigError(f"wbc.{f.name}", v, "a number > 0" if strict else "a number >= 0")
 
@@ -222,7 +223,7 @@ def contact_mask(meas: Measurement, targets: Targets):
 
 
 def build_qp(
-    cfg: WBCConfig, idx: RobotIndex, meas: Measurement, targets: Targets, q_posture
+    cfg: WBCConfig, idx: RobotIndex, meas: Measurement, targets: Targets, q_posture, mu_hat
 ) -> tuple[QP, jnp.ndarray, jnp.ndarray]:
     """The scaled QP of the module docstring, (QP, contact mask (2,), F_0 ())."""
     dtype = meas.M.dtype
@@ -315,16 +316,16 @@ def build_qp(
     T_x = jnp.concatenate([meas.M[act], -JtW[act], jnp.zeros((idx.nu, N_SLACK), dtype)], 1)
     T_x = T_x / tmax[:, None]
     t0 = meas.h[act] / tmax
-    mu = cfg.mu_hat / math.sqrt(2.0)
-    cone = np.zeros((5, 3))
-    cone[0] = [1, 0, -mu]
-    cone[1] = [-1, 0, -mu]
-    cone[2] = [0, 1, -mu]
-    cone[3] = [0, -1, -mu]
-    cone[4] = [0, 0, -1]
-    G_f = np.kron(np.eye(2 * N_CORNERS), cone)  # (40, 24)
+    mu = jnp.asarray(mu_hat, dtype) / math.sqrt(2.0)
+    one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
+    cone = jnp.stack(
+        [jnp.stack(r) for r in (
+            (one, zero, -mu), (-one, zero, -mu), (zero, one, -mu), (zero, -one, -mu),
+            (zero, zero, -one))]
+    )  # fmt: skip
+    G_f = jnp.kron(jnp.eye(2 * N_CORNERS, dtype=dtype), cone)  # (40, 24)
     G_f = jnp.concatenate(
-        [jnp.zeros((G_f.shape[0], nv), dtype), jnp.asarray(G_f, dtype),
+        [jnp.zeros((G_f.shape[0], nv), dtype), G_f,
          jnp.zeros((G_f.shape[0], N_SLACK), dtype)], 1
     )  # fmt: skip
     G = jnp.concatenate([T_x, -T_x, G_f], 0)
@@ -333,14 +334,14 @@ def build_qp(
 
 
 def solve(
-    cfg: WBCConfig, idx: RobotIndex, meas: Measurement, targets: Targets, q_posture
+    cfg: WBCConfig, idx: RobotIndex, meas: Measurement, targets: Targets, q_posture, mu_hat
 ) -> WBCResult:
     """Build and solve the QP; torques from (W1), clipped to the limits.
 
     A non-finite solution (or measurement) gives ``finite = False`` and zero outputs: the
     caller decides the safe mode (:mod:`jaxdmpc.sim.closed_loop`).
     """
-    qp, mask, F0 = build_qp(cfg, idx, meas, targets, q_posture)
+    qp, mask, F0 = build_qp(cfg, idx, meas, targets, q_posture, mu_hat)
     # qpax's own stop tests the KKT residual with the slacks floored at sqrt(eps) (3.5e-4 in
     # float32), so below that tolerance it never fires with active constraints: run
     # max_iter iterations (measured: 10 reach 1e-5 of quadprog's solution on standing QPs) and

@@ -18,9 +18,13 @@ the time since the planner ran, :math:`x(\tau) = x_0 + \dot x_0\tau + \ddot x_0\
 j\tau^3/6`:
 
 * ``dmpc``: problem (11a) and the torso stage (11b) from the *measured* CoM, height and torso
-  state (:mod:`jaxdmpc.dual_decomposition`), warm-started from the previous solution; the
-  reference starts at the measured state with the first jerks (u, v, w). CoM height and
-  torso orientation are tracked as top-priority tasks.
+  positions and velocities (:mod:`jaxdmpc.dual_decomposition`), warm-started from the
+  previous solution; the reference starts at that state with the first jerks (u, v, w).
+  The accelerations of the initial state are the running plan's (the previous segment at
+  the end of its period): the joint accelerations of a 2 ms contact simulation are too
+  noisy to start a jerk-integrator preview from (measured: with them the DMPC framework
+  fell in the first single support). CoM height and torso orientation are tracked as
+  top-priority tasks.
 * ``zmp_preview``: Kajita's preview control designed at the planner period, run on its own
   cart-table state (a pattern generator, as in [2]; the robot's state enters only through
   the whole-body controller's CoM feedback). Height: a constant reference under a stiff PD
@@ -53,58 +57,14 @@ import numpy as np
 from .. import dual_decomposition as dd
 from .. import gait, wbc
 from ..baselines import linear_mpc, zmp_preview
-from ..config import PLANNERS
 from ..errors import ConfigError
 from ..problem import DMPCConfig, PreviewProblem, Weights
 from . import icub, measure
+from .settings import SimConfig
+
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")  # = jaxdmpc.config.PLANNERS
 
 GRAVITY = 9.81
-
-
-@dataclasses.dataclass(frozen=True)
-class SimConfig:
-    """The MJX simulation and the closed loop's timing (static).
-
-    Attributes:
-      robot: an ``icub-models`` robot name.
-      physics_dt: physics and whole-body-controller period, s (> 0).
-      planner_period: planner period, s; a whole multiple of ``physics_dt``.
-      lift_height: swing-foot lift, m (>= 0).
-      fall_height_ratio: a fall is the CoM below this share of its nominal height, in (0, 1).
-      fall_tilt: ... or the torso tilted by more than this, rad (> 0).
-      safe_kp, safe_kd: joint PD of the safe mode, N·m/rad and N·m·s/rad.
-    """
-
-    robot: str = icub.DEFAULT_ROBOT
-    physics_dt: float = 0.002
-    planner_period: float = 0.01
-    lift_height: float = 0.03
-    fall_height_ratio: float = 0.7
-    fall_tilt: float = 0.7
-    safe_kp: float = 100.0
-    safe_kd: float = 5.0
-
-    def __post_init__(self):
-        for name in ("physics_dt", "planner_period", "fall_tilt", "safe_kp", "safe_kd"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"sim.{name}", v, "a finite number > 0")
-        if not (isinstance(self.lift_height, int | float) and self.lift_height >= 0):
-            raise ConfigError("sim.lift_height", self.lift_height, "a height >= 0 m")
-        if not 0 < self.fall_height_ratio < 1:
-            raise ConfigError("sim.fall_height_ratio", self.fall_height_ratio, "in (0, 1)")
-        ratio = self.planner_period / self.physics_dt
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ConfigError(
-                "sim.planner_period",
-                self.planner_period,
-                f"a whole multiple (>= 1) of sim.physics_dt = {self.physics_dt} s",
-            )
-
-    @property
-    def substeps(self) -> int:
-        """Physics steps per planner period."""
-        return int(round(self.planner_period / self.physics_dt))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -289,12 +249,14 @@ class StepRecord(NamedTuple):
 class PlanRecord(NamedTuple):
     """Per planner period (leading axis J): iterations (J,) int; flags (J, 5) DMPC flags
     (converged, measured_outside_cone, nonfinite, line_search_failed, outside_cone);
-    failed (J,) bool; log: the DMPC IterationLog (J, max_iter) or None."""
+    failed (J,) bool; log: the DMPC IterationLog (J, max_iter) or None; qpos: (J, nq) the
+    configuration at each planner instant (frames for rendering) or None."""
 
     iterations: jnp.ndarray
     flags: jnp.ndarray
     failed: jnp.ndarray
     log: dd.IterationLog | None
+    qpos: jnp.ndarray | None
 
 
 class Rollout(NamedTuple):
@@ -381,6 +343,8 @@ def rollout(
     zmp_gains: zmp_preview.ZMPPreviewGains | None = None,
     lmpc_r: float = 1e-6,
     keep_log: bool = False,
+    keep_frames: bool = False,
+    progress=None,
 ) -> Rollout:
     """One closed-loop rollout (pure JAX; jit it, vmap it over ``schedule``, ``weights`` and
     ``mjx_model`` fields such as ``geom_friction``).
@@ -396,6 +360,9 @@ def rollout(
       zmp_gains: preview gains designed at ``sim.planner_period`` (``zmp_preview``).
       lmpc_r: jerk weight of the linear MPC.
       keep_log: keep the DMPC's per-iteration log of every planner call.
+      keep_frames: keep qpos at every planner instant (for rendering).
+      progress: a host function called with the planner-period index every 25 periods
+        (``jax.debug.callback``), e.g. to advance a progress bar.
     """
     if planner not in PLANNERS:
         raise ConfigError("planner", planner, f"one of {PLANNERS}")
@@ -403,13 +370,13 @@ def rollout(
         raise ConfigError("zmp_gains", None, "preview gains for planner 'zmp_preview'")
     return _with_rank_promotion(_rollout)(
         planner, robot, sim, wbc_cfg, dmpc_cfg, weights, schedule, z_ref, mjx_model,
-        zmp_gains, lmpc_r, keep_log,
+        zmp_gains, lmpc_r, keep_log, keep_frames, progress,
     )  # fmt: skip
 
 
 def _rollout(
     planner, robot, sim, wbc_cfg, dmpc_cfg, weights, schedule, z_ref, mjx_model, zmp_gains,
-    lmpc_r, keep_log,
+    lmpc_r, keep_log, keep_frames, progress,
 ):  # fmt: skip
     m = robot.mjx_model if mjx_model is None else mjx_model
     idx = robot.idx
@@ -428,15 +395,23 @@ def _rollout(
     d0 = initial_data(robot, m)
     meas0 = measure.measure(idx, d0, d0.qacc)
 
-    def problem(meas, qacc, k):
-        c = meas.com[:, :2]
-        z = meas.com[:, 2]
-        a = torso_tilt(torso_nom, meas, qacc)
+    def problem(meas, prev: _Segment, k):
+        # Measured positions and velocities; accelerations from the running plan (the
+        # previous segment at the end of its period): the joint accelerations of a 2 ms
+        # contact simulation are far too noisy to start a jerk-integrator preview from.
+        tilt = torso_tilt(torso_nom, meas, jnp.zeros_like(meas.qd))
+        c = jnp.stack([meas.com[0, :2], meas.com[1, :2], _cubic(prev.c, prev.u, Tp)[2]])
+        z = jnp.stack([meas.com[0, 2], meas.com[1, 2], _cubic(prev.z, prev.v, Tp)[2]])
+        a = jnp.stack([tilt[0], tilt[1], _cubic(prev.a, prev.w, Tp)[2]])
         return PreviewProblem(c, z, a, schedule.preview[k], zr, a_ref, weights), c, z, a
 
+    seg0 = _Segment(
+        jnp.zeros((3, 2), f32), jnp.zeros((2,), f32), jnp.zeros((3,), f32),
+        jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32),
+    )  # fmt: skip
     # ----- planner state
     if planner == "dmpc":
-        p0, *_ = problem(meas0, d0.qacc, 0)
+        p0, *_ = problem(meas0, seg0, 0)
         ctrl0 = dd.init_state(dmpc_cfg, p0)
     elif planner == "zmp_preview":
         win0 = gait.preview_window(schedule.zmp_planner, 0, zmp_gains.n_preview, include_current=True)
@@ -444,8 +419,8 @@ def _rollout(
     else:
         ctrl0 = jnp.zeros((), f32)
 
-    def plan(ctrl, meas, qacc, k):
-        p, c, z, a = problem(meas, qacc, k)
+    def plan(ctrl, meas, prev, k):
+        p, c, z, a = problem(meas, prev, k)
         iters = jnp.int32(0)
         flags = jnp.zeros((5,), bool)
         log = None
@@ -501,7 +476,7 @@ def _rollout(
             torso_nominal=torso_nom,
             foot_nominal=foot_nom,
         )
-        res = wbc.solve(wbc_cfg, idx, meas, tgt, q_post)
+        res = wbc.solve(wbc_cfg, idx, meas, tgt, q_post, weights.mu)
         qj = meas.q[idx.actuated_qpos]
         safe_tau = jnp.clip(
             sim.safe_kp * (q_post - qj) - sim.safe_kd * meas.qd[idx.actuated_dofs],
@@ -541,15 +516,22 @@ def _rollout(
         return (d_new, meas_new, seg, (fallen, stopped)), rec
 
     def period(carry, j):
-        d, meas, ctrl, status = carry
-        ctrl, seg, prec = plan(ctrl, meas, d.qacc, j)
+        d, meas, ctrl, prev, status = carry
+        ctrl, seg, prec = plan(ctrl, meas, prev, j)
         steps = j * n_sub + jnp.arange(n_sub)
+        qpos = d.qpos if keep_frames else None
         (d, meas, _, status), recs = jax.lax.scan(physics, (d, meas, seg, status), steps)
-        return (d, meas, ctrl, status), (recs, prec)
+        if progress is not None:
+            jax.lax.cond(
+                j % 25 == 24,
+                lambda: jax.debug.callback(progress, j + 1),
+                lambda: None,
+            )
+        return (d, meas, ctrl, seg, status), (recs, prec + (qpos,))
 
     status0 = (jnp.zeros((), bool), jnp.zeros((), bool))
     del zero_contact
-    _, (recs, precs) = jax.lax.scan(period, (d0, meas0, ctrl0, status0), jnp.arange(J))
+    _, (recs, precs) = jax.lax.scan(period, (d0, meas0, ctrl0, seg0, status0), jnp.arange(J))
     steps = jax.tree.map(lambda x: x.reshape((J * n_sub,) + x.shape[2:]), recs)
-    iters, flags, failed, log = precs
-    return Rollout(steps, PlanRecord(iters, flags, failed, log))
+    iters, flags, failed, log, qpos = precs
+    return Rollout(steps, PlanRecord(iters, flags, failed, log, qpos))

@@ -1,0 +1,268 @@
+"""The main job on the MJX iCub: each planner's framework (Fig. 7) on the pushed walk.
+
+One jitted closed-loop rollout per planner (:func:`jaxdmpc.sim.closed_loop.rollout`), a
+progress bar fed from inside the scan, then metrics (:func:`jaxdmpc.metrics.
+closed_loop_metrics`), figures in the spirit of Fig. 10-13, the DMPC convergence figures
+(Fig. 5-6) at the first planner call after the push, a snapshot strip (Fig. 8) and an MP4
+when MuJoCo can render offscreen, ``summary.json`` and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from . import gait, plotting
+from .baselines import zmp_preview
+from .config import Config, config_hash, config_to_dict, dump_toml
+from .metrics import CRITICAL_WINDOW, closed_loop_metrics
+from .sim import closed_loop as cl
+
+PAPER = {"mu_min_dmpc": 0.25, "mu_min_zmp_preview": 0.34, "cop_gain_critical": 0.5, "mu": 0.5}
+
+
+def setup(cfg: Config):
+    """(robot, schedule, ZMP reference at the physics rate, duration) of the scenario."""
+    robot = cl.make_robot(cfg.sim, cfg.scenario.com_height, cfg.scenario.mu)
+    duration = cfg.scenario.resolved_duration(cfg.walk)
+    n_l = cfg.zmp_preview.n_preview(cfg.sim.planner_period)
+    sched = cl.make_schedule(
+        cfg.walk, cfg.sim, cfg.dmpc, robot, duration, cfg.scenario.pushes,
+        cfg.scenario.push_amplitude, n_l,
+    )  # fmt: skip
+    T = sched.zmp.shape[0]
+    ref = gait.sample(cfg.walk, np.arange(T) * cfg.sim.physics_dt)
+    return robot, sched, ref
+
+
+def rollout_fn(cfg: Config, robot, planner: str, keep_log=False, keep_frames=False, progress=None):
+    """A jitted ``(weights, schedule) -> Rollout`` for one planner of the config."""
+    gains = None
+    if planner == "zmp_preview":
+        gains = zmp_preview.design(
+            cfg.sim.planner_period,
+            cfg.scenario.com_height,
+            cfg.zmp_preview.n_preview(cfg.sim.planner_period),
+            cfg.zmp_preview.q_e,
+            cfg.zmp_preview.r,
+        )
+    lmpc_r = cfg.zmp_preview.r / cfg.zmp_preview.q_e
+
+    def go(weights, schedule):
+        return cl.rollout(
+            planner, robot, cfg.sim, cfg.wbc, cfg.dmpc, weights, schedule,
+            cfg.scenario.com_height, zmp_gains=gains, lmpc_r=lmpc_r, keep_log=keep_log,
+            keep_frames=keep_frames, progress=progress,
+        )  # fmt: skip
+
+    return jax.jit(go)
+
+
+def render(robot, frames: np.ndarray, fps: float, out_dir: str, n_strip: int = 6) -> list[str]:
+    """Snapshot strip (PNG) and MP4 of qpos ``frames`` (F, nq); [] with a notice if MuJoCo
+    cannot render offscreen here."""
+    import mujoco
+
+    try:
+        renderer = mujoco.Renderer(robot.model, 240, 320)
+    except Exception as e:  # no GL backend (EGL / OSMesa) on this machine
+        print(f"note: no offscreen OpenGL for MuJoCo here ({type(e).__name__}); "
+              "snapshots and MP4 skipped (set MUJOCO_GL=egl or osmesa where available)")
+        return []
+    import matplotlib.pyplot as plt
+
+    d = mujoco.MjData(robot.model)
+    cam = mujoco.MjvCamera()
+    cam.distance, cam.azimuth, cam.elevation = 2.0, 90.0, -10.0
+    images = []
+    for q in frames:
+        d.qpos[:] = q
+        mujoco.mj_forward(robot.model, d)
+        cam.lookat[:] = [d.subtree_com[0][0], 0.0, 0.45]
+        renderer.update_scene(d, camera=cam)
+        images.append(renderer.render().copy())
+    renderer.close()
+    paths = []
+    pick = np.linspace(0, len(images) - 1, n_strip).round().astype(int)
+    fig, axes = plt.subplots(1, n_strip, figsize=(2.2 * n_strip, 2.0))
+    for ax, i in zip(np.atleast_1d(axes), pick, strict=True):
+        ax.imshow(images[i])
+        ax.set_title(f"t = {i / fps:.2f} s", fontsize=8)
+        ax.axis("off")
+    fig.tight_layout()
+    strip = os.path.join(out_dir, "snapshots.png")
+    fig.savefig(strip, dpi=100)
+    plt.close(fig)
+    paths.append(strip)
+    try:
+        import imageio.v2 as imageio
+
+        mp4 = os.path.join(out_dir, "walk.mp4")
+        imageio.mimsave(mp4, images, fps=fps)
+        paths.append(mp4)
+    except Exception as e:  # imageio / ffmpeg missing
+        print(f"note: MP4 skipped ({type(e).__name__}: install imageio[ffmpeg] for it)")
+    return paths
+
+
+def run(cfg: Config, out_dir: str, progress: bool = True) -> dict:
+    os.makedirs(out_dir, exist_ok=True)
+    t_setup = time.perf_counter()
+    robot, sched, ref = setup(cfg)
+    dt = cfg.sim.physics_dt
+    J = sched.preview.shape[0]
+    push_times = [p.t for p in cfg.scenario.pushes if cfg.scenario.push_amplitude > 0]
+    weights = cfg.weights.to_weights(jnp.float32)
+    records, metrics, timings, rolls = {}, {}, {}, {}
+    for planner in cfg.run.planners:
+        bar = tqdm(total=J, desc=f"{planner:>11}", unit="period", disable=not progress)
+        done = [0]
+
+        def advance(j, bar=bar, done=done):
+            j = int(np.max(np.asarray(j)))
+            bar.update(j - done[0])
+            done[0] = j
+
+        fn = rollout_fn(cfg, robot, planner, keep_log=planner == "dmpc", keep_frames=True,
+                        progress=advance if progress else None)  # fmt: skip
+        t0 = time.perf_counter()
+        roll = jax.tree.map(np.asarray, jax.block_until_ready(fn(weights, sched)))
+        timings[planner] = time.perf_counter() - t0
+        bar.update(J - done[0])
+        bar.close()
+        rolls[planner] = roll
+        metrics[planner] = closed_loop_metrics(
+            roll, np.asarray(sched.zmp), ref, dt, push_times, cfg.scenario.mu,
+            cfg.scenario.com_height,
+        )  # fmt: skip
+        s = roll.steps
+        records[planner] = SimpleNamespace(
+            cop=s.cop, zmp_ref=np.asarray(sched.zmp), nu=s.nu, z=s.com[:, :, 2], force=s.push
+        )
+    figures = plotting.rollouts(records, dt, out_dir)
+    if "dmpc" in rolls and rolls["dmpc"].plans.log is not None:
+        plans = rolls["dmpc"].plans
+        j = int(np.ceil(push_times[0] / cfg.sim.planner_period)) + 1 if push_times else J // 2
+        j = min(j, J - 1)
+        log = jax.tree.map(lambda x: x[j], plans.log)
+        figures.append(
+            plotting.convergence(
+                log,
+                os.path.join(out_dir, "convergence.png"),
+                int(plans.iterations[j]),
+                title=f"DMPC at t = {j * cfg.sim.planner_period:.2f} s (push instant)",
+            )
+        )
+    media = []
+    for planner in ("dmpc", "zmp_preview"):
+        if planner in rolls and rolls[planner].plans.qpos is not None:
+            sub = os.path.join(out_dir, f"render_{planner}")
+            os.makedirs(sub, exist_ok=True)
+            frames = rolls[planner].plans.qpos[:: max(1, int(round(0.04 / cfg.sim.planner_period)))]
+            got = render(robot, frames, 25.0, sub)
+            media += [os.path.relpath(p, out_dir) for p in got]
+            if not got:
+                os.rmdir(sub)
+                break
+    summary = {
+        "plant_kind": "mjx",
+        "config_hash": config_hash(cfg),
+        "plant": f"{cfg.sim.robot} in MuJoCo MJX (nq {robot.model.nq}, nv {robot.model.nv}, "
+        f"{robot.idx.total_mass:.2f} kg) under the whole-body QP",
+        "duration_s": float(sched.zmp.shape[0] * dt),
+        "physics_dt": dt,
+        "planner_period": cfg.sim.planner_period,
+        "push_times_s": push_times,
+        "critical_window_s": CRITICAL_WINDOW,
+        "true_mu": cfg.scenario.mu,
+        "controller_mu": cfg.weights.mu,
+        "metrics": metrics,
+        "wall_time_s": timings,
+        "setup_time_s": time.perf_counter() - t_setup - sum(timings.values()),
+        "figures": [os.path.basename(f) for f in figures],
+        "media": media,
+        "machine": f"{platform.machine()} {os.cpu_count()} cores, jax {jax.__version__} "
+        f"{jax.default_backend()}",
+        "paper": PAPER,
+        "config": config_to_dict(cfg),
+    }
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    with open(os.path.join(out_dir, "config.toml"), "w") as f:
+        f.write(dump_toml(cfg))
+    with open(os.path.join(out_dir, "report.md"), "w") as f:
+        f.write(report(summary))
+    return summary
+
+
+def _gain(a: float, b: float) -> str:
+    return f"{100 * (1 - a / b):+.0f}%" if b > 0 else "n/a"
+
+
+KEYS = (
+    "fallen", "survival_time", "cop_rms", "cop_rms_critical", "cop_max_critical", "nu_max",
+    "nu_max_critical", "slip_time", "foot_slip_left", "foot_slip_right", "com_height_range",
+    "cop_outside_support_max", "cop_outside_support_time", "wbc_not_converged_steps",
+    "wbc_failed_steps", "planner_failed_calls", "solver_iterations_mean",
+    "solver_iterations_max", "solver_not_converged_steps", "stopped", "finite",
+)  # fmt: skip
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def report(summary: dict) -> str:
+    m = summary["metrics"]
+    rows = ["| metric | " + " | ".join(m) + " |", "|---|" + "---|" * len(m)]
+    rows += [f"| {k} | " + " | ".join(_fmt(m[p][k]) for p in m) + " |" for k in KEYS]
+    lines = [
+        "# DMPC against the baselines: the pushed walk of the iCub in MJX",
+        "",
+        f"Plant: {summary['plant']}. {summary['duration_s']:.2f} s at {summary['physics_dt']} s "
+        f"physics / whole-body control, planner every {summary['planner_period']} s; pushes "
+        f"at {summary['push_times_s']} s; critical windows {summary['critical_window_s']} s "
+        f"after each push onset; floor friction {summary['true_mu']}, controller estimate "
+        f"{summary['controller_mu']}. Machine: {summary['machine']}. Config hash "
+        f"`{summary['config_hash']}`. Lengths in m, times in s.",
+        "",
+        *rows,
+        "",
+        "## Against the paper's figures of merit",
+        "",
+    ]
+    if "dmpc" in m and "zmp_preview" in m:
+        d, z = m["dmpc"], m["zmp_preview"]
+        lines += [
+            "| claim | paper | measured here |",
+            "|---|---|---|",
+            f"| required friction (max nu), DMPC | 0.25 | {d['nu_max']:.3f} |",
+            f"| required friction (max nu), ZMP Preview Control | 0.34 | {z['nu_max']:.3f} |",
+            f"| CoP tracking better in critical intervals (RMS) | > 50% | "
+            f"{_gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
+            f"| CoP tracking better in critical intervals (max) | > 50% | "
+            f"{_gain(d['cop_max_critical'], z['cop_max_critical'])} |",
+            f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
+            f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |",
+            f"| both walk the pushed plan without falling | yes | DMPC fell: {d['fallen']}, "
+            f"ZMP preview fell: {z['fallen']} |",
+            "",
+            "The paper's nu is the friction the contact requires; the lowest floor friction at "
+            "which a walk survives (mu_min) is a sweep's result (`jaxdmpc sweep`), and max nu "
+            "bounds it from above for a controller that does not adapt.",
+            "",
+        ]
+    lines += [f"![{f}]({f})" for f in summary["figures"]]
+    if summary.get("media"):
+        lines += ["", "Snapshots and video: " + ", ".join(summary["media"])]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,55 @@
+"""Settings of the MJX simulation and the closed loop's timing (the ``[sim]`` config section)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from ..errors import ConfigError
+from .icub import DEFAULT_ROBOT
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """The MJX simulation and the closed loop's timing (static).
+
+    Attributes:
+      robot: an ``icub-models`` robot name.
+      physics_dt: physics and whole-body-controller period, s (> 0).
+      planner_period: planner period, s; a whole multiple of ``physics_dt``.
+      lift_height: swing-foot lift, m (>= 0).
+      fall_height_ratio: a fall is the CoM below this share of its nominal height, in (0, 1).
+      fall_tilt: ... or the torso tilted by more than this, rad (> 0).
+      safe_kp, safe_kd: joint PD of the safe mode, N·m/rad and N·m·s/rad.
+    """
+
+    robot: str = DEFAULT_ROBOT
+    physics_dt: float = 0.002
+    planner_period: float = 0.01
+    lift_height: float = 0.03
+    fall_height_ratio: float = 0.7
+    fall_tilt: float = 0.7
+    safe_kp: float = 100.0
+    safe_kd: float = 5.0
+
+    def __post_init__(self):
+        for name in ("physics_dt", "planner_period", "fall_tilt", "safe_kp", "safe_kd"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"sim.{name}", v, "a finite number > 0")
+        if not (isinstance(self.lift_height, int | float) and self.lift_height >= 0):
+            raise ConfigError("sim.lift_height", self.lift_height, "a height >= 0 m")
+        if not 0 < self.fall_height_ratio < 1:
+            raise ConfigError("sim.fall_height_ratio", self.fall_height_ratio, "in (0, 1)")
+        ratio = self.planner_period / self.physics_dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ConfigError(
+                "sim.planner_period",
+                self.planner_period,
+                f"a whole multiple (>= 1) of sim.physics_dt = {self.physics_dt} s",
+            )
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per planner period."""
+        return int(round(self.planner_period / self.physics_dt))

@@ -15,22 +15,28 @@ import jax
 import jax.numpy as jnp
 
 CPU_CHUNK = 16  # largest vmap width seen to complete every time on the 2-core CPU
+# The MJX closed loop factorises with LAPACK (mass matrix, MuJoCo's Newton solver, the
+# whole-body QP's KKT systems): on the CPU it is never vmapped, environments run one by one.
+MJX_CPU_CHUNK = 1
 
 
-def default_chunk(backend: str | None = None) -> int | None:
-    """CPU_CHUNK on the CPU backend, None (one vmap) elsewhere."""
-    return CPU_CHUNK if (backend or jax.default_backend()) == "cpu" else None
+def default_chunk(backend: str | None = None, cpu_chunk: int = CPU_CHUNK) -> int | None:
+    """``cpu_chunk`` on the CPU backend, None (one vmap) elsewhere."""
+    return cpu_chunk if (backend or jax.default_backend()) == "cpu" else None
 
 
 def chunked_vmap(fun, chunk: int | None):
     """``vmap(fun)`` over the leading axis, run as ``lax.map`` over chunks of ``chunk``.
 
     The batch is padded to a multiple of ``chunk`` by repeating its last element and the
-    padding is dropped from the result. ``chunk=None`` is a plain ``vmap``.
+    padding is dropped from the result. ``chunk=None`` is a plain ``vmap``; ``chunk=1`` is
+    ``lax.map`` of ``fun`` itself (no batching rule is applied).
     """
     vfun = jax.vmap(fun)
     if chunk is None:
         return vfun
+    if chunk == 1:  # no batched op at all: one instance after the other
+        return functools.wraps(fun)(lambda batch: jax.lax.map(fun, batch))
 
     @functools.wraps(fun)
     def run(batch):

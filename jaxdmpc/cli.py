@@ -3,6 +3,8 @@
 * ``jaxdmpc run [CONFIG] [--set key=value ...] [--out DIR]``: the main job on a scenario
   (default: the embedded one), see :mod:`jaxdmpc.comparison`.
 * ``jaxdmpc bench solver [--out FILE]``: DMPC against CasADi + IPOPT, and batched throughput.
+* ``jaxdmpc bench rollout [--batch-sizes B ...] [--planner P]``: closed-loop MJX steps per
+  second against plain MJX physics of the same model and batch, in the same run.
 * ``jaxdmpc plot convergence [CONFIG] [--push VX VY] [--out PNG]``: Fig. 5-6 for one state.
 * ``jaxdmpc config [CONFIG] [--set ...]``: print the resolved configuration as TOML.
 """
@@ -45,16 +47,28 @@ def _cmd_run(args) -> int:
             f"  {planner:12s} CoP RMS {1000 * m['cop_rms']:6.2f} mm  critical "
             f"{1000 * m['cop_rms_critical']:6.2f} mm  max nu {m['nu_max']:.3f}  "
             f"CoM height range {1000 * m['com_height_range']:.1f} mm"
+            + (f"  FELL at {m['fall_time']:.2f} s" if m.get("fallen") else "")
         )
     return 0
 
 
 def _cmd_bench(args) -> int:
+    if args.what == "rollout":
+        from .benchmarks import rollout
+
+        rollout.run(
+            batch_sizes=args.batch_sizes or (1, 4),
+            planner=args.planner,
+            duration=args.duration,
+            repeats=min(args.repeats, 5),
+            out=args.out or "bench_rollout.json",
+        )
+        return 0
     from .benchmarks import solver
 
     if args.what == "solver":
         solver.main(
-            out=args.out,
+            out=args.out or "bench_solver.json",
             batch_sizes=args.batch_sizes,
             repeats=args.repeats,
             ipopt=not args.no_ipopt,
@@ -113,8 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     b = sub.add_parser("bench", help="benchmarks that print a table and write JSON")
-    b.add_argument("what", choices=["solver"], help="which benchmark")
-    b.add_argument("--out", default="bench_solver.json", help="JSON file to write")
+    b.add_argument("what", choices=["solver", "rollout"], help="which benchmark")
+    b.add_argument("--out", default=None, help="JSON file to write (bench_<what>.json)")
+    b.add_argument("--planner", default="dmpc", choices=["dmpc", "zmp_preview", "linear_mpc"],
+                   help="rollout: the framework of the closed loop")  # fmt: skip
+    b.add_argument("--duration", type=float, default=0.2,
+                   help="rollout: simulated seconds per environment")  # fmt: skip
     b.add_argument(
         "--batch-sizes",
         type=int,

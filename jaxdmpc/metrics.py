@@ -79,7 +79,12 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
 
 
 def closed_loop_metrics(
-    roll, zmp_ref: np.ndarray, ref: ZMPReference, dt: float, push_times, mu_true: float,
+    roll,
+    zmp_ref: np.ndarray,
+    ref: ZMPReference,
+    dt: float,
+    push_times,
+    mu_true: float,
     com_height: float,
 ) -> dict:
     """Metrics of one MJX rollout (:class:`jaxdmpc.sim.closed_loop.Rollout`, numpy leaves).

@@ -69,13 +69,19 @@ def rollout_fn(cfg: Config, robot, planner: str, keep_log=False, keep_frames=Fal
 def render(robot, frames: np.ndarray, fps: float, out_dir: str, n_strip: int = 6) -> list[str]:
     """Snapshot strip (PNG) and MP4 of qpos ``frames`` (F, nq); [] with a notice if MuJoCo
     cannot render offscreen here."""
+    import warnings
+
     import mujoco
 
     try:
-        renderer = mujoco.Renderer(robot.model, 240, 320)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # GLFW's "no DISPLAY" warnings before the error
+            renderer = mujoco.Renderer(robot.model, 240, 320)
     except Exception as e:  # no GL backend (EGL / OSMesa) on this machine
-        print(f"note: no offscreen OpenGL for MuJoCo here ({type(e).__name__}); "
-              "snapshots and MP4 skipped (set MUJOCO_GL=egl or osmesa where available)")
+        print(
+            f"note: no offscreen OpenGL for MuJoCo here ({type(e).__name__}); "
+            "snapshots and MP4 skipped (set MUJOCO_GL=egl or osmesa where available)"
+        )
         return []
     import matplotlib.pyplot as plt
 

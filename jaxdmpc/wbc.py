@@ -295,14 +295,19 @@ def build_qp(
 
     # ---- equalities: floating-base dynamics (scaled by 1/Mg), stance soles
     unact = np.setdiff1d(np.arange(nv), act)
-    A_dyn = jnp.concatenate(
-        [meas.M[unact], -JtW[unact], jnp.zeros((unact.size, N_SLACK), dtype)], axis=1
-    ) / mass_g
+    A_dyn = (
+        jnp.concatenate(
+            [meas.M[unact], -JtW[unact], jnp.zeros((unact.size, N_SLACK), dtype)], axis=1
+        )
+        / mass_g
+    )
     b_dyn = -meas.h[unact] / mass_g
     A_rows, b_rows = [A_dyn], [b_dyn]
     for i in range(2):
-        slack = jnp.zeros((6, N_SLACK), dtype).at[:, 6 * i : 6 * i + 6].set(
-            (1.0 - m[i]) * jnp.eye(6, dtype=dtype)
+        slack = (
+            jnp.zeros((6, N_SLACK), dtype)
+            .at[:, 6 * i : 6 * i + 6]
+            .set((1.0 - m[i]) * jnp.eye(6, dtype=dtype))
         )
         A_i = jnp.concatenate([m[i] * meas.J_foot[i], jnp.zeros((6, N_FORCE), dtype), slack], 1)
         b_i = -m[i] * (meas.dJdq_foot[i] + cfg.kd_contact * meas.foot_vel[i])
@@ -341,6 +346,11 @@ def solve(
     A non-finite solution (or measurement) gives ``finite = False`` and zero outputs: the
     caller decides the safe mode (:mod:`jaxdmpc.sim.closed_loop`).
     """
+    with jax.numpy_rank_promotion("allow"):
+        return _solve(cfg, idx, meas, targets, q_posture, mu_hat)
+
+
+def _solve(cfg, idx, meas, targets, q_posture, mu_hat):
     qp, mask, F0 = build_qp(cfg, idx, meas, targets, q_posture, mu_hat)
     # qpax's own stop tests the KKT residual with the slacks floored at sqrt(eps) (3.5e-4 in
     # float32), so below that tolerance it never fires with active constraints: run
@@ -374,7 +384,9 @@ def kkt_residual(qp: QP, x, s, z, y):
     r4 = qp.A @ x - qp.b
     viol = jnp.maximum(qp.G @ x - qp.h, 0.0)
     comp = jnp.abs(jnp.maximum(s, 0.0) * jnp.maximum(z, 0.0))
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(r1)), jnp.max(jnp.abs(r4)), jnp.max(viol), jnp.max(comp)]))
+    return jnp.max(
+        jnp.stack([jnp.max(jnp.abs(r1)), jnp.max(jnp.abs(r4)), jnp.max(viol), jnp.max(comp)])
+    )
 
 
 def torques(idx: RobotIndex, meas: Measurement, qdd, f_scaled, mask, F0):

@@ -9,7 +9,33 @@ import pytest
 from jaxdmpc.cli import main
 
 
-def test_run_writes_summary_report_and_figures(tmp_path):
+def test_run_mjx_writes_summary_report_and_figures(tmp_path, capsys):
+    """The main job on the MJX iCub, shortened to 0.6 s of standing with a push."""
+    out = tmp_path / "mjx"
+    rc = main(
+        [
+            "run", "--out", str(out), "--no-progress",
+            "--set", "walk.n_steps=0",
+            "--set", "scenario.duration=0.6",
+            "--set", 'run.planners=["dmpc", "zmp_preview"]',
+            "--set", "scenario.pushes=[{t=0.2, duration=0.1, force=[0.0, 20.0, 0.0]}]",
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["plant_kind"] == "mjx" and set(s["metrics"]) == {"dmpc", "zmp_preview"}
+    for m in s["metrics"].values():
+        assert m["finite"] and not m["fallen"] and m["cop_rms"] > 0 and m["nu_max"] > 0
+        assert m["cop_max_critical"] >= m["cop_rms"]  # the push is seen
+    for f in ["report.md", "cop_x.png", "nu.png", "com_height.png", "convergence.png"]:
+        assert (out / f).stat().st_size > 0, f
+    report = (out / "report.md").read_text()
+    assert "0.34" in report and "MJX" in report
+    rendered = (out / "render_dmpc" / "snapshots.png").exists()
+    assert rendered or "no offscreen OpenGL" in capsys.readouterr().out
+
+
+def test_run_reduced_writes_summary_report_and_figures(tmp_path):
     out = tmp_path / "out"
     rc = main(
         [
@@ -17,6 +43,8 @@ def test_run_writes_summary_report_and_figures(tmp_path):
             "--out",
             str(out),
             "--no-progress",
+            "--set",
+            "run.plant=reduced",
             "--set",
             "walk.n_steps=2",
             "--set",

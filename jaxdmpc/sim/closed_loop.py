@@ -54,8 +54,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from .. import batching, gait, wbc
 from .. import dual_decomposition as dd
-from .. import gait, wbc
 from ..baselines import linear_mpc, zmp_preview
 from ..errors import ConfigError
 from ..problem import DMPCConfig, PreviewProblem, Weights
@@ -192,7 +192,9 @@ def make_schedule(
     n_sub = sim.substeps
     J = int(math.floor(duration / sim.planner_period + 1e-9))
     if J < 1:
-        raise ConfigError("scenario.duration", duration, f">= one planner period {sim.planner_period} s")
+        raise ConfigError(
+            "scenario.duration", duration, f">= one planner period {sim.planner_period} s"
+        )
     T = J * n_sub
     dt = sim.physics_dt
     t = np.arange(T + 2) * dt
@@ -249,14 +251,16 @@ class StepRecord(NamedTuple):
 class PlanRecord(NamedTuple):
     """Per planner period (leading axis J): iterations (J,) int; flags (J, 5) DMPC flags
     (converged, measured_outside_cone, nonfinite, line_search_failed, outside_cone);
-    failed (J,) bool; log: the DMPC IterationLog (J, max_iter) or None; qpos: (J, nq) the
-    configuration at each planner instant (frames for rendering) or None."""
+    failed (J,) bool; log: the DMPC IterationLog (J, max_iter) or None; qpos (J, nq), qvel
+    (J, nv): the state at each planner instant (``keep_frames``: rendering, QP checks) or
+    None."""
 
     iterations: jnp.ndarray
     flags: jnp.ndarray
     failed: jnp.ndarray
     log: dd.IterationLog | None
     qpos: jnp.ndarray | None
+    qvel: jnp.ndarray | None
 
 
 class Rollout(NamedTuple):
@@ -326,7 +330,11 @@ def initial_data(robot: Robot, mjx_model=None):
 
 
 def _finite_tree(tree):
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    leaves = [
+        jnp.all(jnp.isfinite(x))
+        for x in jax.tree.leaves(tree)
+        if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
     return jnp.all(jnp.stack(leaves))
 
 
@@ -414,7 +422,9 @@ def _rollout(
         p0, *_ = problem(meas0, seg0, 0)
         ctrl0 = dd.init_state(dmpc_cfg, p0)
     elif planner == "zmp_preview":
-        win0 = gait.preview_window(schedule.zmp_planner, 0, zmp_gains.n_preview, include_current=True)
+        win0 = gait.preview_window(
+            schedule.zmp_planner, 0, zmp_gains.n_preview, include_current=True
+        )
         ctrl0 = zmp_preview.init(meas0.com[:, :2], zmp_gains, win0)
     else:
         ctrl0 = jnp.zeros((), f32)
@@ -432,16 +442,24 @@ def _rollout(
             iters, flags = sol.iterations, jnp.stack(list(sol.flags))
             log = sol.log if keep_log else None
         elif planner == "zmp_preview":
-            win = gait.preview_window(schedule.zmp_planner, k, zmp_gains.n_preview, include_current=True)
+            win = gait.preview_window(
+                schedule.zmp_planner, k, zmp_gains.n_preview, include_current=True
+            )
             nxt, u, _ = zmp_preview.step(zmp_gains, ctrl, win)
             zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
-            seg = _Segment(ctrl.x, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32))
+            seg = _Segment(
+                ctrl.x, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
+            )
             ok = _finite_tree(nxt)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
         else:
-            u = linear_mpc.solve(dmpc_cfg.dt, c, schedule.preview[k], z_ref, lmpc_r, weights.gravity).U[0]
+            u = linear_mpc.solve(
+                dmpc_cfg.dt, c, schedule.preview[k], z_ref, lmpc_r, weights.gravity
+            ).U[0]
             zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
-            seg = _Segment(c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32))
+            seg = _Segment(
+                c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
+            )
             ok = _finite_tree(u)
         hold = _Segment(c, jnp.zeros((2,), f32), z, jnp.zeros((), f32), a, jnp.zeros((2,), f32))
         seg = jax.tree.map(lambda s, h: jnp.where(ok, s, h), seg, hold)
@@ -519,7 +537,7 @@ def _rollout(
         d, meas, ctrl, prev, status = carry
         ctrl, seg, prec = plan(ctrl, meas, prev, j)
         steps = j * n_sub + jnp.arange(n_sub)
-        qpos = d.qpos if keep_frames else None
+        frame = (d.qpos, d.qvel) if keep_frames else (None, None)
         (d, meas, _, status), recs = jax.lax.scan(physics, (d, meas, seg, status), steps)
         if progress is not None:
             jax.lax.cond(
@@ -527,11 +545,21 @@ def _rollout(
                 lambda: jax.debug.callback(progress, j + 1),
                 lambda: None,
             )
-        return (d, meas, ctrl, seg, status), (recs, prec + (qpos,))
+        return (d, meas, ctrl, seg, status), (recs, prec + frame)
 
     status0 = (jnp.zeros((), bool), jnp.zeros((), bool))
     del zero_contact
     _, (recs, precs) = jax.lax.scan(period, (d0, meas0, ctrl0, seg0, status0), jnp.arange(J))
     steps = jax.tree.map(lambda x: x.reshape((J * n_sub,) + x.shape[2:]), recs)
-    iters, flags, failed, log, qpos = precs
-    return Rollout(steps, PlanRecord(iters, flags, failed, log, qpos))
+    iters, flags, failed, log, qpos, qvel = precs
+    return Rollout(steps, PlanRecord(iters, flags, failed, log, qpos, qvel))
+
+
+def rollout_batch(fn, chunk: int | None = None):
+    """``fn(*args)`` over a leading batch axis of every argument: one ``vmap`` on
+    accelerators, one environment after the other on the CPU (``batching.MJX_CPU_CHUNK``:
+    batched LAPACK there is the deadlock of DESIGN.md). ``chunk`` overrides the choice."""
+    if chunk is None:
+        chunk = batching.default_chunk(cpu_chunk=batching.MJX_CPU_CHUNK)
+    mapped = batching.chunked_vmap(lambda args: fn(*args), chunk)
+    return lambda *args: mapped(args)

@@ -120,7 +120,7 @@ def robot_index(model: mujoco.MjModel) -> RobotIndex:
 
 
 class Measurement(NamedTuple):
-    """Measured quantities of one robot (world frame; shapes for nv = 38).
+    r"""Measured quantities of one robot (world frame; shapes for nv = 38).
 
     com: (3, 3) CoM (position, velocity, acceleration), m, m/s, m/s².
     J_com: (3, nv); dJdq_com: (3,) :math:`\dot J_c \dot q`.
@@ -221,7 +221,7 @@ def contact_forces(idx: RobotIndex, d):
 
 
 def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
-    """The :class:`Measurement` of ``d`` (after ``fwd_position`` and ``fwd_velocity``).
+    r"""The :class:`Measurement` of ``d`` (after ``fwd_position`` and ``fwd_velocity``).
 
     ``qacc_prev`` (nv,) is the last physics step's joint acceleration, from which the CoM
     acceleration :math:`J_c\ddot q + \dot J_c\dot q` is estimated.

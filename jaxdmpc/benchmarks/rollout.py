@@ -1,0 +1,139 @@
+"""``jaxdmpc bench rollout``: closed-loop steps per second against plain MJX physics.
+
+For each batch size B, in the same process and on the same device:
+
+* **closed loop**: B walking iCubs (pushed, each with its own push amplitude) under one
+  planner's framework, ``rollout`` of :mod:`jaxdmpc.sim.closed_loop` (whole-body QP every
+  physics step, planner every planner period), ``T`` physics steps;
+* **plain physics**: the same model, the same B, ``T`` calls of ``mjx.step`` in a
+  ``lax.scan`` with the standing pose's torques held (no controller).
+
+Both batches go through :func:`jaxdmpc.sim.closed_loop.rollout_batch` (one ``vmap`` on an
+accelerator; one environment after another on the CPU, the deadlock guard). Each is compiled
+first (compile time reported apart), then timed over ``repeats`` calls; steps per second
+count physics steps of all environments. XLA's cost analysis of each compiled program gives
+FLOPs and bytes accessed per environment-step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import gait, wbc
+from ..baselines import zmp_preview
+from ..problem import DMPCConfig, default_weights
+from ..sim import closed_loop as cl
+
+
+def _cost(compiled) -> dict:
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, list | tuple) else ca
+        return {"flops": float(ca.get("flops", float("nan"))),
+                "bytes": float(ca.get("bytes accessed", float("nan")))}  # fmt: skip
+    except Exception:  # cost analysis is optional per backend
+        return {"flops": float("nan"), "bytes": float("nan")}
+
+
+def _time(fn, args, repeats: int):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))  # warm-up
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, t_compile, _cost(compiled)
+
+
+def run(
+    batch_sizes=(1, 4),
+    planner: str = "dmpc",
+    duration: float = 0.2,
+    repeats: int = 2,
+    out: str | None = None,
+) -> dict:
+    """Run the benchmark; return (and write to ``out``) the table as a dict."""
+    sim = cl.SimConfig()
+    dm = DMPCConfig()
+    z_c = 0.53
+    robot = cl.make_robot(sim, z_c)
+    plan = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.1)
+    sched = cl.make_schedule(plan, sim, dm, robot, duration, (), 1.0)
+    T = int(sched.zmp.shape[0])
+    w = default_weights(jnp.float32)
+    gains = zmp_preview.design(sim.planner_period, z_c, 100, 1.0, 1e-6)
+
+    def closed(s):
+        r = cl.rollout(planner, robot, sim, wbc.WBCConfig(), dm, w, s, z_c, zmp_gains=gains)
+        return r.steps.com[-1], r.steps.fallen[-1]
+
+    from mujoco import mjx
+
+    d0 = cl.initial_data(robot)
+    hold = jnp.zeros((robot.model.nu,), jnp.float32)
+
+    def plain(qpos):
+        def step(d, _):
+            with jax.numpy_rank_promotion("allow"):
+                return mjx.step(robot.mjx_model, d.replace(ctrl=hold)), None
+
+        d, _ = jax.lax.scan(step, d0.replace(qpos=qpos), None, length=T)
+        return d.qpos
+
+    rows = []
+    for B in batch_sizes:
+        amp = jnp.linspace(0.0, 20.0, B, dtype=jnp.float32)
+        batch = jax.tree.map(lambda x, B=B: jnp.broadcast_to(x, (B,) + x.shape), sched)
+        batch = batch._replace(push=amp[:, None, None] * jnp.asarray([0.0, 1.0, 0.0])[None, None])
+        qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
+        t_cl, c_cl, cost_cl = _time(cl.rollout_batch(closed), (batch,), repeats)
+        t_ph, c_ph, cost_ph = _time(cl.rollout_batch(plain), (qpos,), repeats)
+        row = {
+            "batch": B,
+            "steps": T,
+            "closed_loop_steps_per_s": B * T / t_cl,
+            "physics_steps_per_s": B * T / t_ph,
+            "ratio_closed_over_physics": t_ph / t_cl,
+            "closed_loop_s": t_cl,
+            "physics_s": t_ph,
+            "compile_closed_loop_s": c_cl,
+            "compile_physics_s": c_ph,
+            "closed_loop_flops_per_env_step": cost_cl["flops"] / (B * T),
+            "closed_loop_bytes_per_env_step": cost_cl["bytes"] / (B * T),
+            "physics_flops_per_env_step": cost_ph["flops"] / (B * T),
+            "physics_bytes_per_env_step": cost_ph["bytes"] / (B * T),
+        }
+        rows.append(row)
+        print(
+            f"B={B:6d}  closed loop {row['closed_loop_steps_per_s']:10.1f} steps/s   "
+            f"physics {row['physics_steps_per_s']:10.1f} steps/s   ratio "
+            f"{row['ratio_closed_over_physics']:.3f}   (compile {c_cl:.0f} s / {c_ph:.0f} s)",
+            flush=True,
+        )
+    dev = jax.devices()[0]
+    result = {
+        "benchmark": "rollout",
+        "planner": planner,
+        "physics_dt": sim.physics_dt,
+        "planner_period": sim.planner_period,
+        "device": getattr(dev, "device_kind", str(dev)),
+        "backend": jax.default_backend(),
+        "machine": f"{platform.machine()} {os.cpu_count()} cores",
+        "jax": jax.__version__,
+        "rows": rows,
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    if out:
+        with open(out, "w") as f:
+            json.dump(result, f, indent=2)
+    return result

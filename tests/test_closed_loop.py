@@ -1,0 +1,242 @@
+"""The MJX iCub closed loop: measurement vs MuJoCo C, the whole-body QP vs quadprog, standing,
+push rejection and walking under each framework, NaN safe modes, a 64-environment CPU batch.
+
+All scenarios of a planner share one compiled rollout (same duration, so same shapes): the
+compile (~30 s a planner on the 2-core CPU) is paid once per planner.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from jaxdmpc import gait, wbc
+from jaxdmpc.baselines import zmp_preview
+from jaxdmpc.config import Push
+from jaxdmpc.metrics import closed_loop_metrics
+from jaxdmpc.problem import DMPCConfig, default_weights
+from jaxdmpc.sim import closed_loop as cl
+from jaxdmpc.sim import measure
+
+DURATION = 2.4  # s, every scenario below (one compile per planner)
+Z_C = 0.53
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+# Jacobians in float32 MJX against MuJoCo C in float64: entries are O(1) m/rad, float32
+# accumulates ~1e-6 relative over the 33 bodies; 1e-4 leaves a margin.
+JAC_TOL = 1e-4
+# QP: float32 interior point (12 iterations) against quadprog's float64 active set, on
+# variables scaled to O(1): 2e-3 absolute (measured 1e-5 standing, a few 1e-4 in swing).
+QP_TOL = 2e-3
+# Corner forces are fixed only by their regulariser (w_force / w_com = 1e-3 in the scaled
+# cost) once the wrench is: a stationarity residual of 1e-5 moves them by up to ~1e-2 of
+# F0 = Mg/8 = 40.5 N. 3e-2 F0 = 1.2 N.
+FORCE_TOL = 3e-2
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return cl.make_robot(cl.SimConfig(), Z_C)
+
+
+def _schedule(robot, plan, pushes=()):
+    return cl.make_schedule(plan, cl.SimConfig(), DMPCConfig(), robot, DURATION, pushes, 1.0)
+
+
+STAND = gait.WalkPlan(step_width=0.15, n_steps=0, initial_double_support=DURATION,
+                      final_double_support=0.0)  # fmt: skip
+WALK = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.4,
+                     final_double_support=0.4)  # fmt: skip
+
+
+@functools.cache
+def _rollout_fn(robot, planner):
+    sim = cl.SimConfig()
+    gains = zmp_preview.design(sim.planner_period, Z_C, 100, 1.0, 1e-6)
+    return jax.jit(
+        lambda w, s: cl.rollout(
+            planner,
+            robot,
+            sim,
+            wbc.WBCConfig(),
+            DMPCConfig(),
+            w,
+            s,
+            Z_C,
+            zmp_gains=gains,
+            keep_frames=True,
+        )  # fmt: skip
+    )
+
+
+def _run(robot, planner, schedule, weights=None):
+    w = default_weights(jnp.float32) if weights is None else weights
+    roll = jax.tree.map(np.asarray, _rollout_fn(robot, planner)(w, schedule))
+    ref = gait.sample(STAND, np.arange(schedule.zmp.shape[0]) * 0.002)
+    m = closed_loop_metrics(roll, np.asarray(schedule.zmp), ref, 0.002, [], 0.5, Z_C)
+    return roll, m
+
+
+# ----------------------------------------------------------------------------- measurement
+def test_measurement_matches_mujoco_c(robot):
+    """CoM, CoM Jacobian, sole Jacobians and Jdot qdot against mj_jacSubtreeCom / mj_jac /
+    mj_jacDot at a random configuration and velocity."""
+    m = robot.model
+    rng = np.random.default_rng(0)
+    d = mujoco.MjData(m)
+    d.qpos[:] = robot.qpos0
+    d.qpos[7:] += 0.1 * rng.standard_normal(m.nq - 7)
+    d.qvel[:] = 0.5 * rng.standard_normal(m.nv)
+    mujoco.mj_forward(m, d)
+    with jax.numpy_rank_promotion("allow"):
+        dx = mjx.put_data(m, d)
+        dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
+        meas = measure.measure(robot.idx, dx, dx.qacc)
+    jc = np.zeros((3, m.nv))
+    mujoco.mj_jacSubtreeCom(m, d, jc, 0)
+    np.testing.assert_allclose(meas.com[0], d.subtree_com[0], atol=JAC_TOL)
+    np.testing.assert_allclose(meas.J_com, jc, atol=JAC_TOL)
+    for i, g in enumerate(robot.idx.sole_geoms):
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jac(m, d, jp, jr, d.geom_xpos[g], m.geom_bodyid[g])
+        np.testing.assert_allclose(meas.J_foot[i, :3], jp, atol=JAC_TOL)
+        np.testing.assert_allclose(meas.J_foot[i, 3:], jr, atol=JAC_TOL)
+        jpd, jrd = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacDot(m, d, jpd, jrd, d.geom_xpos[g], m.geom_bodyid[g])
+        np.testing.assert_allclose(meas.dJdq_foot[i], np.concatenate([jpd, jrd]) @ d.qvel,
+                                   atol=10 * JAC_TOL, rtol=1e-3)  # fmt: skip
+    assert meas.M.shape == (m.nv, m.nv)
+
+
+# ----------------------------------------------------------------------------- rollouts
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_stands_two_seconds(robot, planner):
+    roll, m = _run(robot, planner, _schedule(robot, STAND))
+    assert not m["fallen"] and not m["stopped"] and m["finite"]
+    assert m["wbc_failed_steps"] == 0
+    com = roll.steps.com[:, 0]
+    assert np.all(np.abs(com[:, 2] - Z_C) < 0.01)  # height within 1 cm
+    # the CoM moves over the middle of the feet (it starts 26 mm behind it; the DMPC, whose
+    # first 0.25 s of preview penalise the horizontal acceleration through h^s, is the slowest:
+    # 11 mm left after 2.4 s)
+    assert np.linalg.norm(com[-1, :2]) < 0.015
+    assert m["foot_slip_left"] < 5e-3 and m["foot_slip_right"] < 5e-3
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_rejects_a_small_push(robot, planner):
+    push = (Push(t=0.8, duration=0.1, force=(15.0, 15.0, 0.0)),)
+    roll, m = _run(robot, planner, _schedule(robot, STAND, push))
+    assert not m["fallen"] and m["finite"]
+    com = roll.steps.com[:, 0]
+    k_push = int(0.8 / 0.002)
+    moved = np.max(np.linalg.norm(com[k_push:, :2] - com[k_push - 1, :2], axis=-1))
+    assert moved > 1e-3  # the push did something
+    assert np.linalg.norm(com[-1, :2]) < 0.015  # and it was rejected
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_walks_two_steps(robot, planner):
+    sch = _schedule(robot, WALK)
+    roll, m = _run(robot, planner, sch)
+    assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
+    com = roll.steps.com[:, 0]
+    assert com[-1, 0] > 0.6 * WALK.step_length  # it went forward
+    feet = np.asarray(roll.steps.contact)
+    assert (~feet[:, 0]).any() and (~feet[:, 1]).any()  # each foot left the floor
+
+
+def test_nan_in_the_controller_is_caught(robot):
+    """NaN swing references make the QP non-finite for those steps: flagged, safe mode (joint
+    PD), the robot keeps standing; a NaN friction estimate fails the planner: flagged, the
+    reference holds."""
+    sch = _schedule(robot, STAND)
+    swing = np.asarray(sch.swing).copy()
+    swing[500:505] = np.nan
+    roll, m = _run(robot, "dmpc", sch._replace(swing=jnp.asarray(swing)))
+    assert m["wbc_failed_steps"] == 5 and not m["fallen"] and m["finite"]
+    assert np.all(np.isfinite(roll.steps.tau))
+    w = default_weights(jnp.float32, mu=jnp.float32(np.nan))
+    roll, m = _run(robot, "zmp_preview", sch, weights=w)  # NaN mu: NaN cones in the QP
+    assert m["wbc_failed_steps"] > 0 and m["finite"] and not m["stopped"]
+
+
+def test_qp_matches_quadprog_on_rollout_states(robot):
+    """QPs rebuilt from walking states (double and single support) solved by qpax and by
+    quadprog (float64 active set)."""
+    sch = _schedule(robot, WALK)
+    roll, _ = _run(robot, "zmp_preview", sch)
+    idx = robot.idx
+    cfg = wbc.WBCConfig()
+    n_sub = cl.SimConfig().substeps
+    checked = 0
+    for j in (10, 60, 100, 140, 200):  # 0.1 s DS, 0.6 s SS (left stance), 1.0, 1.4, 2.0 s
+        k = j * n_sub
+        d = mujoco.MjData(robot.model)
+        d.qpos[:], d.qvel[:] = roll.plans.qpos[j], roll.plans.qvel[j]
+        with jax.numpy_rank_promotion("allow"):
+            dx = mjx.put_data(robot.model, d)
+            dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
+            meas = measure.measure(idx, dx, dx.qacc)
+        # in_contact from the rollout's contact record (forces are not in the rebuilt data)
+        meas = meas._replace(in_contact=jnp.asarray(roll.steps.contact[k] | True))
+        com_ref = np.asarray(meas.com).copy()
+        com_ref[0, :2] += 0.01
+        tgt = wbc.Targets(
+            com=jnp.asarray(com_ref, jnp.float32),
+            torso=jnp.zeros((3, 3), jnp.float32),
+            torso_weight=jnp.float32(0.0),
+            stance=sch.stance[k],
+            swing=sch.swing[k],
+            com_gains=jnp.asarray([[50.0] * 3, [14.0] * 3], jnp.float32),
+            torso_nominal=jnp.asarray(robot.torso_nominal, jnp.float32),
+            foot_nominal=jnp.asarray(robot.foot_nominal, jnp.float32),
+        )
+        q_post = jnp.asarray(robot.q_posture, jnp.float32)
+        with jax.numpy_rank_promotion("allow"):
+            qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, 0.5)
+            res = wbc.solve(cfg, idx, meas, tgt, q_post, 0.5)
+        x_ref = wbc.solve_reference(qp)
+        x = np.concatenate([np.asarray(res.qdd), np.zeros(qp.Q.shape[0] - idx.nv)])
+        assert bool(res.converged) and bool(res.finite)
+        np.testing.assert_allclose(x[: idx.nv], x_ref[: idx.nv], atol=QP_TOL * 10, rtol=QP_TOL)
+        f_ref = x_ref[idx.nv : idx.nv + 24].reshape(2, 4, 3) * (idx.total_mass * 9.81 / 8)
+        f_ref = f_ref * np.asarray(mask)[:, None, None]
+        F0 = idx.total_mass * 9.81 / 8
+        np.testing.assert_allclose(np.asarray(res.force), f_ref, atol=FORCE_TOL * F0)
+        # the wrench the forces exert (what the dynamics see) agrees much closer
+        np.testing.assert_allclose(
+            np.asarray(res.force).sum((0, 1)), f_ref.sum((0, 1)), atol=QP_TOL * F0
+        )
+        checked += int(np.asarray(mask).sum() == 1)
+    assert checked >= 1  # at least one single-support QP
+
+
+@pytest.mark.timeout(420)
+def test_batch_of_64_on_cpu_completes(robot):
+    """64 environments (two floor frictions, two push amplitudes) through the CPU guard of
+    rollout_batch: one after the other, never a batched LAPACK call (DESIGN.md deadlock)."""
+    sim = cl.SimConfig()
+    sch = cl.make_schedule(STAND, sim, DMPCConfig(), robot, 0.05, (), 1.0)
+    n = 64
+    batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), sch)
+    push = np.zeros((n,) + sch.push.shape, np.float32)
+    push[::2, :, 1] = 10.0
+    batch = batch._replace(push=jnp.asarray(push))
+    w = default_weights(jnp.float32)
+    gains = zmp_preview.design(sim.planner_period, Z_C, 100, 1.0, 1e-6)
+
+    def one(s):
+        return cl.rollout("zmp_preview", robot, sim, wbc.WBCConfig(), DMPCConfig(), w, s, Z_C,
+                          zmp_gains=gains).steps.com  # fmt: skip
+
+    out = jax.jit(cl.rollout_batch(one))(batch)
+    out = np.asarray(out)
+    assert out.shape == (n, 25, 3, 3) and np.isfinite(out).all()
+    assert not np.allclose(out[0], out[1])  # pushed and unpushed environments differ
+    np.testing.assert_allclose(out[0], out[2], atol=1e-6)  # same inputs, same result

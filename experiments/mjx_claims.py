@@ -17,6 +17,7 @@ unpushed. Prints a table and writes experiments/results/mjx_claims.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -63,9 +64,7 @@ def main(argv=None):
         runs = [("zmp_preview", "zmp_preview", {}), ("linear_mpc", "linear_mpc", {})]
         runs += [("dmpc", name, kw) for name, kw in VARIANTS.items()]
         for planner, name, kw in runs:
-            fields = {f: getattr(cfg.weights, f) for f in cfg.weights.__dataclass_fields__}
-            fields.update(kw)
-            w = type(cfg.weights)(**fields).to_weights(jnp.float32)
+            w = dataclasses.replace(cfg.weights, **kw).to_weights(jnp.float32)
             t0 = time.perf_counter()
             roll = jax.tree.map(np.asarray, jax.block_until_ready(fns[planner](w, sched)))
             m = closed_loop_metrics(roll, np.asarray(sched.zmp), ref, dt, push_times,

@@ -1,4 +1,4 @@
-"""Command line: ``jaxdmpc run | bench | plot | config``.
+"""Command line: ``jaxdmpc run | sweep | bench | plot | config``.
 
 * ``jaxdmpc run [CONFIG] [--set key=value ...] [--out DIR]``: the main job on a scenario
   (default: the embedded one), see :mod:`jaxdmpc.comparison`.
@@ -77,7 +77,32 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from .sweep import load_sweep, run_sweep
+
+    sw = load_sweep(args.sweep, args.overrides)
+    summary = run_sweep(sw, args.out or os.path.join("sweeps", sw.name), resume=args.resume,
+                        progress=not args.no_progress)  # fmt: skip
+    out = args.out or os.path.join("sweeps", sw.name)
+    print(f"wrote {out}/results.csv, summary.json, report.md: {summary['rollouts']} rollouts, "
+          f"{summary['rollouts_per_s']:.3g} rollouts/s")  # fmt: skip
+    if summary.get("mu_min"):
+        for planner, d in summary["mu_min"].items():
+            print(f"  mu_min {planner:12s} " + "  ".join(f"amp {a}: {v}" for a, v in d.items()))
+    return 0
+
+
 def _cmd_plot(args) -> int:
+    if args.what != "convergence":
+        from .sweep_report import plot
+
+        if not os.path.isfile(os.path.join(args.what, "results.csv")):
+            from .errors import ConfigError
+
+            raise ConfigError("plot", args.what, "'convergence' or a sweep folder with results.csv")
+        for path in plot(args.what):
+            print(f"wrote {path}")
+        return 0
     import jax.numpy as jnp
     import numpy as np
 
@@ -152,7 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("plot", help="figures")
-    p.add_argument("what", choices=["convergence"], help="Fig. 5-6 for one state")
+    p.add_argument(
+        "what", help="'convergence' (Fig. 5-6 for one state) or a sweep output folder to redraw"
+    )
     _add_config_args(p)
     p.add_argument("--time", type=float, default=2.0, help="walk time of the state, s")
     p.add_argument(
@@ -165,6 +192,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="convergence.png", help="PNG to write")
     p.set_defaults(func=_cmd_plot)
+
+    w = sub.add_parser("sweep", help="a robustness sweep (grid of pushed walks), resumable")
+    w.add_argument("sweep", help="sweep TOML file (configs/sweeps/)")
+    w.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a key of the base scenario (repeatable)")  # fmt: skip
+    w.add_argument("--out", default=None, help="output folder (default sweeps/<name>)")
+    w.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    w.add_argument("--no-progress", action="store_true", help="no progress bar")
+    w.set_defaults(func=_cmd_sweep)
 
     c = sub.add_parser("config", help="print the resolved configuration")
     _add_config_args(c)

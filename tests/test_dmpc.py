@@ -69,7 +69,7 @@ def test_paper_convergence_claim_nominal():
 def test_full_problem_9_is_close_to_sequential_split():
     """(11) is 'not strictly equivalent' to (9); the gap is small when H^t is a refinement.
 
-    Measured on lateral_0.3: 4-5 % with Omega_z = (3, 1, 0.05), 11.8 % with the stiffer
+    Measured on lateral_0.3: under 5 % with Omega_z = (3, 1, 0.05), 11.8 % with the stiffer
     (30, 10, 0.5) of the closed loop (the height can no longer absorb what the torso stage
     would); the bound says "the same order", 15 %.
     """

@@ -132,11 +132,11 @@ def make_robot(cfg: SimConfig, com_height: float, mu: float = 0.5) -> Robot:
     from mujoco import mjx
 
     model = icub.build_icub(cfg.robot, friction=mu, timestep=cfg.physics_dt)
+    idx = measure.robot_index(model)
     q0 = standing_pose(model, com_height)
     d = mujoco.MjData(model)
     d.qpos[:] = q0
     mujoco.mj_forward(model, d)
-    idx = measure.robot_index(model)
     return Robot(
         model=model,
         mjx_model=mjx.put_model(model),

@@ -1,0 +1,574 @@
+"""Robustness sweeps: grids over friction, pushes and horizons of the MJX pushed walk.
+
+A sweep file (TOML, ``configs/sweeps/``) has two tables::
+
+    [sweep]
+    name = "paper_mu_push"
+    base = ""                       # scenario config (path relative to this file; "" = default)
+    planners = ["dmpc", "zmp_preview"]
+    chunk = 0                       # rollouts per chunk; 0 = automatic
+    set = ["scenario.duration=4.0"] # overrides of the base scenario, as --set
+
+    [axes]
+    mu = {start = 0.15, stop = 0.6, num = 10}        # a range
+    push_amplitude = [0.0, 1.0, 2.0]                  # a list
+    push_direction = {distribution = "uniform", low = 0.0, high = 360.0, samples = 4}
+
+Axes (``AXES``): array axes are ``vmap``-ed inside one compiled rollout, the true floor
+friction ``mu``, the controller's estimate ``mu_hat``, ``push_amplitude`` (factor on every
+push), ``push_direction`` (deg, rotates every push's horizontal force), ``push_time`` (s,
+added to every push's start) and ``seed`` (draws of the random axes); static axes form groups
+that each compile once: ``planner`` and the horizons ``n_b``, ``n_s``, ``n_t`` (steps). The
+grid is the Cartesian product of all axes; a random axis contributes its ``samples`` draws
+(``numpy.random.default_rng(run.seed)``).
+
+Execution (:func:`run_sweep`): per group, chunks of rollouts sharded over every device JAX
+sees (``jax.shard_map`` over a 1-D ``batch`` mesh; inside a device, ``rollout_batch``: one
+``vmap`` on accelerators, environments one by one on the CPU). After every chunk the metrics
+of all rollouts done so far are checkpointed with orbax (``DIR/checkpoints``), with the
+sweep's canonical text and a SHA-256 of the results: ``--resume`` continues from the last
+complete chunk (a chunk killed midway is recomputed, so a resumed sweep equals an
+uninterrupted one), refuses a checkpoint of another sweep (saying which keys differ) and
+reports a corrupt or partial one. Results: ``DIR/results.csv`` (one row per rollout, every
+parameter and metric; ``results.parquet`` too if pyarrow is importable), ``summary.json``,
+figures and ``report.md`` (:mod:`jaxdmpc.sweep_report`).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import time
+import tomllib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from .config import Config, config_to_dict, dump_toml, load_config
+from .errors import ConfigError, JaxdmpcError
+from .metrics import closed_loop_metrics
+
+ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time", "seed")
+STATIC_AXES = ("planner", "n_b", "n_s", "n_t")
+AXES = STATIC_AXES + ARRAY_AXES
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+SLIP_LIMIT = 0.02  # m: a sole sliding more than this while loaded is a slip (unpushed: ~8 mm)
+METRICS = (
+    "fallen",
+    "survival_time",
+    "stopped",
+    "cop_rms",
+    "cop_max",
+    "cop_rms_critical",
+    "cop_max_critical",
+    "nu_max",
+    "nu_max_critical",
+    "slip_time",
+    "foot_slip_left",
+    "foot_slip_right",
+    "com_height_min",
+    "com_height_max",
+    "com_height_range",
+    "cop_outside_support_max",
+    "cop_outside_support_time",
+    "wbc_not_converged_steps",
+    "wbc_failed_steps",
+    "planner_failed_calls",
+    "solver_iterations_mean",
+    "solver_iterations_max",
+    "solver_not_converged_steps",
+    "solver_nonfinite_steps",
+    "finite",
+)
+
+
+class SweepError(JaxdmpcError):
+    """A checkpoint that cannot be used (another sweep's, corrupt or partial)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """A parsed sweep: the base scenario, the planners, the axes' values, the chunk size."""
+
+    name: str
+    base: Config
+    axes: dict[str, tuple]
+    chunk: int
+    text: str  # canonical text: base scenario TOML + axes, what the checkpoints are tied to
+
+    @property
+    def hash(self) -> str:
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+
+def _values(name: str, spec: Any, rng: np.random.Generator) -> tuple:
+    field = f"axes.{name}"
+    if isinstance(spec, list):
+        if not spec:
+            raise ConfigError(field, spec, "a non-empty list, a range or a distribution")
+        vals = tuple(spec)
+    elif isinstance(spec, dict):
+        if "distribution" in spec:
+            keys = {"distribution", "low", "high", "samples"}
+            if set(spec) != keys or spec["distribution"] != "uniform":
+                raise ConfigError(field, spec, "{distribution = 'uniform', low, high, samples}")
+            n = spec["samples"]
+            if not (isinstance(n, int) and n >= 1):
+                raise ConfigError(f"{field}.samples", n, "an integer >= 1")
+            lo, hi = float(spec["low"]), float(spec["high"])
+            if not hi >= lo:
+                raise ConfigError(f"{field}.high", hi, f">= low = {lo}")
+            vals = tuple(float(v) for v in rng.uniform(lo, hi, n))
+        else:
+            if set(spec) != {"start", "stop", "num"}:
+                raise ConfigError(field, spec, "{start, stop, num} (a range) or a distribution")
+            n = spec["num"]
+            if not (isinstance(n, int) and n >= 1):
+                raise ConfigError(f"{field}.num", n, "an integer >= 1 (an empty range)")
+            a, b = float(spec["start"]), float(spec["stop"])
+            if n > 1 and not b > a:
+                raise ConfigError(f"{field}.stop", b, f"> start = {a} (an empty range)")
+            vals = tuple(float(v) for v in np.linspace(a, b, n))
+    else:
+        raise ConfigError(field, spec, "a non-empty list, a range or a distribution")
+    return vals
+
+
+def _check_axis(name: str, vals: tuple, base: Config) -> tuple:
+    field = f"axes.{name}"
+    if name == "planner":
+        bad = [v for v in vals if v not in PLANNERS]
+        if bad or len(set(vals)) != len(vals):
+            raise ConfigError(field, list(vals), f"distinct names among {list(PLANNERS)}")
+        return vals
+    if name in ("n_b", "n_s", "n_t", "seed"):
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+            raise ConfigError(field, list(vals), "integers")
+        if name == "seed":
+            return vals
+        N = base.dmpc.n_preview
+        bad = [v for v in vals if not 1 <= v <= N]
+        if bad:
+            raise ConfigError(field, bad[0], f"a horizon in [1, dmpc.n_preview = {N}] steps")
+        return vals
+    if not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in vals
+    ):
+        raise ConfigError(field, list(vals), "finite numbers")
+    vals = tuple(float(v) for v in vals)
+    if name in ("mu", "mu_hat") and min(vals) <= 0:
+        raise ConfigError(field, min(vals), "friction coefficients > 0")
+    if name == "push_amplitude" and min(vals) < 0:
+        raise ConfigError(field, min(vals), "amplitudes >= 0")
+    return vals
+
+
+def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str = ".") -> Sweep:
+    """Parse a sweep's TOML text (see the module docstring); ``overrides`` apply to the base."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(source, str(e), "valid TOML") from e
+    for key in data:
+        if key not in ("sweep", "axes"):
+            raise ConfigError(key, data[key], "one of ['sweep', 'axes']")
+    sw = data.get("sweep", {})
+    allowed = {"name", "base", "planners", "chunk", "set"}
+    for key in sw:
+        if key not in allowed:
+            raise ConfigError(f"sweep.{key}", sw[key], f"one of {sorted(allowed)}")
+    base_path = sw.get("base", "")
+    sets = list(sw.get("set", [])) + list(overrides)
+    path = os.path.join(base_dir, base_path) if base_path else None
+    base = load_config(path, sets)
+    chunk = sw.get("chunk", 0)
+    if not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 0):
+        raise ConfigError("sweep.chunk", chunk, "an integer >= 0 (0: automatic)")
+    raw_axes = dict(data.get("axes", {}))
+    if "planners" in sw and "planner" in raw_axes:
+        raise ConfigError("sweep.planners", sw["planners"], "absent when axes.planner is given")
+    raw_axes.setdefault("planner", sw.get("planners", list(base.run.planners)))
+    rng = np.random.default_rng(base.run.seed)
+    axes = {}
+    for name in AXES:  # a fixed order: static (group) axes first
+        if name in raw_axes:
+            axes[name] = _check_axis(name, _values(name, raw_axes[name], rng), base)
+    for name in raw_axes:
+        if name not in AXES:
+            raise ConfigError(f"axes.{name}", raw_axes[name], f"one of {list(AXES)}")
+    name = sw.get("name", "sweep")
+    canon = (
+        dump_toml(base) + "\n# axes\n" + json.dumps(axes, sort_keys=True) + f"\n# chunk {chunk}\n"
+    )
+    return Sweep(name=name, base=base, axes=axes, chunk=chunk, text=canon)
+
+
+def load_sweep(path: str, overrides=()) -> Sweep:
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except OSError as e:
+        raise ConfigError("sweep", path, f"a readable sweep TOML file ({e})") from e
+    return loads_sweep(text, source=path, overrides=overrides, base_dir=os.path.dirname(path))
+
+
+def grid(sw: Sweep) -> list[dict]:
+    """Every rollout's parameters (the Cartesian product, static axes outermost)."""
+    names = list(sw.axes)
+    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*sw.axes.values())]
+
+
+# ----------------------------------------------------------------------------- execution
+def _push_forces(cfg: Config, t: np.ndarray, row: dict) -> np.ndarray:
+    from .sim.closed_loop import push_profile
+
+    amp = row.get("push_amplitude", cfg.scenario.push_amplitude)
+    ang = math.radians(row.get("push_direction", 0.0))
+    shift = row.get("push_time", 0.0)
+    rot = np.array(
+        [[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1]]
+    )
+    pushes = [
+        dataclasses.replace(p, t=p.t + shift, force=tuple(rot @ np.asarray(p.force)))
+        for p in cfg.scenario.pushes
+    ]
+    return push_profile(t, pushes, amp)
+
+
+def _group_config(sw: Sweep, row: dict) -> tuple[Config, str]:
+    cfg = sw.base
+    kw = {k: row[k] for k in ("n_b", "n_s", "n_t") if k in row}
+    if kw:
+        cfg = dataclasses.replace(cfg, dmpc=dataclasses.replace(cfg.dmpc, **kw))
+    return cfg, row["planner"]
+
+
+def auto_chunk(n_devices: int) -> int:
+    """Rollouts per chunk: 4 per device on the CPU (checkpoints every few seconds of work),
+    1024 per accelerator (fills an H100 at ~0.1 GB per walking rollout)."""
+    per = 4 if jax.default_backend() == "cpu" else 1024
+    return per * n_devices
+
+
+class _Slim(dict):
+    __getattr__ = dict.__getitem__
+
+
+def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times, mu_true) -> list[dict]:
+    rows = []
+    for i in range(n):
+        o = jax.tree.map(lambda x, i=i: x[i], out)
+        steps = _Slim(
+            cop=o["cop"],
+            nu=o["nu"],
+            com=o["com"],
+            foot_force=o["foot_force"],
+            foot_vel=o["foot_vel"],
+            fallen=o["fallen"],
+            stopped=o["stopped"],
+            wbc_converged=o["wbc_converged"],
+            wbc_failed=o["wbc_failed"],
+        )
+        plans = _Slim(iterations=o["iterations"], flags=o["flags"], failed=o["plan_failed"])
+        m = closed_loop_metrics(
+            _Slim(steps=steps, plans=plans),
+            zmp,
+            ref,
+            cfg.sim.physics_dt,
+            push_times[i],
+            mu_true[i],
+            cfg.scenario.com_height,
+        )
+        rows.append(m)
+    return rows
+
+
+def _make_group_fn(cfg: Config, planner: str, robot, mesh):
+    from .baselines import zmp_preview
+    from .sim import closed_loop as cl
+
+    gains = None
+    if planner == "zmp_preview":
+        gains = zmp_preview.design(
+            cfg.sim.planner_period,
+            cfg.scenario.com_height,
+            cfg.zmp_preview.n_preview(cfg.sim.planner_period),
+            cfg.zmp_preview.q_e,
+            cfg.zmp_preview.r,
+        )
+    lmpc_r = cfg.zmp_preview.r / cfg.zmp_preview.q_e
+    base_w = cfg.weights.to_weights(jnp.float32)
+
+    def one(mu, mu_hat, push, schedule):
+        m = robot.mjx_model
+        gid = robot.model.geom("floor").id
+        m = m.tree_replace({"geom_friction": m.geom_friction.at[gid, 0].set(mu)})
+        w = base_w._replace(mu=mu_hat)
+        r = cl.rollout(
+            planner,
+            robot,
+            cfg.sim,
+            cfg.wbc,
+            cfg.dmpc,
+            w,
+            schedule._replace(push=push),
+            cfg.scenario.com_height,
+            mjx_model=m,
+            zmp_gains=gains,
+            lmpc_r=lmpc_r,
+        )
+        s, p = r.steps, r.plans
+        return {
+            "cop": s.cop,
+            "nu": s.nu,
+            "com": s.com[:, :1, :],
+            "foot_force": s.foot_force,
+            "foot_vel": s.foot_vel,
+            "fallen": s.fallen,
+            "stopped": s.stopped,
+            "wbc_converged": s.wbc_converged,
+            "wbc_failed": s.wbc_failed,
+            "iterations": p.iterations,
+            "flags": p.flags,
+            "plan_failed": p.failed,
+        }
+
+    def local(mu, mu_hat, push, schedule):
+        return cl.rollout_batch(lambda a, b, c: one(a, b, c, schedule))(mu, mu_hat, push)
+
+    from jax.sharding import PartitionSpec as P
+
+    def sharded(mu, mu_hat, push, schedule):
+        f = jax.shard_map(
+            local,
+            mesh=mesh,
+            in_specs=(P("batch"), P("batch"), P("batch"), P()),
+            out_specs=P("batch"),
+            check_vma=False,
+        )
+        return f(mu, mu_hat, push, schedule)
+
+    return jax.jit(sharded)
+
+
+def _checkpoint_manager(out_dir: str):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(
+        os.path.abspath(os.path.join(out_dir, "checkpoints")),
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True),
+    )
+
+
+def _digest(arr: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(arr).tobytes()).hexdigest()
+
+
+def _diff_text(old: str, new: str) -> str:
+    o = [ln for ln in old.splitlines() if ln.strip() and not ln.startswith("#")]
+    n = [ln for ln in new.splitlines() if ln.strip() and not ln.startswith("#")]
+    gone = [ln for ln in o if ln not in n]
+    added = [ln for ln in n if ln not in o]
+    return "; ".join([f"was '{a}'" for a in gone[:5]] + [f"now '{b}'" for b in added[:5]])
+
+
+def _restore(mgr, sw: Sweep, n_rows: int):
+    import orbax.checkpoint as ocp
+
+    step = mgr.latest_step()
+    if step is None:
+        return None
+    try:
+        meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        state = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))[
+            "state"
+        ]
+    except Exception as e:
+        raise SweepError(
+            f"checkpoint {step} in {mgr.directory} is corrupt or partial ({type(e).__name__}: "
+            f"{e}); delete the checkpoints folder to start over"
+        ) from e
+    if meta.get("hash") != sw.hash:
+        raise SweepError(
+            f"the checkpoint in {mgr.directory} belongs to another sweep (hash "
+            f"{meta.get('hash')}, this one {sw.hash}): {_diff_text(meta.get('text', ''), sw.text)}"
+        )
+    values = np.asarray(state["values"])
+    done = np.asarray(state["done"])
+    if values.shape != (n_rows, len(METRICS)) or done.shape != (n_rows,):
+        raise SweepError(f"checkpoint {step} in {mgr.directory} has the wrong shapes: partial")
+    if _digest(values) != meta.get("digest"):
+        raise SweepError(f"checkpoint {step} in {mgr.directory} is corrupt (digest mismatch)")
+    return step, values, done
+
+
+def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray):
+    import orbax.checkpoint as ocp
+
+    meta = {"hash": sw.hash, "text": sw.text, "digest": _digest(values), "step": step}
+    mgr.save(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardSave({"values": values, "done": done}),
+            meta=ocp.args.JsonSave(meta),
+        ),
+    )
+    mgr.wait_until_finished()
+
+
+def run_sweep(
+    sw: Sweep,
+    out_dir: str,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    devices=None,
+    stop_after_chunks: int | None = None,
+) -> dict:
+    """Run (or resume) a sweep; write results, figures and the report to ``out_dir``.
+
+    ``devices``: the devices to shard over (default every device JAX sees).
+    ``stop_after_chunks``: stop (as if killed) after that many chunks of this call (tests).
+    """
+    from jax.sharding import Mesh
+
+    from . import gait
+    from .sim import closed_loop as cl
+
+    os.makedirs(out_dir, exist_ok=True)
+    rows = grid(sw)
+    n_rows = len(rows)
+    devices = list(jax.devices() if devices is None else devices)
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    n_dev = len(devices)
+    chunk = sw.chunk or auto_chunk(n_dev)
+    chunk = -(-chunk // n_dev) * n_dev
+    mgr = _checkpoint_manager(out_dir)
+    values = np.full((n_rows, len(METRICS)), np.nan)
+    done = np.zeros(n_rows, bool)
+    step = 0
+    ckpts = os.path.join(out_dir, "checkpoints")
+    if mgr.latest_step() is not None:
+        if not resume:
+            raise SweepError(f"{ckpts} holds a checkpoint: pass --resume, or use a new --out")
+        step, values, done = _restore(mgr, sw, n_rows)
+    base = sw.base
+    robot = cl.make_robot(base.sim, base.scenario.com_height, base.scenario.mu)
+    duration = base.scenario.resolved_duration(base.walk)
+    n_l = base.zmp_preview.n_preview(base.sim.planner_period)
+    sched = cl.make_schedule(base.walk, base.sim, base.dmpc, robot, duration, (), 1.0, n_l)
+    T = sched.zmp.shape[0]
+    t = np.arange(T) * base.sim.physics_dt
+    ref = gait.sample(base.walk, t)
+    zmp = np.asarray(sched.zmp)
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(rows):
+        groups.setdefault(tuple(r.get(k) for k in STATIC_AXES), []).append(i)
+    bar = tqdm(
+        total=n_rows,
+        initial=int(done.sum()),
+        desc=sw.name,
+        unit="rollout",
+        disable=not progress,
+        smoothing=0.1,
+    )
+    chunks_run = 0
+    t_start = time.perf_counter()
+    for _key, idxs in groups.items():
+        todo = [idxs[k : k + chunk] for k in range(0, len(idxs), chunk)]
+        todo = [c for c in todo if not done[c].all()]
+        if not todo:
+            continue
+        cfg, planner = _group_config(sw, rows[idxs[0]])
+        fn = _make_group_fn(cfg, planner, robot, mesh)
+        for c in todo:
+            pad = c + [c[-1]] * (chunk - len(c))
+            mu = np.asarray([rows[i].get("mu", base.scenario.mu) for i in pad], np.float32)
+            mu_hat = np.asarray([rows[i].get("mu_hat", base.weights.mu) for i in pad], np.float32)
+            push = np.stack([_push_forces(cfg, t, rows[i]) for i in pad]).astype(np.float32)
+            out = fn(jnp.asarray(mu), jnp.asarray(mu_hat), jnp.asarray(push), sched)
+            out = jax.tree.map(np.asarray, out)
+            shift = [rows[i].get("push_time", 0.0) for i in c]
+            amps = [rows[i].get("push_amplitude", base.scenario.push_amplitude) for i in c]
+            pts = [
+                [p.t + s for p in cfg.scenario.pushes] if a > 0 else []
+                for s, a in zip(shift, amps, strict=True)
+            ]
+            ms = _metrics_rows(out, len(c), zmp, ref, cfg, pts, mu[: len(c)])
+            for i, m in zip(c, ms, strict=True):
+                values[i] = [np.nan if m[k] is None else float(m[k]) for k in METRICS]
+                done[i] = True
+            step += 1
+            _save(mgr, step, sw, values, done)
+            bar.update(len(c))
+            chunks_run += 1
+            if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
+                bar.close()
+                return {"stopped_after_chunks": chunks_run, "done": int(done.sum())}
+    bar.close()
+    wall = time.perf_counter() - t_start
+    table = results_table(rows, values)
+    write_results(out_dir, table)
+    from . import sweep_report
+
+    summary = sweep_report.summarise(sw, table, wall, n_dev, chunk)
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    with open(os.path.join(out_dir, "sweep.toml"), "w") as f:
+        f.write(sw.text)
+    sweep_report.write_report(out_dir, summary, table)
+    return summary
+
+
+def results_table(rows: list[dict], values: np.ndarray) -> list[dict]:
+    out = []
+    for i, (r, v) in enumerate(zip(rows, values, strict=True)):
+        row = {"index": i, **r}
+        row.update({k: float(x) for k, x in zip(METRICS, v, strict=True)})
+        row["success"] = float(
+            row["fallen"] == 0
+            and row["stopped"] == 0
+            and max(row["foot_slip_left"], row["foot_slip_right"]) < SLIP_LIMIT
+        )
+        out.append(row)
+    return out
+
+
+def write_results(out_dir: str, table: list[dict]) -> None:
+    path = os.path.join(out_dir, "results.csv")
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(table[0]))
+        w.writeheader()
+        w.writerows(table)
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        pq.write_table(pa.Table.from_pylist(table), os.path.join(out_dir, "results.parquet"))
+    except ImportError:
+        pass
+
+
+def read_results(out_dir: str) -> list[dict]:
+    with open(os.path.join(out_dir, "results.csv"), newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k, v in r.items():
+            if k != "planner":
+                try:
+                    r[k] = float(v)
+                except ValueError:
+                    pass
+    return rows
+
+
+def config_summary(cfg: Config) -> dict:
+    return config_to_dict(cfg)

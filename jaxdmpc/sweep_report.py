@@ -1,0 +1,236 @@
+"""Summary, figures and report of a sweep, from its results table (also ``jaxdmpc plot DIR``).
+
+* success rate over mu x push amplitude, one heatmap per planner (``success_<planner>.png``);
+* mu_min against push amplitude per planner (``mu_min.png``): the lowest floor friction of
+  the grid from which every higher one succeeds (survives without falling or a sole slipping
+  more than ``SLIP_LIMIT`` while loaded);
+* the distribution of max nu per planner (``nu_max_hist.png``);
+* CoP tracking error in the critical windows against push amplitude (``cop_vs_push.png``);
+* the horizon study (``horizons.png``) when the sweep has an ``n_s`` or ``n_t`` axis.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+PAPER = {"mu_min": {"dmpc": 0.25, "zmp_preview": 0.34}, "horizon": "n_t = n_s = 0.25 s best"}
+
+
+def _by(table, *keys):
+    out = defaultdict(list)
+    for r in table:
+        out[tuple(r.get(k) for k in keys)].append(r)
+    return out
+
+
+def mu_min(table) -> dict:
+    """{planner: {amplitude: mu_min or None}} (None: no friction of the grid is enough)."""
+    res: dict = {}
+    for (planner, amp), rows in sorted(
+        _by(table, "planner", "push_amplitude").items(),
+        key=lambda kv: (str(kv[0][0]), kv[0][1] or 0),
+    ):
+        by_mu = _by(rows, "mu")
+        mus = sorted(m for (m,) in by_mu if m is not None)
+        ok = {m: all(r["success"] > 0.5 for r in by_mu[(m,)]) for m in mus}
+        best = None
+        for m in reversed(mus):
+            if not ok[m]:
+                break
+            best = m
+        res.setdefault(str(planner), {})[str(amp)] = best
+    return res
+
+
+def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
+    import jax
+
+    n = len(table)
+    per = {}
+    for (planner,), rows in _by(table, "planner").items():
+        per[str(planner)] = {
+            "rollouts": len(rows),
+            "success_rate": float(np.mean([r["success"] for r in rows])),
+            "fall_rate": float(np.mean([r["fallen"] for r in rows])),
+            "nu_max_median": float(np.median([r["nu_max"] for r in rows])),
+            "cop_rms_critical_median": float(np.median([r["cop_rms_critical"] for r in rows])),
+        }
+    return {
+        "name": sw.name,
+        "hash": sw.hash,
+        "rollouts": n,
+        "axes": {k: list(v) for k, v in sw.axes.items()},
+        "wall_time_s": wall,
+        "rollouts_per_s": n / wall if wall > 0 else None,
+        "devices": n_dev,
+        "device_kind": jax.devices()[0].device_kind,
+        "chunk": chunk,
+        "duration_s": sw.base.scenario.resolved_duration(sw.base.walk),
+        "per_planner": per,
+        "mu_min": mu_min(table) if "mu" in sw.axes else None,
+        "paper": PAPER,
+    }
+
+
+def figures(out_dir: str, table) -> list[str]:
+    paths = []
+    planners = sorted({str(r["planner"]) for r in table})
+    mus = sorted({r["mu"] for r in table if r.get("mu") not in (None, "")})
+    amps = sorted({r["push_amplitude"] for r in table if r.get("push_amplitude") not in (None, "")})
+    if mus and amps:
+        for p in planners:
+            grid = np.full((len(amps), len(mus)), np.nan)
+            for (mu, a), rows in _by(
+                [r for r in table if str(r["planner"]) == p], "mu", "push_amplitude"
+            ).items():
+                grid[amps.index(a), mus.index(mu)] = np.mean([r["success"] for r in rows])
+            fig, ax = plt.subplots(figsize=(6, 3.6))
+            im = ax.imshow(
+                grid,
+                origin="lower",
+                aspect="auto",
+                vmin=0,
+                vmax=1,
+                cmap="RdYlGn",
+                extent=(-0.5, len(mus) - 0.5, -0.5, len(amps) - 0.5),
+            )
+            ax.set_xticks(range(len(mus)), [f"{m:.2f}" for m in mus], rotation=45, fontsize=7)
+            ax.set_yticks(range(len(amps)), [f"{a:g}" for a in amps], fontsize=7)
+            ax.set_xlabel("floor friction mu")
+            ax.set_ylabel("push amplitude")
+            ax.set_title(f"success rate, {p}")
+            fig.colorbar(im, ax=ax)
+            fig.tight_layout()
+            path = os.path.join(out_dir, f"success_{p}.png")
+            fig.savefig(path, dpi=110)
+            plt.close(fig)
+            paths.append(path)
+        mm = mu_min(table)
+        fig, ax = plt.subplots(figsize=(6, 3.4))
+        for p in planners:
+            xs = [float(a) for a in mm.get(p, {})]
+            ys = [np.nan if v is None else v for v in mm.get(p, {}).values()]
+            ax.plot(xs, ys, "o-", label=p)
+        ax.set_xlabel("push amplitude")
+        ax.set_ylabel("mu_min")
+        ax.legend(fontsize=8)
+        ax.set_title("lowest floor friction from which the walk succeeds")
+        fig.tight_layout()
+        path = os.path.join(out_dir, "mu_min.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    for p in planners:
+        ax.hist([r["nu_max"] for r in table if str(r["planner"]) == p], bins=20, alpha=0.5, label=p)
+    ax.set_xlabel("max required friction nu")
+    ax.set_ylabel("rollouts")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = os.path.join(out_dir, "nu_max_hist.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path)
+    if amps:
+        fig, ax = plt.subplots(figsize=(6, 3.4))
+        for p in planners:
+            by = _by(
+                [r for r in table if str(r["planner"]) == p and r["fallen"] == 0], "push_amplitude"
+            )
+            xs = sorted(a for (a,) in by)
+            ax.plot(
+                xs,
+                [1e3 * np.median([r["cop_rms_critical"] for r in by[(a,)]]) for a in xs],
+                "o-",
+                label=p,
+            )
+        ax.set_xlabel("push amplitude")
+        ax.set_ylabel("CoP RMS error, critical windows (mm)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = os.path.join(out_dir, "cop_vs_push.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    hz = [k for k in ("n_s", "n_t") if any(r.get(k) not in (None, "") for r in table)]
+    if hz:
+        fig, ax = plt.subplots(figsize=(6, 3.4))
+        for (ns, nt), rows in sorted(_by(table, "n_s", "n_t").items(), key=lambda kv: str(kv[0])):
+            ax.scatter(
+                [ns if ns not in (None, "") else nt],
+                [1e3 * np.median([r["cop_rms_critical"] for r in rows])],
+                label=f"n_s={ns}, n_t={nt}",
+            )
+        ax.set_xlabel("horizon (steps of dmpc.dt)")
+        ax.set_ylabel("CoP RMS error, critical windows (mm)")
+        ax.legend(fontsize=6)
+        fig.tight_layout()
+        path = os.path.join(out_dir, "horizons.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def write_report(out_dir: str, summary: dict, table) -> str:
+    figs = figures(out_dir, table)
+    lines = [
+        f"# Sweep `{summary['name']}`",
+        "",
+        f"{summary['rollouts']} rollouts of {summary['duration_s']:.2f} s on "
+        f"{summary['devices']} x {summary['device_kind']} in {summary['wall_time_s']:.1f} s "
+        f"({summary['rollouts_per_s']:.3g} rollouts/s); chunk {summary['chunk']}; sweep hash "
+        f"`{summary['hash']}`. Axes: "
+        + ", ".join(f"{k} = {v}" for k, v in summary["axes"].items()),
+        "",
+        "| planner | rollouts | success rate | fall rate | median max nu "
+        "| median critical CoP RMS (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for p, s in summary["per_planner"].items():
+        lines.append(
+            f"| {p} | {s['rollouts']} | {s['success_rate']:.2f} | {s['fall_rate']:.2f} | "
+            f"{s['nu_max_median']:.3f} | {1e3 * s['cop_rms_critical_median']:.1f} |"
+        )
+    if summary.get("mu_min"):
+        lines += [
+            "",
+            "## mu_min (lowest floor friction from which every higher one succeeds)",
+            "",
+            "| planner | "
+            + " | ".join(f"amp {a}" for a in next(iter(summary["mu_min"].values())))
+            + " | paper |",
+            "|---|" + "---|" * (len(next(iter(summary["mu_min"].values()))) + 1),
+        ]
+        for p, d in summary["mu_min"].items():
+            paper = PAPER["mu_min"].get(p, "-")
+            lines.append(
+                f"| {p} | "
+                + " | ".join("none" if v is None else f"{v:.3f}" for v in d.values())
+                + f" | {paper} |"
+            )
+    lines += ["", *[f"![{os.path.basename(f)}]({os.path.basename(f)})" for f in figs]]
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(out_dir, "report.md"), "w") as f:
+        f.write(text)
+    return text
+
+
+def plot(out_dir: str) -> list[str]:
+    """Redraw the figures and report of a finished sweep from ``results.csv`` and
+    ``summary.json`` (no rollout is rerun)."""
+    from .sweep import read_results
+
+    table = read_results(out_dir)
+    with open(os.path.join(out_dir, "summary.json")) as f:
+        summary = json.load(f)
+    write_report(out_dir, summary, table)
+    return figures(out_dir, table)

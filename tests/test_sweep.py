@@ -1,0 +1,146 @@
+"""Sweeps: bad sweep files are refused naming the field; a 2 x 2 sweep end to end; a killed
+sweep resumes to the same results; 2 host CPU devices give the results of 1; a checkpoint of
+another sweep, or a corrupt one, is refused."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import pytest
+
+from jaxdmpc.errors import ConfigError
+from jaxdmpc.sweep import SweepError, grid, loads_sweep, run_sweep
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = os.path.join(REPO, "configs", "sweeps", "tiny.toml")
+
+
+def _tiny(extra_axes: str = "", sets: str = "") -> str:
+    text = open(TINY).read()
+    if sets:
+        text = text.replace('set = ["walk.n_steps=0"', f'set = [{sets}, "walk.n_steps=0"')
+    return text + extra_axes
+
+
+@pytest.mark.parametrize(
+    ("axes", "field"),
+    [
+        ("spin = [1.0]\n", "axes.spin"),
+        ("push_direction = []\n", "axes.push_direction"),
+        ("push_time = {start = 0.0, stop = 0.0, num = 3}\n", "axes.push_time.stop"),
+        ("mu_hat = [0.5, -0.1]\n", "axes.mu_hat"),
+        ("n_s = [10, 41]\n", "axes.n_s"),
+        ("seed = {distribution = 'normal', low = 0, high = 1, samples = 2}\n", "axes.seed"),
+    ],
+)
+def test_bad_sweep_files_name_the_field(axes, field):
+    with pytest.raises(ConfigError) as e:
+        loads_sweep(_tiny(axes))
+    assert e.value.field == field, str(e.value)
+
+
+def test_mu_must_be_positive_and_sections_known():
+    with pytest.raises(ConfigError, match="axes.mu "):
+        loads_sweep(_tiny().replace("mu = [0.1, 0.5]", "mu = [0.0, 0.5]"))
+    with pytest.raises(ConfigError, match="sweep.colour"):
+        loads_sweep(_tiny().replace('name = "tiny"', 'name = "tiny"\ncolour = 1'))
+
+
+def test_grid_is_the_product_with_static_axes_first():
+    sw = loads_sweep(_tiny("push_direction = {start = 0.0, stop = 90.0, num = 3}\n"))
+    rows = grid(sw)
+    assert len(rows) == 1 * 2 * 2 * 3 and list(rows[0]) == [
+        "planner", "mu", "push_amplitude", "push_direction"
+    ]  # fmt: skip
+
+
+def _csv(path):
+    with open(os.path.join(path, "results.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "full"
+    sw = loads_sweep(open(TINY).read())
+    summary = run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1])
+    return sw, out, summary
+
+
+def test_two_by_two_sweep_end_to_end(uninterrupted):
+    sw, out, summary = uninterrupted
+    rows = _csv(out)
+    assert len(rows) == 4 and summary["rollouts"] == 4
+    by = {(float(r["mu"]), float(r["push_amplitude"])): r for r in rows}
+    assert float(by[(0.5, 0.0)]["success"]) == 1.0  # standing on mu = 0.5
+    assert float(by[(0.5, 1.0)]["cop_rms"]) > float(by[(0.5, 0.0)]["cop_rms"])  # push seen
+    for f in ("summary.json", "report.md", "success_zmp_preview.png", "mu_min.png",
+              "nu_max_hist.png", "cop_vs_push.png"):  # fmt: skip
+        assert (out / f).stat().st_size > 0, f
+    assert "mu_min" in (out / "report.md").read_text()
+    # jaxdmpc plot DIR redraws from the saved results
+    from jaxdmpc.cli import main
+
+    (out / "mu_min.png").unlink()
+    assert main(["plot", str(out)]) == 0 and (out / "mu_min.png").exists()
+
+
+def test_two_devices_give_the_results_of_one(uninterrupted, tmp_path):
+    sw, out1, _ = uninterrupted
+    assert len(jax.devices()) >= 2  # conftest: --xla_force_host_platform_device_count=2
+    run_sweep(sw, str(tmp_path / "two"), progress=False, devices=jax.devices()[:2])
+    a, b = _csv(out1), _csv(tmp_path / "two")
+    assert a == b
+
+
+def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path):
+    """A subprocess runs the sweep and is SIGKILLed once its first checkpoint exists; the
+    resumed sweep's table is identical to the uninterrupted one; a resume of another sweep's
+    checkpoint, or of a corrupted one, is refused."""
+    sw, out1, _ = uninterrupted
+    out = tmp_path / "killed"
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS="--xla_force_host_platform_device_count=1",
+        JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"),
+    )
+    cmd = [sys.executable, "-m", "jaxdmpc.cli", "sweep", TINY, "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = out / "checkpoints"
+    t0 = time.time()
+    while time.time() - t0 < 400:
+        if ckpt.exists() and any(p.name.isdigit() for p in ckpt.iterdir()):
+            break
+        if proc.poll() is not None:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "results.csv").exists(), "the sweep finished before the kill"
+    run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    assert _csv(out) == _csv(out1)
+
+    other = loads_sweep(open(TINY).read().replace("mu = [0.1, 0.5]", "mu = [0.2, 0.5]"))
+    with pytest.raises(SweepError, match="another sweep"):
+        run_sweep(other, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    with pytest.raises(SweepError, match="--resume"):
+        run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1])
+    bad = tmp_path / "corrupt"
+    shutil.copytree(out, bad)
+    step = max(int(p.name) for p in (bad / "checkpoints").iterdir() if p.name.isdigit())
+    for root, _, files in os.walk(bad / "checkpoints" / str(step)):
+        for f in files:
+            p = os.path.join(root, f)
+            if os.path.getsize(p) > 0:
+                with open(p, "r+b") as fh:
+                    fh.write(b"\x00garbage\x00")
+    with pytest.raises(SweepError, match="corrupt|partial"):
+        run_sweep(sw, str(bad), resume=True, progress=False, devices=jax.devices()[:1])

@@ -449,7 +449,11 @@ def run_sweep(
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.asarray(devices), ("batch",))
     n_dev = len(devices)
-    chunk = sw.chunk or auto_chunk(n_dev)
+    largest = max(
+        sum(1 for r in rows if tuple(r.get(k) for k in STATIC_AXES) == key)
+        for key in {tuple(r.get(k) for k in STATIC_AXES) for r in rows}
+    )
+    chunk = sw.chunk or min(auto_chunk(n_dev), largest)  # no padding beyond the largest group
     chunk = -(-chunk // n_dev) * n_dev
     mgr = _checkpoint_manager(out_dir)
     values = np.full((n_rows, len(METRICS)), np.nan)

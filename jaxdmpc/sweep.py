@@ -6,7 +6,7 @@ A sweep file (TOML, ``configs/sweeps/``) has two tables::
     name = "paper_mu_push"
     base = ""                       # scenario config (path relative to this file; "" = default)
     planners = ["dmpc", "zmp_preview"]
-    chunk = 0                       # rollouts per chunk; 0 = automatic
+    chunk = 0                       # rollouts per device and chunk; 0 = automatic
     set = ["scenario.duration=4.0"] # overrides of the base scenario, as --set
 
     [axes]
@@ -22,9 +22,11 @@ that each compile once: ``planner`` and the horizons ``n_b``, ``n_s``, ``n_t`` (
 grid is the Cartesian product of all axes; a random axis contributes its ``samples`` draws
 (``numpy.random.default_rng(run.seed)``).
 
-Execution (:func:`run_sweep`): per group, chunks of rollouts sharded over every device JAX
-sees (``jax.shard_map`` over a 1-D ``batch`` mesh; inside a device, ``rollout_batch``: one
-``vmap`` on accelerators, environments one by one on the CPU). After every chunk the metrics
+Execution (:func:`run_sweep`): per group, chunks of rollouts split over every local device
+(the same number of rollouts per device whatever the device count, each device running the
+same single-device program on its slice, so that results do not depend on the device
+count; inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments one by
+one on the CPU). Several hosts (``jax.distributed``) are not handled yet. After every chunk the metrics
 of all rollouts done so far are checkpointed with orbax (``DIR/checkpoints``), with the
 sweep's canonical text and a SHA-256 of the results: ``--resume`` continues from the last
 complete chunk (a chunk killed midway is recomputed, so a resumed sweep equals an
@@ -252,8 +254,8 @@ def _group_config(sw: Sweep, row: dict) -> tuple[Config, str]:
 
 
 def auto_chunk(n_devices: int) -> int:
-    """Rollouts per chunk: 4 per device on the CPU (checkpoints every few seconds of work),
-    1024 per accelerator (fills an H100 at ~0.1 GB per walking rollout)."""
+    """Rollouts per chunk: 4 per device on the CPU (a checkpoint every minute or so of work),
+    1024 per accelerator (a walking rollout holds well under 0.1 GB)."""
     per = 4 if jax.default_backend() == "cpu" else 1024
     return per * n_devices
 
@@ -291,7 +293,7 @@ def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times, mu_true) -> li
     return rows
 
 
-def _make_group_fn(cfg: Config, planner: str, robot, mesh):
+def _make_group_fn(cfg: Config, planner: str, robot, devices):
     from .baselines import zmp_preview
     from .sim import closed_loop as cl
 
@@ -344,19 +346,25 @@ def _make_group_fn(cfg: Config, planner: str, robot, mesh):
     def local(mu, mu_hat, push, schedule):
         return cl.rollout_batch(lambda a, b, c: one(a, b, c, schedule))(mu, mu_hat, push)
 
-    from jax.sharding import PartitionSpec as P
+    local_jit = jax.jit(local)
 
     def sharded(mu, mu_hat, push, schedule):
-        f = jax.shard_map(
-            local,
-            mesh=mesh,
-            in_specs=(P("batch"), P("batch"), P("batch"), P()),
-            out_specs=P("batch"),
-            check_vma=False,
-        )
-        return f(mu, mu_hat, push, schedule)
+        """The chunk split evenly over the devices, each device running the same
+        single-device program on its slice (dispatched asynchronously, so the devices run
+        at once). Not one SPMD program over a mesh: XLA's partitioner makes the HLO, and with
+        it the float rounding, depend on the mesh size, and results would change with the
+        device count (measured: 1e-6 relative on standing walks, different fall times on
+        chaotic ones)."""
+        n = len(devices)
+        k = mu.shape[0] // n
+        outs = []
+        for i, dev in enumerate(devices):
+            sl = slice(i * k, (i + 1) * k)
+            args = jax.device_put((mu[sl], mu_hat[sl], push[sl], schedule), dev)
+            outs.append(local_jit(*args))
+        return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
-    return jax.jit(sharded)
+    return sharded
 
 
 def _checkpoint_manager(out_dir: str):
@@ -438,8 +446,6 @@ def run_sweep(
     ``devices``: the devices to shard over (default every device JAX sees).
     ``stop_after_chunks``: stop (as if killed) after that many chunks of this call (tests).
     """
-    from jax.sharding import Mesh
-
     from . import gait
     from .sim import closed_loop as cl
 
@@ -447,14 +453,15 @@ def run_sweep(
     rows = grid(sw)
     n_rows = len(rows)
     devices = list(jax.devices() if devices is None else devices)
-    mesh = Mesh(np.asarray(devices), ("batch",))
     n_dev = len(devices)
     largest = max(
         sum(1 for r in rows if tuple(r.get(k) for k in STATIC_AXES) == key)
         for key in {tuple(r.get(k) for k in STATIC_AXES) for r in rows}
     )
-    chunk = sw.chunk or min(auto_chunk(n_dev), largest)  # no padding beyond the largest group
-    chunk = -(-chunk // n_dev) * n_dev
+    # Rollouts per device and chunk: the same for every device count, so that each device
+    # runs the same compiled program whatever the mesh, and results do not depend on it.
+    per_device = sw.chunk or min(auto_chunk(1), largest)
+    chunk = per_device * n_dev
     mgr = _checkpoint_manager(out_dir)
     values = np.full((n_rows, len(METRICS)), np.nan)
     done = np.zeros(n_rows, bool)
@@ -492,14 +499,13 @@ def run_sweep(
         if not todo:
             continue
         cfg, planner = _group_config(sw, rows[idxs[0]])
-        fn = _make_group_fn(cfg, planner, robot, mesh)
+        fn = _make_group_fn(cfg, planner, robot, devices)
         for c in todo:
             pad = c + [c[-1]] * (chunk - len(c))
             mu = np.asarray([rows[i].get("mu", base.scenario.mu) for i in pad], np.float32)
             mu_hat = np.asarray([rows[i].get("mu_hat", base.weights.mu) for i in pad], np.float32)
             push = np.stack([_push_forces(cfg, t, rows[i]) for i in pad]).astype(np.float32)
-            out = fn(jnp.asarray(mu), jnp.asarray(mu_hat), jnp.asarray(push), sched)
-            out = jax.tree.map(np.asarray, out)
+            out = fn(mu, mu_hat, push, sched)
             shift = [rows[i].get("push_time", 0.0) for i in c]
             amps = [rows[i].get("push_amplitude", base.scenario.push_amplitude) for i in c]
             pts = [

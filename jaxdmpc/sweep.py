@@ -26,8 +26,8 @@ Execution (:func:`run_sweep`): per group, chunks of rollouts split over every lo
 (the same number of rollouts per device whatever the device count, each device running the
 same single-device program on its slice, so that results do not depend on the device
 count; inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments one by
-one on the CPU). Several hosts (``jax.distributed``) are not handled yet. After every chunk the metrics
-of all rollouts done so far are checkpointed with orbax (``DIR/checkpoints``), with the
+one on the CPU). Several hosts (``jax.distributed``) are not handled yet. After every chunk
+the metrics of all rollouts done so far are checkpointed with orbax (``DIR/checkpoints``), with the
 sweep's canonical text and a SHA-256 of the results: ``--resume`` continues from the last
 complete chunk (a chunk killed midway is recomputed, so a resumed sweep equals an
 uninterrupted one), refuses a checkpoint of another sweep (saying which keys differ) and

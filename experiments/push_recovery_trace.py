@@ -35,7 +35,8 @@ def main(argv=None):
         print(
             f"t={k * dt:.3f} com={np.round(s.com[k, 0], 3)} tilt={np.round(s.torso[k], 3)} "
             f"cop={np.round(s.cop[k], 3)} ref={np.round(np.asarray(sched.zmp[k]), 3)} "
-            f"contact={s.contact[k]} nu={s.nu[k]:.2f} planner_iters={r.plans.iterations[k // n_sub]}"
+            f"contact={s.contact[k]} nu={s.nu[k]:.2f} "
+            f"planner_iters={r.plans.iterations[k // n_sub]}"
         )
 
 

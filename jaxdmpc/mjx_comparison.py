@@ -43,8 +43,9 @@ def setup(cfg: Config):
     return robot, sched, ref
 
 
-def rollout_fn(cfg: Config, robot, planner: str, keep_log=False, keep_frames=False, progress=None):
-    """A jitted ``(weights, schedule) -> Rollout`` for one planner of the config."""
+def planner_gains(cfg: Config, planner: str):
+    """(ZMP preview gains at the planner period or None, the linear MPC's jerk weight): the
+    baselines' settings of the closed loop, shared by the main job and the sweeps."""
     gains = None
     if planner == "zmp_preview":
         gains = zmp_preview.design(
@@ -54,7 +55,12 @@ def rollout_fn(cfg: Config, robot, planner: str, keep_log=False, keep_frames=Fal
             cfg.zmp_preview.q_e,
             cfg.zmp_preview.r,
         )
-    lmpc_r = cfg.zmp_preview.r / cfg.zmp_preview.q_e
+    return gains, cfg.zmp_preview.r / cfg.zmp_preview.q_e
+
+
+def rollout_fn(cfg: Config, robot, planner: str, keep_log=False, keep_frames=False, progress=None):
+    """A jitted ``(weights, schedule) -> Rollout`` for one planner of the config."""
+    gains, lmpc_r = planner_gains(cfg, planner)
 
     def go(weights, schedule):
         return cl.rollout(

@@ -294,19 +294,10 @@ def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times, mu_true) -> li
 
 
 def _make_group_fn(cfg: Config, planner: str, robot, devices):
-    from .baselines import zmp_preview
+    from .mjx_comparison import planner_gains
     from .sim import closed_loop as cl
 
-    gains = None
-    if planner == "zmp_preview":
-        gains = zmp_preview.design(
-            cfg.sim.planner_period,
-            cfg.scenario.com_height,
-            cfg.zmp_preview.n_preview(cfg.sim.planner_period),
-            cfg.zmp_preview.q_e,
-            cfg.zmp_preview.r,
-        )
-    lmpc_r = cfg.zmp_preview.r / cfg.zmp_preview.q_e
+    gains, lmpc_r = planner_gains(cfg, planner)
     base_w = cfg.weights.to_weights(jnp.float32)
 
     def one(mu, mu_hat, push, schedule):

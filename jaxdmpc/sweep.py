@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from .config import Config, config_to_dict, dump_toml, load_config
+from .config import Config, dump_toml, load_config
 from .errors import ConfigError, JaxdmpcError
 from .metrics import closed_loop_metrics
 
@@ -569,7 +569,3 @@ def read_results(out_dir: str) -> list[dict]:
                 except ValueError:
                     pass
     return rows
-
-
-def config_summary(cfg: Config) -> dict:
-    return config_to_dict(cfg)

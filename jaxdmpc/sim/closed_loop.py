@@ -64,8 +64,6 @@ from .settings import SimConfig
 
 PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")  # = jaxdmpc.config.PLANNERS
 
-GRAVITY = 9.81
-
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Robot:
@@ -398,7 +396,6 @@ def _rollout(
     foot_nom = jnp.asarray(robot.foot_nominal, f32)
     zr = jnp.broadcast_to(jnp.asarray([z_ref, 0.0, 0.0], f32), (N, 3))
     a_ref = jnp.zeros((N, 3, 2), f32)
-    zero_contact = (jnp.zeros((2, 3), f32), jnp.zeros((2,), f32), jnp.zeros((), f32))
 
     d0 = initial_data(robot, m)
     meas0 = measure.measure(idx, d0, d0.qacc)
@@ -548,7 +545,6 @@ def _rollout(
         return (d, meas, ctrl, seg, status), (recs, prec + frame)
 
     status0 = (jnp.zeros((), bool), jnp.zeros((), bool))
-    del zero_contact
     _, (recs, precs) = jax.lax.scan(period, (d0, meas0, ctrl0, seg0, status0), jnp.arange(J))
     steps = jax.tree.map(lambda x: x.reshape((J * n_sub,) + x.shape[2:]), recs)
     iters, flags, failed, log, qpos, qvel = precs

@@ -78,11 +78,22 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
+    # jax.distributed first: before anything (a config's arrays) starts JAX's backends.
+    if args.distributed:
+        import jax
+
+        # On a cluster (SLURM, Open MPI, Cloud TPU) every argument is detected when omitted.
+        kw = {k: v for k, v in (("coordinator_address", args.coordinator),
+                                ("num_processes", args.num_processes),
+                                ("process_id", args.process_id)) if v is not None}  # fmt: skip
+        jax.distributed.initialize(**kw)
     from .sweep import load_sweep, run_sweep
 
     sw = load_sweep(args.sweep, args.overrides)
     summary = run_sweep(sw, args.out or os.path.join("sweeps", sw.name), resume=args.resume,
                         progress=not args.no_progress)  # fmt: skip
+    if "rollouts" not in summary:  # a non-primary process of a distributed sweep
+        return 0
     out = args.out or os.path.join("sweeps", sw.name)
     print(f"wrote {out}/results.csv, summary.json, report.md: {summary['rollouts']} rollouts, "
           f"{summary['rollouts_per_s']:.3g} rollouts/s")  # fmt: skip
@@ -200,6 +211,15 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", default=None, help="output folder (default sweeps/<name>)")
     w.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
+    w.add_argument("--distributed", action="store_true",
+                   help="start jax.distributed (one process per host) and split every chunk "
+                        "over the devices of all processes")  # fmt: skip
+    w.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="with --distributed: process 0's address (detected on clusters)")
+    w.add_argument("--num-processes", type=int, default=None,
+                   help="with --distributed: number of processes (detected on clusters)")
+    w.add_argument("--process-id", type=int, default=None,
+                   help="with --distributed: this process's index (detected on clusters)")
     w.set_defaults(func=_cmd_sweep)
 
     c = sub.add_parser("config", help="print the resolved configuration")

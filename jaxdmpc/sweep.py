@@ -26,7 +26,8 @@ Execution (:func:`run_sweep`): per group, chunks of rollouts split over every lo
 (the same number of rollouts per device whatever the device count, each device running the
 same single-device program on its slice, so that results do not depend on the device
 count; inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments one by
-one on the CPU). Several hosts (``jax.distributed``) are not handled yet. After every chunk
+one on the CPU). Under ``jax.distributed`` (several hosts, one process each) the chunk is
+split over the devices of every process, and the metrics are gathered (:class:`_Hosts`). After every chunk
 the metrics of all rollouts done so far are checkpointed with orbax (``DIR/checkpoints``), with the
 sweep's canonical text and a SHA-256 of the results: ``--resume`` continues from the last
 complete chunk (a chunk killed midway is recomputed, so a resumed sweep equals an
@@ -293,6 +294,61 @@ def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times, mu_true) -> li
     return rows
 
 
+@dataclasses.dataclass(frozen=True)
+class _Hosts:
+    """Where this process stands among the processes of a sweep.
+
+    One process (the default, or ``devices`` given): it runs the whole chunk on its devices.
+    Under ``jax.distributed`` (``jax.process_count() > 1``): every process runs the same
+    groups and chunks; chunk rows are dealt to the global devices in order (process 0's
+    local devices first), each process computes its rows' metrics, and the metric rows are
+    gathered (``process_allgather``) so that every process holds the same results. Process 0
+    alone writes checkpoints and results (to a folder every process can read: on several
+    machines a shared file system), the others wait at a barrier.
+    """
+
+    local_devices: tuple
+    n_devices: int  # over all processes
+    index: int
+    count: int
+
+    @classmethod
+    def detect(cls, devices=None) -> _Hosts:
+        if devices is not None or jax.process_count() == 1:
+            devs = tuple(jax.devices() if devices is None else devices)
+            return cls(devs, len(devs), 0, 1)
+        local = tuple(jax.local_devices())
+        counts = {d.process_index for d in jax.devices()}
+        per = {p: sum(1 for d in jax.devices() if d.process_index == p) for p in counts}
+        if len(set(per.values())) != 1:
+            raise SweepError(
+                f"jax.distributed: every process needs the same number of local devices "
+                f"(found {per}); start one process per host with the same devices each"
+            )
+        return cls(local, jax.device_count(), jax.process_index(), jax.process_count())
+
+    @property
+    def primary(self) -> bool:
+        return self.index == 0
+
+    def own(self, chunk: int) -> slice:
+        k = chunk // self.count
+        return slice(self.index * k, (self.index + 1) * k)
+
+    def gather(self, local_values: np.ndarray) -> np.ndarray:
+        if self.count == 1:
+            return local_values
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(local_values, tiled=True))
+
+    def barrier(self, name: str) -> None:
+        if self.count > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices(name)
+
+
 def _make_group_fn(cfg: Config, planner: str, robot, devices):
     from .mjx_comparison import planner_gains
     from .sim import closed_loop as cl
@@ -434,7 +490,9 @@ def run_sweep(
 ) -> dict:
     """Run (or resume) a sweep; write results, figures and the report to ``out_dir``.
 
-    ``devices``: the devices to shard over (default every device JAX sees).
+    ``devices``: the devices to shard over in this process (default: every device JAX sees,
+    and under ``jax.distributed`` this process's local devices, the chunk being split over
+    the devices of all processes).
     ``stop_after_chunks``: stop (as if killed) after that many chunks of this call (tests).
     """
     from . import gait
@@ -443,8 +501,9 @@ def run_sweep(
     os.makedirs(out_dir, exist_ok=True)
     rows = grid(sw)
     n_rows = len(rows)
-    devices = list(jax.devices() if devices is None else devices)
-    n_dev = len(devices)
+    hosts = _Hosts.detect(devices)
+    devices = hosts.local_devices
+    n_dev = hosts.n_devices
     largest = max(
         sum(1 for r in rows if tuple(r.get(k) for k in STATIC_AXES) == key)
         for key in {tuple(r.get(k) for k in STATIC_AXES) for r in rows}
@@ -479,7 +538,7 @@ def run_sweep(
         initial=int(done.sum()),
         desc=sw.name,
         unit="rollout",
-        disable=not progress,
+        disable=not (progress and hosts.primary),
         smoothing=0.1,
     )
     chunks_run = 0
@@ -492,20 +551,26 @@ def run_sweep(
         cfg, planner = _group_config(sw, rows[idxs[0]])
         fn = _make_group_fn(cfg, planner, robot, devices)
         for c in todo:
-            pad = c + [c[-1]] * (chunk - len(c))
+            pad = np.asarray(c + [c[-1]] * (chunk - len(c)))
             mu = np.asarray([rows[i].get("mu", base.scenario.mu) for i in pad], np.float32)
             mu_hat = np.asarray([rows[i].get("mu_hat", base.weights.mu) for i in pad], np.float32)
             push = np.stack([_push_forces(cfg, t, rows[i]) for i in pad]).astype(np.float32)
-            out = fn(mu, mu_hat, push, sched)
-            shift = [rows[i].get("push_time", 0.0) for i in c]
-            amps = [rows[i].get("push_amplitude", base.scenario.push_amplitude) for i in c]
+            mine = hosts.own(len(pad))  # this process's slice of the chunk
+            out = fn(mu[mine], mu_hat[mine], push[mine], sched)
+            rows_mine = [rows[i] for i in pad[mine]]
+            shift = [r.get("push_time", 0.0) for r in rows_mine]
+            amps = [r.get("push_amplitude", base.scenario.push_amplitude) for r in rows_mine]
             pts = [
                 [p.t + s for p in cfg.scenario.pushes] if a > 0 else []
                 for s, a in zip(shift, amps, strict=True)
             ]
-            ms = _metrics_rows(out, len(c), zmp, ref, cfg, pts, mu[: len(c)])
-            for i, m in zip(c, ms, strict=True):
-                values[i] = [np.nan if m[k] is None else float(m[k]) for k in METRICS]
+            ms = _metrics_rows(out, len(rows_mine), zmp, ref, cfg, pts, mu[mine])
+            local_values = np.asarray(
+                [[np.nan if m[k] is None else float(m[k]) for k in METRICS] for m in ms], float
+            )
+            chunk_values = hosts.gather(local_values)  # (chunk, metrics), in chunk order
+            for j, i in enumerate(c):
+                values[i] = chunk_values[j]
                 done[i] = True
             step += 1
             _save(mgr, step, sw, values, done)
@@ -517,6 +582,9 @@ def run_sweep(
     bar.close()
     wall = time.perf_counter() - t_start
     table = results_table(rows, values)
+    if not hosts.primary:  # one writer of the results: process 0
+        hosts.barrier("jaxdmpc_sweep_done")
+        return {"done": int(done.sum()), "process": hosts.index}
     write_results(out_dir, table)
     from . import sweep_report
 
@@ -526,6 +594,7 @@ def run_sweep(
     with open(os.path.join(out_dir, "sweep.toml"), "w") as f:
         f.write(sw.text)
     sweep_report.write_report(out_dir, summary, table)
+    hosts.barrier("jaxdmpc_sweep_done")
     return summary
 
 

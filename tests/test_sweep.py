@@ -5,6 +5,7 @@ another sweep, or a corrupt one, is refused."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import shutil
 import signal
@@ -144,3 +145,44 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path):
                     fh.write(b"\x00garbage\x00")
     with pytest.raises(SweepError, match="corrupt|partial"):
         run_sweep(sw, str(bad), resume=True, progress=False, devices=jax.devices()[:1])
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.timeout(900)
+def test_two_processes_under_jax_distributed_give_the_results_of_one(uninterrupted, tmp_path):
+    """Two processes (one CPU device each) started with ``jaxdmpc sweep --distributed``, as
+    on two hosts: every chunk is split over both, the metrics gathered; process 0 writes the
+    same table as the single-process sweep."""
+    sw, out1, _ = uninterrupted
+    out = tmp_path / "hosts"
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS="--xla_force_host_platform_device_count=1",
+        JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"),
+    )
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "jaxdmpc.cli", "sweep", TINY, "--out", str(out),
+             "--no-progress", "--distributed", "--coordinator", f"localhost:{port}",
+             "--num-processes", "2", "--process-id", str(i)],  # fmt: skip
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    logs = [p.communicate(timeout=800)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(x[-3000:] for x in logs)
+    assert _csv(out) == _csv(out1)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["devices"] == 2

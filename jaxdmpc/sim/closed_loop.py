@@ -137,7 +137,9 @@ def make_robot(cfg: SimConfig, com_height: float, mu: float = 0.5) -> Robot:
     mujoco.mj_forward(model, d)
     return Robot(
         model=model,
-        mjx_model=mjx.put_model(model),
+        # this process's device: MJX's default, jax.devices()[0], belongs to process 0
+        # under jax.distributed
+        mjx_model=mjx.put_model(model, device=jax.local_devices()[0]),
         idx=idx,
         qpos0=q0,
         q_posture=q0[idx.actuated_qpos].copy(),
@@ -322,7 +324,7 @@ def initial_data(robot: Robot, mjx_model=None):
 
     m = robot.mjx_model if mjx_model is None else mjx_model
     with jax.numpy_rank_promotion("allow"):
-        d = mjx.make_data(robot.model).replace(qpos=jnp.asarray(robot.qpos0, jnp.float32))
+        d = mjx.make_data(robot.model, device=jax.local_devices()[0]).replace(qpos=jnp.asarray(robot.qpos0, jnp.float32))
         d = mjx.forward(m, d)
     return d
 

@@ -324,7 +324,8 @@ def initial_data(robot: Robot, mjx_model=None):
 
     m = robot.mjx_model if mjx_model is None else mjx_model
     with jax.numpy_rank_promotion("allow"):
-        d = mjx.make_data(robot.model, device=jax.local_devices()[0]).replace(qpos=jnp.asarray(robot.qpos0, jnp.float32))
+        d = mjx.make_data(robot.model, device=jax.local_devices()[0])
+        d = d.replace(qpos=jnp.asarray(robot.qpos0, jnp.float32))
         d = mjx.forward(m, d)
     return d
 

@@ -30,8 +30,8 @@ one on the CPU). Under ``jax.distributed`` (several hosts, one process each) the
 split over the devices of every process, and the metrics are gathered (:class:`_Hosts`).
 After every chunk the metrics of all rollouts done so far are checkpointed with orbax
 (``DIR/checkpoints``), with the sweep's canonical text and a SHA-256 of the results:
-``--resume`` continues from the last complete chunk (a chunk killed midway is recomputed, so a resumed sweep equals an
-uninterrupted one), refuses a checkpoint of another sweep (saying which keys differ) and
+``--resume`` continues from the last complete chunk (a chunk killed midway is recomputed, so
+a resumed sweep equals an uninterrupted one), refuses a checkpoint of another sweep (saying which keys differ) and
 reports a corrupt or partial one. Results: ``DIR/results.csv`` (one row per rollout, every
 parameter and metric; ``results.parquet`` too if pyarrow is importable), ``summary.json``,
 figures and ``report.md`` (:mod:`jaxdmpc.sweep_report`).

@@ -214,12 +214,24 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--distributed", action="store_true",
                    help="start jax.distributed (one process per host) and split every chunk "
                         "over the devices of all processes")  # fmt: skip
-    w.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="with --distributed: process 0's address (detected on clusters)")
-    w.add_argument("--num-processes", type=int, default=None,
-                   help="with --distributed: number of processes (detected on clusters)")
-    w.add_argument("--process-id", type=int, default=None,
-                   help="with --distributed: this process's index (detected on clusters)")
+    w.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="with --distributed: process 0's address (detected on clusters)",
+    )
+    w.add_argument(
+        "--num-processes",
+        type=int,
+        default=None,
+        help="with --distributed: number of processes (detected on clusters)",
+    )
+    w.add_argument(
+        "--process-id",
+        type=int,
+        default=None,
+        help="with --distributed: this process's index (detected on clusters)",
+    )
     w.set_defaults(func=_cmd_sweep)
 
     c = sub.add_parser("config", help="print the resolved configuration")

@@ -24,17 +24,17 @@ grid is the Cartesian product of all axes; a random axis contributes its ``sampl
 
 Execution (:func:`run_sweep`): per group, chunks of rollouts split over every local device
 (the same number of rollouts per device whatever the device count, each device running the
-same single-device program on its slice, so that results do not depend on the device
-count; inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments one by
-one on the CPU). Under ``jax.distributed`` (several hosts, one process each) the chunk is
-split over the devices of every process, and the metrics are gathered (:class:`_Hosts`).
-After every chunk the metrics of all rollouts done so far are checkpointed with orbax
+same single-device program on its slice, so that results do not depend on the device count;
+inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments one by one on
+the CPU). Under ``jax.distributed`` (several hosts, one process each) the chunk is split over
+the devices of every process, and the metrics are gathered (:class:`_Hosts`). After every
+chunk the metrics of all rollouts done so far are checkpointed with orbax
 (``DIR/checkpoints``), with the sweep's canonical text and a SHA-256 of the results:
-``--resume`` continues from the last complete chunk (a chunk killed midway is recomputed, so
-a resumed sweep equals an uninterrupted one), refuses a checkpoint of another sweep (saying which keys differ) and
-reports a corrupt or partial one. Results: ``DIR/results.csv`` (one row per rollout, every
-parameter and metric; ``results.parquet`` too if pyarrow is importable), ``summary.json``,
-figures and ``report.md`` (:mod:`jaxdmpc.sweep_report`).
+``--resume`` continues from the last complete chunk (a chunk killed midway is recomputed, so a
+resumed sweep equals an uninterrupted one), refuses a checkpoint of another sweep (saying
+which keys differ) and reports a corrupt or partial one. Results: ``DIR/results.csv`` (one row
+per rollout, every parameter and metric; ``results.parquet`` too if pyarrow is importable),
+``summary.json``, figures and ``report.md`` (:mod:`jaxdmpc.sweep_report`).
 """
 
 from __future__ import annotations

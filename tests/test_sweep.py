@@ -171,9 +171,23 @@ def test_two_processes_under_jax_distributed_give_the_results_of_one(uninterrupt
     port = _free_port()
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "jaxdmpc.cli", "sweep", TINY, "--out", str(out),
-             "--no-progress", "--distributed", "--coordinator", f"localhost:{port}",
-             "--num-processes", "2", "--process-id", str(i)],  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "jaxdmpc.cli",
+                "sweep",
+                TINY,
+                "--out",
+                str(out),
+                "--no-progress",
+                "--distributed",
+                "--coordinator",
+                f"localhost:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+            ],  # fmt: skip
             env=env,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,

@@ -340,7 +340,11 @@ class _Hosts:
             return local_values
         from jax.experimental import multihost_utils
 
-        return np.asarray(multihost_utils.process_allgather(local_values, tiled=True))
+        # float64 metrics travel as raw uint32 words: with x64 off, JAX would round them to
+        # float32, and the table would differ from a one-process sweep's.
+        words = np.ascontiguousarray(local_values, np.float64).view(np.uint32)
+        out = np.asarray(multihost_utils.process_allgather(words, tiled=True), np.uint32)
+        return np.ascontiguousarray(out).view(np.float64)
 
     def barrier(self, name: str) -> None:
         if self.count > 1:

@@ -30,16 +30,7 @@ from .. import gait, wbc
 from ..baselines import zmp_preview
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
-
-
-def _cost(compiled) -> dict:
-    try:
-        ca = compiled.cost_analysis()
-        ca = ca[0] if isinstance(ca, list | tuple) else ca
-        return {"flops": float(ca.get("flops", float("nan"))),
-                "bytes": float(ca.get("bytes accessed", float("nan")))}  # fmt: skip
-    except Exception:  # cost analysis is optional per backend
-        return {"flops": float("nan"), "bytes": float("nan")}
+from . import roofline
 
 
 def _time(fn, args, repeats: int):
@@ -52,7 +43,7 @@ def _time(fn, args, repeats: int):
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         best = min(best, time.perf_counter() - t0)
-    return best, t_compile, _cost(compiled)
+    return best, t_compile, roofline.xla_cost(compiled)
 
 
 def run(
@@ -90,6 +81,18 @@ def run(
         d, _ = jax.lax.scan(step, d0.replace(qpos=qpos), None, length=T)
         return d.qpos
 
+    ceil = roofline.ceilings()
+    print(
+        f"# ceilings on {ceil['device']}: bandwidth {ceil['bandwidth_bytes_per_s'] / 1e9:.0f} "
+        f"GB/s, float32 matrix product {ceil['f32_flops_per_s'] / 1e12:.2f} TFLOP/s",
+        flush=True,
+    )
+    data_bytes = roofline.tree_bytes(d0)  # one environment's mjx.Data
+
+    def one_step(qpos):
+        with jax.numpy_rank_promotion("allow"):
+            return mjx.step(robot.mjx_model, d0.replace(qpos=qpos, ctrl=hold)).qpos
+
     rows = []
     for B in batch_sizes:
         amp = jnp.linspace(0.0, 20.0, B, dtype=jnp.float32)
@@ -98,6 +101,12 @@ def run(
         qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
         t_cl, c_cl, cost_cl = _time(cl.rollout_batch(closed), (batch,), repeats)
         t_ph, c_ph, cost_ph = _time(cl.rollout_batch(plain), (qpos,), repeats)
+        # XLA's count of ONE physics step (no scan around it; the constraint solver's loop
+        # body counted once), per environment.
+        step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()
+        step_cost = roofline.xla_cost(step_c)
+        fl_step, by_step = step_cost["flops"] / B, step_cost["bytes"] / B
+        ph_rate, cl_rate = B * T / t_ph, B * T / t_cl
         row = {
             "batch": B,
             "steps": T,
@@ -108,16 +117,34 @@ def run(
             "physics_s": t_ph,
             "compile_closed_loop_s": c_cl,
             "compile_physics_s": c_ph,
-            "closed_loop_flops_per_env_step": cost_cl["flops"] / (B * T),
-            "closed_loop_bytes_per_env_step": cost_cl["bytes"] / (B * T),
-            "physics_flops_per_env_step": cost_ph["flops"] / (B * T),
-            "physics_bytes_per_env_step": cost_ph["bytes"] / (B * T),
+            # XLA counts of the whole closed-loop program per environment: its loops'
+            # bodies once, i.e. about one planner period with one physics step, one QP
+            # iteration, one DMPC iteration: a lower bound on a planner period's work.
+            "closed_loop_xla_flops_per_env_loop_bodies_once": cost_cl["flops"] / B,
+            "closed_loop_xla_bytes_per_env_loop_bodies_once": cost_cl["bytes"] / B,
+            "physics_xla_flops_per_env_step": fl_step,
+            "physics_xla_bytes_per_env_step": by_step,
+            "data_bytes_per_env": data_bytes,
+            # Roofline of plain physics from XLA's per-step count (a lower bound: the
+            # solver's loop body once) and from the state bytes (Data read and written once
+            # per step: the fewest bytes a step can move).
+            "physics": roofline.fractions(fl_step, by_step, ph_rate, ceil),
+            "physics_state_traffic_fraction_of_bandwidth": 2
+            * data_bytes
+            * ph_rate
+            / ceil["bandwidth_bytes_per_s"],
+            "closed_loop_state_traffic_fraction_of_bandwidth": 2
+            * data_bytes
+            * cl_rate
+            / ceil["bandwidth_bytes_per_s"],
         }
         rows.append(row)
         print(
             f"B={B:6d}  closed loop {row['closed_loop_steps_per_s']:10.1f} steps/s   "
             f"physics {row['physics_steps_per_s']:10.1f} steps/s   ratio "
-            f"{row['ratio_closed_over_physics']:.3f}   (compile {c_cl:.0f} s / {c_ph:.0f} s)",
+            f"{row['ratio_closed_over_physics']:.3f}   (compile {c_cl:.0f} s / {c_ph:.0f} s)"
+            f"   physics: {row['physics']['fraction_of_f32_rate']:.2%} of f32 rate, "
+            f"{row['physics']['fraction_of_bandwidth']:.2%} of bandwidth (XLA count)",
             flush=True,
         )
     dev = jax.devices()[0]
@@ -130,6 +157,7 @@ def run(
         "backend": jax.default_backend(),
         "machine": f"{platform.machine()} {os.cpu_count()} cores",
         "jax": jax.__version__,
+        "ceilings": ceil,
         "rows": rows,
         "date": time.strftime("%Y-%m-%d"),
     }

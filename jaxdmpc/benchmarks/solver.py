@@ -30,6 +30,7 @@ from .. import dual_decomposition as dd
 from .. import objectives as obj
 from ..batching import chunked_vmap, default_chunk
 from ..problem import DMPCConfig
+from . import roofline
 from .states import PUSHES, random_pushed_problems, walking_problem
 
 
@@ -96,14 +97,26 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
     return rows
 
 
-def throughput(cfg: DMPCConfig, batch_sizes, methods, repeats: int) -> list[dict]:
+def _solve_u_it(c, p):
+    sol = dd.solve(c, p)
+    return sol.U, sol.iterations
+
+
+def throughput(cfg: DMPCConfig, batch_sizes, methods, repeats: int, ceil: dict) -> list[dict]:
+    """Solves per second per batch size and preview method, with XLA's count per solve (the
+    iteration loop's body once, so about one iteration plus the set-up) times the batch's
+    mean iteration count as the estimate of the work per solve, against the ceilings."""
     rows = []
     for method in methods:
         c = dataclasses.replace(cfg, preview_method=method)
-        f = jax.jit(chunked_vmap(lambda p, c=c: dd.solve(c, p).U, default_chunk()))
+        fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), default_chunk())
         for b in batch_sizes:
             batch = random_pushed_problems(c, b, seed=b)
+            f = jax.jit(fn).lower(batch).compile()
+            cost = roofline.xla_cost(f)
             t = _median_time(f, batch, repeats=max(3, repeats // 4))
+            iters = float(np.mean(np.asarray(f(batch)[1])))
+            fl, by = cost["flops"] / b * iters, cost["bytes"] / b * iters
             rows.append(
                 {
                     "method": method,
@@ -111,6 +124,12 @@ def throughput(cfg: DMPCConfig, batch_sizes, methods, repeats: int) -> list[dict
                     "seconds": t,
                     "solves_per_s": b / t,
                     "us_per_solve": 1e6 * t / b,
+                    "mean_iterations": iters,
+                    "xla_flops_per_solve_loop_body_once": cost["flops"] / b,
+                    "xla_bytes_per_solve_loop_body_once": cost["bytes"] / b,
+                    "est_flops_per_solve": fl,
+                    "est_bytes_per_solve": by,
+                    **roofline.fractions(fl, by, b / t, ceil),
                 }
             )
     return rows
@@ -158,13 +177,21 @@ def main(
             f"\nmedian speed-up {result['median_speedup']:.1f}x, max |gap| "
             f"{result['max_abs_gap']:.1e}"
         )
-    rows = throughput(cfg, batch_sizes, methods, repeats)
+    ceil = roofline.ceilings()
+    result["ceilings"] = ceil
+    print(
+        f"\n# ceilings: bandwidth {ceil['bandwidth_bytes_per_s'] / 1e9:.0f} GB/s, float32 "
+        f"matrix product {ceil['f32_flops_per_s'] / 1e12:.2f} TFLOP/s"
+    )
+    rows = throughput(cfg, batch_sizes, methods, repeats, ceil)
     result["throughput"] = rows
-    print("\n| preview | batch | solves/s | us/solve |")
-    print("|---|---|---|---|")
+    print("\n| preview | batch | solves/s | us/solve | iterations | % f32 rate | % bandwidth |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['method']} | {r['batch']} | {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} |"
+            f"| {r['method']} | {r['batch']} | {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} "
+            f"| {r['mean_iterations']:.1f} | {100 * r['fraction_of_f32_rate']:.2f} "
+            f"| {100 * r['fraction_of_bandwidth']:.2f} |"
         )
     if ipopt:
         best = min(r["us_per_solve"] for r in rows) * 1e-3

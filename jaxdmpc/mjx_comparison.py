@@ -114,15 +114,38 @@ def render(robot, frames: np.ndarray, fps: float, out_dir: str, n_strip: int = 6
     fig.savefig(strip, dpi=100)
     plt.close(fig)
     paths.append(strip)
+    mp4 = os.path.join(out_dir, "walk.mp4")
+    if _write_mp4(mp4, images, fps):
+        paths.append(mp4)
+    return paths
+
+
+def _write_mp4(path: str, images, fps: float) -> bool:
+    """MP4 through imageio's ffmpeg plugin, else OpenCV's writer; False with a notice if
+    neither is installed."""
+    errors = []
     try:
         import imageio.v2 as imageio
 
-        mp4 = os.path.join(out_dir, "walk.mp4")
-        imageio.mimsave(mp4, images, fps=fps)
-        paths.append(mp4)
-    except Exception as e:  # imageio / ffmpeg missing
-        print(f"note: MP4 skipped ({type(e).__name__}: install imageio[ffmpeg] for it)")
-    return paths
+        imageio.mimsave(path, images, fps=fps)
+        return True
+    except Exception as e:  # imageio or its ffmpeg plugin missing
+        errors.append(f"imageio: {type(e).__name__}")
+    try:
+        import cv2
+
+        h, w = images[0].shape[:2]
+        vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        for im in images:
+            vw.write(cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+        vw.release()
+        if os.path.getsize(path) > 0:
+            return True
+        errors.append("cv2: empty file")
+    except Exception as e:  # OpenCV missing
+        errors.append(f"cv2: {type(e).__name__}")
+    print(f"note: MP4 skipped ({', '.join(errors)}: install imageio[ffmpeg] or opencv)")
+    return False
 
 
 def run(cfg: Config, out_dir: str, progress: bool = True) -> dict:

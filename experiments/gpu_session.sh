@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
-#   bash experiments/gpu_session.sh STEP...   (steps: rollout solver paper horizons ten render)
+#   bash experiments/gpu_session.sh STEP[:SECONDS]...
+# steps: rollout rollout1 solver paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -28,7 +29,10 @@ for step in "$@"; do
       d=sweeps_gpu/$cfg; resume=""; [ -d "$d/checkpoints" ] && resume=--resume
       timeout "$limit" $J sweep configs/sweeps/$cfg.toml --out "$d" $resume --no-progress
       echo "rc $?"; tar czf "$OUT/$cfg.tgz" "$d" ;;
-    render) MUJOCO_GL=egl timeout "$limit" $J run --out run_gpu --no-progress
+    render)
+      if [ -d .gl ]; then for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig; fi
+      export __EGL_VENDOR_LIBRARY_FILENAMES=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
+      MUJOCO_GL=egl timeout "$limit" $J run --out run_gpu --no-progress
       echo "rc $?"; tar czf "$OUT/run_gpu.tgz" run_gpu ;;
   esac
   echo "=== $name done in $(( $(date +%s) - t0 )) s"

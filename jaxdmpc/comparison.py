@@ -120,21 +120,30 @@ def run(cfg: Config, out_dir: str, progress: bool = True) -> dict:
         "metrics": metrics,
         "wall_time_s": timings,
         "figures": [os.path.basename(f) for f in figures],
-        "machine": f"{platform.machine()} {os.cpu_count()} cores, jax {jax.__version__} "
-        f"{jax.default_backend()}",
-        "paper": PAPER,
-        "config": config_to_dict(cfg),
     }
+    return write_outputs(cfg, out_dir, summary, report)
+
+
+def write_outputs(cfg: Config, out_dir: str, summary: dict, report_fn) -> dict:
+    """Complete ``summary`` (machine, the paper's figures, the config) and write
+    summary.json, config.toml and report.md (``report_fn(summary)``) to ``out_dir``."""
+    summary.update(
+        machine=f"{platform.machine()} {os.cpu_count()} cores, jax {jax.__version__} "
+        f"{jax.default_backend()}",
+        paper=PAPER,
+        config=config_to_dict(cfg),
+    )
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     with open(os.path.join(out_dir, "config.toml"), "w") as f:
         f.write(dump_toml(cfg))
     with open(os.path.join(out_dir, "report.md"), "w") as f:
-        f.write(report(summary))
+        f.write(report_fn(summary))
     return summary
 
 
-def _gain(a: float, b: float) -> str:
+def gain(a: float, b: float) -> str:
+    """Relative improvement of a over b, as '+35%'."""
     return f"{100 * (1 - a / b):+.0f}%" if b > 0 else "n/a"
 
 
@@ -191,9 +200,9 @@ def report(summary: dict) -> str:
             f"{d['nu_max']:.3f} |",
             f"| same, ZMP Preview Control | 0.34 | {z['nu_max']:.3f} |",
             f"| CoP tracking better in critical intervals (RMS) | > 50% | "
-            f"{_gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
+            f"{gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
             f"| CoP tracking better in critical intervals (max) | > 50% | "
-            f"{_gain(d['cop_max_critical'], z['cop_max_critical'])} |",
+            f"{gain(d['cop_max_critical'], z['cop_max_critical'])} |",
             f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
             f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |",
             "",

@@ -9,9 +9,7 @@ when MuJoCo can render offscreen, ``summary.json`` and ``report.md``.
 
 from __future__ import annotations
 
-import json
 import os
-import platform
 import time
 from types import SimpleNamespace
 
@@ -22,11 +20,10 @@ from tqdm import tqdm
 
 from . import gait, plotting
 from .baselines import zmp_preview
-from .config import Config, config_hash, config_to_dict, dump_toml
+from .comparison import gain, write_outputs
+from .config import Config, config_hash
 from .metrics import CRITICAL_WINDOW, closed_loop_metrics
 from .sim import closed_loop as cl
-
-PAPER = {"mu_min_dmpc": 0.25, "mu_min_zmp_preview": 0.34, "cop_gain_critical": 0.5, "mu": 0.5}
 
 
 def setup(cfg: Config):
@@ -224,22 +221,8 @@ def run(cfg: Config, out_dir: str, progress: bool = True) -> dict:
         "setup_time_s": time.perf_counter() - t_setup - sum(timings.values()),
         "figures": [os.path.basename(f) for f in figures],
         "media": media,
-        "machine": f"{platform.machine()} {os.cpu_count()} cores, jax {jax.__version__} "
-        f"{jax.default_backend()}",
-        "paper": PAPER,
-        "config": config_to_dict(cfg),
     }
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
-    with open(os.path.join(out_dir, "config.toml"), "w") as f:
-        f.write(dump_toml(cfg))
-    with open(os.path.join(out_dir, "report.md"), "w") as f:
-        f.write(report(summary))
-    return summary
-
-
-def _gain(a: float, b: float) -> str:
-    return f"{100 * (1 - a / b):+.0f}%" if b > 0 else "n/a"
+    return write_outputs(cfg, out_dir, summary, report)
 
 
 KEYS = (
@@ -284,9 +267,9 @@ def report(summary: dict) -> str:
             f"| required friction (max nu), DMPC | 0.25 | {d['nu_max']:.3f} |",
             f"| required friction (max nu), ZMP Preview Control | 0.34 | {z['nu_max']:.3f} |",
             f"| CoP tracking better in critical intervals (RMS) | > 50% | "
-            f"{_gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
+            f"{gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
             f"| CoP tracking better in critical intervals (max) | > 50% | "
-            f"{_gain(d['cop_max_critical'], z['cop_max_critical'])} |",
+            f"{gain(d['cop_max_critical'], z['cop_max_critical'])} |",
             f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
             f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |",
             f"| both walk the pushed plan without falling | yes | DMPC fell: {d['fallen']}, "

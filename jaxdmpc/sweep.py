@@ -254,11 +254,34 @@ def _group_config(sw: Sweep, row: dict) -> tuple[Config, str]:
     return cfg, row["planner"]
 
 
-def auto_chunk(n_devices: int) -> int:
-    """Rollouts per chunk: 4 per device on the CPU (a checkpoint every minute or so of work),
-    1024 per accelerator (a walking rollout holds well under 0.1 GB)."""
-    per = 4 if jax.default_backend() == "cpu" else 1024
-    return per * n_devices
+def auto_chunk(steps: int, device=None, max_chunk: int = 8192) -> int:
+    """Rollouts per device and chunk. CPU: 4 (a checkpoint every minute or so of work).
+    Accelerators: as many as fit in half of the device's memory (``memory_stats``'
+    ``bytes_limit``; 16 GiB assumed where it is not reported), counting per rollout its
+    per-step records (:data:`RECORD_FLOATS` float32 words a physics step) and its working
+    state (:data:`WORKING_BYTES`), at most ``max_chunk``."""
+    device = device or jax.local_devices()[0]
+    if device.platform == "cpu":
+        return 4
+    try:
+        limit = int((device.memory_stats() or {}).get("bytes_limit", 16 << 30))
+    except Exception:  # memory_stats is optional per backend
+        limit = 16 << 30
+    per_rollout = 4 * RECORD_FLOATS * steps + WORKING_BYTES
+    return int(max(1, min(max_chunk, (limit // 2) // per_rollout)))
+
+
+# What one rollout of a sweep keeps per physics step (cop 2, nu 1, com 3, foot forces 2 x 3,
+# foot velocities 2 x 3, five flags) and, in round figures, its working state (mjx.Data,
+# the planner's and the QP's state, the XLA temporaries of a vmapped step, measured on
+# the CPU at about 0.3 MB per environment) with a factor of 4 of margin.
+RECORD_FLOATS = 23
+WORKING_BYTES = 4 << 20
+
+
+def steps_of(cfg: Config) -> int:
+    """Physics steps of one rollout of the scenario ``cfg``."""
+    return int(round(cfg.scenario.resolved_duration(cfg.walk) / cfg.sim.physics_dt))
 
 
 class _Slim(dict):
@@ -512,9 +535,16 @@ def run_sweep(
         sum(1 for r in rows if tuple(r.get(k) for k in STATIC_AXES) == key)
         for key in {tuple(r.get(k) for k in STATIC_AXES) for r in rows}
     )
-    # Rollouts per device and chunk: the same for every device count, so that each device
-    # runs the same compiled program whatever the mesh, and results do not depend on it.
-    per_device = sw.chunk or min(auto_chunk(1), largest)
+    # Rollouts per device and chunk: the sweep's, else what fits the device memory, evened
+    # out so that the last chunk of the largest group carries little padding. Each device
+    # runs one single-device program on its slice (no SPMD partitioning), so the results do
+    # not depend on the device count.
+    if sw.chunk:
+        per_device = sw.chunk
+    else:
+        cap = auto_chunk(steps_of(sw.base))
+        n_chunks = -(-largest // (cap * n_dev))
+        per_device = -(-largest // (n_chunks * n_dev))
     chunk = per_device * n_dev
     mgr = _checkpoint_manager(out_dir)
     values = np.full((n_rows, len(METRICS)), np.nan)

@@ -23,7 +23,7 @@ for step in "$@"; do
     rollout1) timeout "$limit" $J bench rollout --batch-sizes 1 --duration 0.1 \
                --repeats 2 --out "$OUT/bench_rollout_gpu_b1.json" ;;
     solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 \
-               --batch-sizes 1 16384 131072 524288 1048576 --out "$OUT/bench_solver_gpu.json" ;;
+               --batch-sizes 1 131072 1048576 --out "$OUT/bench_solver_gpu.json" ;;
     paper|horizons|ten)
       cfg=paper_mu_push; [ "$name" = horizons ] && cfg=horizons; [ "$name" = ten ] && cfg=ten_thousand
       d=sweeps_gpu/$cfg; resume=""; [ -d "$d/checkpoints" ] && resume=--resume

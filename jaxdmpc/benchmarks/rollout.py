@@ -93,7 +93,21 @@ def run(
         with jax.numpy_rank_promotion("allow"):
             return mjx.step(robot.mjx_model, d0.replace(qpos=qpos, ctrl=hold)).qpos
 
-    rows = []
+    dev = jax.devices()[0]
+    rows: list[dict] = []
+    result = {
+        "benchmark": "rollout",
+        "planner": planner,
+        "physics_dt": sim.physics_dt,
+        "planner_period": sim.planner_period,
+        "device": getattr(dev, "device_kind", str(dev)),
+        "backend": jax.default_backend(),
+        "machine": f"{platform.machine()} {os.cpu_count()} cores",
+        "jax": jax.__version__,
+        "ceilings": ceil,
+        "rows": rows,
+        "date": time.strftime("%Y-%m-%d"),
+    }
     for B in batch_sizes:
         amp = jnp.linspace(0.0, 20.0, B, dtype=jnp.float32)
         batch = jax.tree.map(lambda x, B=B: jnp.broadcast_to(x, (B,) + x.shape), sched)
@@ -139,6 +153,7 @@ def run(
             / ceil["bandwidth_bytes_per_s"],
         }
         rows.append(row)
+        _write(result, out)  # after every row: a run cut short keeps what it measured
         print(
             f"B={B:6d}  closed loop {row['closed_loop_steps_per_s']:10.1f} steps/s   "
             f"physics {row['physics_steps_per_s']:10.1f} steps/s   ratio "
@@ -147,21 +162,11 @@ def run(
             f"{row['physics']['fraction_of_bandwidth']:.2%} of bandwidth (XLA count)",
             flush=True,
         )
-    dev = jax.devices()[0]
-    result = {
-        "benchmark": "rollout",
-        "planner": planner,
-        "physics_dt": sim.physics_dt,
-        "planner_period": sim.planner_period,
-        "device": getattr(dev, "device_kind", str(dev)),
-        "backend": jax.default_backend(),
-        "machine": f"{platform.machine()} {os.cpu_count()} cores",
-        "jax": jax.__version__,
-        "ceilings": ceil,
-        "rows": rows,
-        "date": time.strftime("%Y-%m-%d"),
-    }
+    _write(result, out)
+    return result
+
+
+def _write(result: dict, out: str | None) -> None:
     if out:
         with open(out, "w") as f:
             json.dump(result, f, indent=2)
-    return result

@@ -102,7 +102,9 @@ def _solve_u_it(c, p):
     return sol.U, sol.iterations
 
 
-def throughput(cfg: DMPCConfig, batch_sizes, methods, repeats: int, ceil: dict) -> list[dict]:
+def throughput(
+    cfg: DMPCConfig, batch_sizes, methods, repeats: int, ceil: dict, on_row=None
+) -> list[dict]:
     """Solves per second per batch size and preview method, with XLA's count per solve (the
     iteration loop's body once, so about one iteration plus the set-up) times the batch's
     mean iteration count as the estimate of the work per solve, against the ceilings."""
@@ -132,6 +134,8 @@ def throughput(cfg: DMPCConfig, batch_sizes, methods, repeats: int, ceil: dict) 
                     **roofline.fractions(fl, by, b / t, ceil),
                 }
             )
+            if on_row is not None:
+                on_row(rows)
     return rows
 
 
@@ -183,7 +187,13 @@ def main(
         f"\n# ceilings: bandwidth {ceil['bandwidth_bytes_per_s'] / 1e9:.0f} GB/s, float32 "
         f"matrix product {ceil['f32_flops_per_s'] / 1e12:.2f} TFLOP/s"
     )
-    rows = throughput(cfg, batch_sizes, methods, repeats, ceil)
+
+    def save(rows):  # after every row: a run cut short keeps what it measured
+        result["throughput"] = rows
+        with open(out, "w") as f:
+            json.dump(result, f, indent=2)
+
+    rows = throughput(cfg, batch_sizes, methods, repeats, ceil, on_row=save)
     result["throughput"] = rows
     print("\n| preview | batch | solves/s | us/solve | iterations | % f32 rate | % bandwidth |")
     print("|---|---|---|---|---|---|---|")

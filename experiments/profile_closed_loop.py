@@ -1,0 +1,137 @@
+"""Where a closed-loop step's time goes: each stage of one planner period timed alone, batched.
+
+Reproduces no paper figure; it is issue 5's profile. At batch B on the default device, each
+stage of the DMPC framework's loop is jitted alone over B identical-shape environments
+(standing iCub, default walk schedule) and timed (best of ``--repeats`` after a warm-up):
+
+* ``mjx.step`` (plain physics, the reference of ``jaxdmpc bench rollout``);
+* ``measure`` (CoM / sole / torso Jacobians, dynamics, contact forces);
+* ``wbc.solve`` (builds and solves the 74-variable whole-body QP);
+* ``dd.solve`` (one DMPC solve from the linear-MPC first guess, the paper's horizons).
+
+One planner period is ``substeps`` x (step + measure + QP) + one DMPC solve; the table gives
+each stage's share of it, with XLA's FLOP and byte counts (loop bodies once). Prints a table,
+writes JSON (``--out``).
+
+    python experiments/profile_closed_loop.py --batch 8192 --out profile.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from jaxdmpc import dual_decomposition as dd
+from jaxdmpc import gait, wbc
+from jaxdmpc.benchmarks import roofline
+from jaxdmpc.benchmarks.states import PUSHES, walking_problem
+from jaxdmpc.problem import DMPCConfig
+from jaxdmpc.sim import closed_loop as cl
+from jaxdmpc.sim import measure
+
+
+def _bcast(tree, B):
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), tree)
+
+
+def _time(fn, args, repeats):
+    compiled = jax.jit(fn).lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, roofline.xla_cost(compiled)
+
+
+def main(batch: int, repeats: int, out: str | None) -> dict:
+    sim, dm, wcfg = cl.SimConfig(), DMPCConfig(), wbc.WBCConfig()
+    robot = cl.make_robot(sim, 0.53)
+    plan = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.1)
+    sched = cl.make_schedule(plan, sim, dm, robot, 0.2, (), 1.0)
+    d0 = cl.initial_data(robot)
+    meas0 = measure.measure(robot.idx, d0, d0.qacc)
+    f32 = jnp.float32
+    tgt = wbc.Targets(
+        com=jnp.stack([meas0.com[0], jnp.zeros(3, f32), jnp.zeros(3, f32)]),
+        torso=jnp.zeros((3, 3), f32),
+        torso_weight=jnp.asarray(1.0, f32),
+        stance=sched.stance[0],
+        swing=sched.swing[0],
+        com_gains=jnp.asarray([[wcfg.kp_com] * 3, [wcfg.kd_com] * 3], f32),
+        torso_nominal=jnp.asarray(robot.torso_nominal, f32),
+        foot_nominal=jnp.asarray(robot.foot_nominal, f32),
+    )
+    q_post = jnp.asarray(robot.q_posture, f32)
+    prob = walking_problem(dm, PUSHES["nominal"])
+    hold = jnp.zeros((robot.model.nu,), f32)
+    m = robot.mjx_model
+
+    def step(d):
+        with jax.numpy_rank_promotion("allow"):
+            return mjx.step(m, d.replace(ctrl=hold))
+
+    def meas_fn(d):
+        return measure.measure(robot.idx, d, d.qacc)
+
+    def qp_fn(meas):
+        return wbc.solve(wcfg, robot.idx, meas, tgt, q_post, jnp.asarray(0.5, f32)).tau
+
+    def dmpc_fn(p):
+        return dd.solve(dm, p).U
+
+    stages = {
+        "mjx.step": (step, d0),
+        "measure": (meas_fn, d0),
+        "wbc.solve": (qp_fn, meas0),
+        "dd.solve": (dmpc_fn, prob),
+    }
+    rows = {}
+    for name, (fn, x) in stages.items():
+        t, cost = _time(cl.rollout_batch(fn), (_bcast(x, batch),), repeats)
+        rows[name] = {"seconds": t, "flops_per_env": cost["flops"] / batch,
+                      "bytes_per_env": cost["bytes"] / batch}  # fmt: skip
+    n_sub = sim.substeps
+    per = {k: v["seconds"] * (1 if k == "dd.solve" else n_sub) for k, v in rows.items()}
+    total = sum(per.values())
+    dev = jax.devices()[0]
+    print(f"# {getattr(dev, 'device_kind', dev)}, batch {batch}, {n_sub} physics steps a period")
+    print("| stage | ms per batched call | share of a period | XLA MFLOP / env | XLA MB / env |")
+    print("|---|---|---|---|---|")
+    for k, v in rows.items():
+        print(
+            f"| {k} | {1e3 * v['seconds']:.3f} | {per[k] / total:.1%} | "
+            f"{v['flops_per_env'] / 1e6:.3f} | {v['bytes_per_env'] / 1e6:.3f} |"
+        )
+    steps_per_s = batch * n_sub / total
+    print(f"\nstage sum: {steps_per_s:.4g} closed-loop steps/s (no scan, no host work)")
+    result = {
+        "device": getattr(dev, "device_kind", str(dev)),
+        "jax": jax.__version__,
+        "batch": batch,
+        "substeps": n_sub,
+        "stages": rows,
+        "share": {k: per[k] / total for k in per},
+        "stage_sum_steps_per_s": steps_per_s,
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    if out:
+        with open(out, "w") as f:
+            json.dump(result, f, indent=2)
+    return result
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    main(a.batch, a.repeats, a.out)

@@ -24,7 +24,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from mujoco import mjx
 
 from jaxdmpc import dual_decomposition as dd
@@ -38,17 +37,6 @@ from jaxdmpc.sim import measure
 
 def _bcast(tree, B):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), tree)
-
-
-def _time(fn, args, repeats):
-    compiled = jax.jit(fn).lower(*args).compile()
-    jax.block_until_ready(compiled(*args))
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best, roofline.xla_cost(compiled)
 
 
 def main(batch: int, repeats: int, out: str | None) -> dict:
@@ -95,7 +83,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     }
     rows = {}
     for name, (fn, x) in stages.items():
-        t, cost = _time(cl.rollout_batch(fn), (_bcast(x, batch),), repeats)
+        t, _, cost = roofline.compile_and_time(cl.rollout_batch(fn), (_bcast(x, batch),), repeats)
         rows[name] = {"seconds": t, "flops_per_env": cost["flops"] / batch,
                       "bytes_per_env": cost["bytes"] / batch}  # fmt: skip
     n_sub = sim.substeps

@@ -106,11 +106,7 @@ def render(robot, frames: np.ndarray, fps: float, out_dir: str, n_strip: int = 6
         ax.imshow(images[i])
         ax.set_title(f"t = {i / fps:.2f} s", fontsize=8)
         ax.axis("off")
-    fig.tight_layout()
-    strip = os.path.join(out_dir, "snapshots.png")
-    fig.savefig(strip, dpi=100)
-    plt.close(fig)
-    paths.append(strip)
+    paths.append(plotting.save(fig, os.path.join(out_dir, "snapshots.png"), dpi=100))
     mp4 = os.path.join(out_dir, "walk.mp4")
     if _write_mp4(mp4, images, fps):
         paths.append(mp4)

@@ -17,6 +17,14 @@ STYLE = {
 }
 
 
+def save(fig, path: str, dpi: int = 110) -> str:
+    """Lay out, write and close ``fig``; return ``path``."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def convergence(log, path: str, iterations: int | None = None, title: str = "") -> str:
     """Fig. 5 (J^b, J^s per iteration) and Fig. 6 (consensus residuals), one PNG."""
     k = len(np.asarray(log.J_b)) if iterations is None else max(int(iterations), 1)
@@ -50,10 +58,7 @@ def convergence(log, path: str, iterations: int | None = None, title: str = "") 
     ax[1].set_title("Fig. 6: consensus residuals")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def _push_marks(ax, t, force):
@@ -97,9 +102,5 @@ def rollouts(records: dict, dt: float, out_dir: str) -> list[str]:
         ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        path = os.path.join(out_dir, name)
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save(fig, os.path.join(out_dir, name)))
     return paths

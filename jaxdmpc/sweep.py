@@ -39,6 +39,7 @@ per rollout, every parameter and metric; ``results.parquet`` too if pyarrow is i
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import hashlib
@@ -325,9 +326,10 @@ class _Hosts:
     Under ``jax.distributed`` (``jax.process_count() > 1``): every process runs the same
     groups and chunks; chunk rows are dealt to the global devices in order (process 0's
     local devices first), each process computes its rows' metrics, and the metric rows are
-    gathered (``process_allgather``) so that every process holds the same results. Process 0
-    alone writes checkpoints and results (to a folder every process can read: on several
-    machines a shared file system), the others wait at a barrier.
+    gathered (``process_allgather``) so that every process holds the same results. Every
+    process takes part in each orbax checkpoint save (orbax writes the replicated arrays
+    from process 0); process 0 alone writes the results (to a folder every process can
+    read: on several machines a shared file system), the others wait at a barrier.
     """
 
     local_devices: tuple
@@ -340,14 +342,13 @@ class _Hosts:
         if devices is not None or jax.process_count() == 1:
             devs = tuple(jax.devices() if devices is None else devices)
             return cls(devs, len(devs), 0, 1)
-        local = tuple(jax.local_devices())
-        counts = {d.process_index for d in jax.devices()}
-        per = {p: sum(1 for d in jax.devices() if d.process_index == p) for p in counts}
+        per = collections.Counter(d.process_index for d in jax.devices())
         if len(set(per.values())) != 1:
             raise SweepError(
                 f"jax.distributed: every process needs the same number of local devices "
-                f"(found {per}); start one process per host with the same devices each"
+                f"(found {dict(per)}); start one process per host with the same devices each"
             )
+        local = tuple(jax.local_devices())
         return cls(local, jax.device_count(), jax.process_index(), jax.process_count())
 
     @property

@@ -21,6 +21,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .plotting import save  # noqa: E402
+
 PAPER = {"mu_min": {"dmpc": 0.25, "zmp_preview": 0.34}, "horizon": "n_t = n_s = 0.25 s best"}
 
 
@@ -108,11 +110,7 @@ def figures(out_dir: str, table) -> list[str]:
             ax.set_ylabel("push amplitude")
             ax.set_title(f"success rate, {p}")
             fig.colorbar(im, ax=ax)
-            fig.tight_layout()
-            path = os.path.join(out_dir, f"success_{p}.png")
-            fig.savefig(path, dpi=110)
-            plt.close(fig)
-            paths.append(path)
+            paths.append(save(fig, os.path.join(out_dir, f"success_{p}.png")))
         mm = mu_min(table)
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for p in planners:
@@ -123,22 +121,14 @@ def figures(out_dir: str, table) -> list[str]:
         ax.set_ylabel("mu_min")
         ax.legend(fontsize=8)
         ax.set_title("lowest floor friction from which the walk succeeds")
-        fig.tight_layout()
-        path = os.path.join(out_dir, "mu_min.png")
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save(fig, os.path.join(out_dir, "mu_min.png")))
     fig, ax = plt.subplots(figsize=(6, 3.4))
     for p in planners:
         ax.hist([r["nu_max"] for r in table if str(r["planner"]) == p], bins=20, alpha=0.5, label=p)
     ax.set_xlabel("max required friction nu")
     ax.set_ylabel("rollouts")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = os.path.join(out_dir, "nu_max_hist.png")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    paths.append(path)
+    paths.append(save(fig, os.path.join(out_dir, "nu_max_hist.png")))
     if amps:
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for p in planners:
@@ -155,11 +145,7 @@ def figures(out_dir: str, table) -> list[str]:
         ax.set_xlabel("push amplitude")
         ax.set_ylabel("CoP RMS error, critical windows (mm)")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        path = os.path.join(out_dir, "cop_vs_push.png")
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save(fig, os.path.join(out_dir, "cop_vs_push.png")))
     hz = [k for k in ("n_s", "n_t") if any(r.get(k) not in (None, "") for r in table)]
     if hz:
         fig, ax = plt.subplots(figsize=(6, 3.4))
@@ -172,11 +158,7 @@ def figures(out_dir: str, table) -> list[str]:
         ax.set_xlabel("horizon (steps of dmpc.dt)")
         ax.set_ylabel("CoP RMS error, critical windows (mm)")
         ax.legend(fontsize=6)
-        fig.tight_layout()
-        path = os.path.join(out_dir, "horizons.png")
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save(fig, os.path.join(out_dir, "horizons.png")))
     return paths
 
 

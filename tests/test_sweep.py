@@ -67,6 +67,16 @@ def _csv(path):
         return list(csv.DictReader(f))
 
 
+def _cli_env() -> dict:
+    """Environment of a ``jaxdmpc`` subprocess: one CPU device, the tests' compile cache."""
+    return dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS="--xla_force_host_platform_device_count=1",
+        JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"),
+    )
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "full"
@@ -107,12 +117,7 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path):
     checkpoint, or of a corrupted one, is refused."""
     sw, out1, _ = uninterrupted
     out = tmp_path / "killed"
-    env = dict(
-        os.environ,
-        JAX_PLATFORMS="cpu",
-        XLA_FLAGS="--xla_force_host_platform_device_count=1",
-        JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"),
-    )
+    env = _cli_env()
     cmd = [sys.executable, "-m", "jaxdmpc.cli", "sweep", TINY, "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = out / "checkpoints"
@@ -162,12 +167,7 @@ def test_two_processes_under_jax_distributed_give_the_results_of_one(uninterrupt
     same table as the single-process sweep."""
     sw, out1, _ = uninterrupted
     out = tmp_path / "hosts"
-    env = dict(
-        os.environ,
-        JAX_PLATFORMS="cpu",
-        XLA_FLAGS="--xla_force_host_platform_device_count=1",
-        JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"),
-    )
+    env = _cli_env()
     port = _free_port()
     procs = [
         subprocess.Popen(

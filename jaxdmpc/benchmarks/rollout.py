@@ -24,26 +24,12 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .. import gait, wbc
 from ..baselines import zmp_preview
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
-
-
-def _time(fn, args, repeats: int):
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    t_compile = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))  # warm-up
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best, t_compile, roofline.xla_cost(compiled)
 
 
 def run(
@@ -73,12 +59,12 @@ def run(
     d0 = cl.initial_data(robot)
     hold = jnp.zeros((robot.model.nu,), jnp.float32)
 
-    def plain(qpos):
-        def step(d, _):
-            with jax.numpy_rank_promotion("allow"):
-                return mjx.step(robot.mjx_model, d.replace(ctrl=hold)), None
+    def step(d):
+        with jax.numpy_rank_promotion("allow"):
+            return mjx.step(robot.mjx_model, d.replace(ctrl=hold))
 
-        d, _ = jax.lax.scan(step, d0.replace(qpos=qpos), None, length=T)
+    def plain(qpos):
+        d, _ = jax.lax.scan(lambda d, _: (step(d), None), d0.replace(qpos=qpos), None, length=T)
         return d.qpos
 
     ceil = roofline.ceilings()
@@ -90,8 +76,7 @@ def run(
     data_bytes = roofline.tree_bytes(d0)  # one environment's mjx.Data
 
     def one_step(qpos):
-        with jax.numpy_rank_promotion("allow"):
-            return mjx.step(robot.mjx_model, d0.replace(qpos=qpos, ctrl=hold)).qpos
+        return step(d0.replace(qpos=qpos)).qpos
 
     dev = jax.devices()[0]
     rows: list[dict] = []
@@ -113,8 +98,8 @@ def run(
         batch = jax.tree.map(lambda x, B=B: jnp.broadcast_to(x, (B,) + x.shape), sched)
         batch = batch._replace(push=amp[:, None, None] * jnp.asarray([0.0, 1.0, 0.0])[None, None])
         qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
-        t_cl, c_cl, cost_cl = _time(cl.rollout_batch(closed), (batch,), repeats)
-        t_ph, c_ph, cost_ph = _time(cl.rollout_batch(plain), (qpos,), repeats)
+        t_cl, c_cl, cost_cl = roofline.compile_and_time(cl.rollout_batch(closed), (batch,), repeats)
+        t_ph, c_ph, cost_ph = roofline.compile_and_time(cl.rollout_batch(plain), (qpos,), repeats)
         # XLA's count of ONE physics step (no scan around it; the constraint solver's loop
         # body counted once), per environment.
         step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()

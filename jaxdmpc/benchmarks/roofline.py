@@ -35,6 +35,15 @@ def _best_time(f, args, repeats: int) -> float:
     return float(best)
 
 
+def compile_and_time(fn, args, repeats: int):
+    """jit-compile ``fn`` for ``args``, then time it (best of ``repeats`` after a warm-up).
+    Returns (seconds, compile seconds, :func:`xla_cost` of the compiled program)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    return _best_time(compiled, args, repeats), t_compile, xla_cost(compiled)
+
+
 def ceilings(repeats: int = 10) -> dict:
     """Measured memory bandwidth (B/s) and float32 matrix-product rate (FLOP/s) of the
     default device. Sizes fill an accelerator (1 GiB pass, n = 8192 product) and stay small

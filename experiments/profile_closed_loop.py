@@ -7,10 +7,13 @@ stage of the DMPC framework's loop is jitted alone over B identical-shape enviro
 * ``mjx.step`` (plain physics, the reference of ``jaxdmpc bench rollout``);
 * ``measure`` (CoM / sole / torso Jacobians, dynamics, contact forces);
 * ``wbc.solve`` (builds and solves the 74-variable whole-body QP);
-* ``dd.solve`` (one DMPC solve from the linear-MPC first guess, the paper's horizons).
+* ``dd.solve`` (one DMPC solve from the linear-MPC first guess, the paper's horizons);
+* two parts of ``wbc.solve``, for the cost model of the QP: ``wbc.build_qp`` (the QP's
+  matrices) and one batched Cholesky factorisation of the QP's size (the interior-point
+  method runs two a iteration, plus triangular solves).
 
 One planner period is ``substeps`` x (step + measure + QP) + one DMPC solve; the table gives
-each stage's share of it, with XLA's FLOP and byte counts (loop bodies once). Prints a table,
+each stage's share of it (the two parts: their share of the same period), with XLA's FLOP and byte counts (loop bodies once). Prints a table,
 writes JSON (``--out``).
 
     python experiments/profile_closed_loop.py --batch 8192 --out profile.json
@@ -75,12 +78,26 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     def dmpc_fn(p):
         return dd.solve(dm, p).U
 
+    def build_fn(meas):
+        with jax.numpy_rank_promotion("allow"):
+            return wbc.build_qp(wcfg, robot.idx, meas, tgt, q_post, jnp.asarray(0.5, f32))[0]
+
+    def chol_fn(H):
+        return jax.scipy.linalg.cho_factor(H)[0]
+
+    qp0 = build_fn(meas0)
+    n_qp = qp0.Q.shape[0]
+    H0 = qp0.Q + qp0.G.T @ qp0.G + jnp.eye(n_qp, dtype=f32)
+
     stages = {
         "mjx.step": (step, d0),
         "measure": (meas_fn, d0),
         "wbc.solve": (qp_fn, meas0),
         "dd.solve": (dmpc_fn, prob),
+        "wbc.build_qp": (build_fn, meas0),
+        f"cholesky {n_qp}x{n_qp}": (chol_fn, H0),
     }
+    in_period = ("mjx.step", "measure", "wbc.solve", "dd.solve")
     rows = {}
     for name, (fn, x) in stages.items():
         t, _, cost = roofline.compile_and_time(cl.rollout_batch(fn), (_bcast(x, batch),), repeats)
@@ -88,7 +105,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
                       "bytes_per_env": cost["bytes"] / batch}  # fmt: skip
     n_sub = sim.substeps
     per = {k: v["seconds"] * (1 if k == "dd.solve" else n_sub) for k, v in rows.items()}
-    total = sum(per.values())
+    total = sum(per[k] for k in in_period)
     dev = jax.devices()[0]
     print(f"# {getattr(dev, 'device_kind', dev)}, batch {batch}, {n_sub} physics steps a period")
     print("| stage | ms per batched call | share of a period | XLA MFLOP / env | XLA MB / env |")
@@ -106,7 +123,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         "batch": batch,
         "substeps": n_sub,
         "stages": rows,
-        "share": {k: per[k] / total for k in per},
+        "share": {k: per[k] / total for k in per},  # the last two: parts of wbc.solve
         "stage_sum_steps_per_s": steps_per_s,
         "date": time.strftime("%Y-%m-%d"),
     }

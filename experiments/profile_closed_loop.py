@@ -13,8 +13,8 @@ stage of the DMPC framework's loop is jitted alone over B identical-shape enviro
   method runs two a iteration, plus triangular solves).
 
 One planner period is ``substeps`` x (step + measure + QP) + one DMPC solve; the table gives
-each stage's share of it (the two parts: their share of the same period), with XLA's FLOP and byte counts (loop bodies once). Prints a table,
-writes JSON (``--out``).
+each stage's share of it (the two parts: their share of the same period), with XLA's FLOP
+and byte counts (loop bodies once). Prints a table, writes JSON (``--out``).
 
     python experiments/profile_closed_loop.py --batch 8192 --out profile.json
 """

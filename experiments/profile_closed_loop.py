@@ -10,7 +10,8 @@ stage of the DMPC framework's loop is jitted alone over B identical-shape enviro
 * ``dd.solve`` (one DMPC solve from the linear-MPC first guess, the paper's horizons);
 * two parts of ``wbc.solve``, for the cost model of the QP: ``wbc.build_qp`` (the QP's
   matrices) and one batched Cholesky factorisation of the QP's size (the interior-point
-  method runs two a iteration, plus triangular solves).
+  method runs two a iteration, plus triangular solves);
+* the QP alone by qpax and by the two candidates of ``experiments/qp_variants.py``.
 
 One planner period is ``substeps`` x (step + measure + QP) + one DMPC solve; the table gives
 each stage's share of it (the two parts: their share of the same period), with XLA's FLOP
@@ -27,6 +28,8 @@ import time
 
 import jax
 import jax.numpy as jnp
+import qp_variants
+import qpax
 from mujoco import mjx
 
 from jaxdmpc import dual_decomposition as dd
@@ -85,6 +88,15 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     def chol_fn(H):
         return jax.scipy.linalg.cho_factor(H)[0]
 
+    def qpax_fn(qp):
+        return qpax.solve_qp(*qp, solver_tol=1e-12, max_iter=wcfg.max_iter)[0]
+
+    def ip_fn(qp):
+        return qp_variants.nullspace_ip(*qp, iters=wcfg.max_iter)[0]
+
+    def admm_fn(qp):
+        return qp_variants.admm(*qp, iters=50)[0]
+
     qp0 = build_fn(meas0)
     n_qp = qp0.Q.shape[0]
     H0 = qp0.Q + qp0.G.T @ qp0.G + jnp.eye(n_qp, dtype=f32)
@@ -96,6 +108,9 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         "dd.solve": (dmpc_fn, prob),
         "wbc.build_qp": (build_fn, meas0),
         f"cholesky {n_qp}x{n_qp}": (chol_fn, H0),
+        "qpax.solve_qp (the QP alone)": (qpax_fn, qp0),
+        "candidate: null-space interior point": (ip_fn, qp0),
+        "candidate: ADMM, 50 iterations": (admm_fn, qp0),
     }
     in_period = ("mjx.step", "measure", "wbc.solve", "dd.solve")
     rows = {}

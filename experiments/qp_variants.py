@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-FLOOR = 3.5e-4  # sqrt(float32 eps): slacks and duals floored in the Newton matrix
+FLOOR = 3.5e-4  # sqrt(float32 eps): slacks and duals floored at each iteration
 
 
 def _step_to_boundary(v, dv):
@@ -37,13 +37,14 @@ def nullspace_ip(Q, c, A, b, G, h, iters: int = 12):
     L0 = jsl.cho_factor(Hr + Gr.T @ Gr)
     u = jsl.cho_solve(L0, -gr + Gr.T @ hr)
     r0 = Gr @ u - hr
-    s = jnp.where(jnp.max(r0) < 0, -r0, -r0 + 1.0 + jnp.max(r0))
-    z = jnp.where(jnp.min(r0) >= 0, r0 + 1.0 + jnp.min(r0), jnp.maximum(r0, 0.0) + 1.0)
+    s = jnp.where(jnp.max(r0) < 0, -r0, -r0 + 1.0 + jnp.max(r0))  # CVXOPT's start
+    z = jnp.where(jnp.min(r0) <= 0, r0 + 1.0 - jnp.min(r0), r0)
     p = s.shape[0]
 
     def body(_, st):
         u, s, z = st
-        sf, zf = jnp.maximum(s, FLOOR), jnp.maximum(z, FLOOR)
+        s, z = jnp.maximum(s, FLOOR), jnp.maximum(z, FLOOR)  # as qpax: f32 Cholesky stays sane
+        sf, zf = s, z
         rd = Hr @ u + gr + Gr.T @ z
         rp = Gr @ u + s - hr
         W = zf / sf

@@ -9,7 +9,7 @@ A :class:`Config` has one section per idea, each a frozen dataclass that validat
 ``[zmp_preview]`` :class:`ZMPPreviewConfig`, the Kajita baseline's weights and preview
 ``[scenario]``  :class:`ScenarioConfig`, CoM height, true floor friction, pushes
 ``[sim]``       :class:`jaxdmpc.sim.settings.SimConfig`, the MJX iCub and the loop's periods
-``[wbc]``       :class:`jaxdmpc.wbc.WBCConfig`, the whole-body QP's gains and weights
+``[wbc]``       :class:`jaxdmpc.wbc.WBCConfig`, the whole-body QP's gains, weights, solver
 ``[run]``       :class:`RunConfig`, plant, planners and the random seed
 ==============  ==========================================================================
 

@@ -51,12 +51,21 @@ acceleration with PD feedback:
 * posture: :math:`\ddot q_j = K_p(q^0_j - q_j) - K_d\dot q_j` around the standing pose,
   weight ``w_posture`` (low priority).
 
-Solver. ``qpax`` (PyPI, maintained, pure JAX, ``vmap``-able): a primal-dual interior-point
-method (Mehrotra predictor-corrector) with Cholesky KKT solves, a fixed maximum of
-iterations and a convergence flag. The problem is scaled so that its KKT residual is O(1):
-the cost is divided by ``w_com``, the dynamics rows by :math:`Mg`, the torque rows by
-:math:`\tau_{max}`. On the CPU, batched Cholesky is the deadlock of ``DESIGN.md``: the
-closed loop never ``vmap``-s this QP there (``jaxdmpc.batching``).
+Solver (``WBCConfig.solver``), either of two primal-dual interior-point methods (Mehrotra
+predictor-corrector, Cholesky solves, a fixed number of iterations ``max_iter``), pure JAX
+and ``vmap``-able:
+
+* ``"qpax"`` (the default): ``qpax`` (PyPI, maintained), the full KKT system each
+  iteration;
+* ``"nullspace"``: :mod:`jaxdmpc.ipqp`, the equalities eliminated once per QP, then one
+  Cholesky of the null space's size an iteration (2.2x faster on the 2-core CPU, the same
+  accuracy against quadprog; see its docstring).
+
+Convergence is judged here on the KKT residual (:func:`kkt_residual`), the same for both.
+The problem is scaled so that its KKT residual is O(1): the cost is divided by ``w_com``, the
+dynamics rows by :math:`Mg`, the torque rows by :math:`\tau_{max}`. On the CPU, batched
+Cholesky is the deadlock of ``DESIGN.md``: the closed loop never ``vmap``-s this QP there
+(``jaxdmpc.batching``).
 """
 
 from __future__ import annotations
@@ -70,6 +79,7 @@ import jax.numpy as jnp
 import numpy as np
 import qpax
 
+from . import ipqp
 from .errors import ConfigError
 from .sim.icub import SOLE_HALF_SIZE
 from .sim.measure import Measurement, RobotIndex
@@ -78,6 +88,8 @@ N_CORNERS = 4
 N_FORCE = 2 * N_CORNERS * 3  # 24 corner-force components
 N_SLACK = 12
 _NEVER = 1e-12  # a qpax tolerance float32 never reaches: run max_iter iterations
+SOLVERS = ("qpax", "nullspace")
+"""``WBCConfig.solver`` values: qpax, or :func:`jaxdmpc.ipqp.solve_qp`."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,10 +122,15 @@ class WBCConfig:
     kd_contact: float = 5.0
     tol: float = 1e-4  # KKT residual of the scaled QP judged converged
     max_iter: int = 12  # interior-point iterations (fixed)
+    solver: str = "qpax"  # one of SOLVERS
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name == "solver":
+                if not (isinstance(v, str) and v in SOLVERS):
+                    raise ConfigError(f"wbc.{f.name}", v, "one of 'qpax', 'nullspace'")
+                continue
             if f.name == "max_iter":
                 if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                     raise ConfigError(f"wbc.{f.name}", v, "an integer >= 1")
@@ -355,10 +372,13 @@ def _solve(cfg, idx, meas, targets, q_posture, mu_hat):
     # qpax's own stop tests the KKT residual with the slacks floored at sqrt(eps) (3.5e-4 in
     # float32), so below that tolerance it never fires with active constraints: run
     # max_iter iterations (measured: 10 reach 1e-5 of quadprog's solution on standing QPs) and
-    # judge convergence here on the unfloored residuals.
-    x, s, z, y, _, iters = qpax.solve_qp(
-        qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, solver_tol=_NEVER, max_iter=cfg.max_iter
-    )
+    # judge convergence here on the unfloored residuals. ipqp floors alike and has no stop.
+    if cfg.solver == "nullspace":
+        x, s, z, y, iters = ipqp.solve_qp(qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, iters=cfg.max_iter)
+    else:
+        x, s, z, y, _, iters = qpax.solve_qp(
+            qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, solver_tol=_NEVER, max_iter=cfg.max_iter
+        )
     conv = kkt_residual(qp, x, s, z, y) < cfg.tol
     nv = idx.nv
     finite = jnp.all(jnp.isfinite(x))

@@ -118,6 +118,7 @@ def test_overrides_with_types(tmp_path):
             "weights.Omega_z=[1,1,0.1]",
             "dmpc.scheme=dual",
             "dmpc.admm_adaptive=true",
+            "wbc.solver=nullspace",
             "weights.mass = 30",
             "scenario.pushes=[{t=0.5, duration=0.05, force=[1, 2, 3]}]",
         ],
@@ -128,6 +129,7 @@ def test_overrides_with_types(tmp_path):
     assert cfg.weights.Omega_z == (1.0, 1.0, 0.1)
     assert all(isinstance(v, float) for v in cfg.weights.Omega_z)
     assert cfg.dmpc.scheme == "dual" and cfg.dmpc.admm_adaptive is True
+    assert cfg.wbc.solver == "nullspace"
     assert cfg.weights.mass == 30.0 and isinstance(cfg.weights.mass, float)
     assert cfg.scenario.pushes == (C.Push(0.5, 0.05, (1.0, 2.0, 3.0)),)
 
@@ -174,6 +176,7 @@ def test_unknown_key():
         ("dmpc.admm_adaptive=1", "dmpc.admm_adaptive"),
         ("dmpc.scheme=3", "dmpc.scheme"),
         ("dmpc.scheme=newton", "dmpc.scheme"),
+        ("wbc.solver=3", "wbc.solver"),
         ("weights.Omega_z=[1, 1]", "weights.Omega_z"),
         ('weights.Omega_z=[1, "a", 0]', "weights.Omega_z"),
         ("weights.Omega_z=1.0", "weights.Omega_z"),
@@ -226,6 +229,8 @@ _PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
         (["run.planners=[]"], "run.planners"),
         (['run.planners=["dmpc", "dmpc"]'], "run.planners"),
         (["run.seed=-1"], "run.seed"),
+        (["wbc.solver=bogus"], "wbc.solver"),
+        (['wbc.solver="QPAX"'], "wbc.solver"),
         (["scenario.pushes=[{t=1, duration=0, force=[0, 1, 0]}]"], "scenario.pushes[0].duration"),
         ([f"scenario.pushes=[{_PUSH}, {_PUSH.replace('t=0', 't=-1')}]"], "scenario.pushes[1].t"),
     ],
@@ -318,5 +323,11 @@ def test_config_hash():
     assert len(h) == 16 and int(h, 16) >= 0
     assert C.config_hash(C.load_config()) == h  # equal configs, equal hashes
     assert C.config_hash(C.load_config(TOP_DEFAULT)) == h
-    for override in ("dmpc.n_s=11", "scenario.mu=0.3000001", "run.seed=1", "dmpc.scheme=dual"):
+    for override in (
+        "dmpc.n_s=11",
+        "scenario.mu=0.3000001",
+        "run.seed=1",
+        "dmpc.scheme=dual",
+        "wbc.solver=nullspace",
+    ):
         assert C.config_hash(C.loads_config(None, [override])) != h, override

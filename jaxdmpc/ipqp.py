@@ -1,0 +1,124 @@
+r"""Null-space interior-point QP solver: the whole-body QP's second solver beside qpax.
+
+Solves
+
+.. math::
+
+    \min_x \tfrac12 x^\top Q x + c^\top x \quad\text{s.t.}\quad Ax = b,\; Gx \le h
+
+(qpax's form, :class:`jaxdmpc.wbc.QP`), with :math:`A \in \mathbb R^{m\times n}` of full row
+rank and :math:`Q` positive definite on the null space of :math:`A`.
+
+Method. The equalities are eliminated once per QP: a QR factorisation
+:math:`A^\top = [Y\; Z]\,[R_1; 0]` gives a particular solution
+:math:`x_p = Y R_1^{-\top} b` and a basis :math:`Z` of the null space, so that
+:math:`x = x_p + Zu` and the QP becomes the inequality-only one
+
+.. math::
+
+    \min_u \tfrac12 u^\top (Z^\top Q Z) u + (Z^\top(Qx_p + c))^\top u
+    \quad\text{s.t.}\quad GZu \le h - Gx_p
+
+in :math:`n - m` variables. A Mehrotra predictor-corrector interior point (slacks
+:math:`s`, multipliers :math:`z`, CVXOPT's starting point) runs a fixed number of iterations
+on it: one Cholesky factorisation of :math:`n - m` rows an iteration, shared by the
+predictor and the corrector, where qpax's KKT solve factorises twice (of :math:`n` and
+:math:`m` rows) plus an :math:`m`-column triangular solve. As in qpax, :math:`s` and
+:math:`z` are floored at :math:`\sqrt{\varepsilon_{32}}` at the start of each iteration, so
+that the float32 Cholesky stays well conditioned (without it the iterate stalled 1e-2 away
+from quadprog's solution on two double-support QPs). The equality multipliers :math:`y`
+come from the stationarity rows at the end, through :math:`R_1`.
+
+Why beside qpax. The whole-body QP's equalities (the floating-base dynamics and the stance
+soles, :mod:`jaxdmpc.wbc`) do not change during the iterations, yet qpax's KKT solve
+treats them afresh in every iteration; here they cost one QR per QP. Measured on the 2-core
+CPU on a rollout QP (74 variables): 1.07 ms against qpax's 2.36 ms for 12 iterations, at the
+same accuracy against quadprog (float64 active set): over 210 walking QPs, joint-acceleration
+error median 4.3e-5, max 2.6e-4 (qpax: 2e-5, 3e-4). Selected by
+``WBCConfig(solver="nullspace")``; qpax stays the default.
+
+Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
+batched Cholesky is the deadlock of ``DESIGN.md``, as for qpax (``jaxdmpc.batching``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+FLOOR = 3.5e-4  # sqrt(float32 eps): slacks and duals floored at each iteration
+
+
+class IPResult(NamedTuple):
+    """x: (n,) primal solution; s: (p,) inequality slacks (h - Gx); z: (p,) inequality
+    multipliers; y: (m,) equality multipliers; iterations: () int32, the iterations run."""
+
+    x: jnp.ndarray
+    s: jnp.ndarray
+    z: jnp.ndarray
+    y: jnp.ndarray
+    iterations: jnp.ndarray
+
+
+def _step_to_boundary(v, dv):
+    return jnp.minimum(1.0, jnp.min(jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), 1.0)))
+
+
+def nullspace_ip(Q, c, A, b, G, h, iters: int = 12):
+    """(x, s, z, y) of the QP after ``iters`` Mehrotra iterations on the null space of A."""
+    m = A.shape[0]
+    Qf, R = jnp.linalg.qr(A.T, mode="complete")
+    Y, Z, R1 = Qf[:, :m], Qf[:, m:], R[:m]
+    xp = Y @ jsl.solve_triangular(R1.T, b, lower=True)
+    Q = 0.5 * (Q + Q.T)
+    Hr = Z.T @ Q @ Z
+    gr = Z.T @ (Q @ xp + c)
+    Gr = G @ Z
+    hr = h - G @ xp
+    L0 = jsl.cho_factor(Hr + Gr.T @ Gr)
+    u = jsl.cho_solve(L0, -gr + Gr.T @ hr)
+    r0 = Gr @ u - hr
+    s = jnp.where(jnp.max(r0) < 0, -r0, -r0 + 1.0 + jnp.max(r0))  # CVXOPT's start
+    z = jnp.where(jnp.min(r0) <= 0, r0 + 1.0 - jnp.min(r0), r0)
+    p = s.shape[0]
+
+    def body(_, st):
+        u, s, z = st
+        s, z = jnp.maximum(s, FLOOR), jnp.maximum(z, FLOOR)  # as qpax: f32 Cholesky stays sane
+        sf, zf = s, z
+        rd = Hr @ u + gr + Gr.T @ z
+        rp = Gr @ u + s - hr
+        W = zf / sf
+        L = jsl.cho_factor(Hr + Gr.T @ (W[:, None] * Gr))
+
+        def newton(rc):
+            du = jsl.cho_solve(L, -rd - Gr.T @ ((zf * rp - rc) / sf))
+            ds = -rp - Gr @ du
+            return du, ds, (-rc - zf * ds) / sf
+
+        _, ds_a, dz_a = newton(s * z)
+        a = jnp.minimum(_step_to_boundary(s, ds_a), _step_to_boundary(z, dz_a))
+        mu = jnp.dot(s, z) / p
+        sigma = (jnp.dot(s + a * ds_a, z + a * dz_a) / jnp.dot(s, z)) ** 3
+        du, ds, dz = newton(s * z + ds_a * dz_a - sigma * mu)
+        a = 0.99 * jnp.minimum(_step_to_boundary(s, ds), _step_to_boundary(z, dz))
+        return u + a * du, s + a * ds, z + a * dz
+
+    u, s, z = jax.lax.fori_loop(0, iters, body, (u, s, z))
+    x = xp + Z @ u
+    y = -jsl.solve_triangular(R1, Y.T @ (Q @ x + c + G.T @ z))
+    return x, s, z, y
+
+
+def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
+    """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
+    docstring): Q (n, n), c (n,), A (m, n) of full row rank, b (m,), G (p, n), h (p,).
+
+    No convergence test (the iterations are fixed): judge the result by its KKT residual
+    (:func:`jaxdmpc.wbc.kkt_residual`).
+    """
+    x, s, z, y = nullspace_ip(Q, c, A, b, G, h, iters=iters)
+    return IPResult(x=x, s=s, z=z, y=y, iterations=jnp.asarray(iters, jnp.int32))

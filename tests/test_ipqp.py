@@ -1,0 +1,177 @@
+"""The null-space interior-point QP solver (jaxdmpc.ipqp) against quadprog, alone and as the
+whole-body QP's ``solver="nullspace"``."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdmpc import gait, ipqp, wbc
+from jaxdmpc.errors import ConfigError
+from jaxdmpc.problem import DMPCConfig
+from jaxdmpc.sim import closed_loop as cl
+from jaxdmpc.sim import measure
+
+# Random QPs, float64, 30 iterations, error relative to max(1, |x_ref|_inf): not machine
+# precision everywhere, by design: s and z are floored at ipqp.FLOOR = 3.5e-4 (the float32
+# tuning) at each iteration, so an active constraint whose multiplier is below the floor
+# keeps a slack ~1e-5 and x stays ~1e-7 off (measured: 1e-7 on seed 11, whose smallest
+# active multiplier is 3.2e-4; 1e-14 on the other eleven). 1e-6 leaves a margin of 10.
+F64_TOL = 1e-6
+# The same QPs cast to float32, 12 iterations (the controller's setting), against quadprog
+# on the float64 data: float32 rounding of the data and of the iterates, amplified by the
+# conditioning. Measured max 1e-6 over the twelve; 2e-5 leaves a margin of 20.
+F32_TOL = 2e-5
+# Whole-body QP of the standing iCub (float32, 12 iterations) against quadprog's float64
+# active set: the QP_TOL of tests/test_closed_loop.py (2e-3 on the O(1) scaled variables),
+# here relative to the largest joint acceleration, since the profile's QP is near-static
+# (|qdd| 5e-3: an absolute 2e-3 would pass a zero answer). Measured (ip, qpax): profile
+# 1.5e-6, 1.5e-8 of 1.07e-5 allowed; 1 cm CoM offset 3.4e-5, 3.3e-5 of 2.4e-3 allowed.
+# Between the two solvers: qdd the same; torques QP_TOL of the largest torque (measured
+# 5.5e-5 and 1.2e-3 N m of 2.1e-2 and 3.2e-2).
+QP_TOL = 2e-3
+Z_C = 0.53
+
+SIZES = [(20, 5, 30), (40, 12, 60), (60, 18, 90), (74, 18, 92)]  # (n, m, p); 74: the WBC's
+CASES = [(seed, *SIZES[seed % 4]) for seed in range(12)]
+
+
+def _random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:
+    """Strictly convex Q, A (m, n) of full row rank (Gaussian), and inequalities with a
+    strict interior: h = G x0 + slack in [0.1, 1] at a point x0 of the equalities."""
+    rng = np.random.default_rng(seed)
+    M = rng.standard_normal((n, n))
+    Q = M @ M.T / n + 0.1 * np.eye(n)
+    c = rng.standard_normal(n)
+    A = rng.standard_normal((m, n))
+    x0 = rng.standard_normal(n)
+    G = rng.standard_normal((p, n))
+    return wbc.QP(Q, c, A, A @ x0, G, G @ x0 + rng.uniform(0.1, 1.0, p))
+
+
+def _active(qp: wbc.QP, x: np.ndarray) -> int:
+    return int(np.sum(np.asarray(qp.G) @ x >= np.asarray(qp.h) - 1e-9))
+
+
+_solve = jax.jit(ipqp.solve_qp, static_argnames="iters")
+
+
+def _error(qp: wbc.QP, x: np.ndarray, x_ref: np.ndarray) -> float:
+    return float(np.max(np.abs(x - x_ref)) / max(1.0, np.max(np.abs(x_ref))))
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("seed, n, m, p", CASES)
+def test_random_qp_float64(seed, n, m, p):
+    # float64 so that quadprog's float64 solution is reachable (not float32 rounding)
+    qp = _random_qp(seed, n, m, p)
+    x_ref = wbc.solve_reference(qp)
+    assert _active(qp, x_ref) >= 5  # the inequalities matter: not an equality-only QP
+    with jax.enable_x64(True):
+        r = _solve(*(jnp.asarray(a, jnp.float64) for a in qp), iters=30)
+        assert r.x.dtype == jnp.float64
+        res = float(wbc.kkt_residual(wbc.QP(*(jnp.asarray(a) for a in qp)), *r[:4]))
+    x = np.asarray(r.x)
+    assert int(r.iterations) == 30 and r.iterations.dtype == jnp.int32
+    assert _error(qp, x, x_ref) < F64_TOL
+    assert res < 1e-4  # the wbc's convergence tolerance
+    # s is the QP's slack h - Gx, up to the floor: at an active constraint the last step
+    # (0.99 of the way to the boundary) leaves it at 0.01 FLOOR = 3.5e-6
+    np.testing.assert_allclose(np.asarray(r.s), qp.h - qp.G @ x, atol=2e-2 * ipqp.FLOOR)
+    assert np.all(np.asarray(r.z) >= 0)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("seed, n, m, p", CASES)
+def test_random_qp_float32(seed, n, m, p):
+    qp = _random_qp(seed, n, m, p)
+    x_ref = wbc.solve_reference(qp)
+    r = _solve(*(jnp.asarray(a, jnp.float32) for a in qp), iters=12)
+    assert r.x.dtype == jnp.float32 and int(r.iterations) == 12
+    assert _error(qp, np.asarray(r.x, np.float64), x_ref) < F32_TOL
+
+
+def test_too_few_iterations_are_inaccurate():
+    """The tolerance above is not loose enough to pass anything: 2 iterations fail it."""
+    qp = _random_qp(1, *SIZES[1])
+    r = _solve(*(jnp.asarray(a, jnp.float32) for a in qp), iters=2)
+    assert _error(qp, np.asarray(r.x, np.float64), wbc.solve_reference(qp)) > 100 * F32_TOL
+
+
+def test_vmap_traces():
+    """vmap-able (lowered only: batched LAPACK on the 2-core CPU may deadlock, batching.py)."""
+    qps = [_random_qp(s, *SIZES[0]) for s in (0, 4)]
+    batch = [jnp.asarray(np.stack(a), jnp.float32) for a in zip(*qps, strict=True)]
+    fn = jax.jit(jax.vmap(lambda *a: ipqp.solve_qp(*a, iters=3)))
+    out = jax.eval_shape(fn, *batch)
+    assert out.x.shape == (2, 20) and out.z.shape == (2, 30) and out.y.shape == (2, 5)
+    assert out.iterations.shape == (2,)
+    fn.lower(*batch)
+
+
+# --- the whole-body QP -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def standing():
+    """The standing iCub's first whole-body QP, built as experiments/profile_closed_loop.py
+    does (default walk schedule, initial double support, CoM reference at the CoM)."""
+    sim, cfg = cl.SimConfig(), wbc.WBCConfig()
+    robot = cl.make_robot(sim, Z_C)
+    plan = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.1)
+    sched = cl.make_schedule(plan, sim, DMPCConfig(), robot, 0.2, (), 1.0)
+    d0 = cl.initial_data(robot)
+    with jax.numpy_rank_promotion("allow"):
+        meas = measure.measure(robot.idx, d0, d0.qacc)
+    f32 = jnp.float32
+    tgt = wbc.Targets(
+        com=jnp.stack([meas.com[0], jnp.zeros(3, f32), jnp.zeros(3, f32)]),
+        torso=jnp.zeros((3, 3), f32),
+        torso_weight=jnp.asarray(1.0, f32),
+        stance=sched.stance[0],
+        swing=sched.swing[0],
+        com_gains=jnp.asarray([[cfg.kp_com] * 3, [cfg.kd_com] * 3], f32),
+        torso_nominal=jnp.asarray(robot.torso_nominal, f32),
+        foot_nominal=jnp.asarray(robot.foot_nominal, f32),
+    )
+    return robot, meas, tgt, jnp.asarray(robot.q_posture, f32)
+
+
+@pytest.mark.timeout(420)  # the fixture: initial_data compiles ~70 s, measure ~40 s
+@pytest.mark.parametrize("com_offset", [0.0, 0.01])  # m, forward and sideways
+def test_wbc_nullspace_matches_qpax_and_quadprog(standing, com_offset):
+    robot, meas, tgt, q_post = standing
+    com = np.asarray(tgt.com).copy()
+    com[0, :2] += com_offset
+    tgt = tgt._replace(com=jnp.asarray(com))
+    idx, mu = robot.idx, jnp.asarray(0.5, jnp.float32)
+    cfg = wbc.WBCConfig()
+    with jax.numpy_rank_promotion("allow"):
+        qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, mu)
+        res_ip = wbc.solve(dataclasses.replace(cfg, solver="nullspace"), idx, meas, tgt, q_post, mu)
+        res_qpax = wbc.solve(cfg, idx, meas, tgt, q_post, mu)
+    assert int(np.asarray(mask).sum()) == 2  # double support
+    qdd_ref = wbc.solve_reference(qp)[: idx.nv]
+    scale = float(np.max(np.abs(qdd_ref)))
+    assert scale > (1e-3 if com_offset == 0 else 0.5)  # the offset drives the CoM
+    for res in (res_ip, res_qpax):
+        assert bool(res.converged) and bool(res.finite) and int(res.iterations) == cfg.max_iter
+        np.testing.assert_allclose(res.qdd, qdd_ref, atol=QP_TOL * scale, rtol=0)
+    np.testing.assert_allclose(res_ip.qdd, res_qpax.qdd, atol=QP_TOL * scale, rtol=0)
+    tau_scale = float(np.max(np.abs(res_qpax.tau)))
+    assert tau_scale > 1.0  # N m: the legs hold the robot up
+    np.testing.assert_allclose(res_ip.tau, res_qpax.tau, atol=QP_TOL * tau_scale, rtol=0)
+
+
+def test_wbc_solver_validated():
+    assert wbc.WBCConfig().solver == "qpax"
+    assert wbc.WBCConfig(solver="nullspace").solver == "nullspace"
+    for bad in ("bogus", "QPAX", 3, None):
+        with pytest.raises(ConfigError) as info:
+            wbc.WBCConfig(solver=bad)
+        assert info.value.field == "wbc.solver" and "wbc.solver" in str(info.value)
+        assert "nullspace" in info.value.allowed

@@ -21,7 +21,7 @@ for step in "$@"; do
   echo "=== $name (limit ${limit}s) $(date +%T)"
   t0=$(date +%s)
   case $name in
-    rollout) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 \
+    rollout) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 --wbc-solvers qpax nullspace \
                --repeats 2 --out "$OUT/bench_rollout_gpu.json" ;;
     rollout1) timeout "$limit" $J bench rollout --batch-sizes 1 --duration 0.1 \
                --repeats 2 --out "$OUT/bench_rollout_gpu_b1.json" ;;

@@ -118,6 +118,10 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         t, _, cost = roofline.compile_and_time(cl.rollout_batch(fn), (_bcast(x, batch),), repeats)
         rows[name] = {"seconds": t, "flops_per_env": cost["flops"] / batch,
                       "bytes_per_env": cost["bytes"] / batch}  # fmt: skip
+        print(f"{name}: {1e3 * t:.3f} ms", flush=True)
+        if out:  # after every stage: a run cut short keeps what it measured
+            with open(out, "w") as f:
+                json.dump({"batch": batch, "stages": rows}, f, indent=2)
     n_sub = sim.substeps
     per = {k: v["seconds"] * (1 if k == "dd.solve" else n_sub) for k, v in rows.items()}
     total = sum(per[k] for k in in_period)

@@ -62,6 +62,7 @@ def _cmd_bench(args) -> int:
             duration=args.duration,
             repeats=min(args.repeats, 5),
             out=args.out or "bench_rollout.json",
+            wbc_solvers=tuple(args.wbc_solvers),
         )
         return 0
     from .benchmarks import solver
@@ -176,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="batch sizes of the throughput table (default depends on the device)",
     )
+    b.add_argument("--wbc-solvers", nargs="+", default=["qpax"], metavar="SOLVER",
+                   help="rollout: whole-body QP solvers to time (qpax, nullspace)")  # fmt: skip
     b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
     b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     b.add_argument(

@@ -2,9 +2,10 @@
 
 For each batch size B, in the same process and on the same device:
 
-* **closed loop**: B walking iCubs (pushed, each with its own push amplitude) under one
-  planner's framework, ``rollout`` of :mod:`jaxdmpc.sim.closed_loop` (whole-body QP every
-  physics step, planner every planner period), ``T`` physics steps;
+* **closed loop**: for each whole-body QP solver asked for (``--wbc-solvers``), B walking
+  iCubs (pushed, each with its own push amplitude) under one planner's framework, ``rollout``
+  of :mod:`jaxdmpc.sim.closed_loop` (whole-body QP every physics step, planner every planner
+  period), ``T`` physics steps;
 * **plain physics**: the same model, the same B, ``T`` calls of ``mjx.step`` in a
   ``lax.scan`` with the standing pose's torques held (no controller).
 
@@ -38,8 +39,14 @@ def run(
     duration: float = 0.2,
     repeats: int = 2,
     out: str | None = None,
+    wbc_solvers=("qpax",),
 ) -> dict:
-    """Run the benchmark; return (and write to ``out``) the table as a dict."""
+    """Run the benchmark; return (and write to ``out``) the table as a dict.
+
+    ``wbc_solvers``: the whole-body QP solvers (``WBCConfig.solver``) to time, one closed-loop
+    row each per batch size, all against the same plain-physics time of that batch."""
+    for name in wbc_solvers:
+        wbc.WBCConfig(solver=name)  # a bad name is a ConfigError on wbc.solver, before any work
     sim = cl.SimConfig()
     dm = DMPCConfig()
     z_c = 0.53
@@ -50,9 +57,14 @@ def run(
     w = default_weights(jnp.float32)
     gains = zmp_preview.design(sim.planner_period, z_c, 100, 1.0, 1e-6)
 
-    def closed(s):
-        r = cl.rollout(planner, robot, sim, wbc.WBCConfig(), dm, w, s, z_c, zmp_gains=gains)
-        return r.steps.com[-1], r.steps.fallen[-1]
+    def closed_with(solver):
+        wcfg = wbc.WBCConfig(solver=solver)
+
+        def closed(s):
+            r = cl.rollout(planner, robot, sim, wcfg, dm, w, s, z_c, zmp_gains=gains)
+            return r.steps.com[-1], r.steps.fallen[-1]
+
+        return closed
 
     from mujoco import mjx
 
@@ -98,55 +110,59 @@ def run(
         batch = jax.tree.map(lambda x, B=B: jnp.broadcast_to(x, (B,) + x.shape), sched)
         batch = batch._replace(push=amp[:, None, None] * jnp.asarray([0.0, 1.0, 0.0])[None, None])
         qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
-        t_cl, c_cl, cost_cl = roofline.compile_and_time(cl.rollout_batch(closed), (batch,), repeats)
         t_ph, c_ph, cost_ph = roofline.compile_and_time(cl.rollout_batch(plain), (qpos,), repeats)
         # XLA's count of ONE physics step (no scan around it; the constraint solver's loop
         # body counted once), per environment.
         step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()
         step_cost = roofline.xla_cost(step_c)
         fl_step, by_step = step_cost["flops"] / B, step_cost["bytes"] / B
-        ph_rate, cl_rate = B * T / t_ph, B * T / t_cl
-        row = {
-            "batch": B,
-            "steps": T,
-            "closed_loop_steps_per_s": B * T / t_cl,
-            "physics_steps_per_s": B * T / t_ph,
-            "ratio_closed_over_physics": t_ph / t_cl,
-            "closed_loop_s": t_cl,
-            "physics_s": t_ph,
-            "compile_closed_loop_s": c_cl,
-            "compile_physics_s": c_ph,
-            # XLA counts of the whole closed-loop program per environment: its loops'
-            # bodies once, i.e. about one planner period with one physics step, one QP
-            # iteration, one DMPC iteration: a lower bound on a planner period's work.
-            "closed_loop_xla_flops_per_env_loop_bodies_once": cost_cl["flops"] / B,
-            "closed_loop_xla_bytes_per_env_loop_bodies_once": cost_cl["bytes"] / B,
-            "physics_xla_flops_per_env_step": fl_step,
-            "physics_xla_bytes_per_env_step": by_step,
-            "data_bytes_per_env": data_bytes,
-            # Roofline of plain physics from XLA's per-step count (a lower bound: the
-            # solver's loop body once) and from the state bytes (Data read and written once
-            # per step: the fewest bytes a step can move).
-            "physics": roofline.fractions(fl_step, by_step, ph_rate, ceil),
-            "physics_state_traffic_fraction_of_bandwidth": 2
-            * data_bytes
-            * ph_rate
-            / ceil["bandwidth_bytes_per_s"],
-            "closed_loop_state_traffic_fraction_of_bandwidth": 2
-            * data_bytes
-            * cl_rate
-            / ceil["bandwidth_bytes_per_s"],
-        }
-        rows.append(row)
-        _write(result, out)  # after every row: a run cut short keeps what it measured
-        print(
-            f"B={B:6d}  closed loop {row['closed_loop_steps_per_s']:10.1f} steps/s   "
-            f"physics {row['physics_steps_per_s']:10.1f} steps/s   ratio "
-            f"{row['ratio_closed_over_physics']:.3f}   (compile {c_cl:.0f} s / {c_ph:.0f} s)"
-            f"   physics: {row['physics']['fraction_of_f32_rate']:.2%} of f32 rate, "
-            f"{row['physics']['fraction_of_bandwidth']:.2%} of bandwidth (XLA count)",
-            flush=True,
-        )
+        ph_rate = B * T / t_ph
+        for solver in wbc_solvers:
+            fn = cl.rollout_batch(closed_with(solver))
+            t_cl, c_cl, cost_cl = roofline.compile_and_time(fn, (batch,), repeats)
+            cl_rate = B * T / t_cl
+            row = {
+                "batch": B,
+                "wbc_solver": solver,
+                "steps": T,
+                "closed_loop_steps_per_s": cl_rate,
+                "physics_steps_per_s": ph_rate,
+                "ratio_closed_over_physics": t_ph / t_cl,
+                "closed_loop_s": t_cl,
+                "physics_s": t_ph,
+                "compile_closed_loop_s": c_cl,
+                "compile_physics_s": c_ph,
+                # XLA counts of the whole closed-loop program per environment: its loops'
+                # bodies once, i.e. about one planner period with one physics step, one QP
+                # iteration, one DMPC iteration: a lower bound on a planner period's work.
+                "closed_loop_xla_flops_per_env_loop_bodies_once": cost_cl["flops"] / B,
+                "closed_loop_xla_bytes_per_env_loop_bodies_once": cost_cl["bytes"] / B,
+                "physics_xla_flops_per_env_step": fl_step,
+                "physics_xla_bytes_per_env_step": by_step,
+                "data_bytes_per_env": data_bytes,
+                # Roofline of plain physics from XLA's per-step count (a lower bound: the
+                # solver's loop body once) and from the state bytes (Data read and written
+                # once per step: the fewest bytes a step can move).
+                "physics": roofline.fractions(fl_step, by_step, ph_rate, ceil),
+                "physics_state_traffic_fraction_of_bandwidth": 2
+                * data_bytes
+                * ph_rate
+                / ceil["bandwidth_bytes_per_s"],
+                "closed_loop_state_traffic_fraction_of_bandwidth": 2
+                * data_bytes
+                * cl_rate
+                / ceil["bandwidth_bytes_per_s"],
+            }
+            rows.append(row)
+            _write(result, out)  # after every row: a run cut short keeps what it measured
+            print(
+                f"B={B:6d}  {solver:9s}  closed loop {cl_rate:10.1f} steps/s   "
+                f"physics {ph_rate:10.1f} steps/s   ratio "
+                f"{row['ratio_closed_over_physics']:.3f}   (compile {c_cl:.0f} s / {c_ph:.0f} s)"
+                f"   physics: {row['physics']['fraction_of_f32_rate']:.2%} of f32 rate, "
+                f"{row['physics']['fraction_of_bandwidth']:.2%} of bandwidth (XLA count)",
+                flush=True,
+            )
     _write(result, out)
     return result
 

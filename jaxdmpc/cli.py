@@ -177,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="batch sizes of the throughput table (default depends on the device)",
     )
-    b.add_argument("--wbc-solvers", nargs="+", default=["qpax"], metavar="SOLVER",
+    b.add_argument("--wbc-solvers", nargs="+", default=["nullspace"], metavar="SOLVER",
                    help="rollout: whole-body QP solvers to time (qpax, nullspace)")  # fmt: skip
     b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
     b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")

@@ -55,11 +55,13 @@ Solver (``WBCConfig.solver``), either of two primal-dual interior-point methods 
 predictor-corrector, Cholesky solves, a fixed number of iterations ``max_iter``), pure JAX
 and ``vmap``-able:
 
-* ``"qpax"`` (the default): ``qpax`` (PyPI, maintained), the full KKT system each
-  iteration;
-* ``"nullspace"``: :mod:`jaxdmpc.ipqp`, the equalities eliminated once per QP, then one
-  Cholesky of the null space's size an iteration (2.2x faster on the 2-core CPU, the same
-  accuracy against quadprog; see its docstring).
+* ``"nullspace"`` (the default): :mod:`jaxdmpc.ipqp`, the equalities eliminated once per
+  QP, then one Cholesky of the null space's size an iteration: 2.2x faster on the QP and
+  1.79x on the closed loop on the 2-core CPU, the same accuracy against quadprog (see its
+  docstring and BENCHMARKS.md). Written here because no maintained JAX QP solver exploits
+  equalities that stay fixed over the iterations;
+* ``"qpax"``: ``qpax`` (PyPI, maintained), the full KKT system each iteration; the
+  reference the tests compare ``"nullspace"`` with.
 
 Convergence is judged here on the KKT residual (:func:`kkt_residual`), the same for both.
 The problem is scaled so that its KKT residual is O(1): the cost is divided by ``w_com``, the
@@ -122,7 +124,7 @@ class WBCConfig:
     kd_contact: float = 5.0
     tol: float = 1e-4  # KKT residual of the scaled QP judged converged
     max_iter: int = 12  # interior-point iterations (fixed)
-    solver: str = "qpax"  # one of SOLVERS
+    solver: str = "nullspace"  # one of SOLVERS
 
     def __post_init__(self):
         for f in dataclasses.fields(self):

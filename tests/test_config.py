@@ -118,7 +118,7 @@ def test_overrides_with_types(tmp_path):
             "weights.Omega_z=[1,1,0.1]",
             "dmpc.scheme=dual",
             "dmpc.admm_adaptive=true",
-            "wbc.solver=nullspace",
+            "wbc.solver=qpax",
             "weights.mass = 30",
             "scenario.pushes=[{t=0.5, duration=0.05, force=[1, 2, 3]}]",
         ],
@@ -129,7 +129,7 @@ def test_overrides_with_types(tmp_path):
     assert cfg.weights.Omega_z == (1.0, 1.0, 0.1)
     assert all(isinstance(v, float) for v in cfg.weights.Omega_z)
     assert cfg.dmpc.scheme == "dual" and cfg.dmpc.admm_adaptive is True
-    assert cfg.wbc.solver == "nullspace"
+    assert cfg.wbc.solver == "qpax"
     assert cfg.weights.mass == 30.0 and isinstance(cfg.weights.mass, float)
     assert cfg.scenario.pushes == (C.Push(0.5, 0.05, (1.0, 2.0, 3.0)),)
 
@@ -328,6 +328,6 @@ def test_config_hash():
         "scenario.mu=0.3000001",
         "run.seed=1",
         "dmpc.scheme=dual",
-        "wbc.solver=nullspace",
+        "wbc.solver=qpax",
     ):
         assert C.config_hash(C.loads_config(None, [override])) != h, override

@@ -168,8 +168,8 @@ def test_wbc_nullspace_matches_qpax_and_quadprog(standing, com_offset):
 
 
 def test_wbc_solver_validated():
-    assert wbc.WBCConfig().solver == "qpax"
-    assert wbc.WBCConfig(solver="nullspace").solver == "nullspace"
+    assert wbc.WBCConfig().solver == "nullspace"  # the default since the CPU measurement
+    assert wbc.WBCConfig(solver="qpax").solver == "qpax"
     for bad in ("bogus", "QPAX", 3, None):
         with pytest.raises(ConfigError) as info:
             wbc.WBCConfig(solver=bad)

@@ -39,7 +39,7 @@ def run(
     duration: float = 0.2,
     repeats: int = 2,
     out: str | None = None,
-    wbc_solvers=("qpax",),
+    wbc_solvers=("nullspace",),
 ) -> dict:
     """Run the benchmark; return (and write to ``out``) the table as a dict.
 

@@ -33,9 +33,9 @@ import qpax
 from mujoco import mjx
 
 from jaxdmpc import dual_decomposition as dd
-from jaxdmpc import gait, wbc
+from jaxdmpc import wbc
 from jaxdmpc.benchmarks import roofline
-from jaxdmpc.benchmarks.states import PUSHES, walking_problem
+from jaxdmpc.benchmarks.states import PUSHES, standing_wbc_inputs, walking_problem
 from jaxdmpc.problem import DMPCConfig
 from jaxdmpc.sim import closed_loop as cl
 from jaxdmpc.sim import measure
@@ -47,23 +47,8 @@ def _bcast(tree, B):
 
 def main(batch: int, repeats: int, out: str | None) -> dict:
     sim, dm, wcfg = cl.SimConfig(), DMPCConfig(), wbc.WBCConfig()
-    robot = cl.make_robot(sim, 0.53)
-    plan = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.1)
-    sched = cl.make_schedule(plan, sim, dm, robot, 0.2, (), 1.0)
-    d0 = cl.initial_data(robot)
-    meas0 = measure.measure(robot.idx, d0, d0.qacc)
+    robot, d0, meas0, tgt, q_post = standing_wbc_inputs(wcfg)
     f32 = jnp.float32
-    tgt = wbc.Targets(
-        com=jnp.stack([meas0.com[0], jnp.zeros(3, f32), jnp.zeros(3, f32)]),
-        torso=jnp.zeros((3, 3), f32),
-        torso_weight=jnp.asarray(1.0, f32),
-        stance=sched.stance[0],
-        swing=sched.swing[0],
-        com_gains=jnp.asarray([[wcfg.kp_com] * 3, [wcfg.kd_com] * 3], f32),
-        torso_nominal=jnp.asarray(robot.torso_nominal, f32),
-        foot_nominal=jnp.asarray(robot.foot_nominal, f32),
-    )
-    q_post = jnp.asarray(robot.q_posture, f32)
     prob = walking_problem(dm, PUSHES["nominal"])
     hold = jnp.zeros((robot.model.nu,), f32)
     m = robot.mjx_model
@@ -92,7 +77,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         return qpax.solve_qp(*qp, solver_tol=1e-12, max_iter=wcfg.max_iter)[0]
 
     def ip_fn(qp):
-        return qp_variants.nullspace_ip(*qp, iters=wcfg.max_iter)[0]
+        return qp_variants.nullspace_ip(*qp, iters=wcfg.max_iter).x
 
     def admm_fn(qp):
         return qp_variants.admm(*qp, iters=50)[0]

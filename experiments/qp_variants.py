@@ -3,7 +3,7 @@
 Reproduces no paper figure; issue 5's question "which QP solver is fastest on the GPU".
 Both solve ``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` (qpax's form, :class:`jaxdmpc.wbc.QP`):
 
-* :func:`nullspace_ip`: the equalities eliminated once (QR of Aᵀ), then a Mehrotra
+* :func:`jaxdmpc.ipqp.solve_qp`: the equalities eliminated once (QR of Aᵀ), then a Mehrotra
   predictor-corrector interior point on the reduced inequality-only QP: one Cholesky of
   n - m rows a iteration (qpax: two, of n and m rows, and an m-column solve). Adopted: it
   now lives in :mod:`jaxdmpc.ipqp` (``WBCConfig(solver="nullspace")``), imported here.
@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from jaxdmpc.ipqp import nullspace_ip
+from jaxdmpc.ipqp import solve_qp as nullspace_ip
 
 __all__ = ["admm", "nullspace_ip"]
 

@@ -34,8 +34,9 @@ soles, :mod:`jaxdmpc.wbc`) do not change during the iterations, yet qpax's KKT s
 treats them afresh in every iteration; here they cost one QR per QP. Measured on the 2-core
 CPU on a rollout QP (74 variables): 1.07 ms against qpax's 2.36 ms for 12 iterations, at the
 same accuracy against quadprog (float64 active set): over 210 walking QPs, joint-acceleration
-error median 4.3e-5, max 2.6e-4 (qpax: 2e-5, 3e-4). Selected by
-``WBCConfig(solver="nullspace")``; qpax stays the default.
+error median 4.3e-5, max 2.6e-4 (qpax: 2e-5, 3e-4); on the closed loop 1.79x qpax's steps
+per second (BENCHMARKS.md). ``WBCConfig(solver="nullspace")``, the default; qpax stays
+selectable and is the tests' second reference.
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
 batched Cholesky is the deadlock of ``DESIGN.md``, as for qpax (``jaxdmpc.batching``).
@@ -67,8 +68,13 @@ def _step_to_boundary(v, dv):
     return jnp.minimum(1.0, jnp.min(jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), 1.0)))
 
 
-def nullspace_ip(Q, c, A, b, G, h, iters: int = 12):
-    """(x, s, z, y) of the QP after ``iters`` Mehrotra iterations on the null space of A."""
+def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
+    """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
+    docstring): Q (n, n), c (n,), A (m, n) of full row rank, b (m,), G (p, n), h (p,).
+
+    No convergence test (the iterations are fixed): judge the result by its KKT residual
+    (:func:`jaxdmpc.wbc.kkt_residual`).
+    """
     m = A.shape[0]
     Qf, R = jnp.linalg.qr(A.T, mode="complete")
     Y, Z, R1 = Qf[:, :m], Qf[:, m:], R[:m]
@@ -88,16 +94,15 @@ def nullspace_ip(Q, c, A, b, G, h, iters: int = 12):
     def body(_, st):
         u, s, z = st
         s, z = jnp.maximum(s, FLOOR), jnp.maximum(z, FLOOR)  # as qpax: f32 Cholesky stays sane
-        sf, zf = s, z
         rd = Hr @ u + gr + Gr.T @ z
         rp = Gr @ u + s - hr
-        W = zf / sf
+        W = z / s
         L = jsl.cho_factor(Hr + Gr.T @ (W[:, None] * Gr))
 
         def newton(rc):
-            du = jsl.cho_solve(L, -rd - Gr.T @ ((zf * rp - rc) / sf))
+            du = jsl.cho_solve(L, -rd - Gr.T @ ((z * rp - rc) / s))
             ds = -rp - Gr @ du
-            return du, ds, (-rc - zf * ds) / sf
+            return du, ds, (-rc - z * ds) / s
 
         _, ds_a, dz_a = newton(s * z)
         a = jnp.minimum(_step_to_boundary(s, ds_a), _step_to_boundary(z, dz_a))
@@ -110,15 +115,4 @@ def nullspace_ip(Q, c, A, b, G, h, iters: int = 12):
     u, s, z = jax.lax.fori_loop(0, iters, body, (u, s, z))
     x = xp + Z @ u
     y = -jsl.solve_triangular(R1, Y.T @ (Q @ x + c + G.T @ z))
-    return x, s, z, y
-
-
-def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
-    """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
-    docstring): Q (n, n), c (n,), A (m, n) of full row rank, b (m,), G (p, n), h (p,).
-
-    No convergence test (the iterations are fixed): judge the result by its KKT residual
-    (:func:`jaxdmpc.wbc.kkt_residual`).
-    """
-    x, s, z, y = nullspace_ip(Q, c, A, b, G, h, iters=iters)
     return IPResult(x=x, s=s, z=z, y=y, iterations=jnp.asarray(iters, jnp.int32))

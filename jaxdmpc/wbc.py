@@ -131,7 +131,7 @@ class WBCConfig:
             v = getattr(self, f.name)
             if f.name == "solver":
                 if not (isinstance(v, str) and v in SOLVERS):
-                    raise ConfigError(f"wbc.{f.name}", v, "one of 'qpax', 'nullspace'")
+                    raise ConfigError(f"wbc.{f.name}", v, "one of " + ", ".join(map(repr, SOLVERS)))
                 continue
             if f.name == "max_iter":
                 if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):

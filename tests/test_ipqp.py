@@ -10,11 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdmpc import gait, ipqp, wbc
+from jaxdmpc import ipqp, wbc
+from jaxdmpc.benchmarks.states import standing_wbc_inputs
 from jaxdmpc.errors import ConfigError
-from jaxdmpc.problem import DMPCConfig
-from jaxdmpc.sim import closed_loop as cl
-from jaxdmpc.sim import measure
 
 # Random QPs, float64, 30 iterations, error relative to max(1, |x_ref|_inf): not machine
 # precision everywhere, by design: s and z are floored at ipqp.FLOOR = 3.5e-4 (the float32
@@ -118,27 +116,9 @@ def test_vmap_traces():
 
 @pytest.fixture(scope="module")
 def standing():
-    """The standing iCub's first whole-body QP, built as experiments/profile_closed_loop.py
-    does (default walk schedule, initial double support, CoM reference at the CoM)."""
-    sim, cfg = cl.SimConfig(), wbc.WBCConfig()
-    robot = cl.make_robot(sim, Z_C)
-    plan = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.1)
-    sched = cl.make_schedule(plan, sim, DMPCConfig(), robot, 0.2, (), 1.0)
-    d0 = cl.initial_data(robot)
-    with jax.numpy_rank_promotion("allow"):
-        meas = measure.measure(robot.idx, d0, d0.qacc)
-    f32 = jnp.float32
-    tgt = wbc.Targets(
-        com=jnp.stack([meas.com[0], jnp.zeros(3, f32), jnp.zeros(3, f32)]),
-        torso=jnp.zeros((3, 3), f32),
-        torso_weight=jnp.asarray(1.0, f32),
-        stance=sched.stance[0],
-        swing=sched.swing[0],
-        com_gains=jnp.asarray([[cfg.kp_com] * 3, [cfg.kd_com] * 3], f32),
-        torso_nominal=jnp.asarray(robot.torso_nominal, f32),
-        foot_nominal=jnp.asarray(robot.foot_nominal, f32),
-    )
-    return robot, meas, tgt, jnp.asarray(robot.q_posture, f32)
+    """The standing iCub's first whole-body QP (the stage profile's, benchmarks.states)."""
+    robot, _, meas, tgt, q_post = standing_wbc_inputs(wbc.WBCConfig())
+    return robot, meas, tgt, q_post
 
 
 @pytest.mark.timeout(420)  # the fixture: initial_data compiles ~70 s, measure ~40 s
@@ -153,7 +133,7 @@ def test_wbc_nullspace_matches_qpax_and_quadprog(standing, com_offset):
     with jax.numpy_rank_promotion("allow"):
         qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, mu)
         res_ip = wbc.solve(dataclasses.replace(cfg, solver="nullspace"), idx, meas, tgt, q_post, mu)
-        res_qpax = wbc.solve(cfg, idx, meas, tgt, q_post, mu)
+        res_qpax = wbc.solve(dataclasses.replace(cfg, solver="qpax"), idx, meas, tgt, q_post, mu)
     assert int(np.asarray(mask).sum()) == 2  # double support
     qdd_ref = wbc.solve_reference(qp)[: idx.nv]
     scale = float(np.max(np.abs(qdd_ref)))

@@ -45,8 +45,8 @@ def run(
 
     ``wbc_solvers``: the whole-body QP solvers (``WBCConfig.solver``) to time, one closed-loop
     row each per batch size, all against the same plain-physics time of that batch."""
-    for name in wbc_solvers:
-        wbc.WBCConfig(solver=name)  # a bad name is a ConfigError on wbc.solver, before any work
+    # a bad name is a ConfigError on wbc.solver, before any work
+    wcfgs = {name: wbc.WBCConfig(solver=name) for name in wbc_solvers}
     sim = cl.SimConfig()
     dm = DMPCConfig()
     z_c = 0.53
@@ -57,9 +57,7 @@ def run(
     w = default_weights(jnp.float32)
     gains = zmp_preview.design(sim.planner_period, z_c, 100, 1.0, 1e-6)
 
-    def closed_with(solver):
-        wcfg = wbc.WBCConfig(solver=solver)
-
+    def closed_with(wcfg):
         def closed(s):
             r = cl.rollout(planner, robot, sim, wcfg, dm, w, s, z_c, zmp_gains=gains)
             return r.steps.com[-1], r.steps.fallen[-1]
@@ -117,8 +115,8 @@ def run(
         step_cost = roofline.xla_cost(step_c)
         fl_step, by_step = step_cost["flops"] / B, step_cost["bytes"] / B
         ph_rate = B * T / t_ph
-        for solver in wbc_solvers:
-            fn = cl.rollout_batch(closed_with(solver))
+        for solver, wcfg in wcfgs.items():
+            fn = cl.rollout_batch(closed_with(wcfg))
             t_cl, c_cl, cost_cl = roofline.compile_and_time(fn, (batch,), repeats)
             cl_rate = B * T / t_cl
             row = {

@@ -1,4 +1,5 @@
-"""Benchmark and test states of problem (11a): the nominal walking state and pushed variants.
+"""Benchmark and test states: of problem (11a), the nominal walking state and pushed
+variants; of the whole-body QP, the standing iCub (:func:`standing_wbc_inputs`).
 
 A push is a CoM velocity increment in m/s; 0.6 m/s lateral moves the capture point about
 0.14 m, beyond the iCub sole's half-width: a strong push.
@@ -48,3 +49,35 @@ def random_pushed_problems(cfg: DMPCConfig, n: int, seed: int = 0, dtype=jnp.flo
     import jax
 
     return jax.vmap(lambda d: base._replace(c0=base.c0.at[1].add(d)))(dv)
+
+
+def standing_wbc_inputs(wcfg, com_height: float = 0.53):
+    """The standing iCub's first whole-body QP inputs: (robot, data, measurement, targets,
+    posture) at the initial double support of a two-step walk schedule, CoM reference at
+    the measured CoM, torso reference zero. ``wcfg``: the :class:`jaxdmpc.wbc.WBCConfig`
+    whose CoM gains the targets carry."""
+    import jax
+
+    from .. import gait, wbc
+    from ..sim import closed_loop as cl
+    from ..sim import measure
+
+    sim = cl.SimConfig()
+    robot = cl.make_robot(sim, com_height)
+    plan = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.1)
+    sched = cl.make_schedule(plan, sim, DMPCConfig(), robot, 0.2, (), 1.0)
+    d0 = cl.initial_data(robot)
+    with jax.numpy_rank_promotion("allow"):
+        meas = measure.measure(robot.idx, d0, d0.qacc)
+    f32 = jnp.float32
+    tgt = wbc.Targets(
+        com=jnp.stack([meas.com[0], jnp.zeros(3, f32), jnp.zeros(3, f32)]),
+        torso=jnp.zeros((3, 3), f32),
+        torso_weight=jnp.asarray(1.0, f32),
+        stance=sched.stance[0],
+        swing=sched.swing[0],
+        com_gains=jnp.asarray([[wcfg.kp_com] * 3, [wcfg.kd_com] * 3], f32),
+        torso_nominal=jnp.asarray(robot.torso_nominal, f32),
+        foot_nominal=jnp.asarray(robot.foot_nominal, f32),
+    )
+    return robot, d0, meas, tgt, jnp.asarray(robot.q_posture, f32)

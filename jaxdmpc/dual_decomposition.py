@@ -42,7 +42,7 @@ from . import preconditioning
 from .baselines import linear_mpc
 from .constraints import project_vertical, vertical_violation
 from .linalg import spd_solve
-from .preview import condensed_maps, preview
+from .preview import condensed_maps, preview, preview_many
 from .problem import DMPCConfig, PreviewProblem
 
 CONSENSUS_FLOOR = 1e-3  # m/s^3: below this jerk norm a relative residual is taken absolute.
@@ -347,10 +347,9 @@ def _residuals(s: DMPCState, n: int):
 
 
 def _metrics_at(cfg: DMPCConfig, p: PreviewProblem, s: DMPCState, Hz):
-    c_b = preview(p.c0, s.U, cfg.dt, cfg.preview_method)
-    z_b = preview(p.z0, s.Theta, cfg.dt, cfg.preview_method)
-    c_s = preview(p.c0, s.Phi, cfg.dt, cfg.preview_method)
-    z_s = preview(p.z0, s.V, cfg.dt, cfg.preview_method)
+    pm = cfg.preview_method
+    c_b, z_b = preview_many(((p.c0, s.U), (p.z0, s.Theta)), cfg.dt, pm)
+    c_s, z_s = preview_many(((p.c0, s.Phi), (p.z0, s.V)), cfg.dt, pm)
     return preconditioning.build(cfg, p, c_b, z_b, c_s, z_s, s.rho, Hz)
 
 
@@ -378,13 +377,13 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
         T_c = T_c.at[:n].set(a * Theta[:n] + (1 - a) * s.V[:n])
 
     fs = lambda F, V: J_slippage(cfg, p, F, V, s.phi, s.theta, U_c, T_c, s.rho)  # noqa: E731
-    c_now = preview(p.c0, s.Phi, cfg.dt, cfg.preview_method)
-    z_now = preview(p.z0, s.V, cfg.dt, cfg.preview_method)
+    pm = cfg.preview_method
+    c_now, z_now = preview_many(((p.c0, s.Phi), (p.z0, s.V)), cfg.dt, pm)
 
     def cap(dP, dV):
         # Largest step inside the friction cone along the (unprojected) scaled direction.
-        dc = preview(jnp.zeros_like(p.c0), dP, cfg.dt, cfg.preview_method)
-        dz = preview(jnp.zeros_like(p.z0), dV, cfg.dt, cfg.preview_method)
+        zero = (jnp.zeros_like(p.c0), jnp.zeros_like(p.z0))
+        dc, dz = preview_many(((zero[0], dP), (zero[1], dV)), cfg.dt, pm)
         limit = obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
         return CONE_STEP_FRACTION * limit
 
@@ -501,8 +500,8 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
     W = torso_stage(cfg, p, U, V)
     cost = obj.cost_11a(cfg, p, U, V)
     cost_t = obj.G_tipover(cfg, p, U[: cfg.n_t], V[: cfg.n_t], W)
-    c_s = preview(p.c0, U[: cfg.n_s], cfg.dt, cfg.preview_method)
-    z_s = preview(p.z0, V[: cfg.n_s], cfg.dt, cfg.preview_method)
+    ns = cfg.n_s
+    c_s, z_s = preview_many(((p.c0, U[:ns]), (p.z0, V[:ns])), cfg.dt, cfg.preview_method)
     outside = ~jnp.all(obj.in_cone(c_s.acc, z_s.acc, w.mu, w.gravity))
     measured_out = ~obj.in_cone(p.c0[2][None], p.z0[2][None], w.mu, w.gravity)[0]
     # An infinite cost outside the cone is reported as outside_cone, not as a NaN.

@@ -8,9 +8,17 @@ of 10-40 rows, once per metric refresh, so they are computed here by the sweep o
 ``lax.fori_loop``, each an elementwise operation that vmaps into one batched kernel on any
 backend. For an SPD matrix every pivot is positive, so no pivoting is needed; a Tikhonov jitter
 (``JITTER`` times the mean diagonal) keeps them away from zero in float32.
+
+An unbatched call (a single solve, or each step of a ``lax.map``) takes LAPACK's Cholesky
+instead: one custom call in place of the n steps of the sweep's loop, whose per-step overhead
+dominates a lone solve on the CPU (measured in ``jaxdmpc bench solver``). The choice is made by
+a :func:`jax.custom_batching.custom_vmap` rule, so a ``vmap`` of any caller, at any depth, gets
+the sweep and never a batched LAPACK call.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -18,11 +26,16 @@ import jax.numpy as jnp
 JITTER = 1e-7  # relative to the mean diagonal
 
 
-def spd_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
-    """Inverse of a symmetric positive definite matrix, shape=(n, n), by sweeping every pivot."""
+def _regularise(M: jnp.ndarray, jitter: float) -> jnp.ndarray:
     n = M.shape[-1]
     M = 0.5 * (M + M.T)
-    M = M + jitter * jnp.trace(M) / n * jnp.eye(n, dtype=M.dtype)
+    return M + jitter * jnp.trace(M) / n * jnp.eye(n, dtype=M.dtype)
+
+
+def sweep_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
+    """Inverse of a symmetric positive definite matrix, shape=(n, n), by sweeping every pivot."""
+    n = M.shape[-1]
+    M = _regularise(M, jitter)
 
     def sweep(k, A):
         p = A[k, k]
@@ -34,6 +47,34 @@ def spd_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
 
     # After sweeping all pivots the matrix holds -M^-1.
     return -jax.lax.fori_loop(0, n, sweep, M)
+
+
+def cholesky_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
+    """The same inverse through LAPACK's Cholesky (unbatched use only: see the module note)."""
+    n = M.shape[-1]
+    L = jax.lax.linalg.cholesky(_regularise(M, jitter), symmetrize_input=False)
+    Li = jax.lax.linalg.triangular_solve(L, jnp.eye(n, dtype=M.dtype), left_side=True, lower=True)
+    return jnp.dot(Li.T, Li, precision="highest")
+
+
+def spd_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
+    """Inverse of an SPD matrix, shape=(n, n): Cholesky when unbatched, the sweep under vmap."""
+    return _spd_inverse(jitter)(M)
+
+
+@functools.cache
+def _spd_inverse(jitter: float):
+    @jax.custom_batching.custom_vmap
+    def inverse(M):
+        return cholesky_inverse(M, jitter)
+
+    @inverse.def_vmap
+    def _rule(axis_size, in_batched, M):
+        if not in_batched[0]:
+            return cholesky_inverse(M, jitter), False
+        return jax.vmap(lambda A: sweep_inverse(A, jitter))(M), True
+
+    return inverse
 
 
 def spd_solve(M: jnp.ndarray, b: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:

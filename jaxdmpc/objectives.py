@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .preview import Trajectory, preview
+from .preview import Trajectory, preview, preview_many
 from .problem import DMPCConfig, PreviewProblem, Weights
 
 
@@ -129,8 +129,7 @@ def G_balance(cfg: DMPCConfig, p: PreviewProblem, U: jnp.ndarray, V: jnp.ndarray
     """G^b_{n_b}(U, V) of (9), with U shape=(n_b, 2), V shape=(n_b,)."""
     n = U.shape[0]
     w = p.weights
-    c = preview(p.c0, U, cfg.dt, cfg.preview_method)
-    z = preview(p.z0, V, cfg.dt, cfg.preview_method)
+    c, z = preview_many(((p.c0, U), (p.z0, V)), cfg.dt, cfg.preview_method)
     hb = jnp.sum(h_balance(c, z, p.zmp_ref[:n], w.gravity))
     return w.omega_b * hb + H_u(U, w) + H_z(z, p.z_ref[:n], w)
 
@@ -138,8 +137,7 @@ def G_balance(cfg: DMPCConfig, p: PreviewProblem, U: jnp.ndarray, V: jnp.ndarray
 def G_slippage(cfg: DMPCConfig, p: PreviewProblem, U: jnp.ndarray, V: jnp.ndarray):
     """G^s_{n_s}(U, V) of (9), with U shape=(n_s, 2), V shape=(n_s,); +inf outside the cone."""
     w = p.weights
-    c = preview(p.c0, U, cfg.dt, cfg.preview_method)
-    z = preview(p.z0, V, cfg.dt, cfg.preview_method)
+    c, z = preview_many(((p.c0, U), (p.z0, V)), cfg.dt, cfg.preview_method)
     hs = jnp.sum(h_slippage(c.acc, z.acc, w.mu, w.gravity))
     return w.omega_s * hs + H_v(V, w)
 
@@ -148,9 +146,7 @@ def G_tipover(cfg: DMPCConfig, p: PreviewProblem, U, V, W):
     """G^t_{n_t}(U, V, W) of (9), with U, W shape=(n_t, 2), V shape=(n_t,)."""
     n = W.shape[0]
     w = p.weights
-    c = preview(p.c0, U, cfg.dt, cfg.preview_method)
-    z = preview(p.z0, V, cfg.dt, cfg.preview_method)
-    a = preview(p.a0, W, cfg.dt, cfg.preview_method)
+    c, z, a = preview_many(((p.c0, U), (p.z0, V), (p.a0, W)), cfg.dt, cfg.preview_method)
     ht = jnp.sum(h_tipover(c, z, a.acc, p.zmp_ref[:n], w))
     return w.omega_t * ht + H_w(a, p.a_ref[:n], w)
 

@@ -18,8 +18,8 @@ with state :math:`\hat x = (x, \dot x, \ddot x)`. Stacking the preview steps
     X^{pos} = P^{pos}_x \hat x_k + P^{pos}_u U,\quad\text{and likewise for vel, acc,}
 
 where :math:`P_u` are lower-triangular Toeplitz. Two evaluations are offered, equal to
-rounding: ``"dense"`` multiplies by the precomputed ``n x n`` matrices; ``"cumsum"`` runs the
-recurrence as three nested cumulative sums (O(n) work, no matrix). ``jaxdmpc bench solver``
+rounding: ``"dense"`` multiplies by the precomputed maps stacked into one matrix; ``"cumsum"``
+runs the recurrence as three nested cumulative sums (O(n) work, no matrix). ``jaxdmpc bench solver``
 times both; see ``BENCHMARKS.md`` for which is faster where.
 
 Units: positions in m (or rad for the torso), velocities per s, accelerations per s^2,
@@ -110,20 +110,22 @@ def _preview_cumsum(x0: jnp.ndarray, jerks: jnp.ndarray, dt: float) -> Trajector
     return Trajectory(pos, vel, acc)
 
 
+@functools.lru_cache(maxsize=64)
+def stacked_map(dt: float, n: int) -> np.ndarray:
+    """[[X^pos, P^pos], [X^vel, P^vel], [X^acc, P^acc]], shape=(3 n, 3 + n): one product gives
+    every previewed quantity of :func:`preview` (one matrix multiply in place of six)."""
+    m = condensed_maps(dt, n)
+    M = np.block([[m.x_pos, m.u_pos], [m.x_vel, m.u_vel], [m.x_acc, m.u_acc]])
+    M.setflags(write=False)
+    return M
+
+
 def _preview_dense(x0: jnp.ndarray, jerks: jnp.ndarray, dt: float) -> Trajectory:
     n = jerks.shape[0]
-    maps = condensed_maps(float(dt), int(n))
-    dtype = jerks.dtype
-    hi = "highest"  # TF32 on GPUs would cost ~1e-3 relative error in the maps.
-
-    def one(xm, um):
-        return jnp.dot(jnp.asarray(xm, dtype), x0, precision=hi) + jnp.dot(
-            jnp.asarray(um, dtype), jerks, precision=hi
-        )
-
-    return Trajectory(
-        one(maps.x_pos, maps.u_pos), one(maps.x_vel, maps.u_vel), one(maps.x_acc, maps.u_acc)
-    )
+    M = jnp.asarray(stacked_map(float(dt), int(n)), jerks.dtype)
+    # TF32 on GPUs would cost ~1e-3 relative error in the maps: full precision.
+    out = jnp.dot(M, jnp.concatenate([x0, jerks], axis=0), precision="highest")
+    return Trajectory(out[:n], out[n : 2 * n], out[2 * n :])
 
 
 def preview(
@@ -146,6 +148,37 @@ def preview(
     if method == "dense":
         return _preview_dense(x0, jerks, dt)
     raise ValueError(f"preview method = {method!r} is invalid: use 'dense' or 'cumsum'")
+
+
+def preview_many(
+    pairs: tuple[tuple[jnp.ndarray, jnp.ndarray], ...], dt: float, method: PreviewMethod = "cumsum"
+) -> tuple[Trajectory, ...]:
+    """:func:`preview` of several (x0, jerks) pairs over the same n steps in one evaluation.
+
+    The columns are stacked (CoM x, y and height, say), previewed together -- one matrix
+    product for ``"dense"`` -- and split again; equal to separate calls.
+
+    Args:
+      pairs: ``(x0, jerks)`` with x0 shape=(3,) or (3, k), jerks shape=(n,) or (n, k).
+      dt: sampling period in s (static). method: as in :func:`preview`.
+    """
+    dtype = jnp.result_type(*(j for _, j in pairs))
+    cols = [(jnp.asarray(x0, dtype), jnp.asarray(j, dtype)) for x0, j in pairs]
+    flat = [(x0.reshape(3, -1), j.reshape(j.shape[0], -1)) for x0, j in cols]
+    t = preview(
+        jnp.concatenate([x for x, _ in flat], axis=1),
+        jnp.concatenate([j for _, j in flat], axis=1),
+        dt,
+        method,
+    )
+    out, start = [], 0
+    for (_, j), (_, jf) in zip(cols, flat, strict=True):
+        k = jf.shape[1]
+        out.append(
+            Trajectory(*(q[:, start : start + k].reshape(j.shape) for q in (t.pos, t.vel, t.acc)))
+        )
+        start += k
+    return tuple(out)
 
 
 def jerks_from_accelerations(a0: jnp.ndarray, acc: jnp.ndarray, dt: float) -> jnp.ndarray:

@@ -38,8 +38,32 @@ def test_spd_inverse_matches_numpy_and_has_no_lapack_call():
     with jax.enable_x64(True):
         X = np.asarray(spd_inverse(jnp.asarray(A), jitter=0.0))
         np.testing.assert_allclose(X @ A, np.eye(40), atol=1e-10)
+        two = jnp.asarray(np.stack([A, 2 * A]))
+        Xb = np.asarray(jax.vmap(spd_inverse, in_axes=(0, None))(two, 0.0))
+        np.testing.assert_allclose(Xb[0] @ A, np.eye(40), atol=1e-10)
+        np.testing.assert_allclose(Xb[1] @ (2 * A), np.eye(40), atol=1e-10)
     hlo = jax.jit(jax.vmap(spd_inverse)).lower(jnp.zeros((4, 8, 8))).as_text()
     assert "custom_call" not in hlo  # the batched-LAPACK deadlock cannot happen here
+    # nested vmap, and a vmap whose matrix is not batched (the rule keeps it unbatched)
+    hlo = jax.jit(jax.vmap(jax.vmap(spd_inverse))).lower(jnp.zeros((2, 3, 8, 8))).as_text()
+    assert "custom_call" not in hlo
+    f = jax.vmap(lambda s, M: s * spd_inverse(M), in_axes=(0, None))
+    out = f(jnp.arange(1.0, 4.0), jnp.asarray(A[:8, :8] + 40 * np.eye(8), jnp.float32))
+    ref = 3 * np.linalg.inv(A[:8, :8] + 40 * np.eye(8))
+    np.testing.assert_allclose(out[2], ref, rtol=2e-4, atol=1e-6)
+
+
+def test_spd_inverse_alone_takes_lapack_cholesky():
+    """A lone (unbatched) inverse is one Cholesky call, and agrees with the sweep."""
+    from jaxdmpc.linalg import spd_inverse, sweep_inverse
+
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(12, 12))
+    A = jnp.asarray(A @ A.T + np.eye(12), jnp.float32)
+    hlo = jax.jit(spd_inverse).lower(A).as_text()
+    assert "custom_call" in hlo and "potrf" in hlo.lower()
+    # float32, condition number ~1e3: both inverses agree to a few ulps of 1e3
+    np.testing.assert_allclose(spd_inverse(A), sweep_inverse(A), rtol=1e-3, atol=1e-5)
 
 
 def test_dmpc_solve_has_no_lapack_custom_calls():

@@ -5,7 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdmpc.preview import condensed_maps, integrator, jerks_from_accelerations, preview
+from jaxdmpc.preview import (
+    condensed_maps,
+    integrator,
+    jerks_from_accelerations,
+    preview,
+    preview_many,
+)
 
 # float32 cumulative sums over 40 steps: a few ulps of the largest partial sum.
 F32_TOL = 2e-5
@@ -63,3 +69,21 @@ def test_jerks_from_accelerations_inverts_preview():
 def test_bad_method_is_rejected():
     with pytest.raises(ValueError, match="preview method"):
         preview(jnp.zeros(3), jnp.zeros(4), 0.1, "fft")
+
+
+@pytest.mark.parametrize("method", ["dense", "cumsum"])
+def test_preview_many_equals_separate_previews(method):
+    """Stacked columns (CoM x, y; height; one more 1-D quantity) give each preview unchanged."""
+    rng = np.random.default_rng(3)
+    pairs = (
+        (rng.normal(size=(3, 2)), rng.normal(size=(12, 2)) * 10),
+        (rng.normal(size=(3,)), rng.normal(size=(12,)) * 10),
+        (rng.normal(size=(3,)), rng.normal(size=(12,))),
+    )
+    with jax.enable_x64(True):
+        got = preview_many(tuple((jnp.asarray(a), jnp.asarray(b)) for a, b in pairs), 0.025, method)
+        for (x0, u), t in zip(pairs, got, strict=True):
+            ref = preview(jnp.asarray(x0), jnp.asarray(u), 0.025, method)
+            for q, r in zip(t, ref, strict=True):
+                assert q.shape == r.shape
+                np.testing.assert_allclose(q, r, rtol=1e-12, atol=1e-12)

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: rollout rollout_ns rollout1 profile solver paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: rollout rollout_ns rollout1 profile solver solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -29,8 +29,10 @@ for step in "$@"; do
                --repeats 2 --out "$OUT/bench_rollout_gpu_b1.json" ;;
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \
                --out "$OUT/profile_closed_loop_gpu.json" ;;
-    solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 \
-               --batch-sizes 1 131072 1048576 --out "$OUT/bench_solver_gpu.json" ;;
+    solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
+               --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu.json" ;;
+    solver_all) timeout "$limit" $J bench solver --no-ipopt --repeats 4 \
+               --batch-sizes 1 131072 524288 --out "$OUT/bench_solver_gpu_all.json" ;;
     paper|horizons|ten)
       cfg=paper_mu_push; [ "$name" = horizons ] && cfg=horizons; [ "$name" = ten ] && cfg=ten_thousand
       d=sweeps_gpu/$cfg; resume=""; [ -d "$d/checkpoints" ] && resume=--resume

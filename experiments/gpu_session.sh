@@ -30,6 +30,7 @@ for step in "$@"; do
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \
                --out "$OUT/profile_closed_loop_gpu.json" ;;
     solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
+               --line-searches sequential parallel \
                --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu.json" ;;
     solver_all) timeout "$limit" $J bench solver --no-ipopt --repeats 4 \
                --batch-sizes 1 131072 524288 --out "$OUT/bench_solver_gpu_all.json" ;;

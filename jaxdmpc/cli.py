@@ -74,6 +74,7 @@ def _cmd_bench(args) -> int:
             repeats=args.repeats,
             ipopt=not args.no_ipopt,
             methods=args.methods,
+            line_searches=args.line_searches,
         )
     return 0
 
@@ -187,6 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=["cumsum", "dense"],
         choices=["cumsum", "dense"],
         help="preview evaluations to compare",
+    )
+    b.add_argument(
+        "--line-searches",
+        nargs="+",
+        default=["sequential"],
+        choices=["sequential", "parallel"],
+        help="solver: the DMPC line searches to compare (dmpc.line_search)",
     )
     b.set_defaults(func=_cmd_bench)
 

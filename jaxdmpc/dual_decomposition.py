@@ -10,10 +10,12 @@ Phi = U, Theta = V with multipliers phi, theta. Each iteration of Fig. 4 runs, i
 
 each primal step in the metric of :mod:`jaxdmpc.preconditioning` (or the identity with
 ``preconditioner="none"``), projected on constraint (2) by :func:`constraints.project_vertical`,
-with Armijo backtracking. The slippage step starts at most at 0.9 times the distance to the
-friction-cone boundary (:func:`objectives.cone_step_limit`), so h^s is never evaluated outside
-its domain. ``scheme="admm"`` adds rho/2 ||Phi - U||^2 + rho/2 ||Theta - V||^2 to both
-subproblems, runs them Gauss-Seidel (b then s), and uses the dual step rho.
+with Armijo backtracking (the trials one after another, or with ``line_search="parallel"``
+all at once, the first sufficient taken: the same step). The slippage step starts at most
+at 0.9 times the distance to the friction-cone boundary (:func:`objectives.cone_step_limit`),
+so h^s is never evaluated outside its domain. ``scheme="admm"`` adds
+rho/2 ||Phi - U||^2 + rho/2 ||Theta - V||^2 to both subproblems, runs them Gauss-Seidel
+(b then s), and uses the dual step rho.
 
 Iterations run in ``lax.scan`` blocks of ``metric_period`` (the metrics are rebuilt at each
 block) inside a ``lax.while_loop`` over at most ``max_iter`` iterations; once the consensus
@@ -83,7 +85,8 @@ class IterationLog(NamedTuple):
       G_b, G_s: the regularised costs G^b, G^s after the step.
       res_u: ||Phi^n - U^n|| / ||U^n||. res_v: ||Theta^n - V^n|| / ||V^n||.
       step_b, step_s: accepted line-search step sizes.
-      ls_b, ls_s: objective evaluations of each line search (int32).
+      ls_b, ls_s: trials of each line search up to the accepted step, halvings + 1 (int32);
+        ``line_search="parallel"`` evaluates all ls_max + 1 trials and logs the same count.
       stat_b, stat_s: relative projected-gradient step (stationarity measure).
     """
 
@@ -209,18 +212,29 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
         ok = jnp.isfinite(Jt) & (Jt <= J0 + cfg.ls_sigma * decrease)
         return th, tv, Jt, Gt, ok
 
-    def cond(c):
-        k, _, t = c
-        return (~t[4]) & (k < cfg.ls_max)
+    if cfg.line_search == "parallel":
+        # Every trial step alpha0 beta^k, k = 0..ls_max, at once; the first sufficient one is
+        # the step the sequential search accepts, and k its number of halvings.
+        ks = jnp.arange(cfg.ls_max + 1)
+        trials = jax.vmap(trial)(alpha0 * jnp.asarray(cfg.ls_beta, h.dtype) ** ks)
+        oks = trials[4]
+        k = jnp.where(jnp.any(oks), jnp.argmax(oks), cfg.ls_max).astype(jnp.int32)
+        th, tv, Jt, Gt, ok = jax.tree.map(lambda x: x[k], trials)
+        alpha = alpha0 * jnp.asarray(cfg.ls_beta, h.dtype) ** k
+    else:
 
-    def body(c):
-        k, alpha, _ = c
-        alpha = alpha * cfg.ls_beta
-        return k + 1, alpha, trial(alpha)
+        def cond(c):
+            k, _, t = c
+            return (~t[4]) & (k < cfg.ls_max)
 
-    k, alpha, (th, tv, Jt, Gt, ok) = jax.lax.while_loop(
-        cond, body, (jnp.int32(0), alpha0, trial(alpha0))
-    )
+        def body(c):
+            k, alpha, _ = c
+            alpha = alpha * cfg.ls_beta
+            return k + 1, alpha, trial(alpha)
+
+        k, alpha, (th, tv, Jt, Gt, ok) = jax.lax.while_loop(
+            cond, body, (jnp.int32(0), alpha0, trial(alpha0))
+        )
     # No sufficient decrease: keep the iterate (a zero step is always admissible).
     th = jnp.where(ok, th, h)
     tv = jnp.where(ok, tv, v)

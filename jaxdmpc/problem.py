@@ -48,6 +48,10 @@ class DMPCConfig:
       ls_max: maximum number of backtracking halvings per subproblem step.
       ls_beta: backtracking factor.
       ls_sigma: Armijo sufficient-decrease constant.
+      line_search: ``"sequential"`` (one trial after another in a ``while_loop``, stopping at
+        the first sufficient decrease) or ``"parallel"`` (all ls_max + 1 trial steps evaluated
+        at once, the first sufficient one taken: the same accepted step, without a loop
+        whose length a vmapped batch sets by its slowest instance).
       tol_consensus: stop when both relative consensus residuals are below this.
       tol_stationarity: ... and both relative projected-gradient steps are below this.
       accel_margin: constraint (2) is enforced as ``z'' >= -g + accel_margin`` (m/s^2), the
@@ -71,6 +75,7 @@ class DMPCConfig:
     ls_max: int = 12
     ls_beta: float = 0.5
     ls_sigma: float = 1e-4
+    line_search: Literal["sequential", "parallel"] = "sequential"
     tol_consensus: float = 1e-3
     tol_stationarity: float = 5e-4
     accel_margin: float = 0.5
@@ -118,6 +123,12 @@ class DMPCConfig:
             "dmpc.admm_relaxation",
             self.admm_relaxation,
             "a factor in (0, 2)",
+        )
+        _check(
+            self.line_search in ("sequential", "parallel"),
+            "dmpc.line_search",
+            self.line_search,
+            "'sequential' or 'parallel'",
         )
         _check(0 < self.ls_beta < 1, "dmpc.ls_beta", self.ls_beta, "a factor in (0, 1)")
         _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")

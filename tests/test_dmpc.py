@@ -66,6 +66,25 @@ def test_paper_convergence_claim_nominal():
         assert bool(sol.flags.converged) and int(sol.iterations) < 30, (scheme, sol.iterations)
 
 
+@pytest.mark.parametrize("name", ["nominal", "lateral_0.6"])
+def test_parallel_line_search_takes_the_sequential_step(name):
+    """All trial steps at once, the first sufficient one taken: the sequential search's step.
+
+    Same iterates up to float32 rounding of alpha0 beta^k against k halvings (exact for
+    beta = 0.5, but the iterates then differ in the last bits through the cone cap), so the
+    solutions agree within the objective tolerance and the halving counts on the first
+    iterations exactly."""
+    cfg = jd.DMPCConfig()
+    p = walking_problem(cfg, PUSHES[name])
+    seq = jd.solve_jit(cfg, p)
+    par = jd.solve_jit(dataclasses.replace(cfg, line_search="parallel"), p)
+    assert bool(par.flags.converged) and not bool(par.flags.line_search_failed)
+    assert abs(float(par.cost) - float(seq.cost)) <= OBJECTIVE_RTOL * abs(float(seq.cost))
+    np.testing.assert_array_equal(np.asarray(par.log.ls_b[:3]), np.asarray(seq.log.ls_b[:3]))
+    np.testing.assert_array_equal(np.asarray(par.log.ls_s[:3]), np.asarray(seq.log.ls_s[:3]))
+    assert abs(int(par.iterations) - int(seq.iterations)) <= 1
+
+
 def test_full_problem_9_is_close_to_sequential_split():
     """(11) is 'not strictly equivalent' to (9); the gap is small when H^t is a refinement.
 
@@ -192,6 +211,7 @@ def test_measured_state_outside_cone_is_reported():
         (dict(n_b=20, n_s=10), "dmpc.n_preview"),
         (dict(scheme="newton"), "dmpc.scheme"),
         (dict(max_iter=0), "dmpc.max_iter"),
+        (dict(line_search="wolfe"), "dmpc.line_search"),
     ],
 )
 def test_bad_config_names_the_field(kwargs, field):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import itertools
 import json
 import os
 import platform
@@ -98,35 +99,50 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
 
 
 def _solve_u_it(c, p):
+    """U, the iterations, and the objective evaluations of both line searches over them (a
+    vmapped loop runs as long as its slowest instance: these say how long that is)."""
     sol = dd.solve(c, p)
-    return sol.U, sol.iterations
+    ran = jnp.arange(c.max_iter) < sol.iterations
+    evals = jnp.where(ran, sol.log.ls_b + sol.log.ls_s, 0)
+    return sol.U, sol.iterations, jnp.sum(evals), jnp.max(evals)
 
 
 def throughput(
-    cfg: DMPCConfig, batch_sizes, methods, repeats: int, ceil: dict, on_row=None
+    cfg: DMPCConfig,
+    batch_sizes,
+    methods,
+    repeats: int,
+    ceil: dict,
+    on_row=None,
+    line_searches=("sequential",),
 ) -> list[dict]:
     """Solves per second per batch size and preview method, with XLA's count per solve (the
     iteration loop's body once, so about one iteration plus the set-up) times the batch's
     mean iteration count as the estimate of the work per solve, against the ceilings."""
     rows = []
-    for method in methods:
-        c = dataclasses.replace(cfg, preview_method=method)
+    for method, ls in itertools.product(methods, line_searches):
+        c = dataclasses.replace(cfg, preview_method=method, line_search=ls)
         fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), default_chunk())
         for b in batch_sizes:
             batch = random_pushed_problems(c, b, seed=b)
             f = jax.jit(fn).lower(batch).compile()
             cost = roofline.xla_cost(f)
             t = _median_time(f, batch, repeats=max(3, repeats // 4))
-            iters = float(np.mean(np.asarray(f(batch)[1])))
+            _, it, ev, ev_max = (np.asarray(x) for x in f(batch))
+            iters = float(np.mean(it))
             fl, by = cost["flops"] / b * iters, cost["bytes"] / b * iters
             rows.append(
                 {
                     "method": method,
+                    "line_search": ls,
                     "batch": b,
                     "seconds": t,
                     "solves_per_s": b / t,
                     "us_per_solve": 1e6 * t / b,
                     "mean_iterations": iters,
+                    "max_iterations": int(np.max(it)),
+                    "mean_line_search_evals_per_iteration": float(np.sum(ev) / max(np.sum(it), 1)),
+                    "max_line_search_evals_in_one_iteration": int(np.max(ev_max)),
                     "xla_flops_per_solve_loop_body_once": cost["flops"] / b,
                     "xla_bytes_per_solve_loop_body_once": cost["bytes"] / b,
                     "est_flops_per_solve": fl,
@@ -145,6 +161,7 @@ def main(
     repeats: int = 20,
     ipopt: bool = True,
     methods=("cumsum", "dense"),
+    line_searches=("sequential",),
 ) -> dict:
     cfg = DMPCConfig()
     if batch_sizes is None:
@@ -193,14 +210,21 @@ def main(
         with open(out, "w") as f:
             json.dump(result, f, indent=2)
 
-    rows = throughput(cfg, batch_sizes, methods, repeats, ceil, on_row=save)
+    rows = throughput(cfg, batch_sizes, methods, repeats, ceil, save, line_searches)
     result["throughput"] = rows
-    print("\n| preview | batch | solves/s | us/solve | iterations | % f32 rate | % bandwidth |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "\n| preview | line search | batch | solves/s | us/solve | iterations (mean, max) "
+        "| line-search evals / iteration (mean, max) | % f32 rate | % bandwidth |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['method']} | {r['batch']} | {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} "
-            f"| {r['mean_iterations']:.1f} | {100 * r['fraction_of_f32_rate']:.2f} "
+            f"| {r['method']} | {r['line_search']} | {r['batch']} | {r['solves_per_s']:.4g} "
+            f"| {r['us_per_solve']:.2f} "
+            f"| {r['mean_iterations']:.1f}, {r['max_iterations']} "
+            f"| {r['mean_line_search_evals_per_iteration']:.2f}, "
+            f"{r['max_line_search_evals_in_one_iteration']} "
+            f"| {100 * r['fraction_of_f32_rate']:.2f} "
             f"| {100 * r['fraction_of_bandwidth']:.2f} |"
         )
     if ipopt:

@@ -74,7 +74,21 @@ def _spd_inverse(jitter: float):
             return cholesky_inverse(M, jitter), False
         return jax.vmap(lambda A: sweep_inverse(A, jitter))(M), True
 
-    return inverse
+    # custom_vmap has no reverse mode: the derivative is given here, d(R^-1) = -R^-1 dR R^-1
+    # with R the regularised matrix, linear in dM and so transposable (jax.grad works).
+    @jax.custom_jvp
+    def differentiable(M):
+        return inverse(M)
+
+    @differentiable.defjvp
+    def _jvp(primals, tangents):
+        (M,), (dM,) = primals, tangents
+        X = inverse(M)
+        n = M.shape[-1]
+        dR = 0.5 * (dM + dM.T) + jitter * jnp.trace(dM) / n * jnp.eye(n, dtype=M.dtype)
+        return X, -jnp.dot(jnp.dot(X, dR, precision="highest"), X, precision="highest")
+
+    return differentiable
 
 
 def spd_solve(M: jnp.ndarray, b: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:

@@ -53,6 +53,27 @@ def test_spd_inverse_matches_numpy_and_has_no_lapack_call():
     np.testing.assert_allclose(out[2], ref, rtol=2e-4, atol=1e-6)
 
 
+def test_spd_inverse_derivatives_match_finite_differences():
+    """Forward and reverse mode, lone and vmapped (custom_vmap alone has no reverse mode)."""
+    from jaxdmpc.linalg import spd_inverse
+
+    rng = np.random.default_rng(4)
+    B = rng.normal(size=(6, 6))
+    with jax.enable_x64(True):
+        A = jnp.asarray(B @ B.T + 6 * np.eye(6))
+        W = jnp.asarray(rng.normal(size=(6, 6)))
+        f = lambda M: jnp.sum(W * spd_inverse(M))  # noqa: E731
+        g = np.asarray(jax.grad(f)(A))
+        D = jnp.asarray(rng.normal(size=(6, 6)))
+        eps = 1e-6  # central differences in float64: error ~eps^2, far below the 1e-7 tolerance
+        fd = (f(A + eps * D) - f(A - eps * D)) / (2 * eps)
+        np.testing.assert_allclose(np.sum(g * np.asarray(D)), fd, rtol=1e-7)
+        _, jv = jax.jvp(f, (A,), (D,))
+        np.testing.assert_allclose(jv, fd, rtol=1e-7)
+        gb = jax.vmap(jax.grad(f))(jnp.stack([A, 2 * A]))
+        np.testing.assert_allclose(gb[0], g, rtol=1e-9, atol=1e-12)
+
+
 def test_spd_inverse_alone_takes_lapack_cholesky():
     """A lone (unbatched) inverse is one Cholesky call, and agrees with the sweep."""
     from jaxdmpc.linalg import spd_inverse, sweep_inverse

@@ -215,12 +215,12 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
     if cfg.line_search == "parallel":
         # Every trial step alpha0 beta^k, k = 0..ls_max, at once; the first sufficient one is
         # the step the sequential search accepts, and k its number of halvings.
-        ks = jnp.arange(cfg.ls_max + 1)
-        trials = jax.vmap(trial)(alpha0 * jnp.asarray(cfg.ls_beta, h.dtype) ** ks)
+        alphas = alpha0 * jnp.asarray(cfg.ls_beta, h.dtype) ** jnp.arange(cfg.ls_max + 1)
+        trials = jax.vmap(trial)(alphas)
         oks = trials[4]
         k = jnp.where(jnp.any(oks), jnp.argmax(oks), cfg.ls_max).astype(jnp.int32)
         th, tv, Jt, Gt, ok = jax.tree.map(lambda x: x[k], trials)
-        alpha = alpha0 * jnp.asarray(cfg.ls_beta, h.dtype) ** k
+        alpha = alphas[k]
     else:
 
         def cond(c):
@@ -396,8 +396,7 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
 
     def cap(dP, dV):
         # Largest step inside the friction cone along the (unprojected) scaled direction.
-        zero = (jnp.zeros_like(p.c0), jnp.zeros_like(p.z0))
-        dc, dz = preview_many(((zero[0], dP), (zero[1], dV)), cfg.dt, pm)
+        dc, dz = preview_many(((jnp.zeros_like(p.c0), dP), (jnp.zeros_like(p.z0), dV)), cfg.dt, pm)
         limit = obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
         return CONE_STEP_FRACTION * limit
 

@@ -84,8 +84,7 @@ def _spd_inverse(jitter: float):
     def _jvp(primals, tangents):
         (M,), (dM,) = primals, tangents
         X = inverse(M)
-        n = M.shape[-1]
-        dR = 0.5 * (dM + dM.T) + jitter * jnp.trace(dM) / n * jnp.eye(n, dtype=M.dtype)
+        dR = _regularise(dM, jitter)  # the regularisation is linear in M: dR is its image
         return X, -jnp.dot(jnp.dot(X, dR, precision="highest"), X, precision="highest")
 
     return differentiable

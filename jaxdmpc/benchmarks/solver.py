@@ -99,8 +99,9 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
 
 
 def _solve_u_it(c, p):
-    """U, the iterations, and the objective evaluations of both line searches over them (a
-    vmapped loop runs as long as its slowest instance: these say how long that is)."""
+    """U, the iterations, and the trials of both line searches over them, in total and in the
+    worst iteration (a vmapped loop runs as long as its slowest instance: these say how long
+    that is; dd.IterationLog counts trials up to the accepted step)."""
     sol = dd.solve(c, p)
     ran = jnp.arange(c.max_iter) < sol.iterations
     evals = jnp.where(ran, sol.log.ls_b + sol.log.ls_s, 0)

@@ -142,5 +142,9 @@ if __name__ == "__main__":
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--matmul-precision", default="highest",
+                    help="jax_default_matmul_precision of every stage (the library's own "
+                         "default is true float32, jaxdmpc.linalg.true_float32)")  # fmt: skip
     a = ap.parse_args()
+    jax.config.update("jax_default_matmul_precision", a.matmul_precision)
     main(a.batch, a.repeats, a.out)

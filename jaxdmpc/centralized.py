@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from . import objectives as obj
 from .constraints import project_vertical
 from .dual_decomposition import _feasible_phi, first_guess
+from .linalg import true_float32
 from .problem import DMPCConfig, PreviewProblem
 
 
@@ -45,6 +46,7 @@ def _pack(U, V, W):
     return jnp.concatenate([U.reshape(-1), V, W.reshape(-1)])
 
 
+@true_float32
 def solve(
     cfg: DMPCConfig,
     p: PreviewProblem,

@@ -53,6 +53,10 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    if args.matmul_precision != "library":
+        import jax
+
+        jax.config.update("jax_default_matmul_precision", args.matmul_precision)
     if args.what == "rollout":
         from .benchmarks import rollout
 
@@ -195,6 +199,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=["sequential"],
         choices=["sequential", "parallel"],
         help="solver: the DMPC line searches to compare (dmpc.line_search)",
+    )
+    b.add_argument(
+        "--matmul-precision",
+        default="library",
+        choices=["library", "default", "tensorfloat32", "bfloat16", "float32"],
+        help="float32 matrix products: library (true float32, jaxdmpc.linalg.true_float32), "
+        "or a jax_default_matmul_precision (default: JAX's, TF32 on recent GPUs)",
     )
     b.set_defaults(func=_cmd_bench)
 

@@ -43,7 +43,7 @@ from . import objectives as obj
 from . import preconditioning
 from .baselines import linear_mpc
 from .constraints import project_vertical, vertical_violation
-from .linalg import spd_solve
+from .linalg import spd_solve, true_float32
 from .preview import condensed_maps, preview, preview_many
 from .problem import DMPCConfig, PreviewProblem
 
@@ -264,6 +264,7 @@ def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
     return project_vertical(p.z0[2], V, cfg.dt, -w.gravity + cfg.accel_margin)
 
 
+@true_float32
 def first_guess(cfg: DMPCConfig, p: PreviewProblem) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(U (N, 2), V (N,)): linear MPC at the measured height, and the height LQ."""
     w = p.weights
@@ -337,6 +338,7 @@ def assemble(cfg: DMPCConfig, p: PreviewProblem, s: DMPCState):
     return U, V
 
 
+@true_float32
 def torso_stage(cfg: DMPCConfig, p: PreviewProblem, U, V) -> jnp.ndarray:
     """Problem (11b): W* = argmin_W G^t(U*, V*, W), exact (G^t is quadratic in W)."""
     nt, w, dtype = cfg.n_t, p.weights, p.c0.dtype
@@ -436,6 +438,7 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
     return new, rec, sb.failed | ss.failed
 
 
+@true_float32
 def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> DMPCSolution:
     """Solve (11a) by dual decomposition, then (11b). Pure, jit-able (``cfg`` static), vmap-able.
 

@@ -50,6 +50,8 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from .linalg import true_float32
+
 FLOOR = 3.5e-4  # sqrt(float32 eps): slacks and duals floored at each iteration
 
 
@@ -68,6 +70,7 @@ def _step_to_boundary(v, dv):
     return jnp.minimum(1.0, jnp.min(jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), 1.0)))
 
 
+@true_float32
 def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
     """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
     docstring): Q (n, n), c (n,), A (m, n) of full row rank, b (m,), G (p, n), h (p,).

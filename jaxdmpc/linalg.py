@@ -26,6 +26,31 @@ import jax.numpy as jnp
 JITTER = 1e-7  # relative to the mean diagonal
 
 
+def true_float32(fn):
+    """``fn`` traced with its float32 matrix products in true float32.
+
+    JAX's default precision lets a GPU compute a float32 ``dot`` on TF32 tensor cores (10-bit
+    mantissa) and a TPU in bfloat16 passes. That is fine for neural networks and wrong for
+    this library's solvers: on an H100 the whole-body QP of the closed loop then missed its
+    KKT tolerance in most control steps and returned non-finite solutions in some (measured:
+    a median of 2222 of 2500 steps not converged and 76 failed among the successful walks of
+    a 10,000-walk sweep, against 0 and 0 on the CPU). Every traced entry point of the library
+    (DMPC and centralized solves, whole-body QP, measurements, closed-loop rollout) is wrapped
+    in this, which sets ``jax.default_matmul_precision("highest")`` while tracing, unless the
+    caller has chosen a default precision (``jax_default_matmul_precision`` set, globally or
+    by the context manager): an explicit choice, e.g. ``"tensorfloat32"`` for speed, wins.
+    """
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        if jax.config.jax_default_matmul_precision is not None:
+            return fn(*args, **kwargs)
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
 def _regularise(M: jnp.ndarray, jitter: float) -> jnp.ndarray:
     n = M.shape[-1]
     M = 0.5 * (M + M.T)

@@ -38,6 +38,7 @@ from . import dual_decomposition as dd
 from .baselines import linear_mpc, zmp_preview
 from .config import PLANNERS
 from .gait import preview_window
+from .linalg import true_float32
 from .preview import integrator
 from .problem import DMPCConfig, PreviewProblem, Weights
 
@@ -111,6 +112,7 @@ def height_pd(z, z_ref, dt):
     return -(k[0] * (z[0] - z_ref) + k[1] * z[1] + k[2] * z[2])
 
 
+@true_float32
 def rollout(
     planner: str,
     cfg: DMPCConfig,

@@ -83,6 +83,7 @@ import qpax
 
 from . import ipqp
 from .errors import ConfigError
+from .linalg import true_float32
 from .sim.icub import SOLE_HALF_SIZE
 from .sim.measure import Measurement, RobotIndex
 
@@ -115,6 +116,7 @@ class WBCConfig:
     kd_com: float = 14.0
     kp_height: float = 400.0  # the ZMP framework's stiff CoM-height PD
     kd_height: float = 40.0
+    dmpc_height_pd: bool = False  # the DMPC framework tracks its height with kp/kd_height too
     kp_torso: float = 50.0
     kd_torso: float = 14.0
     kp_swing: float = 400.0
@@ -132,6 +134,10 @@ class WBCConfig:
             if f.name == "solver":
                 if not (isinstance(v, str) and v in SOLVERS):
                     raise ConfigError(f"wbc.{f.name}", v, "one of " + ", ".join(map(repr, SOLVERS)))
+                continue
+            if f.name == "dmpc_height_pd":
+                if not isinstance(v, bool):
+                    raise ConfigError(f"wbc.{f.name}", v, "a boolean (true or false)")
                 continue
             if f.name == "max_iter":
                 if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
@@ -241,6 +247,7 @@ def contact_mask(meas: Measurement, targets: Targets):
     return targets.stance & meas.in_contact
 
 
+@true_float32
 def build_qp(
     cfg: WBCConfig, idx: RobotIndex, meas: Measurement, targets: Targets, q_posture, mu_hat
 ) -> tuple[QP, jnp.ndarray, jnp.ndarray]:
@@ -357,6 +364,7 @@ def build_qp(
     return QP(Q, c, A, b, G, h), mask, jnp.asarray(F0, dtype)
 
 
+@true_float32
 def solve(
     cfg: WBCConfig, idx: RobotIndex, meas: Measurement, targets: Targets, q_posture, mu_hat
 ) -> WBCResult:

@@ -92,3 +92,25 @@ def test_dmpc_solve_has_no_lapack_custom_calls():
     batch = random_pushed_problems(cfg, 4)
     hlo = jax.jit(jax.vmap(lambda p: jd.solve(cfg, p).U)).lower(batch).as_text()
     assert "lapack" not in hlo.lower() and "cusolver" not in hlo.lower()
+
+
+def _dot_precisions(hlo: str) -> list[str]:
+    """The precision attribute of every dot in a lowered StableHLO text."""
+    lines = [ln for ln in hlo.splitlines() if "stablehlo.dot" in ln]
+    assert lines, "no matrix product in the program"
+    return [ln.split("precision = [", 1)[1].split("]", 1)[0] if "precision" in ln else "none"
+            for ln in lines]  # fmt: skip
+
+
+def test_dmpc_solve_multiplies_in_true_float32_by_default():
+    # JAX's default lets a GPU run float32 products on TF32 (10-bit mantissa), which broke
+    # the closed loop's QP on an H100 (jaxdmpc.linalg.true_float32); the lowered program must
+    # say HIGHEST on every product, lone and vmapped, whatever the backend of the test.
+    cfg = jd.DMPCConfig(max_iter=3)
+    batch = random_pushed_problems(cfg, 2)
+    p0 = jax.tree.map(lambda x: x[0], batch)
+    for hlo in (
+        jax.jit(lambda p: jd.solve(cfg, p).U).lower(p0).as_text(),
+        jax.jit(jax.vmap(lambda p: jd.solve(cfg, p).U)).lower(batch).as_text(),
+    ):
+        assert set(_dot_precisions(hlo)) == {"HIGHEST, HIGHEST"}

@@ -240,3 +240,55 @@ def test_batch_of_64_on_cpu_completes(robot):
     assert out.shape == (n, 25, 3, 3) and np.isfinite(out).all()
     assert not np.allclose(out[0], out[1])  # pushed and unpushed environments differ
     np.testing.assert_allclose(out[0], out[2], atol=1e-6)  # same inputs, same result
+
+
+def test_every_closed_loop_product_is_true_float32(robot):
+    # MJX physics, measurements, whole-body QP (both solvers) and DMPC inside one rollout:
+    # no product may be left to the backend's default (TF32 on an H100 broke the QP).
+    sched = _schedule(robot, STAND)
+    w = default_weights(jnp.float32)
+    for solver in wbc.SOLVERS:
+        hlo = (
+            jax.jit(
+                lambda s, solver=solver: (
+                    cl.rollout(
+                        "dmpc",
+                        robot,
+                        cl.SimConfig(),
+                        wbc.WBCConfig(solver=solver),
+                        DMPCConfig(),
+                        w,
+                        s,
+                        Z_C,
+                    ).steps.com
+                )  # fmt: skip
+            )
+            .lower(sched)
+            .as_text()
+        )
+        dots = [ln for ln in hlo.splitlines() if "stablehlo.dot" in ln]
+        assert dots and all("precision = [HIGHEST, HIGHEST]" in ln for ln in dots), solver
+
+
+def test_an_explicit_matmul_precision_wins(robot):
+    # true_float32 only fills in JAX's unset default: a caller who picks TF32 or bfloat16
+    # for speed gets it in the products the library does not pin itself (the QP's).
+    from jaxdmpc.benchmarks.states import standing_wbc_inputs
+
+    cfg = wbc.WBCConfig()
+    _, _, meas, tgt, q_post = standing_wbc_inputs(cfg, Z_C)
+
+    def lowered():
+        return (
+            jax.jit(lambda m: wbc.solve(cfg, robot.idx, m, tgt, q_post, jnp.float32(0.5)).tau)
+            .lower(meas)
+            .as_text()
+        )
+
+    def precisions(hlo):
+        return {ln.split("precision = [", 1)[1].split("]", 1)[0]
+                for ln in hlo.splitlines() if "stablehlo.dot" in ln}  # fmt: skip
+
+    assert precisions(lowered()) == {"HIGHEST, HIGHEST"}
+    with jax.default_matmul_precision("bfloat16"):
+        assert precisions(lowered()) - {"HIGHEST, HIGHEST"}

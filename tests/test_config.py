@@ -177,6 +177,7 @@ def test_unknown_key():
         ("dmpc.scheme=3", "dmpc.scheme"),
         ("dmpc.scheme=newton", "dmpc.scheme"),
         ("wbc.solver=3", "wbc.solver"),
+        ("wbc.dmpc_height_pd=1", "wbc.dmpc_height_pd"),  # an int is not a boolean
         ("weights.Omega_z=[1, 1]", "weights.Omega_z"),
         ('weights.Omega_z=[1, "a", 0]', "weights.Omega_z"),
         ("weights.Omega_z=1.0", "weights.Omega_z"),

@@ -28,9 +28,11 @@ import jax.numpy as jnp
 
 from .. import gait, wbc
 from ..baselines import zmp_preview
+from ..linalg import true_float32
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
+from .solver import matmul_precision
 
 
 def run(
@@ -69,6 +71,7 @@ def run(
     d0 = cl.initial_data(robot)
     hold = jnp.zeros((robot.model.nu,), jnp.float32)
 
+    @true_float32  # as in the closed loop: the same products on both sides of the ratio
     def step(d):
         with jax.numpy_rank_promotion("allow"):
             return mjx.step(robot.mjx_model, d.replace(ctrl=hold))
@@ -99,6 +102,7 @@ def run(
         "backend": jax.default_backend(),
         "machine": f"{platform.machine()} {os.cpu_count()} cores",
         "jax": jax.__version__,
+        "matmul_precision": matmul_precision(),
         "ceilings": ceil,
         "rows": rows,
         "date": time.strftime("%Y-%m-%d"),

@@ -61,7 +61,14 @@ def machine() -> dict:
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "jax": jax.__version__,
+        "matmul_precision": matmul_precision(),
     }
+
+
+def matmul_precision() -> str:
+    """The float32 matrix-product precision the benchmarked code is traced with."""
+    chosen = jax.config.jax_default_matmul_precision
+    return chosen if chosen is not None else "highest (the library's default, true_float32)"
 
 
 def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:

@@ -24,7 +24,8 @@ j\tau^3/6`:
   the end of its period): the joint accelerations of a 2 ms contact simulation are too
   noisy to start a jerk-integrator preview from (measured: with them the DMPC framework
   fell in the first single support). CoM height and torso orientation are tracked as
-  top-priority tasks.
+  top-priority tasks, the height with the CoM gains ``wbc.kp_com`` (or with the baselines'
+  stiff height PD when ``wbc.dmpc_height_pd``).
 * ``zmp_preview``: Kajita's preview control designed at the planner period, run on its own
   cart-table state (a pattern generator, as in [2]; the robot's state enters only through
   the whole-body controller's CoM feedback). Height: a constant reference under a stiff PD
@@ -58,6 +59,7 @@ from .. import batching, gait, wbc
 from .. import dual_decomposition as dd
 from ..baselines import linear_mpc, zmp_preview
 from ..errors import ConfigError
+from ..linalg import true_float32
 from ..problem import DMPCConfig, PreviewProblem, Weights
 from . import icub, measure
 from .settings import SimConfig
@@ -339,6 +341,7 @@ def _finite_tree(tree):
     return jnp.all(jnp.stack(leaves))
 
 
+@true_float32
 def rollout(
     planner: str,
     robot: Robot,
@@ -466,7 +469,7 @@ def _rollout(
         return ctrl, seg, (iters, flags, ~ok, log)
 
     torso_weight = jnp.asarray(1.0 if planner == "dmpc" else 0.0, f32)
-    if planner == "dmpc":
+    if planner == "dmpc" and not wbc_cfg.dmpc_height_pd:
         gains = jnp.asarray([[wbc_cfg.kp_com] * 3, [wbc_cfg.kd_com] * 3], f32)
     else:
         gains = jnp.asarray(

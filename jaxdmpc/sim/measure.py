@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from ..linalg import true_float32
 from . import icub
 
 CONTACT_FORCE_MIN = 1.0  # N: a foot with less normal force than this is "not in contact"
@@ -220,6 +221,7 @@ def contact_forces(idx: RobotIndex, d):
     return world, c.pos, foot
 
 
+@true_float32
 def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
     r"""The :class:`Measurement` of ``d`` (after ``fwd_position`` and ``fwd_velocity``).
 

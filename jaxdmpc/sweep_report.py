@@ -33,11 +33,35 @@ def _by(table, *keys):
     return out
 
 
+MAX_LEVELS = 10  # an axis with more distinct values (a random draw) is shown in this many bins
+
+
+def binned(table, key: str, max_levels: int = MAX_LEVELS) -> list[dict]:
+    """``table`` with ``key`` replaced by the centre of one of ``max_levels`` equal-width bins
+    when it has more distinct values than that (a random axis: 100 draws of the push amplitude
+    would make 100 columns of one rollout each per friction); unchanged otherwise."""
+    vals = sorted({r[key] for r in table if r.get(key) not in (None, "")})
+    if len(vals) <= max_levels:
+        return table
+    lo, hi = float(vals[0]), float(vals[-1])
+    width = (hi - lo) / max_levels
+
+    def centre(v):
+        i = min(int((float(v) - lo) / width), max_levels - 1)
+        return round(lo + (i + 0.5) * width, 6)
+
+    return [{**r, key: centre(r[key])} if r.get(key) not in (None, "") else r for r in table]
+
+
 def mu_min(table) -> dict:
-    """{planner: {amplitude: mu_min or None}} (None: no friction of the grid is enough)."""
+    """{planner: {amplitude: mu_min or None}} (None: no friction of the grid is enough).
+
+    With more than ``MAX_LEVELS`` amplitudes (a random axis) they are binned
+    (:func:`binned`) and mu_min is the lowest sampled friction of the bin from which every
+    higher sampled one succeeds."""
     res: dict = {}
     for (planner, amp), rows in sorted(
-        _by(table, "planner", "push_amplitude").items(),
+        _by(binned(table, "push_amplitude"), "planner", "push_amplitude").items(),
         key=lambda kv: (str(kv[0][0]), kv[0][1] or 0),
     ):
         by_mu = _by(rows, "mu")
@@ -52,10 +76,19 @@ def mu_min(table) -> dict:
     return res
 
 
-def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
-    import jax
+def _median(rows, key):
+    vals = [r[key] for r in rows if r.get(key) not in (None, "")]
+    return float(np.median(vals)) if vals else None
 
-    n = len(table)
+
+def _axis_text(name, values, max_levels: int = MAX_LEVELS) -> str:
+    if len(values) <= max_levels or not all(isinstance(v, int | float) for v in values):
+        return f"{name} = {[round(v, 6) if isinstance(v, float) else v for v in values]}"
+    return f"{name} = {len(values)} values in [{min(values):.4g}, {max(values):.4g}]"
+
+
+def per_planner(table) -> dict:
+    """{planner: success and fall rates, medians of max nu, critical CoP RMS, WBC health}."""
     per = {}
     for (planner,), rows in _by(table, "planner").items():
         per[str(planner)] = {
@@ -64,7 +97,19 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
             "fall_rate": float(np.mean([r["fallen"] for r in rows])),
             "nu_max_median": float(np.median([r["nu_max"] for r in rows])),
             "cop_rms_critical_median": float(np.median([r["cop_rms_critical"] for r in rows])),
+            # the whole-body QP's health: on a sound setup a walk that succeeds has none
+            # (a float32 product on TF32 made them thousands, jaxdmpc.linalg.true_float32)
+            "wbc_not_converged_steps_median": _median(rows, "wbc_not_converged_steps"),
+            "wbc_failed_steps_median": _median(rows, "wbc_failed_steps"),
         }
+    return per
+
+
+def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
+    import jax
+
+    n = len(table)
+    per = per_planner(table)
     return {
         "name": sw.name,
         "hash": sw.hash,
@@ -74,6 +119,7 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
         "rollouts_per_s": n / wall if wall > 0 else None,
         "devices": n_dev,
         "device_kind": jax.devices()[0].device_kind,
+        "matmul_precision": jax.config.jax_default_matmul_precision or "highest (true_float32)",
         "chunk": chunk,
         "duration_s": sw.base.scenario.resolved_duration(sw.base.walk),
         "per_planner": per,
@@ -85,13 +131,16 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
 def figures(out_dir: str, table) -> list[str]:
     paths = []
     planners = sorted({str(r["planner"]) for r in table})
-    mus = sorted({r["mu"] for r in table if r.get("mu") not in (None, "")})
-    amps = sorted({r["push_amplitude"] for r in table if r.get("push_amplitude") not in (None, "")})
+    table_b = binned(binned(table, "mu"), "push_amplitude")  # random axes: binned
+    mus = sorted({r["mu"] for r in table_b if r.get("mu") not in (None, "")})
+    amps = sorted(
+        {r["push_amplitude"] for r in table_b if r.get("push_amplitude") not in (None, "")}
+    )
     if mus and amps:
         for p in planners:
             grid = np.full((len(amps), len(mus)), np.nan)
             for (mu, a), rows in _by(
-                [r for r in table if str(r["planner"]) == p], "mu", "push_amplitude"
+                [r for r in table_b if str(r["planner"]) == p], "mu", "push_amplitude"
             ).items():
                 grid[amps.index(a), mus.index(mu)] = np.mean([r["success"] for r in rows])
             fig, ax = plt.subplots(figsize=(6, 3.6))
@@ -133,7 +182,8 @@ def figures(out_dir: str, table) -> list[str]:
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for p in planners:
             by = _by(
-                [r for r in table if str(r["planner"]) == p and r["fallen"] == 0], "push_amplitude"
+                [r for r in table_b if str(r["planner"]) == p and r["fallen"] == 0],
+                "push_amplitude",
             )
             xs = sorted(a for (a,) in by)
             ax.plot(
@@ -170,18 +220,35 @@ def write_report(out_dir: str, summary: dict, table) -> str:
         f"{summary['rollouts']} rollouts of {summary['duration_s']:.2f} s on "
         f"{summary['devices']} x {summary['device_kind']} in {summary['wall_time_s']:.1f} s "
         f"({summary['rollouts_per_s']:.3g} rollouts/s); chunk {summary['chunk']}; sweep hash "
-        f"`{summary['hash']}`. Axes: "
-        + ", ".join(f"{k} = {v}" for k, v in summary["axes"].items()),
+        f"`{summary['hash']}`; float32 products: "
+        f"{summary.get('matmul_precision', 'not recorded')}. Axes: "
+        + ", ".join(_axis_text(k, v) for k, v in summary["axes"].items()),
         "",
         "| planner | rollouts | success rate | fall rate | median max nu "
-        "| median critical CoP RMS (mm) |",
-        "|---|---|---|---|---|---|",
+        "| median critical CoP RMS (mm) | WBC steps not converged / failed (median) |",
+        "|---|---|---|---|---|---|---|",
     ]
+
+    def _n(v):
+        return "-" if v is None else f"{v:.0f}"
+
     for p, s in summary["per_planner"].items():
         lines.append(
             f"| {p} | {s['rollouts']} | {s['success_rate']:.2f} | {s['fall_rate']:.2f} | "
-            f"{s['nu_max_median']:.3f} | {1e3 * s['cop_rms_critical_median']:.1f} |"
+            f"{s['nu_max_median']:.3f} | {1e3 * s['cop_rms_critical_median']:.1f} | "
+            f"{_n(s.get('wbc_not_converged_steps_median'))} / "
+            f"{_n(s.get('wbc_failed_steps_median'))} |"
         )
+    ok = [r for r in table if r.get("success", 0) > 0.5]
+    sick = _median(ok, "wbc_not_converged_steps") if ok else None
+    if sick:
+        lines += [
+            "",
+            f"**Warning: the whole-body QP did not converge in a median of {sick:.0f} steps of "
+            "the walks that succeeded** (none on a sound setup). Its solutions are suspect: "
+            "check the float32 matrix-product precision (`jaxdmpc.linalg.true_float32`) and "
+            "`wbc.max_iter`.",
+        ]
     if summary.get("mu_min"):
         lines += [
             "",
@@ -212,7 +279,14 @@ def plot(out_dir: str) -> list[str]:
     from .sweep import read_results
 
     table = read_results(out_dir)
-    with open(os.path.join(out_dir, "summary.json")) as f:
+    path = os.path.join(out_dir, "summary.json")
+    with open(path) as f:
         summary = json.load(f)
+    # what derives from the table is recomputed (a summary from an older version may lack it)
+    summary["per_planner"] = per_planner(table)
+    if summary.get("mu_min") is not None:
+        summary["mu_min"] = mu_min(table)
+    with open(path, "w") as f:
+        json.dump(summary, f, indent=2)
     write_report(out_dir, summary, table)
     return figures(out_dir, table)

@@ -200,3 +200,39 @@ def test_two_processes_under_jax_distributed_give_the_results_of_one(uninterrupt
     assert _csv(out) == _csv(out1)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["devices"] == 2
+
+
+def _row(planner, mu, amp, success, not_converged=0):
+    return {"planner": planner, "mu": mu, "push_amplitude": amp, "success": float(success),
+            "fallen": float(not success), "nu_max": 0.3, "cop_rms_critical": 0.02,
+            "wbc_not_converged_steps": float(not_converged), "wbc_failed_steps": 0.0}  # fmt: skip
+
+
+def test_mu_min_of_a_grid_and_of_random_draws():
+    from jaxdmpc.sweep_report import MAX_LEVELS, binned, mu_min
+
+    # grid: succeeds from mu 0.4 up at amplitude 1, never at amplitude 2
+    table = [_row("dmpc", m, a, m >= 0.4 and a < 2) for m in (0.2, 0.3, 0.4, 0.5) for a in (1, 2)]
+    assert mu_min(table) == {"dmpc": {"1": 0.4, "2": None}}
+    # a random amplitude axis (40 distinct draws) is binned into MAX_LEVELS columns
+    rand = [_row("dmpc", 0.2 + 0.01 * i, 0.1 * i, i >= 20) for i in range(40)]
+    assert len({r["push_amplitude"] for r in binned(rand, "push_amplitude")}) == MAX_LEVELS
+    got = mu_min(rand)["dmpc"]
+    assert len(got) == MAX_LEVELS
+    # bins of draws 0-3 fail at every sampled mu; from draw 20 every one succeeds
+    assert list(got.values())[0] is None and list(got.values())[-1] == pytest.approx(0.56)
+
+
+def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):
+    from jaxdmpc.sweep_report import per_planner, write_report
+
+    table = [_row("dmpc", m, 1.0, True, not_converged=900) for m in (0.4, 0.5)]
+    summary = {"name": "t", "rollouts": 2, "duration_s": 1.0, "devices": 1,
+               "device_kind": "cpu", "wall_time_s": 1.0, "rollouts_per_s": 2.0, "chunk": 2,
+               "hash": "x", "axes": {"mu": [0.4, 0.5]}, "per_planner": per_planner(table),
+               "mu_min": None}  # fmt: skip
+    assert "did not converge in a median of 900 steps" in write_report(
+        str(tmp_path), summary, table
+    )
+    healthy = [dict(r, wbc_not_converged_steps=0.0) for r in table]
+    assert "Warning" not in write_report(str(tmp_path), summary, healthy)

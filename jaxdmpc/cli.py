@@ -52,6 +52,20 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _passes(text: str) -> tuple[int, ...]:
+    """``--passes`` value: "none" or comma-separated iteration counts."""
+    from .errors import ConfigError
+
+    if text == "none":
+        return ()
+    try:
+        return tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(
+            "--passes", text, '"none" or comma-separated integers, e.g. 12,24'
+        ) from None
+
+
 def _cmd_bench(args) -> int:
     if args.matmul_precision != "library":
         import jax
@@ -79,6 +93,7 @@ def _cmd_bench(args) -> int:
             ipopt=not args.no_ipopt,
             methods=args.methods,
             line_searches=args.line_searches,
+            pass_sets=[_passes(v) for v in args.passes],
         )
     return 0
 
@@ -199,6 +214,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=["sequential"],
         choices=["sequential", "parallel"],
         help="solver: the DMPC line searches to compare (dmpc.line_search)",
+    )
+    b.add_argument(
+        "--passes",
+        nargs="+",
+        default=["none"],
+        metavar="P",
+        help="solver: batched solves in passes (jaxdmpc.many), each P a comma-separated list "
+        "of pass ends, e.g. 12 or 12,24; none: one vmapped solve",
     )
     b.add_argument(
         "--matmul-precision",

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import itertools
 import json
 import os
@@ -30,6 +31,7 @@ import numpy as np
 from .. import dual_decomposition as dd
 from .. import objectives as obj
 from ..batching import chunked_vmap, default_chunk
+from ..many import _bucket, pass_bounds, solve_many
 from ..problem import DMPCConfig
 from . import roofline
 from .states import PUSHES, random_pushed_problems, walking_problem
@@ -105,6 +107,27 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
     return rows
 
 
+def _many_u(c, batch, passes):
+    return solve_many(c, batch, passes=passes).U
+
+
+def executed_iterations(cfg: DMPCConfig, iterations, passes) -> float:
+    """Iterations a batch runs per instance, from each instance's count: a pass runs, for
+    every member, the members' most (in whole metric blocks, at most the pass's length);
+    the members of a later pass are those still running, padded as solve_many pads."""
+    it = np.asarray(iterations)
+    bounds, start, total = pass_bounds(cfg, passes), 0, 0.0
+    for k, end in enumerate(bounds):
+        left = it[it > start] if k else it
+        if left.size == 0:
+            break
+        size = left.size if k == 0 else _bucket(left.size)
+        run = min(end - start, -(-int(left.max() - start) // cfg.metric_period) * cfg.metric_period)
+        total += size * run
+        start = end
+    return total / it.size
+
+
 def _solve_u_it(c, p):
     """U, the iterations, and the trials of both line searches over them, in total and in the
     worst iteration (a vmapped loop runs as long as its slowest instance: these say how long
@@ -123,26 +146,36 @@ def throughput(
     ceil: dict,
     on_row=None,
     line_searches=("sequential",),
+    pass_sets=((),),
 ) -> list[dict]:
-    """Solves per second per batch size and preview method, with XLA's count per solve (the
-    iteration loop's body once, so about one iteration plus the set-up) times the batch's
-    mean iteration count as the estimate of the work per solve, against the ceilings."""
+    """Solves per second per batch size, preview method, line search and passes
+    (:func:`jaxdmpc.many.solve_many`; ``()`` is one vmapped solve), with XLA's count per
+    solve (the iteration loop's body once, so about one iteration plus the set-up) times the
+    batch's mean iteration count as the estimate of the work per solve, against the
+    ceilings; ``executed_iterations_per_solve`` is what the batch ran (a vmapped loop runs
+    every instance as long as the pass's slowest)."""
     rows = []
-    for method, ls in itertools.product(methods, line_searches):
+    for method, ls, passes in itertools.product(methods, line_searches, pass_sets):
         c = dataclasses.replace(cfg, preview_method=method, line_search=ls)
         fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), default_chunk())
         for b in batch_sizes:
             batch = random_pushed_problems(c, b, seed=b)
             f = jax.jit(fn).lower(batch).compile()
             cost = roofline.xla_cost(f)
-            t = _median_time(f, batch, repeats=max(3, repeats // 4))
             _, it, ev, ev_max = (np.asarray(x) for x in f(batch))
+            if passes:
+                many = functools.partial(_many_u, c, passes=tuple(passes))
+                t = _median_time(many, batch, repeats=max(3, repeats // 4))
+            else:
+                t = _median_time(f, batch, repeats=max(3, repeats // 4))
             iters = float(np.mean(it))
             fl, by = cost["flops"] / b * iters, cost["bytes"] / b * iters
             rows.append(
                 {
                     "method": method,
                     "line_search": ls,
+                    "passes": list(passes),
+                    "executed_iterations_per_solve": executed_iterations(c, it, passes),
                     "batch": b,
                     "seconds": t,
                     "solves_per_s": b / t,
@@ -170,6 +203,7 @@ def main(
     ipopt: bool = True,
     methods=("cumsum", "dense"),
     line_searches=("sequential",),
+    pass_sets=((),),
 ) -> dict:
     cfg = DMPCConfig()
     if batch_sizes is None:
@@ -218,18 +252,20 @@ def main(
         with open(out, "w") as f:
             json.dump(result, f, indent=2)
 
-    rows = throughput(cfg, batch_sizes, methods, repeats, ceil, save, line_searches)
+    rows = throughput(cfg, batch_sizes, methods, repeats, ceil, save, line_searches, pass_sets)
     result["throughput"] = rows
     print(
-        "\n| preview | line search | batch | solves/s | us/solve | iterations (mean, max) "
+        "\n| preview | line search | passes | batch | solves/s | us/solve "
+        "| iterations (mean, max, executed) "
         "| line-search evals / iteration (mean, max) | % f32 rate | % bandwidth |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['method']} | {r['line_search']} | {r['batch']} | {r['solves_per_s']:.4g} "
-            f"| {r['us_per_solve']:.2f} "
-            f"| {r['mean_iterations']:.1f}, {r['max_iterations']} "
+            f"| {r['method']} | {r['line_search']} | {r['passes'] or '-'} | {r['batch']} "
+            f"| {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} "
+            f"| {r['mean_iterations']:.1f}, {r['max_iterations']}, "
+            f"{r['executed_iterations_per_solve']:.1f} "
             f"| {r['mean_line_search_evals_per_iteration']:.2f}, "
             f"{r['max_line_search_evals_in_one_iteration']} "
             f"| {100 * r['fraction_of_f32_rate']:.2f} "

@@ -1,0 +1,125 @@
+"""Large batches of DMPC solves in passes, so that a few slow instances do not set the cost of
+all the others.
+
+A vmapped :func:`jaxdmpc.dual_decomposition.solve` runs its ``while_loop`` until every
+instance of the batch has converged: the batch pays the iterations of its slowest instance.
+Measured on an H100 (``jaxdmpc bench solver``, 131072 random pushed states, 2026-12-15): mean
+9.2 iterations, max 50, so every instance ran 50. :func:`solve_many` runs the whole batch up
+to the first bound of ``passes`` (a multiple of ``metric_period``), then only the instances
+that have not converged, gathered into a smaller batch (padded to a power of two, so a few
+shapes compile), from their state, up to the next bound, and so on to ``max_iter``.
+
+Because a pass ends at a block boundary, where :func:`solve` rebuilds its metrics from the
+state anyway, the continued iterates are those of one uninterrupted solve: same iterations,
+same solution (tested against ``vmap(solve)``). The differences: the fallback of a
+non-finite continuation is the state at the pass boundary, not the first guess, and the
+log of an instance that converged in an early pass repeats its last entry to ``max_iter``,
+as :func:`solve` does.
+
+Host-side (the stragglers are found between passes): call it from Python, not inside
+``jit``. On the CPU each pass runs in chunks (:mod:`jaxdmpc.batching`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import dual_decomposition as dd
+from .batching import chunked_vmap, default_chunk
+from .errors import ConfigError
+from .problem import DMPCConfig, PreviewProblem
+
+DEFAULT_PASSES = (12,)  # 4 metric blocks: ~90 % of random pushed states converge within (CPU)
+MIN_BUCKET = 8  # smallest padded batch of a later pass
+
+
+def pass_bounds(cfg: DMPCConfig, passes) -> list[int]:
+    """The iteration at which each pass ends, the last ``max_iter``; checked."""
+    bounds = []
+    for b in passes:
+        if not (isinstance(b, int | np.integer) and 0 < b < cfg.max_iter):
+            raise ConfigError("passes", b, f"integers in (0, dmpc.max_iter = {cfg.max_iter})")
+        if b % cfg.metric_period:
+            raise ConfigError(
+                "passes", b, f"multiples of dmpc.metric_period = {cfg.metric_period} (a pass "
+                "must end where the metrics are rebuilt)",
+            )  # fmt: skip
+        bounds.append(int(b))
+    if bounds != sorted(set(bounds)):
+        raise ConfigError("passes", tuple(passes), "strictly increasing iteration counts")
+    return bounds + [cfg.max_iter]
+
+
+@functools.cache
+def _pass_fn(cfg: DMPCConfig, chunk, warm: bool):
+    if warm:
+        return jax.jit(chunked_vmap(lambda ps: dd.solve(cfg, ps[0], ps[1]), chunk))
+    return jax.jit(chunked_vmap(lambda p: dd.solve(cfg, p), chunk))
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _extend(log, n: int):
+    """Each log field (B, k) extended to (B, k + n) by repeating its last entry."""
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:, -1:], n, 1)], 1), log)
+
+
+def _merge(sol, sub, idx, done_at: int, rest: int):
+    """``sol`` with the instances ``idx`` replaced by their continuation ``sub``."""
+    log = jax.tree.map(
+        lambda full, part: full.at[idx, done_at:].set(part), sol.log, _extend(sub.log, rest)
+    )
+    flags = sub.flags._replace(
+        line_search_failed=sub.flags.line_search_failed | sol.flags.line_search_failed[idx]
+    )
+    part = sub._replace(iterations=sub.iterations + done_at, log=None, flags=flags)
+    out = jax.tree.map(lambda full, p: full.at[idx].set(p), sol._replace(log=None), part)
+    return out._replace(log=log)
+
+
+def _bucket(m: int) -> int:
+    return max(MIN_BUCKET, 1 << (m - 1).bit_length())
+
+
+def solve_many(
+    cfg: DMPCConfig, problems: PreviewProblem, passes=DEFAULT_PASSES, chunk="auto"
+) -> dd.DMPCSolution:
+    """Solve a batch of problems (leading axis) in passes; the result of ``vmap(solve)``.
+
+    Args:
+      cfg: static :class:`DMPCConfig` (its ``max_iter`` ends the last pass).
+      problems: a batched :class:`PreviewProblem`.
+      passes: iterations at which a pass ends and the unconverged instances are gathered,
+        multiples of ``cfg.metric_period`` below ``cfg.max_iter``; ``()`` is one pass.
+      chunk: vmap chunk (:func:`jaxdmpc.batching.chunked_vmap`); "auto": chunks of 16 on
+        the CPU, one vmap elsewhere.
+
+    Returns:
+      A batched :class:`jaxdmpc.dual_decomposition.DMPCSolution`; ``iterations`` counts all
+      passes, ``log`` spans ``max_iter``.
+    """
+    bounds = pass_bounds(cfg, passes)
+    if chunk == "auto":
+        chunk = default_chunk()
+    first = dataclasses.replace(cfg, max_iter=bounds[0])
+    sol = _pass_fn(first, chunk, False)(problems)
+    # the log over max_iter: an instance that stopped repeats its last entry (as solve does)
+    sol = sol._replace(log=_extend(sol.log, cfg.max_iter - bounds[0]))
+    done_at = bounds[0]
+    for end in bounds[1:]:
+        todo = np.flatnonzero(~np.asarray(sol.flags.converged))
+        if todo.size == 0:
+            break
+        idx = jnp.asarray(np.concatenate([todo, np.full(_bucket(todo.size) - todo.size, todo[0])]))
+        step = dataclasses.replace(cfg, max_iter=end - done_at)
+        sub = _pass_fn(step, chunk, True)((_take(problems, idx), _take(sol.state, idx)))
+        sol = _merge(sol, sub, idx, done_at, cfg.max_iter - end)
+        done_at = end
+    return sol

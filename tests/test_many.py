@@ -1,0 +1,77 @@
+"""Batched solves in passes (jaxdmpc.many): the result of one vmapped solve, bitwise."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdmpc as jd
+from jaxdmpc.batching import chunked_vmap, default_chunk
+from jaxdmpc.benchmarks.states import random_pushed_problems
+from jaxdmpc.errors import ConfigError
+from jaxdmpc.many import pass_bounds, solve_many
+
+# Of 2048 random pushed states (seed 2048) these 14 need more than 12 iterations (13-50,
+# measured on the CPU, 2026-12-15); the first ten states converge in 8-11.
+SLOW = [235, 243, 302, 395, 637, 822, 860, 880, 1128, 1205, 1364, 1615, 1750, 1941]
+
+
+@pytest.fixture(scope="module")
+def batch():
+    cfg = jd.DMPCConfig()
+    every = random_pushed_problems(cfg, 2048, seed=2048)
+    pick = jnp.asarray(list(range(10)) + SLOW)
+    return cfg, jax.tree.map(lambda x: x[pick], every)
+
+
+def test_passes_give_the_uninterrupted_solve(batch):
+    cfg, b = batch
+    ref = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p), default_chunk()))(b)
+    slow = np.asarray(ref.iterations) > 12
+    assert slow.sum() >= 10, "the states lost their stragglers"
+    for passes in ((12,), (6, 12, 24)):
+        got = solve_many(cfg, b, passes=passes)
+        # Instances that finish in the first 12 iterations ran the same program on the same
+        # batch: bitwise equal, log and flags included.
+        fast = ~slow
+        for f in ("U", "V", "W", "cost", "iterations"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(got, f))[fast], np.asarray(getattr(ref, f))[fast], f
+            )
+        np.testing.assert_array_equal(got.log.res_u[fast], ref.log.res_u[fast])
+        np.testing.assert_array_equal(got.flags.converged[fast], ref.flags.converged[fast])
+        # The stragglers continue in a smaller batch, which XLA vectorises differently; their
+        # optimum is flat, so float32 rounding moves the iterates: the plain vmapped solve of
+        # the same 14 states in a batch of their own differs from ``ref`` by up to 8e-5 of
+        # the trajectories' scale and 3e-7 in cost (measured). Tolerances: 2e-4 of the scale,
+        # 2e-6 relative in cost (float32, ~16 ulps).
+        for f in ("U", "V", "W"):
+            a, r = np.asarray(getattr(got, f)), np.asarray(getattr(ref, f))
+            np.testing.assert_allclose(a, r, rtol=0, atol=2e-4 * np.abs(r).max(), err_msg=f)
+        np.testing.assert_allclose(got.cost, ref.cost, rtol=2e-6)
+        assert np.all(np.asarray(got.iterations)[slow] > 12)
+        assert int(np.sum(got.flags.converged)) >= int(np.sum(ref.flags.converged)) - 1
+
+
+@pytest.mark.parametrize(
+    ("passes", "what"),
+    [((50,), "dmpc.max_iter"), ((0,), "dmpc.max_iter"), ((10,), "metric_period"),
+     ((12, 6), "increasing"), ((1.5,), "integers")],
+)  # fmt: skip
+def test_bad_passes_name_the_field(passes, what):
+    with pytest.raises(ConfigError, match="passes") as info:
+        pass_bounds(jd.DMPCConfig(), passes)
+    assert what in str(info.value)
+
+
+def test_executed_iterations_count_what_each_pass_runs():
+    from jaxdmpc.benchmarks.solver import executed_iterations
+
+    cfg = jd.DMPCConfig()  # metric_period 3, max_iter 50
+    it = np.array([8, 9, 13, 30] * 64)  # 256 instances, half still running after 12
+    # one pass: every instance runs the slowest's 30 iterations
+    assert executed_iterations(cfg, it, ()) == 30
+    # passes at 12: 256 x 12, then the 128 stragglers (bucket 128) x 18 more
+    assert executed_iterations(cfg, it, (12,)) == (256 * 12 + 128 * 18) / 256

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: rollout rollout_ns rollout1 profile solver solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: rollout rollout_ns rollout_tf32 rollout1 profile solver solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -30,8 +30,13 @@ for step in "$@"; do
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \
                --out "$OUT/profile_closed_loop_gpu.json" ;;
     solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
-               --line-searches sequential parallel \
-               --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu.json" ;;
+               --passes none 12 --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu.json" ;;
+    solver_ls) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
+               --line-searches sequential parallel --passes 12 \
+               --batch-sizes 131072 --out "$OUT/bench_solver_gpu_ls.json" ;;
+    rollout_tf32) timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
+               --wbc-solvers nullspace --repeats 2 --matmul-precision default \
+               --out "$OUT/bench_rollout_gpu_tf32.json" ;;
     solver_all) timeout "$limit" $J bench solver --no-ipopt --repeats 4 \
                --batch-sizes 1 131072 524288 --out "$OUT/bench_solver_gpu_all.json" ;;
     paper|horizons|ten)

@@ -75,3 +75,6 @@ def test_executed_iterations_count_what_each_pass_runs():
     assert executed_iterations(cfg, it, ()) == 30
     # passes at 12: 256 x 12, then the 128 stragglers (bucket 128) x 18 more
     assert executed_iterations(cfg, it, (12,)) == (256 * 12 + 128 * 18) / 256
+    # in chunks of 16 (the CPU) each chunk of [8, 9, 13, 30] x 4 is its own vmap: the same
+    it2 = np.array([8] * 16 + [30] * 16)  # here the first chunk stops at 9 (3 blocks)
+    assert executed_iterations(cfg, it2, (), chunk=16) == (16 * 9 + 16 * 30) / 32

@@ -111,21 +111,28 @@ def _many_u(c, batch, passes):
     return solve_many(c, batch, passes=passes).U
 
 
-def executed_iterations(cfg: DMPCConfig, iterations, passes) -> float:
-    """Iterations a batch runs per instance, from each instance's count: a pass runs, for
-    every member, the members' most (in whole metric blocks, at most the pass's length);
-    the members of a later pass are those still running, padded as solve_many pads."""
+def executed_iterations(cfg: DMPCConfig, iterations, passes, chunk=None) -> float:
+    """Iterations a batch runs per instance, from each instance's count. A vmapped loop runs
+    every member of a vmap as long as its slowest (in whole metric blocks, at most the pass's
+    length); ``chunk`` (the CPU's chunks of :func:`jaxdmpc.batching.chunked_vmap`, padded with
+    the last instance) makes each chunk its own vmap. The members of a later pass are those
+    still running, padded as :func:`jaxdmpc.many.solve_many` pads."""
     it = np.asarray(iterations)
     bounds, start, total = pass_bounds(cfg, passes), 0, 0.0
+    period = cfg.metric_period
     for k, end in enumerate(bounds):
         left = it[it > start] if k else it
         if left.size == 0:
             break
-        size = left.size if k == 0 else _bucket(left.size)
-        run = min(end - start, -(-int(left.max() - start) // cfg.metric_period) * cfg.metric_period)
-        total += size * run
+        if k:
+            left = np.concatenate([left, np.full(_bucket(left.size) - left.size, left[0])])
+        width = left.size if chunk is None or left.size <= chunk else chunk
+        n = -(-left.size // width)
+        left = np.concatenate([left, np.full(n * width - left.size, left[-1])])
+        worst = left.reshape(n, width).max(axis=1) - start
+        total += width * np.minimum(end - start, -(-worst // period) * period).sum()
         start = end
-    return total / it.size
+    return float(total / it.size)
 
 
 def _solve_u_it(c, p):
@@ -175,7 +182,9 @@ def throughput(
                     "method": method,
                     "line_search": ls,
                     "passes": list(passes),
-                    "executed_iterations_per_solve": executed_iterations(c, it, passes),
+                    "executed_iterations_per_solve": executed_iterations(
+                        c, it, passes, default_chunk()
+                    ),
                     "batch": b,
                     "seconds": t,
                     "solves_per_s": b / t,

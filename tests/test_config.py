@@ -231,6 +231,7 @@ _PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
         (['run.planners=["dmpc", "dmpc"]'], "run.planners"),
         (["run.seed=-1"], "run.seed"),
         (["wbc.solver=bogus"], "wbc.solver"),
+        (['sim.planner_state="estimated"'], "sim.planner_state"),
         (['wbc.solver="QPAX"'], "wbc.solver"),
         (["scenario.pushes=[{t=1, duration=0, force=[0, 1, 0]}]"], "scenario.pushes[0].duration"),
         ([f"scenario.pushes=[{_PUSH}, {_PUSH.replace('t=0', 't=-1')}]"], "scenario.pushes[1].t"),

@@ -414,6 +414,11 @@ def _rollout(
         c = jnp.stack([meas.com[0, :2], meas.com[1, :2], _cubic(prev.c, prev.u, Tp)[2]])
         z = jnp.stack([meas.com[0, 2], meas.com[1, 2], _cubic(prev.z, prev.v, Tp)[2]])
         a = jnp.stack([tilt[0], tilt[1], _cubic(prev.a, prev.w, Tp)[2]])
+        if sim.planner_state == "planned":  # a pattern generator: the plan's own state
+            first = k == 0  # the first plan starts from the measured robot
+            c = jnp.where(first, c, _cubic(prev.c, prev.u, Tp))
+            z = jnp.where(first, z, _cubic(prev.z, prev.v, Tp))
+            a = jnp.where(first, a, _cubic(prev.a, prev.w, Tp))
         return PreviewProblem(c, z, a, schedule.preview[k], zr, a_ref, weights), c, z, a
 
     seg0 = _Segment(

@@ -8,6 +8,8 @@ import math
 from ..errors import ConfigError
 from .icub import DEFAULT_ROBOT
 
+PLANNER_STATES = ("measured", "planned")
+
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
@@ -21,6 +23,11 @@ class SimConfig:
       fall_height_ratio: a fall is the CoM below this share of its nominal height, in (0, 1).
       fall_tilt: ... or the torso tilted by more than this, rad (> 0).
       safe_kp, safe_kd: joint PD of the safe mode, N·m/rad and N·m·s/rad.
+      planner_state: where the DMPC and the linear MPC start each plan: ``"measured"`` (the
+        robot's CoM, height and torso positions and velocities, the running plan's
+        accelerations) or ``"planned"`` (the running plan's end state, as a pattern
+        generator; only the whole-body controller's feedback sees the robot). ZMP preview
+        always runs on its own cart-table state.
     """
 
     robot: str = DEFAULT_ROBOT
@@ -31,8 +38,15 @@ class SimConfig:
     fall_tilt: float = 0.7
     safe_kp: float = 100.0
     safe_kd: float = 5.0
+    planner_state: str = "measured"
 
     def __post_init__(self):
+        if self.planner_state not in PLANNER_STATES:
+            raise ConfigError(
+                "sim.planner_state",
+                self.planner_state,
+                "one of " + ", ".join(map(repr, PLANNER_STATES)),
+            )
         for name in ("physics_dt", "planner_period", "fall_tilt", "safe_kp", "safe_kd"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):

@@ -13,9 +13,12 @@ The settings the robustness sweeps hold fixed (README, "What the MJX experiment 
   torso_stiff     DMPC only: wbc.kp_torso 200, kd_torso 28
   planner_4ms     sim.planner_period 0.004 (default 0.010)
   planner_20ms    sim.planner_period 0.020
+  planned_state   DMPC and linear MPC as pattern generators: each plan starts from the
+                  running plan's end state, not the measured robot (sim.planner_state)
 
 Every variant is a static setting: one compile per (variant, framework); about 15 min on the
-2-core CPU. Prints a table and writes experiments/results/closed_loop_settings.json.
+2-core CPU. Prints a table and writes experiments/results/closed_loop_settings.json (rows of
+the variants not rerun are kept).
 
     python experiments/closed_loop_settings.py [--variants nominal height_pd] [--out FILE]
 """
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -45,6 +49,7 @@ VARIANTS = {
     "torso_stiff": (("wbc.kp_torso=200", "wbc.kd_torso=28"), ("dmpc",)),
     "planner_4ms": (("sim.planner_period=0.004",), ("dmpc", "zmp_preview")),
     "planner_20ms": (("sim.planner_period=0.02",), ("dmpc", "zmp_preview")),
+    "planned_state": (("sim.planner_state=planned",), ("dmpc", "linear_mpc")),
 }
 KEYS = ("fallen", "cop_rms", "cop_rms_critical", "cop_max_critical", "nu_max",
         "nu_max_critical", "com_height_range", "foot_slip_left", "foot_slip_right",
@@ -79,7 +84,10 @@ def main(argv=None):
     ap.add_argument("--amplitudes", type=float, nargs="+", default=[0.0, 1.0])
     ap.add_argument("--out", default="experiments/results/closed_loop_settings.json")
     args = ap.parse_args(argv)
-    rows = []
+    rows = []  # rows of other variants already in --out are kept (a rerun of some replaces them)
+    if os.path.exists(args.out):
+        with open(args.out) as f:
+            rows = [r for r in json.load(f)["rows"] if r["variant"] not in args.variants]
     for name in args.variants:
         overrides, planners = VARIANTS[name]
         for planner in planners:

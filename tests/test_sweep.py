@@ -236,3 +236,13 @@ def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):
     )
     healthy = [dict(r, wbc_not_converged_steps=0.0) for r in table]
     assert "Warning" not in write_report(str(tmp_path), summary, healthy)
+
+
+@pytest.mark.parametrize(
+    "path", sorted(os.listdir(os.path.join(REPO, "configs", "sweeps"))), ids=lambda p: p
+)
+def test_every_shipped_sweep_loads(path):
+    from jaxdmpc.sweep import load_sweep
+
+    sw = load_sweep(os.path.join(REPO, "configs", "sweeps", path))
+    assert len(grid(sw)) >= 1

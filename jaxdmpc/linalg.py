@@ -13,7 +13,11 @@ An unbatched call (a single solve, or each step of a ``lax.map``) takes LAPACK's
 instead: one custom call in place of the n steps of the sweep's loop, whose per-step overhead
 dominates a lone solve on the CPU (measured in ``jaxdmpc bench solver``). The choice is made by
 a :func:`jax.custom_batching.custom_vmap` rule, so a ``vmap`` of any caller, at any depth, gets
-the sweep and never a batched LAPACK call.
+the sweep on the CPU and never a batched LAPACK call there. On other platforms (a GPU) the
+batched rule lowers to batched Cholesky instead (:func:`jax.lax.platform_dependent`): the
+deadlock is the CPU's, and the sweep's n sequential updates of the whole matrix, each a pass
+over the batch's memory, made the metric refresh the largest memory traffic of the batched
+solver (``experiments/solver_bytes.py``).
 """
 
 from __future__ import annotations
@@ -97,7 +101,14 @@ def _spd_inverse(jitter: float):
     def _rule(axis_size, in_batched, M):
         if not in_batched[0]:
             return cholesky_inverse(M, jitter), False
-        return jax.vmap(lambda A: sweep_inverse(A, jitter))(M), True
+        # The deadlock is the CPU's: there the sweep; elsewhere batched Cholesky (cuSOLVER on
+        # a GPU), one factorisation in place of n sequential full-matrix updates. The branch
+        # is chosen when the program is lowered for its platform.
+        return jax.lax.platform_dependent(
+            M,
+            cpu=jax.vmap(lambda A: sweep_inverse(A, jitter)),
+            default=jax.vmap(lambda A: cholesky_inverse(A, jitter)),
+        ), True
 
     # custom_vmap has no reverse mode: the derivative is given here, d(R^-1) = -R^-1 dR R^-1
     # with R the regularised matrix, linear in dM and so transposable (jax.grad works).

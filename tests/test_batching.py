@@ -114,3 +114,19 @@ def test_dmpc_solve_multiplies_in_true_float32_by_default():
         jax.jit(jax.vmap(lambda p: jd.solve(cfg, p).U)).lower(batch).as_text(),
     ):
         assert set(_dot_precisions(hlo)) == {"HIGHEST, HIGHEST"}
+
+
+def test_batched_inverse_takes_cholesky_off_the_cpu():
+    # The deadlock is the CPU's: lowered for a GPU, the vmapped inverse is one batched
+    # Cholesky (cuSOLVER), not the sweep's loop of n full-matrix updates; for the CPU, the
+    # sweep and no LAPACK call. jax.export lowers for a platform this machine lacks.
+    from jax import export
+
+    from jaxdmpc.linalg import spd_inverse
+
+    A = jnp.broadcast_to(2.0 * jnp.eye(8), (4, 8, 8))
+    f = jax.jit(jax.vmap(spd_inverse))
+    gpu = export.export(f, platforms=["cuda"])(A).mlir_module()
+    cpu = export.export(f, platforms=["cpu"])(A).mlir_module()
+    assert "cusolver_potrf" in gpu and "stablehlo.while" not in gpu
+    assert "custom_call" not in cpu and "stablehlo.while" in cpu

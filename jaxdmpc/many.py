@@ -11,10 +11,11 @@ shapes compile), from their state, up to the next bound, and so on to ``max_iter
 
 Because a pass ends at a block boundary, where :func:`solve` rebuilds its metrics from the
 state anyway, the continued iterates are those of one uninterrupted solve: same iterations,
-same solution (tested against ``vmap(solve)``). The differences: the fallback of a
-non-finite continuation is the state at the pass boundary, not the first guess, and the
-log of an instance that converged in an early pass repeats its last entry to ``max_iter``,
-as :func:`solve` does.
+same solution (tested against ``vmap(solve)``). An instance whose state is non-finite at a
+boundary is not continued (its result is the first guess, as from one solve); the fallback
+of a continuation that turns non-finite later is its state at the boundary. The log of an
+instance that converged in an early pass repeats its last entry to ``max_iter``, as
+:func:`solve` does.
 
 Host-side (the stragglers are found between passes): call it from Python, not inside
 ``jit``. On the CPU each pass runs in chunks (:mod:`jaxdmpc.batching`).
@@ -34,8 +35,16 @@ from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
 from .problem import DMPCConfig, PreviewProblem
 
-DEFAULT_PASSES = (12,)  # 4 metric blocks: ~90 % of random pushed states converge within (CPU)
+DEFAULT_BLOCKS = 4  # first pass of 4 metric blocks (12 iterations by default): 99.3 % of
+# 2048 random pushed states converge within them (CPU, 2026-12-15)
 MIN_BUCKET = 8  # smallest padded batch of a later pass
+
+
+def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
+    """One pass boundary after ``DEFAULT_BLOCKS`` metric blocks, or none if that reaches
+    ``max_iter``."""
+    b = DEFAULT_BLOCKS * cfg.metric_period
+    return (b,) if b < cfg.max_iter else ()
 
 
 def pass_bounds(cfg: DMPCConfig, passes) -> list[int]:
@@ -89,7 +98,7 @@ def _bucket(m: int) -> int:
 
 
 def solve_many(
-    cfg: DMPCConfig, problems: PreviewProblem, passes=DEFAULT_PASSES, chunk="auto"
+    cfg: DMPCConfig, problems: PreviewProblem, passes=None, chunk="auto"
 ) -> dd.DMPCSolution:
     """Solve a batch of problems (leading axis) in passes; the result of ``vmap(solve)``.
 
@@ -97,7 +106,8 @@ def solve_many(
       cfg: static :class:`DMPCConfig` (its ``max_iter`` ends the last pass).
       problems: a batched :class:`PreviewProblem`.
       passes: iterations at which a pass ends and the unconverged instances are gathered,
-        multiples of ``cfg.metric_period`` below ``cfg.max_iter``; ``()`` is one pass.
+        multiples of ``cfg.metric_period`` below ``cfg.max_iter``; ``()`` is one pass; None:
+        :func:`default_passes`.
       chunk: vmap chunk (:func:`jaxdmpc.batching.chunked_vmap`); "auto": chunks of 16 on
         the CPU, one vmap elsewhere.
 
@@ -105,7 +115,7 @@ def solve_many(
       A batched :class:`jaxdmpc.dual_decomposition.DMPCSolution`; ``iterations`` counts all
       passes, ``log`` spans ``max_iter``.
     """
-    bounds = pass_bounds(cfg, passes)
+    bounds = pass_bounds(cfg, default_passes(cfg) if passes is None else passes)
     if chunk == "auto":
         chunk = default_chunk()
     first = dataclasses.replace(cfg, max_iter=bounds[0])
@@ -114,7 +124,11 @@ def solve_many(
     sol = sol._replace(log=_extend(sol.log, cfg.max_iter - bounds[0]))
     done_at = bounds[0]
     for end in bounds[1:]:
-        todo = np.flatnonzero(~np.asarray(sol.flags.converged))
+        # An instance whose state went non-finite is not continued: its result stays the
+        # pass's, whose fallback is the first guess (as one uninterrupted solve returns).
+        finite = np.all([np.all(np.isfinite(x), axis=tuple(range(1, x.ndim)))
+                         for x in map(np.asarray, jax.tree.leaves(sol.state))], axis=0)  # fmt: skip
+        todo = np.flatnonzero(~np.asarray(sol.flags.converged) & finite)
         if todo.size == 0:
             break
         idx = jnp.asarray(np.concatenate([todo, np.full(_bucket(todo.size) - todo.size, todo[0])]))

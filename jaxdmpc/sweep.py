@@ -107,6 +107,7 @@ class Sweep:
     axes: dict[str, tuple]
     chunk: int
     text: str  # canonical text: base scenario TOML + axes, what the checkpoints are tied to
+    random_axes: tuple[str, ...] = ()  # the axes drawn from a distribution (reports bin them)
 
     @property
     def hash(self) -> str:
@@ -212,7 +213,10 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
     canon = (
         dump_toml(base) + "\n# axes\n" + json.dumps(axes, sort_keys=True) + f"\n# chunk {chunk}\n"
     )
-    return Sweep(name=name, base=base, axes=axes, chunk=chunk, text=canon)
+    random_axes = tuple(
+        n for n in axes if isinstance(raw_axes[n], dict) and "distribution" in raw_axes[n]
+    )
+    return Sweep(name=name, base=base, axes=axes, chunk=chunk, text=canon, random_axes=random_axes)
 
 
 def load_sweep(path: str, overrides=()) -> Sweep:

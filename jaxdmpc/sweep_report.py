@@ -36,10 +36,13 @@ def _by(table, *keys):
 MAX_LEVELS = 10  # an axis with more distinct values (a random draw) is shown in this many bins
 
 
-def binned(table, key: str, max_levels: int = MAX_LEVELS) -> list[dict]:
+def binned(table, key: str, random_axes=(), max_levels: int = MAX_LEVELS) -> list[dict]:
     """``table`` with ``key`` replaced by the centre of one of ``max_levels`` equal-width bins
-    when it has more distinct values than that (a random axis: 100 draws of the push amplitude
-    would make 100 columns of one rollout each per friction); unchanged otherwise."""
+    when ``key`` is a random axis (in ``random_axes``) with more distinct values than that
+    (100 draws of the push amplitude would make 100 columns of one rollout each per
+    friction); unchanged otherwise (a grid axis keeps its levels, however many)."""
+    if key not in random_axes:
+        return table
     vals = sorted({r[key] for r in table if r.get(key) not in (None, "")})
     if len(vals) <= max_levels:
         return table
@@ -53,15 +56,15 @@ def binned(table, key: str, max_levels: int = MAX_LEVELS) -> list[dict]:
     return [{**r, key: centre(r[key])} if r.get(key) not in (None, "") else r for r in table]
 
 
-def mu_min(table) -> dict:
+def mu_min(table, random_axes=()) -> dict:
     """{planner: {amplitude: mu_min or None}} (None: no friction of the grid is enough).
 
-    With more than ``MAX_LEVELS`` amplitudes (a random axis) they are binned
+    A random amplitude axis of more than ``MAX_LEVELS`` draws is binned
     (:func:`binned`) and mu_min is the lowest sampled friction of the bin from which every
     higher sampled one succeeds."""
     res: dict = {}
     for (planner, amp), rows in sorted(
-        _by(binned(table, "push_amplitude"), "planner", "push_amplitude").items(),
+        _by(binned(table, "push_amplitude", random_axes), "planner", "push_amplitude").items(),
         key=lambda kv: (str(kv[0][0]), kv[0][1] or 0),
     ):
         by_mu = _by(rows, "mu")
@@ -123,15 +126,16 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
         "chunk": chunk,
         "duration_s": sw.base.scenario.resolved_duration(sw.base.walk),
         "per_planner": per,
-        "mu_min": mu_min(table) if "mu" in sw.axes else None,
+        "mu_min": mu_min(table, sw.random_axes) if "mu" in sw.axes else None,
+        "random_axes": list(sw.random_axes),
         "paper": PAPER,
     }
 
 
-def figures(out_dir: str, table) -> list[str]:
+def figures(out_dir: str, table, random_axes=()) -> list[str]:
     paths = []
     planners = sorted({str(r["planner"]) for r in table})
-    table_b = binned(binned(table, "mu"), "push_amplitude")  # random axes: binned
+    table_b = binned(binned(table, "mu", random_axes), "push_amplitude", random_axes)
     mus = sorted({r["mu"] for r in table_b if r.get("mu") not in (None, "")})
     amps = sorted(
         {r["push_amplitude"] for r in table_b if r.get("push_amplitude") not in (None, "")}
@@ -160,7 +164,7 @@ def figures(out_dir: str, table) -> list[str]:
             ax.set_title(f"success rate, {p}")
             fig.colorbar(im, ax=ax)
             paths.append(save(fig, os.path.join(out_dir, f"success_{p}.png")))
-        mm = mu_min(table)
+        mm = mu_min(table, random_axes)
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for p in planners:
             xs = [float(a) for a in mm.get(p, {})]
@@ -213,7 +217,8 @@ def figures(out_dir: str, table) -> list[str]:
 
 
 def write_report(out_dir: str, summary: dict, table) -> str:
-    figs = figures(out_dir, table)
+    random_axes = summary.get("random_axes", ())
+    figs = figures(out_dir, table, random_axes)
     lines = [
         f"# Sweep `{summary['name']}`",
         "",
@@ -241,7 +246,7 @@ def write_report(out_dir: str, summary: dict, table) -> str:
         )
     ok = [r for r in table if r.get("success", 0) > 0.5]
     sick = _median(ok, "wbc_not_converged_steps") if ok else None
-    if sick:
+    if sick is not None and sick >= 1:
         lines += [
             "",
             f"**Warning: the whole-body QP did not converge in a median of {sick:.0f} steps of "
@@ -285,8 +290,12 @@ def plot(out_dir: str) -> list[str]:
     # what derives from the table is recomputed (a summary from an older version may lack it)
     summary["per_planner"] = per_planner(table)
     if summary.get("mu_min") is not None:
-        summary["mu_min"] = mu_min(table)
-    with open(path, "w") as f:
-        json.dump(summary, f, indent=2)
+        summary["mu_min"] = mu_min(table, summary.get("random_axes", ()))
+    try:  # atomic; a read-only results folder keeps its summary
+        with open(path + ".tmp", "w") as f:
+            json.dump(summary, f, indent=2)
+        os.replace(path + ".tmp", path)
+    except OSError:
+        pass
     write_report(out_dir, summary, table)
-    return figures(out_dir, table)
+    return figures(out_dir, table, summary.get("random_axes", ()))

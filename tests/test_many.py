@@ -55,6 +55,14 @@ def test_passes_give_the_uninterrupted_solve(batch):
         assert int(np.sum(got.flags.converged)) >= int(np.sum(ref.flags.converged)) - 1
 
 
+def test_default_passes_fit_the_config():
+    from jaxdmpc.many import default_passes
+
+    assert default_passes(jd.DMPCConfig()) == (12,)
+    assert default_passes(jd.DMPCConfig(metric_period=5)) == (20,)
+    assert default_passes(jd.DMPCConfig(max_iter=10)) == ()
+
+
 @pytest.mark.parametrize(
     ("passes", "what"),
     [((50,), "dmpc.max_iter"), ((0,), "dmpc.max_iter"), ((10,), "metric_period"),
@@ -75,6 +83,8 @@ def test_executed_iterations_count_what_each_pass_runs():
     assert executed_iterations(cfg, it, ()) == 30
     # passes at 12: 256 x 12, then the 128 stragglers (bucket 128) x 18 more
     assert executed_iterations(cfg, it, (12,)) == (256 * 12 + 128 * 18) / 256
+    # a pass of 38 iterations (12 to 50) runs 13 whole blocks, 39 body evaluations
+    assert executed_iterations(cfg, np.array([8] * 8 + [50] * 8), (12,)) == (16 * 12 + 8 * 39) / 16
     # in chunks of 16 (the CPU) each chunk of [8, 9, 13, 30] x 4 is its own vmap: the same
     it2 = np.array([8] * 16 + [30] * 16)  # here the first chunk stops at 9 (3 blocks)
     assert executed_iterations(cfg, it2, (), chunk=16) == (16 * 9 + 16 * 30) / 32

@@ -216,8 +216,11 @@ def test_mu_min_of_a_grid_and_of_random_draws():
     assert mu_min(table) == {"dmpc": {"1": 0.4, "2": None}}
     # a random amplitude axis (40 distinct draws) is binned into MAX_LEVELS columns
     rand = [_row("dmpc", 0.2 + 0.01 * i, 0.1 * i, i >= 20) for i in range(40)]
-    assert len({r["push_amplitude"] for r in binned(rand, "push_amplitude")}) == MAX_LEVELS
-    got = mu_min(rand)["dmpc"]
+    random = ("mu", "push_amplitude")
+    assert len({r["push_amplitude"] for r in binned(rand, "push_amplitude", random)}) == MAX_LEVELS
+    # ... but a grid axis keeps its levels, however many
+    assert len({r["push_amplitude"] for r in binned(rand, "push_amplitude")}) == 40
+    got = mu_min(rand, random)["dmpc"]
     assert len(got) == MAX_LEVELS
     # bins of draws 0-3 fail at every sampled mu; from draw 20 every one succeeds
     assert list(got.values())[0] is None and list(got.values())[-1] == pytest.approx(0.56)
@@ -236,6 +239,12 @@ def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):
     )
     healthy = [dict(r, wbc_not_converged_steps=0.0) for r in table]
     assert "Warning" not in write_report(str(tmp_path), summary, healthy)
+
+
+def test_random_axes_are_known():
+    spec = 'push_direction = {distribution = "uniform", low = 0, high = 90, samples = 2}\n'
+    assert loads_sweep(_tiny(spec)).random_axes == ("push_direction",)
+    assert loads_sweep(_tiny()).random_axes == ()
 
 
 @pytest.mark.parametrize(

@@ -78,6 +78,7 @@ def step(dt: float, state: LinearMPCState, zmp_ref: jnp.ndarray, z_c, r, g=9.81)
     A, B = integrator(dt)
     dtype = state.x.dtype
     u = sol.U[0]
-    x = jnp.asarray(A, dtype) @ state.x + jnp.asarray(B, dtype)[:, None] * u[None, :]
+    x = jnp.dot(jnp.asarray(A, dtype), state.x, precision="highest")
+    x = x + jnp.asarray(B, dtype)[:, None] * u[None, :]
     zmp = x[0] - (z_c / g) * x[2]
     return LinearMPCState(x), u, zmp

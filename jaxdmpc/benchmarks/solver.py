@@ -130,7 +130,9 @@ def executed_iterations(cfg: DMPCConfig, iterations, passes, chunk=None) -> floa
         n = -(-left.size // width)
         left = np.concatenate([left, np.full(n * width - left.size, left[-1])])
         worst = left.reshape(n, width).max(axis=1) - start
-        total += width * np.minimum(end - start, -(-worst // period) * period).sum()
+        # a pass runs whole blocks: the last one in full, frozen past the pass's end
+        cap = -(-(end - start) // period) * period
+        total += width * np.minimum(cap, -(-worst // period) * period).sum()
         start = end
     return float(total / it.size)
 

@@ -320,6 +320,7 @@ def _finish_step(m, d, tau, push, waist):
     return d
 
 
+@true_float32
 def initial_data(robot: Robot, mjx_model=None):
     """mjx.Data at the standing pose after a full forward (contacts and forces present)."""
     from mujoco import mjx

@@ -55,6 +55,13 @@ def true_float32(fn):
     return wrapped
 
 
+def matmul_precision() -> str:
+    """The float32 matrix-product precision :func:`true_float32` traces with now: the caller's
+    choice, or "highest" (for benchmark and sweep records)."""
+    chosen = jax.config.jax_default_matmul_precision
+    return chosen if chosen is not None else "highest (true_float32)"
+
+
 def _regularise(M: jnp.ndarray, jitter: float) -> jnp.ndarray:
     n = M.shape[-1]
     M = 0.5 * (M + M.T)

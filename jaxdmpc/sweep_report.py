@@ -21,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .linalg import matmul_precision  # noqa: E402
 from .plotting import save  # noqa: E402
 
 PAPER = {"mu_min": {"dmpc": 0.25, "zmp_preview": 0.34}, "horizon": "n_t = n_s = 0.25 s best"}
@@ -122,7 +123,7 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
         "rollouts_per_s": n / wall if wall > 0 else None,
         "devices": n_dev,
         "device_kind": jax.devices()[0].device_kind,
-        "matmul_precision": jax.config.jax_default_matmul_precision or "highest (true_float32)",
+        "matmul_precision": matmul_precision(),
         "chunk": chunk,
         "duration_s": sw.base.scenario.resolved_duration(sw.base.walk),
         "per_planner": per,

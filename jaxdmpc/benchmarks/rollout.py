@@ -28,11 +28,10 @@ import jax.numpy as jnp
 
 from .. import gait, wbc
 from ..baselines import zmp_preview
-from ..linalg import true_float32
+from ..linalg import matmul_precision, true_float32
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
-from .solver import matmul_precision
 
 
 def run(

@@ -31,6 +31,7 @@ import numpy as np
 from .. import dual_decomposition as dd
 from .. import objectives as obj
 from ..batching import chunked_vmap, default_chunk
+from ..linalg import matmul_precision
 from ..many import _bucket, pass_bounds, solve_many
 from ..problem import DMPCConfig
 from . import roofline
@@ -65,12 +66,6 @@ def machine() -> dict:
         "jax": jax.__version__,
         "matmul_precision": matmul_precision(),
     }
-
-
-def matmul_precision() -> str:
-    """The float32 matrix-product precision the benchmarked code is traced with."""
-    chosen = jax.config.jax_default_matmul_precision
-    return chosen if chosen is not None else "highest (the library's default, true_float32)"
 
 
 def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:

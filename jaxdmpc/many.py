@@ -93,8 +93,11 @@ def _merge(sol, sub, idx, done_at: int, rest: int):
     return out._replace(log=log)
 
 
-def _bucket(m: int) -> int:
-    return max(MIN_BUCKET, 1 << (m - 1).bit_length())
+def pad_to_bucket(x: np.ndarray) -> np.ndarray:
+    """``x`` (a later pass's members) padded with its first element to the pass's batch
+    size: a power of two, at least ``MIN_BUCKET``, so that few shapes compile."""
+    size = max(MIN_BUCKET, 1 << (x.size - 1).bit_length())
+    return np.concatenate([x, np.full(size - x.size, x[0], x.dtype)])
 
 
 def solve_many(
@@ -131,7 +134,7 @@ def solve_many(
         todo = np.flatnonzero(~np.asarray(sol.flags.converged) & finite)
         if todo.size == 0:
             break
-        idx = jnp.asarray(np.concatenate([todo, np.full(_bucket(todo.size) - todo.size, todo[0])]))
+        idx = jnp.asarray(pad_to_bucket(todo))
         step = dataclasses.replace(cfg, max_iter=end - done_at)
         sub = _pass_fn(step, chunk, True)((_take(problems, idx), _take(sol.state, idx)))
         sol = _merge(sol, sub, idx, done_at, cfg.max_iter - end)

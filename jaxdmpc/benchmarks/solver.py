@@ -32,7 +32,7 @@ from .. import dual_decomposition as dd
 from .. import objectives as obj
 from ..batching import chunked_vmap, default_chunk
 from ..linalg import matmul_precision
-from ..many import _bucket, pass_bounds, solve_many
+from ..many import pad_to_bucket, pass_bounds, solve_many
 from ..problem import DMPCConfig
 from . import roofline
 from .states import PUSHES, random_pushed_problems, walking_problem
@@ -120,7 +120,7 @@ def executed_iterations(cfg: DMPCConfig, iterations, passes, chunk=None) -> floa
         if left.size == 0:
             break
         if k:
-            left = np.concatenate([left, np.full(_bucket(left.size) - left.size, left[0])])
+            left = pad_to_bucket(left)
         width = left.size if chunk is None or left.size <= chunk else chunk
         n = -(-left.size // width)
         left = np.concatenate([left, np.full(n * width - left.size, left[-1])])

@@ -35,9 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdmpc.config import load_config
-from jaxdmpc.metrics import closed_loop_metrics
-from jaxdmpc.mjx_comparison import rollout_fn, setup
-from jaxdmpc.sim import closed_loop as cl
+from jaxdmpc.mjx_comparison import metrics_of, pushed, rollout_fn, setup
 
 # name: (overrides, frameworks it applies to)
 VARIANTS = {
@@ -60,20 +58,15 @@ def run_variant(overrides, planner, amplitudes):
     """Metrics of the default walk under ``overrides`` for each push amplitude."""
     cfg = load_config(overrides=overrides)
     robot, sched0, ref = setup(cfg)
-    dt = cfg.sim.physics_dt
     fn = rollout_fn(cfg, robot, planner)
     w = cfg.weights.to_weights(jnp.float32)
-    t = np.arange(sched0.zmp.shape[0]) * dt
     out = []
     for amp in amplitudes:
-        push = cl.push_profile(t, cfg.scenario.pushes, amp * cfg.scenario.push_amplitude)
-        sched = sched0._replace(push=jnp.asarray(push, jnp.float32))
+        sched, push_times = pushed(cfg, sched0, amp)
         t0 = time.perf_counter()
         roll = jax.tree.map(np.asarray, jax.block_until_ready(fn(w, sched)))
         wall = time.perf_counter() - t0
-        push_times = [p.t for p in cfg.scenario.pushes] if amp > 0 else []
-        m = closed_loop_metrics(roll, np.asarray(sched.zmp), ref, dt, push_times,
-                                cfg.scenario.mu, cfg.scenario.com_height)  # fmt: skip
+        m = metrics_of(cfg, roll, sched, ref, push_times)
         out.append((amp, wall, {k: m[k] for k in KEYS}))
     return out
 

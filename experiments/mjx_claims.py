@@ -26,9 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdmpc.config import load_config
-from jaxdmpc.metrics import closed_loop_metrics
-from jaxdmpc.mjx_comparison import rollout_fn, setup
-from jaxdmpc.sim import closed_loop as cl
+from jaxdmpc.mjx_comparison import metrics_of, pushed, rollout_fn, setup
 
 VARIANTS = {
     "nominal": {},
@@ -49,26 +47,17 @@ def main(argv=None):
     args = ap.parse_args(argv)
     cfg = load_config()
     robot, sched0, ref = setup(cfg)
-    dt = cfg.sim.physics_dt
     rows = []
     fns = {p: rollout_fn(cfg, robot, p) for p in ("dmpc", "zmp_preview", "linear_mpc")}
-    t = np.arange(sched0.zmp.shape[0]) * dt
     for amp in args.amplitudes:
-        sched = sched0._replace(
-            push=jnp.asarray(
-                cl.push_profile(t, cfg.scenario.pushes, amp * cfg.scenario.push_amplitude),
-                jnp.float32,
-            )
-        )
-        push_times = [p.t for p in cfg.scenario.pushes] if amp > 0 else []
+        sched, push_times = pushed(cfg, sched0, amp)
         runs = [("zmp_preview", "zmp_preview", {}), ("linear_mpc", "linear_mpc", {})]
         runs += [("dmpc", name, kw) for name, kw in VARIANTS.items()]
         for planner, name, kw in runs:
             w = dataclasses.replace(cfg.weights, **kw).to_weights(jnp.float32)
             t0 = time.perf_counter()
             roll = jax.tree.map(np.asarray, jax.block_until_ready(fns[planner](w, sched)))
-            m = closed_loop_metrics(roll, np.asarray(sched.zmp), ref, dt, push_times,
-                                    cfg.scenario.mu, cfg.scenario.com_height)  # fmt: skip
+            m = metrics_of(cfg, roll, sched, ref, push_times)
             row = {"amplitude": amp, "planner": planner, "variant": name, "weights": kw,
                    "wall_s": time.perf_counter() - t0, **{k: m[k] for k in KEYS}}  # fmt: skip
             rows.append(row)

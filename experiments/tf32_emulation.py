@@ -33,9 +33,7 @@ import numpy as np
 from jax._src.lax import lax as lax_internal
 
 from jaxdmpc.config import load_config
-from jaxdmpc.metrics import closed_loop_metrics
-from jaxdmpc.mjx_comparison import rollout_fn, setup
-from jaxdmpc.sim import closed_loop as cl
+from jaxdmpc.mjx_comparison import metrics_of, pushed, rollout_fn, setup
 
 _DOT = lax_internal.dot_general
 _LOW = (None, "default", "DEFAULT", "tensorfloat32", "fastest")
@@ -72,11 +70,7 @@ def main(argv=None):
     jax.lax.dot_general = _emulated_dot
     cfg = load_config()
     robot, sched0, ref = setup(cfg)
-    dt = cfg.sim.physics_dt
-    t = np.arange(sched0.zmp.shape[0]) * dt
-    push = cl.push_profile(t, cfg.scenario.pushes, args.amplitude * cfg.scenario.push_amplitude)
-    sched = sched0._replace(push=jnp.asarray(push, jnp.float32))
-    push_times = [p.t for p in cfg.scenario.pushes] if args.amplitude > 0 else []
+    sched, push_times = pushed(cfg, sched0, args.amplitude)
     w = cfg.weights.to_weights(jnp.float32)
     rows = []
     for mode in ("true_float32", "tf32"):
@@ -87,8 +81,7 @@ def main(argv=None):
                 t0 = time.perf_counter()
                 roll = jax.tree.map(np.asarray, jax.block_until_ready(fn(w, sched)))
             wall = time.perf_counter() - t0
-            m = closed_loop_metrics(roll, np.asarray(sched.zmp), ref, dt, push_times,
-                                    cfg.scenario.mu, cfg.scenario.com_height)  # fmt: skip
+            m = metrics_of(cfg, roll, sched, ref, push_times)
             row = {"mode": mode, "planner": planner, "amplitude": args.amplitude,
                    "steps": int(sched.zmp.shape[0]), "wall_s": wall,
                    **{k: m[k] for k in KEYS}}  # fmt: skip

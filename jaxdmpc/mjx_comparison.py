@@ -40,6 +40,23 @@ def setup(cfg: Config):
     return robot, sched, ref
 
 
+def pushed(cfg: Config, schedule, amplitude: float):
+    """(``schedule`` with the scenario's pushes at ``amplitude`` times
+    ``scenario.push_amplitude``, the push times: none when that product is 0)."""
+    amp = amplitude * cfg.scenario.push_amplitude
+    t = np.arange(schedule.zmp.shape[0]) * cfg.sim.physics_dt
+    push = jnp.asarray(cl.push_profile(t, cfg.scenario.pushes, amp), jnp.float32)
+    return schedule._replace(push=push), [p.t for p in cfg.scenario.pushes if amp > 0]
+
+
+def metrics_of(cfg: Config, roll, schedule, ref, push_times) -> dict:
+    """:func:`jaxdmpc.metrics.closed_loop_metrics` of a rollout of the config's scenario."""
+    return closed_loop_metrics(
+        roll, np.asarray(schedule.zmp), ref, cfg.sim.physics_dt, push_times, cfg.scenario.mu,
+        cfg.scenario.com_height,
+    )  # fmt: skip
+
+
 def planner_gains(cfg: Config, planner: str):
     """(ZMP preview gains at the planner period or None, the linear MPC's jerk weight): the
     baselines' settings of the closed loop, shared by the main job and the sweeps."""
@@ -167,10 +184,7 @@ def run(cfg: Config, out_dir: str, progress: bool = True) -> dict:
         bar.update(J - done[0])
         bar.close()
         rolls[planner] = roll
-        metrics[planner] = closed_loop_metrics(
-            roll, np.asarray(sched.zmp), ref, dt, push_times, cfg.scenario.mu,
-            cfg.scenario.com_height,
-        )  # fmt: skip
+        metrics[planner] = metrics_of(cfg, roll, sched, ref, push_times)
         s = roll.steps
         records[planner] = SimpleNamespace(
             cop=s.cop, zmp_ref=np.asarray(sched.zmp), nu=s.nu, z=s.com[:, :, 2], force=s.push

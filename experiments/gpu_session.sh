@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: rollout rollout_ns rollout_tf32 rollout1 profile solver solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: rollout rollout_ns rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -31,6 +31,12 @@ for step in "$@"; do
                --out "$OUT/profile_closed_loop_gpu.json" ;;
     solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
                --passes none 12 --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu.json" ;;
+    solver_mp) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
+               --passes 12 9,12 --metric-periods 3 --batch-sizes 524288 \
+               --out "$OUT/bench_solver_gpu_mp3.json"
+               timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
+               --passes 12 --metric-periods 6 --batch-sizes 524288 \
+               --out "$OUT/bench_solver_gpu_mp6.json" ;;
     solver_ls) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
                --line-searches sequential parallel --passes 12 \
                --batch-sizes 131072 --out "$OUT/bench_solver_gpu_ls.json" ;;

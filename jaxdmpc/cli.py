@@ -94,6 +94,7 @@ def _cmd_bench(args) -> int:
             methods=args.methods,
             line_searches=args.line_searches,
             pass_sets=[_passes(v) for v in args.passes],
+            metric_periods=args.metric_periods,
         )
     return 0
 
@@ -222,6 +223,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="P",
         help="solver: batched solves in passes (jaxdmpc.many), each P a comma-separated list "
         "of pass ends, e.g. 12 or 12,24; none: one vmapped solve",
+    )
+    b.add_argument(
+        "--metric-periods",
+        nargs="+",
+        type=int,
+        default=None,
+        metavar="K",
+        help="solver: the dmpc.metric_period values to compare (iterations between metric "
+        "refreshes; default: the config's)",
     )
     b.add_argument(
         "--matmul-precision",

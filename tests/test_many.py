@@ -88,3 +88,11 @@ def test_executed_iterations_count_what_each_pass_runs():
     # in chunks of 16 (the CPU) each chunk of [8, 9, 13, 30] x 4 is its own vmap: the same
     it2 = np.array([8] * 16 + [30] * 16)  # here the first chunk stops at 9 (3 blocks)
     assert executed_iterations(cfg, it2, (), chunk=16) == (16 * 9 + 16 * 30) / 32
+
+
+def test_bench_refuses_passes_that_do_not_fit_a_metric_period_before_compiling():
+    from jaxdmpc.benchmarks.solver import throughput
+
+    with pytest.raises(ConfigError, match="metric_period = 6") as info:
+        throughput(jd.DMPCConfig(), [4], ["dense"], 1, {}, pass_sets=[(9,)], metric_periods=[3, 6])
+    assert "passes = 9" in str(info.value)

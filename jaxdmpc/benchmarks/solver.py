@@ -151,16 +151,23 @@ def throughput(
     on_row=None,
     line_searches=("sequential",),
     pass_sets=((),),
+    metric_periods=None,
 ) -> list[dict]:
     """Solves per second per batch size, preview method, line search and passes
     (:func:`jaxdmpc.many.solve_many`; ``()`` is one vmapped solve), with XLA's count per
     solve (the iteration loop's body once, so about one iteration plus the set-up) times the
     batch's mean iteration count as the estimate of the work per solve, against the
     ceilings; ``executed_iterations_per_solve`` is what the batch ran (a vmapped loop runs
-    every instance as long as the pass's slowest)."""
+    every instance as long as the pass's slowest). ``metric_periods`` (default: the
+    config's) are the ``dmpc.metric_period`` values to compare; every pass end must be a
+    multiple of each (:func:`jaxdmpc.many.pass_bounds` says which is not)."""
+    periods = tuple(metric_periods or (cfg.metric_period,))
+    for mp, passes in itertools.product(periods, pass_sets):
+        pass_bounds(dataclasses.replace(cfg, metric_period=mp), passes)  # before any compile
     rows = []
-    for method, ls, passes in itertools.product(methods, line_searches, pass_sets):
-        c = dataclasses.replace(cfg, preview_method=method, line_search=ls)
+    combos = itertools.product(periods, methods, line_searches, pass_sets)
+    for mp, method, ls, passes in combos:
+        c = dataclasses.replace(cfg, preview_method=method, line_search=ls, metric_period=mp)
         fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), default_chunk())
         for b in batch_sizes:
             batch = random_pushed_problems(c, b, seed=b)
@@ -178,6 +185,7 @@ def throughput(
                 {
                     "method": method,
                     "line_search": ls,
+                    "metric_period": mp,
                     "passes": list(passes),
                     "executed_iterations_per_solve": executed_iterations(
                         c, it, passes, default_chunk()
@@ -210,6 +218,7 @@ def main(
     methods=("cumsum", "dense"),
     line_searches=("sequential",),
     pass_sets=((),),
+    metric_periods=None,
 ) -> dict:
     cfg = DMPCConfig()
     if batch_sizes is None:
@@ -258,17 +267,20 @@ def main(
         with open(out, "w") as f:
             json.dump(result, f, indent=2)
 
-    rows = throughput(cfg, batch_sizes, methods, repeats, ceil, save, line_searches, pass_sets)
+    rows = throughput(
+        cfg, batch_sizes, methods, repeats, ceil, save, line_searches, pass_sets, metric_periods
+    )
     result["throughput"] = rows
     print(
-        "\n| preview | line search | passes | batch | solves/s | us/solve "
+        "\n| preview | line search | metric period | passes | batch | solves/s | us/solve "
         "| iterations (mean, max, executed) "
         "| line-search evals / iteration (mean, max) | % f32 rate | % bandwidth |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['method']} | {r['line_search']} | {r['passes'] or '-'} | {r['batch']} "
+            f"| {r['method']} | {r['line_search']} | {r['metric_period']} "
+            f"| {r['passes'] or '-'} | {r['batch']} "
             f"| {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} "
             f"| {r['mean_iterations']:.1f}, {r['max_iterations']}, "
             f"{r['executed_iterations_per_solve']:.1f} "

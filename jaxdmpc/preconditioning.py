@@ -35,16 +35,15 @@ class Metrics(NamedTuple):
 
     The balance metric [[A, 0, B_x], [0, A, B_y], [B_x^T, B_y^T, C]] over (U_x, U_y, Theta) is
     kept as the inverses of A and of its Schur complement S = C - sum B^T A^-1 B, so that a
-    direction costs a few n_b x n_b products; B itself is not kept: B^T A^-1 g = (A^-1 B)^T g
-    (A symmetric), so a direction reads A^-1, A^-1 B and S^-1 only. The slippage metric is
-    block diagonal (Phi_x, Phi_y share M_P).
+    direction costs a few n_b x n_b products; the slippage metric is block diagonal (Phi_x,
+    Phi_y share M_P).
 
     The inverses are formed once per refresh (:func:`jaxdmpc.linalg.spd_inverse`), so that
     each iteration's directions are matrix-vector products.
 
     Attributes:
       iA: shape=(n_b, n_b), A^-1. AiB: shape=(2, n_b, n_b), A^-1 B_x and A^-1 B_y.
-      iS: shape=(n_b, n_b), S^-1.
+      B: shape=(2, n_b, n_b), B_x and B_y. iS: shape=(n_b, n_b), S^-1.
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
@@ -52,6 +51,7 @@ class Metrics(NamedTuple):
 
     iA: jnp.ndarray
     AiB: jnp.ndarray
+    B: jnp.ndarray
     iS: jnp.ndarray
     iP: jnp.ndarray
     iV: jnp.ndarray
@@ -153,15 +153,13 @@ def build(
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
         S_theta = _spd_inverse(iS[:n, :n] + iV[:n, :n])
-    return Metrics(iA, AiB, iS, iP, iV, S_phi, S_theta)
+    return Metrics(iA, AiB, B, iS, iP, iV, S_phi, S_theta)
 
 
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):
-    """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,).
-
-    The Schur right-hand side gT - sum B^T A^-1 gU is formed as gT - sum (A^-1 B)^T gU."""
+    """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,)."""
     a = _dot(m.iA, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y
-    rhs = gT - sum(_dot(gU[:, ax], m.AiB[ax]) for ax in range(2))
+    rhs = gT - sum(_dot(m.B[ax].T, a[:, ax]) for ax in range(2))
     dT = _dot(m.iS, rhs)
     dU = a - jnp.stack([_dot(m.AiB[ax], dT) for ax in range(2)], axis=-1)
     return -dU, -dT

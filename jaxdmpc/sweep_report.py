@@ -274,9 +274,29 @@ def write_report(out_dir: str, summary: dict, table) -> str:
             )
     lines += ["", *[f"![{os.path.basename(f)}]({os.path.basename(f)})" for f in figs]]
     text = "\n".join(lines) + "\n"
-    with open(os.path.join(out_dir, "report.md"), "w") as f:
+    path = os.path.join(out_dir, "report.md")
+    notes = _notes(path)
+    if notes:
+        text += "\n" + notes
+    with open(path + ".tmp", "w") as f:
         f.write(text)
+    os.replace(path + ".tmp", path)
     return text
+
+
+NOTES_HEADING = "## Command, machine, and what it says against the paper"
+
+
+def _notes(path: str) -> str:
+    """The researcher's section of an existing report (from :data:`NOTES_HEADING` to the
+    end), which a redraw keeps; empty if there is none."""
+    try:
+        with open(path) as f:
+            old = f.read()
+    except OSError:
+        return ""
+    at = old.find(NOTES_HEADING)
+    return old[at:] if at >= 0 else ""
 
 
 def plot(out_dir: str) -> list[str]:

@@ -241,6 +241,26 @@ def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):
     assert "Warning" not in write_report(str(tmp_path), summary, healthy)
 
 
+def test_a_redrawn_report_keeps_the_researchers_notes(tmp_path):
+    from jaxdmpc.sweep_report import NOTES_HEADING, per_planner, write_report
+
+    table = [_row("dmpc", m, 1.0, True) for m in (0.4, 0.5)]
+    summary = {"name": "t", "rollouts": 2, "duration_s": 1.0, "devices": 1,
+               "device_kind": "cpu", "wall_time_s": 1.0, "rollouts_per_s": 2.0, "chunk": 2,
+               "hash": "x", "axes": {"mu": [0.4, 0.5]}, "per_planner": per_planner(table),
+               "mu_min": None}  # fmt: skip
+    first = write_report(str(tmp_path), summary, table)
+    assert NOTES_HEADING not in first
+    notes = f"{NOTES_HEADING}\n\nRun on the CPU; mu_min agrees with the paper.\n"
+    with open(tmp_path / "report.md", "a") as f:
+        f.write("\n" + notes)
+    summary["wall_time_s"] = 3.0  # a redraw with a changed summary: generated part anew
+    again = write_report(str(tmp_path), summary, table)
+    assert again.endswith(notes) and again.count(NOTES_HEADING) == 1
+    assert "in 3.0 s" in again and "in 1.0 s" not in again
+    assert (tmp_path / "report.md").read_text() == again
+
+
 def test_random_axes_are_known():
     spec = 'push_direction = {distribution = "uniform", low = 0, high = 90, samples = 2}\n'
     assert loads_sweep(_tiny(spec)).random_axes == ("push_direction",)

@@ -1,0 +1,155 @@
+"""Is ADMM accurate enough for the whole-body QP? Issue 5's next lever, measured on the CPU.
+
+Reproduces no paper figure. On the H100 the whole-body QP is three quarters of a closed-loop
+period (BENCHMARKS.md, profile of 2026-12-16); the OSQP-style ADMM candidate of
+``experiments/qp_variants.py`` costs 17.9 ms per batched call at batch 8192 for 50
+iterations against the null-space interior point's 42.4 ms. This script says how many ADMM
+iterations the controller would need: QPs rebuilt from a walking rollout (ZMP preview
+framework, double and single support, a 1 cm CoM offset as in tests/test_closed_loop.py),
+solved by quadprog (float64 active set, the reference), by ``jaxdmpc.ipqp`` (12
+iterations, the default) and by ADMM at several iteration counts, all float32 but quadprog.
+Errors: joint accelerations relative to the largest reference one, corner forces relative
+to F0 = Mg/8, and the net contact wrench's force relative to F0. "warm" rows start ADMM from
+the constraint values and multipliers of the QP one planner period (10 ms, five control
+steps) earlier, solved by 400 ADMM iterations: a pessimistic stand-in for the closed loop's
+warm start from the previous 2 ms step.
+
+    python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from jaxdmpc import gait, ipqp, wbc
+from jaxdmpc.baselines import zmp_preview
+from jaxdmpc.problem import DMPCConfig, default_weights
+from jaxdmpc.sim import closed_loop as cl
+from jaxdmpc.sim import measure
+
+sys.path.insert(0, os.path.dirname(__file__))
+from qp_variants import admm  # noqa: E402
+
+Z_C = 0.53
+WALK = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.4,
+                     final_double_support=0.4)  # fmt: skip
+DURATION = 2.4
+
+
+def walking_qps(robot, instants):
+    sim, cfg = cl.SimConfig(), wbc.WBCConfig()
+    sch = cl.make_schedule(WALK, sim, DMPCConfig(), robot, DURATION, (), 1.0)
+    gains = zmp_preview.design(sim.planner_period, Z_C, 100, 1.0, 1e-6)
+    roll = jax.jit(
+        lambda w, s: cl.rollout(
+            "zmp_preview",
+            robot,
+            sim,
+            cfg,
+            DMPCConfig(),
+            w,
+            s,
+            Z_C,
+            zmp_gains=gains,
+            keep_frames=True,
+        )  # fmt: skip
+    )(default_weights(jnp.float32), sch)
+    roll = jax.tree.map(np.asarray, roll)
+    idx, out = robot.idx, []
+    for j in instants:
+        k = j * sim.substeps
+        d = mujoco.MjData(robot.model)
+        d.qpos[:], d.qvel[:] = roll.plans.qpos[j], roll.plans.qvel[j]
+        with jax.numpy_rank_promotion("allow"):
+            dx = mjx.put_data(robot.model, d)
+            dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
+            meas = measure.measure(idx, dx, dx.qacc)
+        meas = meas._replace(in_contact=jnp.asarray(roll.steps.contact[k] | True))
+        com_ref = np.asarray(meas.com).copy()
+        com_ref[0, :2] += 0.01
+        tgt = wbc.Targets(
+            com=jnp.asarray(com_ref, jnp.float32), torso=jnp.zeros((3, 3), jnp.float32),
+            torso_weight=jnp.float32(0.0), stance=sch.stance[k], swing=sch.swing[k],
+            com_gains=jnp.asarray([[50.0] * 3, [14.0] * 3], jnp.float32),
+            torso_nominal=jnp.asarray(robot.torso_nominal, jnp.float32),
+            foot_nominal=jnp.asarray(robot.foot_nominal, jnp.float32),
+        )  # fmt: skip
+        q_post = jnp.asarray(robot.q_posture, jnp.float32)
+        with jax.numpy_rank_promotion("allow"):
+            qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, 0.5)
+        out.append((j, qp, np.asarray(mask)))
+    return out
+
+
+def errors(idx, qp, mask, x, x_ref):
+    nv, F0 = idx.nv, 1.0  # forces are scaled by F0 in the QP's variables
+    qdd_err = np.max(np.abs(x[:nv] - x_ref[:nv])) / np.max(np.abs(x_ref[:nv]))
+    m = np.repeat(mask.astype(float), 12)
+    f, fr = x[nv : nv + 24] * m, x_ref[nv : nv + 24] * m
+    f_err = np.max(np.abs(f - fr)) / F0
+    net = np.abs(f.reshape(8, 3).sum(0) - fr.reshape(8, 3).sum(0)).max() / F0
+    viol = float(np.max(np.asarray(qp.G, np.float64) @ x - np.asarray(qp.h, np.float64)))
+    return {"qdd": float(qdd_err), "force": float(f_err), "net_force": float(net),
+            "max_violation": max(viol, 0.0)}  # fmt: skip
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iters", type=int, nargs="+", default=[25, 50, 100, 200, 400])
+    ap.add_argument("--instants", type=int, nargs="+",
+                    default=[10, 40, 60, 80, 100, 120, 140, 160, 200])  # fmt: skip
+    ap.add_argument("--out", default="experiments/results/wbc_admm_accuracy.json")
+    args = ap.parse_args(argv)
+    robot = cl.make_robot(cl.SimConfig(), Z_C)
+    qps = walking_qps(robot, args.instants)
+    before = walking_qps(robot, [j - 1 for j in args.instants])
+    prev = jax.jit(lambda q: admm(*q, iters=400)[1:])
+    warm = [prev(tuple(qp)) for _, qp, _ in before]
+    ip = jax.jit(lambda q: ipqp.solve_qp(*q, iters=wbc.WBCConfig().max_iter)[0])
+    solvers = {"nullspace IP, 12 iterations": ip}
+    for n in args.iters:
+        solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: admm(*q, iters=n)[0])
+    for n in args.iters:
+        solvers[f"ADMM warm, {n} iterations"] = jax.jit(
+            lambda q, w, n=n: admm(*q, iters=n, warm=w)[0]
+        )
+    rows = []
+    for (j, qp, mask), w in zip(qps, warm, strict=True):
+        x_ref = wbc.solve_reference(qp)
+        for name, fn in solvers.items():
+            x = np.asarray(fn(tuple(qp)) if fn is ip else fn(tuple(qp), w), np.float64)
+            e = errors(robot.idx, qp, mask, x, x_ref)
+            rows.append({"instant_s": j * cl.SimConfig().planner_period, "support":
+                         int(mask.sum()), "solver": name, **e})  # fmt: skip
+    print(
+        f"# {len(qps)} walking QPs ({sum(int(m.sum()) == 1 for _, _, m in qps)} single "
+        "support), max over them; errors relative to quadprog (float64)"
+    )
+    print("| solver | qdd (rel. to max |qdd|) | corner forces (/F0) | net force (/F0) "
+          "| max inequality violation |\n|---|---|---|---|---|")  # fmt: skip
+    summary = {}
+    for name in solvers:
+        r = [x for x in rows if x["solver"] == name]
+        s = {k: max(x[k] for x in r) for k in ("qdd", "force", "net_force", "max_violation")}
+        summary[name] = s
+        print(
+            f"| {name} | {s['qdd']:.1e} | {s['force']:.1e} | {s['net_force']:.1e} "
+            f"| {s['max_violation']:.1e} |"
+        )
+    with open(args.out, "w") as f:
+        json.dump({"device": jax.devices()[0].device_kind, "rows": rows, "max": summary},
+                  f, indent=2)  # fmt: skip
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

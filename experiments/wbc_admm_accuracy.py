@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -30,14 +28,11 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from jaxdmpc import gait, ipqp, wbc
+from jaxdmpc import admmqp, gait, ipqp, wbc
 from jaxdmpc.baselines import zmp_preview
 from jaxdmpc.problem import DMPCConfig, default_weights
 from jaxdmpc.sim import closed_loop as cl
 from jaxdmpc.sim import measure
-
-sys.path.insert(0, os.path.dirname(__file__))
-from qp_variants import admm  # noqa: E402
 
 Z_C = 0.53
 WALK = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.4,
@@ -112,38 +107,43 @@ def main(argv=None):
     robot = cl.make_robot(cl.SimConfig(), Z_C)
     qps = walking_qps(robot, args.instants)
     before = walking_qps(robot, [j - 1 for j in args.instants])
-    prev = jax.jit(lambda q: admm(*q, iters=400)[1:])
+    prev = jax.jit(lambda q: admmqp.solve_qp(*q, iters=400)[1:3])
     warm = [prev(tuple(qp)) for _, qp, _ in before]
     ip = jax.jit(lambda q: ipqp.solve_qp(*q, iters=wbc.WBCConfig().max_iter)[0])
     solvers = {"nullspace IP, 12 iterations": ip}
     for n in args.iters:
-        solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: admm(*q, iters=n)[0])
+        solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: admmqp.solve_qp(*q, iters=n))
     for n in args.iters:
         solvers[f"ADMM warm, {n} iterations"] = jax.jit(
-            lambda q, w, n=n: admm(*q, iters=n, warm=w)[0]
+            lambda q, w, n=n: admmqp.solve_qp(*q, iters=n, warm=w)
         )
     rows = []
     for (j, qp, mask), w in zip(qps, warm, strict=True):
         x_ref = wbc.solve_reference(qp)
         for name, fn in solvers.items():
-            x = np.asarray(fn(tuple(qp)) if fn is ip else fn(tuple(qp), w), np.float64)
+            out = fn(tuple(qp)) if fn is ip else fn(tuple(qp), w)
+            x = np.asarray(out if fn is ip else out.x, np.float64)
             e = errors(robot.idx, qp, mask, x, x_ref)
+            if fn is not ip:  # the residuals the controller's convergence test reads
+                e |= {"r_prim": float(out.r_prim), "r_dual": float(out.r_dual)}
             rows.append({"instant_s": j * cl.SimConfig().planner_period, "support":
                          int(mask.sum()), "solver": name, **e})  # fmt: skip
     print(
         f"# {len(qps)} walking QPs ({sum(int(m.sum()) == 1 for _, _, m in qps)} single "
         "support), max over them; errors relative to quadprog (float64)"
     )
-    print("| solver | qdd (rel. to max |qdd|) | corner forces (/F0) | net force (/F0) "
-          "| max inequality violation |\n|---|---|---|---|---|")  # fmt: skip
+    print("| solver | qdd (rel. to max qdd) | corner forces (/F0) | net force (/F0) "
+          "| max inequality violation | r_prim, r_dual |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     summary = {}
     for name in solvers:
         r = [x for x in rows if x["solver"] == name]
-        s = {k: max(x[k] for x in r) for k in ("qdd", "force", "net_force", "max_violation")}
+        keys = ("qdd", "force", "net_force", "max_violation", "r_prim", "r_dual")
+        s = {k: max(x.get(k, 0.0) for x in r) for k in keys}
         summary[name] = s
         print(
             f"| {name} | {s['qdd']:.1e} | {s['force']:.1e} | {s['net_force']:.1e} "
-            f"| {s['max_violation']:.1e} |"
+            f"| {s['max_violation']:.1e} | {s['r_prim']:.1e}, {s['r_dual']:.1e} |"
         )
     with open(args.out, "w") as f:
         json.dump({"device": jax.devices()[0].device_kind, "rows": rows, "max": summary},

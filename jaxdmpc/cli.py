@@ -199,7 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="batch sizes of the throughput table (default depends on the device)",
     )
     b.add_argument("--wbc-solvers", nargs="+", default=["nullspace"], metavar="SOLVER",
-                   help="rollout: whole-body QP solvers to time (qpax, nullspace)")  # fmt: skip
+                   help="rollout: whole-body QP solvers to time (wbc.solver: qpax, "
+                   "nullspace, admm)")  # fmt: skip
     b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
     b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     b.add_argument(

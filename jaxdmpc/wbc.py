@@ -81,7 +81,7 @@ import jax.numpy as jnp
 import numpy as np
 import qpax
 
-from . import ipqp
+from . import admmqp, ipqp
 from .errors import ConfigError
 from .linalg import true_float32
 from .sim.icub import SOLE_HALF_SIZE
@@ -91,7 +91,8 @@ N_CORNERS = 4
 N_FORCE = 2 * N_CORNERS * 3  # 24 corner-force components
 N_SLACK = 12
 _NEVER = 1e-12  # a qpax tolerance float32 never reaches: run max_iter iterations
-SOLVERS = ("qpax", "nullspace")
+SOLVERS = ("qpax", "nullspace", "admm")
+STRICTLY_POSITIVE = ("tol", "w_com", "w_qdd", "w_force", "w_slack", "admm_rho", "admm_tol")
 """``WBCConfig.solver`` values: qpax, or :func:`jaxdmpc.ipqp.solve_qp`."""
 
 
@@ -127,6 +128,13 @@ class WBCConfig:
     tol: float = 1e-4  # KKT residual of the scaled QP judged converged
     max_iter: int = 12  # interior-point iterations (fixed)
     solver: str = "nullspace"  # one of SOLVERS
+    # solver "admm" (jaxdmpc.admmqp), warm-started from the previous control step: iterations
+    # (fixed), step rho, and the residual max(r_prim, r_dual) judged converged. 1e-3: its
+    # dual residual floors at ~1e-4 in float32, and 50 warm iterations reach 8.4e-4 on
+    # walking QPs with qdd within 1.9e-3 of quadprog's (experiments/wbc_admm_accuracy.py).
+    admm_iter: int = 50
+    admm_rho: float = 0.1
+    admm_tol: float = 1e-3
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -139,13 +147,21 @@ class WBCConfig:
                 if not isinstance(v, bool):
                     raise ConfigError(f"wbc.{f.name}", v, "a boolean (true or false)")
                 continue
-            if f.name == "max_iter":
+            if f.name in ("max_iter", "admm_iter"):
                 if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                     raise ConfigError(f"wbc.{f.name}", v, "an integer >= 1")
                 continue
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)):
                 raise ConfigError(f"wbc.{f.name}", v, "a finite real number")
-            strict = f.name in ("tol", "w_com", "w_qdd", "w_force", "w_slack")
+            strict = f.name in (
+                "tol",
+                "w_com",
+                "w_qdd",
+                "w_force",
+                "w_slack",
+                "admm_rho",
+                "admm_tol",
+            )
             if v < 0 or (strict and v == 0):
                 raise ConfigError(f"wbc.{f.name}", v, "a number > 0" if strict else "a number >= 0")
 
@@ -187,7 +203,9 @@ class QP(NamedTuple):
 
 class WBCResult(NamedTuple):
     """tau: (nu,) torques N·m; qdd: (nv,); force: (2, 4, 3) corner forces N; contact: (2,)
-    the contact mask used; converged: () bool; iterations: () int32; finite: () bool."""
+    the contact mask used; converged: () bool; iterations: () int32; finite: () bool;
+    warm: the next solve's warm start (``solver="admm"``: (z, y), shape (n_constraints,)
+    each, zeros after a non-finite solve; None for the other solvers)."""
 
     tau: jnp.ndarray
     qdd: jnp.ndarray
@@ -196,6 +214,18 @@ class WBCResult(NamedTuple):
     converged: jnp.ndarray
     iterations: jnp.ndarray
     finite: jnp.ndarray
+    warm: tuple | None = None
+
+
+def n_constraints(idx: RobotIndex) -> tuple[int, int]:
+    """(equality rows, inequality rows) of the whole-body QP: the 6 unactuated dynamics rows
+    and 6 per sole; torque limits (two-sided) and 5 pyramid rows per corner."""
+    return 6 + 12, 2 * idx.nu + 5 * 2 * N_CORNERS
+
+
+def cold_start(idx: RobotIndex, dtype=jnp.float32):
+    """The warm start of a first ``solver="admm"`` solve (zeros); None for the others."""
+    return admmqp.cold_start(*n_constraints(idx), dtype)
 
 
 def _skew(v):
@@ -366,19 +396,35 @@ def build_qp(
 
 @true_float32
 def solve(
-    cfg: WBCConfig, idx: RobotIndex, meas: Measurement, targets: Targets, q_posture, mu_hat
+    cfg: WBCConfig,
+    idx: RobotIndex,
+    meas: Measurement,
+    targets: Targets,
+    q_posture,
+    mu_hat,
+    warm=None,
 ) -> WBCResult:
     """Build and solve the QP; torques from (W1), clipped to the limits.
 
     A non-finite solution (or measurement) gives ``finite = False`` and zero outputs: the
-    caller decides the safe mode (:mod:`jaxdmpc.sim.closed_loop`).
+    caller decides the safe mode (:mod:`jaxdmpc.sim.closed_loop`). ``warm``: the previous
+    result's ``warm`` (``solver="admm"``; default :func:`cold_start`); ignored by the other
+    solvers.
     """
     with jax.numpy_rank_promotion("allow"):
-        return _solve(cfg, idx, meas, targets, q_posture, mu_hat)
+        return _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm)
 
 
-def _solve(cfg, idx, meas, targets, q_posture, mu_hat):
+def _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm=None):
     qp, mask, F0 = build_qp(cfg, idx, meas, targets, q_posture, mu_hat)
+    if cfg.solver == "admm":
+        r = admmqp.solve_qp(
+            qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, iters=cfg.admm_iter, rho=cfg.admm_rho, warm=warm
+        )
+        ok = jnp.all(jnp.isfinite(r.x)) & jnp.all(jnp.isfinite(r.z)) & jnp.all(jnp.isfinite(r.y))
+        nxt = jax.tree.map(lambda a: jnp.where(ok, a, 0.0), (r.z, r.y))
+        conv = jnp.maximum(r.r_prim, r.r_dual) < cfg.admm_tol
+        return _result(idx, meas, r.x, mask, F0, conv, cfg.admm_iter, nxt)
     # qpax's own stop tests the KKT residual with the slacks floored at sqrt(eps) (3.5e-4 in
     # float32), so below that tolerance it never fires with active constraints: run
     # max_iter iterations (measured: 10 reach 1e-5 of quadprog's solution on standing QPs) and
@@ -390,6 +436,10 @@ def _solve(cfg, idx, meas, targets, q_posture, mu_hat):
             qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, solver_tol=_NEVER, max_iter=cfg.max_iter
         )
     conv = kkt_residual(qp, x, s, z, y) < cfg.tol
+    return _result(idx, meas, x, mask, F0, conv, iters, None)
+
+
+def _result(idx, meas, x, mask, F0, conv, iters, warm):
     nv = idx.nv
     finite = jnp.all(jnp.isfinite(x))
     x = jnp.where(finite, x, 0.0)
@@ -405,6 +455,7 @@ def _solve(cfg, idx, meas, targets, q_posture, mu_hat):
         converged=conv & finite,
         iterations=jnp.asarray(iters, jnp.int32),
         finite=finite,
+        warm=warm,
     )
 
 

@@ -55,7 +55,7 @@ WALK = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.4,
 
 
 @functools.cache
-def _rollout_fn(robot, planner):
+def _rollout_fn(robot, planner, wbc_solver="nullspace"):
     sim = cl.SimConfig()
     gains = zmp_preview.design(sim.planner_period, Z_C, 100, 1.0, 1e-6)
     return jax.jit(
@@ -63,7 +63,7 @@ def _rollout_fn(robot, planner):
             planner,
             robot,
             sim,
-            wbc.WBCConfig(),
+            wbc.WBCConfig(solver=wbc_solver),
             DMPCConfig(),
             w,
             s,
@@ -74,9 +74,9 @@ def _rollout_fn(robot, planner):
     )
 
 
-def _run(robot, planner, schedule, weights=None):
+def _run(robot, planner, schedule, weights=None, wbc_solver="nullspace"):
     w = default_weights(jnp.float32) if weights is None else weights
-    roll = jax.tree.map(np.asarray, _rollout_fn(robot, planner)(w, schedule))
+    roll = jax.tree.map(np.asarray, _rollout_fn(robot, planner, wbc_solver)(w, schedule))
     ref = gait.sample(STAND, np.arange(schedule.zmp.shape[0]) * 0.002)
     m = closed_loop_metrics(roll, np.asarray(schedule.zmp), ref, 0.002, [], 0.5, Z_C)
     return roll, m
@@ -149,6 +149,19 @@ def test_walks_two_steps(robot, planner):
     assert com[-1, 0] > 0.6 * WALK.step_length  # it went forward
     feet = np.asarray(roll.steps.contact)
     assert (~feet[:, 0]).any() and (~feet[:, 1]).any()  # each foot left the floor
+
+
+def test_walks_two_steps_with_the_warm_started_admm_qp(robot):
+    """``wbc.solver = "admm"``: the QP's warm start is carried through the scan; the walk
+    succeeds with the QP converged (max(r_prim, r_dual) < wbc.admm_tol) in nearly every step
+    (the default pushed main job: 2-6 of 3400 steps not converged, BENCHMARKS.md)."""
+    sch = _schedule(robot, WALK)
+    roll, m = _run(robot, "zmp_preview", sch, wbc_solver="admm")
+    assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
+    assert m["wbc_not_converged_steps"] <= 0.01 * roll.steps.com.shape[0]
+    assert np.all(np.asarray(roll.steps.wbc_iterations) == wbc.WBCConfig().admm_iter)
+    assert roll.steps.com[-1, 0, 0] > 0.6 * WALK.step_length
+    assert m["foot_slip_left"] < 0.015 and m["foot_slip_right"] < 0.015
 
 
 def test_nan_in_the_controller_is_caught(robot):

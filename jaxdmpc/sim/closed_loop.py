@@ -484,7 +484,7 @@ def _rollout(
         )  # fmt: skip
 
     def physics(carry, i):
-        d, meas, seg, status = carry
+        d, meas, seg, status, warm = carry
         fallen, stopped = status
         k = i  # global physics step
         tau_p = (k % n_sub).astype(f32) * sim.physics_dt
@@ -503,7 +503,7 @@ def _rollout(
             torso_nominal=torso_nom,
             foot_nominal=foot_nom,
         )
-        res = wbc.solve(wbc_cfg, idx, meas, tgt, q_post, weights.mu)
+        res = wbc.solve(wbc_cfg, idx, meas, tgt, q_post, weights.mu, warm)
         qj = meas.q[idx.actuated_qpos]
         safe_tau = jnp.clip(
             sim.safe_kp * (q_post - qj) - sim.safe_kd * meas.qd[idx.actuated_dofs],
@@ -540,24 +540,29 @@ def _rollout(
             fallen=fallen,
             stopped=stopped,
         )
-        return (d_new, meas_new, seg, (fallen, stopped)), rec
+        return (d_new, meas_new, seg, (fallen, stopped), res.warm), rec
 
     def period(carry, j):
-        d, meas, ctrl, prev, status = carry
+        d, meas, ctrl, prev, status, warm = carry
         ctrl, seg, prec = plan(ctrl, meas, prev, j)
         steps = j * n_sub + jnp.arange(n_sub)
         frame = (d.qpos, d.qvel) if keep_frames else (None, None)
-        (d, meas, _, status), recs = jax.lax.scan(physics, (d, meas, seg, status), steps)
+        (d, meas, _, status, warm), recs = jax.lax.scan(
+            physics, (d, meas, seg, status, warm), steps
+        )
         if progress is not None:
             jax.lax.cond(
                 j % 25 == 24,
                 lambda: jax.debug.callback(progress, j + 1),
                 lambda: None,
             )
-        return (d, meas, ctrl, seg, status), (recs, prec + frame)
+        return (d, meas, ctrl, seg, status, warm), (recs, prec + frame)
 
     status0 = (jnp.zeros((), bool), jnp.zeros((), bool))
-    _, (recs, precs) = jax.lax.scan(period, (d0, meas0, ctrl0, seg0, status0), jnp.arange(J))
+    # the whole-body QP's warm start (solver "admm"), carried from each control step to the next
+    warm0 = wbc.cold_start(idx, f32) if wbc_cfg.solver == "admm" else None
+    carry0 = (d0, meas0, ctrl0, seg0, status0, warm0)
+    _, (recs, precs) = jax.lax.scan(period, carry0, jnp.arange(J))
     steps = jax.tree.map(lambda x: x.reshape((J * n_sub,) + x.shape[2:]), recs)
     iters, flags, failed, log, qpos, qvel = precs
     return Rollout(steps, PlanRecord(iters, flags, failed, log, qpos, qvel))

@@ -24,15 +24,13 @@ import json
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from mujoco import mjx
 
 from jaxdmpc import admmqp, gait, ipqp, wbc
 from jaxdmpc.baselines import zmp_preview
+from jaxdmpc.benchmarks.states import rollout_wbc_inputs
 from jaxdmpc.problem import DMPCConfig, default_weights
 from jaxdmpc.sim import closed_loop as cl
-from jaxdmpc.sim import measure
 
 Z_C = 0.53
 WALK = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.4,
@@ -61,24 +59,7 @@ def walking_qps(robot, instants):
     roll = jax.tree.map(np.asarray, roll)
     idx, out = robot.idx, []
     for j in instants:
-        k = j * sim.substeps
-        d = mujoco.MjData(robot.model)
-        d.qpos[:], d.qvel[:] = roll.plans.qpos[j], roll.plans.qvel[j]
-        with jax.numpy_rank_promotion("allow"):
-            dx = mjx.put_data(robot.model, d)
-            dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
-            meas = measure.measure(idx, dx, dx.qacc)
-        meas = meas._replace(in_contact=jnp.asarray(roll.steps.contact[k] | True))
-        com_ref = np.asarray(meas.com).copy()
-        com_ref[0, :2] += 0.01
-        tgt = wbc.Targets(
-            com=jnp.asarray(com_ref, jnp.float32), torso=jnp.zeros((3, 3), jnp.float32),
-            torso_weight=jnp.float32(0.0), stance=sch.stance[k], swing=sch.swing[k],
-            com_gains=jnp.asarray([[50.0] * 3, [14.0] * 3], jnp.float32),
-            torso_nominal=jnp.asarray(robot.torso_nominal, jnp.float32),
-            foot_nominal=jnp.asarray(robot.foot_nominal, jnp.float32),
-        )  # fmt: skip
-        q_post = jnp.asarray(robot.q_posture, jnp.float32)
+        meas, tgt, q_post = rollout_wbc_inputs(robot, roll, sch, j)
         with jax.numpy_rank_promotion("allow"):
             qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, 0.5)
         out.append((j, qp, np.asarray(mask)))

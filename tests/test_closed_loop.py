@@ -18,6 +18,7 @@ from mujoco import mjx
 
 from jaxdmpc import gait, wbc
 from jaxdmpc.baselines import zmp_preview
+from jaxdmpc.benchmarks.states import rollout_wbc_inputs
 from jaxdmpc.config import Push
 from jaxdmpc.metrics import closed_loop_metrics
 from jaxdmpc.problem import DMPCConfig, default_weights
@@ -186,31 +187,9 @@ def test_qp_matches_quadprog_on_rollout_states(robot):
     roll, _ = _run(robot, "zmp_preview", sch)
     idx = robot.idx
     cfg = wbc.WBCConfig()
-    n_sub = cl.SimConfig().substeps
     checked = 0
     for j in (10, 60, 100, 140, 200):  # 0.1 s DS, 0.6 s SS (left stance), 1.0, 1.4, 2.0 s
-        k = j * n_sub
-        d = mujoco.MjData(robot.model)
-        d.qpos[:], d.qvel[:] = roll.plans.qpos[j], roll.plans.qvel[j]
-        with jax.numpy_rank_promotion("allow"):
-            dx = mjx.put_data(robot.model, d)
-            dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
-            meas = measure.measure(idx, dx, dx.qacc)
-        # in_contact from the rollout's contact record (forces are not in the rebuilt data)
-        meas = meas._replace(in_contact=jnp.asarray(roll.steps.contact[k] | True))
-        com_ref = np.asarray(meas.com).copy()
-        com_ref[0, :2] += 0.01
-        tgt = wbc.Targets(
-            com=jnp.asarray(com_ref, jnp.float32),
-            torso=jnp.zeros((3, 3), jnp.float32),
-            torso_weight=jnp.float32(0.0),
-            stance=sch.stance[k],
-            swing=sch.swing[k],
-            com_gains=jnp.asarray([[50.0] * 3, [14.0] * 3], jnp.float32),
-            torso_nominal=jnp.asarray(robot.torso_nominal, jnp.float32),
-            foot_nominal=jnp.asarray(robot.foot_nominal, jnp.float32),
-        )
-        q_post = jnp.asarray(robot.q_posture, jnp.float32)
+        meas, tgt, q_post = rollout_wbc_inputs(robot, roll, sch, j)
         with jax.numpy_rank_promotion("allow"):
             qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, 0.5)
             res = wbc.solve(cfg, idx, meas, tgt, q_post, 0.5)

@@ -81,3 +81,42 @@ def standing_wbc_inputs(wcfg, com_height: float = 0.53):
         foot_nominal=jnp.asarray(robot.foot_nominal, f32),
     )
     return robot, d0, meas, tgt, jnp.asarray(robot.q_posture, f32)
+
+
+def rollout_wbc_inputs(robot, rollout, schedule, j: int, com_offset: float = 0.01):
+    """Whole-body QP inputs rebuilt at planner instant ``j`` of a rollout kept with
+    ``keep_frames=True``: (measurement, targets, posture). The state is the frame's (qpos,
+    qvel) through MJX's position and velocity stages; the contact flags are the rollout's
+    record at that step (forces are not in the rebuilt data); the CoM reference is the
+    measured CoM moved by ``com_offset`` (m) forward and sideways, the torso task off, the
+    CoM gains the controller's default (kp 50, kd 14), as in the closed-loop QP tests."""
+    import jax
+    import mujoco
+    from mujoco import mjx
+
+    from .. import wbc
+    from ..sim import closed_loop as cl
+    from ..sim import measure
+
+    k = j * cl.SimConfig().substeps
+    d = mujoco.MjData(robot.model)
+    d.qpos[:], d.qvel[:] = rollout.plans.qpos[j], rollout.plans.qvel[j]
+    with jax.numpy_rank_promotion("allow"):
+        dx = mjx.put_data(robot.model, d)
+        dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
+        meas = measure.measure(robot.idx, dx, dx.qacc)
+    meas = meas._replace(in_contact=jnp.asarray(rollout.steps.contact[k] | True))
+    com_ref = np.asarray(meas.com).copy()
+    com_ref[0, :2] += com_offset
+    f32 = jnp.float32
+    tgt = wbc.Targets(
+        com=jnp.asarray(com_ref, f32),
+        torso=jnp.zeros((3, 3), f32),
+        torso_weight=f32(0.0),
+        stance=schedule.stance[k],
+        swing=schedule.swing[k],
+        com_gains=jnp.asarray([[50.0] * 3, [14.0] * 3], f32),
+        torso_nominal=jnp.asarray(robot.torso_nominal, f32),
+        foot_nominal=jnp.asarray(robot.foot_nominal, f32),
+    )
+    return meas, tgt, jnp.asarray(robot.q_posture, f32)

@@ -235,7 +235,7 @@ def test_batch_of_64_on_cpu_completes(robot):
 
 
 def test_every_closed_loop_product_is_true_float32(robot):
-    # MJX physics, measurements, whole-body QP (both solvers) and DMPC inside one rollout:
+    # MJX physics, measurements, whole-body QP (every solver) and DMPC inside one rollout:
     # no product may be left to the backend's default (TF32 on an H100 broke the QP).
     sched = _schedule(robot, STAND)
     w = default_weights(jnp.float32)

@@ -153,15 +153,7 @@ class WBCConfig:
                 continue
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)):
                 raise ConfigError(f"wbc.{f.name}", v, "a finite real number")
-            strict = f.name in (
-                "tol",
-                "w_com",
-                "w_qdd",
-                "w_force",
-                "w_slack",
-                "admm_rho",
-                "admm_tol",
-            )
+            strict = f.name in STRICTLY_POSITIVE
             if v < 0 or (strict and v == 0):
                 raise ConfigError(f"wbc.{f.name}", v, "a number > 0" if strict else "a number >= 0")
 

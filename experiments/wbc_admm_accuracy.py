@@ -39,6 +39,7 @@ DURATION = 2.4
 
 
 def walking_qps(robot, instants):
+    """{planner instant: (QP, contact mask)} rebuilt from one ZMP-preview walking rollout."""
     sim, cfg = cl.SimConfig(), wbc.WBCConfig()
     sch = cl.make_schedule(WALK, sim, DMPCConfig(), robot, DURATION, (), 1.0)
     gains = zmp_preview.design(sim.planner_period, Z_C, 100, 1.0, 1e-6)
@@ -57,12 +58,12 @@ def walking_qps(robot, instants):
         )  # fmt: skip
     )(default_weights(jnp.float32), sch)
     roll = jax.tree.map(np.asarray, roll)
-    idx, out = robot.idx, []
+    out = {}
     for j in instants:
         meas, tgt, q_post = rollout_wbc_inputs(robot, roll, sch, j)
         with jax.numpy_rank_promotion("allow"):
-            qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, 0.5)
-        out.append((j, qp, np.asarray(mask)))
+            qp, mask, _ = wbc.build_qp(cfg, robot.idx, meas, tgt, q_post, 0.5)
+        out[j] = (qp, np.asarray(mask))
     return out
 
 
@@ -86,10 +87,11 @@ def main(argv=None):
     ap.add_argument("--out", default="experiments/results/wbc_admm_accuracy.json")
     args = ap.parse_args(argv)
     robot = cl.make_robot(cl.SimConfig(), Z_C)
-    qps = walking_qps(robot, args.instants)
-    before = walking_qps(robot, [j - 1 for j in args.instants])
+    # each instant's QP and the one a planner period before it (its warm start), one rollout
+    every = walking_qps(robot, sorted({k for j in args.instants for k in (j - 1, j)}))
+    qps = [(j, *every[j]) for j in args.instants]
     prev = jax.jit(lambda q: admmqp.solve_qp(*q, iters=400)[1:3])
-    warm = [prev(tuple(qp)) for _, qp, _ in before]
+    warm = [prev(tuple(every[j - 1][0])) for j in args.instants]
     ip = jax.jit(lambda q: ipqp.solve_qp(*q, iters=wbc.WBCConfig().max_iter)[0])
     solvers = {"nullspace IP, 12 iterations": ip}
     for n in args.iters:

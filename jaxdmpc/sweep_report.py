@@ -217,9 +217,11 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
     return paths
 
 
-def write_report(out_dir: str, summary: dict, table) -> str:
-    random_axes = summary.get("random_axes", ())
-    figs = figures(out_dir, table, random_axes)
+def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
+    """Write ``report.md`` (keeping its notes section, :data:`NOTES_HEADING`) and return its
+    text; ``figs``: the figure paths if already drawn, else they are drawn here."""
+    if figs is None:
+        figs = figures(out_dir, table, summary.get("random_axes", ()))
     lines = [
         f"# Sweep `{summary['name']}`",
         "",
@@ -318,5 +320,6 @@ def plot(out_dir: str) -> list[str]:
         os.replace(path + ".tmp", path)
     except OSError:
         pass
-    write_report(out_dir, summary, table)
-    return figures(out_dir, table, summary.get("random_axes", ()))
+    figs = figures(out_dir, table, summary.get("random_axes", ()))
+    write_report(out_dir, summary, table, figs)
+    return figs

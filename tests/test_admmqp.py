@@ -9,27 +9,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from known_problems import random_qp
 
 from jaxdmpc import admmqp, wbc
 from jaxdmpc.errors import ConfigError
 
 # Random strictly convex QPs in float64, 4000 iterations, error relative to max(1,
-# |x_ref|_inf). ADMM converges linearly; its equalities hold through a penalty EQ_SCALE * rho,
-# so x approaches quadprog's to the rate of the slowest mode, not to machine precision.
-# Measured (2026-12-16): max 1.3e-12 over the eight, residuals 2.5e-14 and 1.2e-11; 1e-9
-# leaves a margin of 80 over the largest.
+# |x_ref|_inf). ADMM converges linearly (the rate of its slowest mode), so the iteration
+# count, not float64's precision, bounds the error. Measured (2026-12-16): max 1.1e-12 over
+# the eight, residuals 2.1e-14 and 1.1e-11; 1e-9 leaves a margin of 90 over the largest.
 F64_TOL = 1e-9
 SIZES = [(20, 5, 30), (74, 18, 92)]  # (n, m, p); 74: the whole-body QP's size
-
-
-def _random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:
-    rng = np.random.default_rng(seed)
-    M = rng.standard_normal((n, n))
-    Q = M @ M.T / n + 0.1 * np.eye(n)
-    A = rng.standard_normal((m, n))
-    x0 = rng.standard_normal(n)
-    G = rng.standard_normal((p, n))
-    return wbc.QP(Q, rng.standard_normal(n), A, A @ x0, G, G @ x0 + rng.uniform(0.1, 1.0, p))
 
 
 _solve = jax.jit(admmqp.solve_qp, static_argnames="iters")
@@ -37,7 +27,7 @@ _solve = jax.jit(admmqp.solve_qp, static_argnames="iters")
 
 @pytest.mark.parametrize("seed", range(8))
 def test_random_qp_float64_reaches_quadprog(seed):
-    qp = _random_qp(seed, *SIZES[seed % 2])
+    qp = random_qp(seed, *SIZES[seed % 2])
     with jax.enable_x64(True):
         r = _solve(*(jnp.asarray(a, jnp.float64) for a in qp), iters=4000)
         x = np.asarray(r.x)
@@ -47,7 +37,7 @@ def test_random_qp_float64_reaches_quadprog(seed):
 
 
 def test_warm_start_from_the_solution_stays_there_and_saves_iterations():
-    qp = wbc.QP(*(jnp.asarray(a, jnp.float32) for a in _random_qp(3, *SIZES[1])))
+    qp = wbc.QP(*(jnp.asarray(a, jnp.float32) for a in random_qp(3, *SIZES[1])))
     x_ref = wbc.solve_reference(qp)
     full = _solve(*qp, iters=2000)
     again = _solve(*qp, iters=5, warm=(full.z, full.y))
@@ -64,7 +54,7 @@ def test_warm_start_from_the_solution_stays_there_and_saves_iterations():
 
 
 def test_vmap_traces():
-    qps = [wbc.QP(*(jnp.asarray(a, jnp.float32) for a in _random_qp(s, 20, 5, 30))) for s in (0, 1)]
+    qps = [wbc.QP(*(jnp.asarray(a, jnp.float32) for a in random_qp(s, 20, 5, 30))) for s in (0, 1)]
     batch = jax.tree.map(lambda *x: jnp.stack(x), *qps)
     out = jax.vmap(lambda *q: admmqp.solve_qp(*q, iters=10))(*batch)
     assert out.x.shape == (2, 20) and out.z.shape == (2, 35) and out.r_prim.shape == (2,)

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from known_problems import random_qp
 
 from jaxdmpc import ipqp, wbc
 from jaxdmpc.benchmarks.states import standing_wbc_inputs
@@ -38,19 +39,6 @@ SIZES = [(20, 5, 30), (40, 12, 60), (60, 18, 90), (74, 18, 92)]  # (n, m, p); 74
 CASES = [(seed, *SIZES[seed % 4]) for seed in range(12)]
 
 
-def _random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:
-    """Strictly convex Q, A (m, n) of full row rank (Gaussian), and inequalities with a
-    strict interior: h = G x0 + slack in [0.1, 1] at a point x0 of the equalities."""
-    rng = np.random.default_rng(seed)
-    M = rng.standard_normal((n, n))
-    Q = M @ M.T / n + 0.1 * np.eye(n)
-    c = rng.standard_normal(n)
-    A = rng.standard_normal((m, n))
-    x0 = rng.standard_normal(n)
-    G = rng.standard_normal((p, n))
-    return wbc.QP(Q, c, A, A @ x0, G, G @ x0 + rng.uniform(0.1, 1.0, p))
-
-
 def _active(qp: wbc.QP, x: np.ndarray) -> int:
     return int(np.sum(np.asarray(qp.G) @ x >= np.asarray(qp.h) - 1e-9))
 
@@ -66,7 +54,7 @@ def _error(qp: wbc.QP, x: np.ndarray, x_ref: np.ndarray) -> float:
 @pytest.mark.parametrize("seed, n, m, p", CASES)
 def test_random_qp_float64(seed, n, m, p):
     # float64 so that quadprog's float64 solution is reachable (not float32 rounding)
-    qp = _random_qp(seed, n, m, p)
+    qp = random_qp(seed, n, m, p)
     x_ref = wbc.solve_reference(qp)
     assert _active(qp, x_ref) >= 5  # the inequalities matter: not an equality-only QP
     with jax.enable_x64(True):
@@ -86,7 +74,7 @@ def test_random_qp_float64(seed, n, m, p):
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("seed, n, m, p", CASES)
 def test_random_qp_float32(seed, n, m, p):
-    qp = _random_qp(seed, n, m, p)
+    qp = random_qp(seed, n, m, p)
     x_ref = wbc.solve_reference(qp)
     r = _solve(*(jnp.asarray(a, jnp.float32) for a in qp), iters=12)
     assert r.x.dtype == jnp.float32 and int(r.iterations) == 12
@@ -95,14 +83,14 @@ def test_random_qp_float32(seed, n, m, p):
 
 def test_too_few_iterations_are_inaccurate():
     """The tolerance above is not loose enough to pass anything: 2 iterations fail it."""
-    qp = _random_qp(1, *SIZES[1])
+    qp = random_qp(1, *SIZES[1])
     r = _solve(*(jnp.asarray(a, jnp.float32) for a in qp), iters=2)
     assert _error(qp, np.asarray(r.x, np.float64), wbc.solve_reference(qp)) > 100 * F32_TOL
 
 
 def test_vmap_traces():
     """vmap-able (lowered only: batched LAPACK on the 2-core CPU may deadlock, batching.py)."""
-    qps = [_random_qp(s, *SIZES[0]) for s in (0, 4)]
+    qps = [random_qp(s, *SIZES[0]) for s in (0, 4)]
     batch = [jnp.asarray(np.stack(a), jnp.float32) for a in zip(*qps, strict=True)]
     fn = jax.jit(jax.vmap(lambda *a: ipqp.solve_qp(*a, iters=3)))
     out = jax.eval_shape(fn, *batch)

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: rollout rollout_ns rollout_admm rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: rollout rollout_ns rollout_admm rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -27,6 +27,14 @@ for step in "$@"; do
                --wbc-solvers nullspace --repeats 2 --out "$OUT/bench_rollout_gpu_nullspace.json" ;;
     rollout_admm) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 \
                --wbc-solvers nullspace admm --repeats 2 --out "$OUT/bench_rollout_gpu_admm.json" ;;
+    rollout_cb) # the loops' bodies as CUDA graphs with conditional nodes: no host round trip per
+               # while-loop iteration (MJX's Newton and line-search loops, the QP and DMPC loops)
+               XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
+               $J bench rollout --batch-sizes 8192 --duration 0.1 --wbc-solvers nullspace admm \
+               --repeats 2 --out "$OUT/bench_rollout_gpu_cb.json" ;;
+    solver_cb) XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
+               $J bench solver --no-ipopt --repeats 4 --methods dense --passes 12 \
+               --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu_cb.json" ;;
     rollout1) timeout "$limit" $J bench rollout --batch-sizes 1 --duration 0.1 \
                --repeats 2 --out "$OUT/bench_rollout_gpu_b1.json" ;;
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \

@@ -102,6 +102,7 @@ def run(
         "machine": f"{platform.machine()} {os.cpu_count()} cores",
         "jax": jax.__version__,
         "matmul_precision": matmul_precision(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "ceilings": ceil,
         "rows": rows,
         "date": time.strftime("%Y-%m-%d"),

@@ -65,6 +65,7 @@ def machine() -> dict:
         "python": platform.python_version(),
         "jax": jax.__version__,
         "matmul_precision": matmul_precision(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 

@@ -34,7 +34,7 @@ for step in "$@"; do
                --repeats 2 --out "$OUT/bench_rollout_gpu_cb.json" ;;
     solver_cb) XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
                $J bench solver --no-ipopt --repeats 4 --methods dense --passes 12 \
-               --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu_cb.json" ;;
+               --batch-sizes 16384 65536 524288 --out "$OUT/bench_solver_gpu_cb.json" ;;
     rollout1) timeout "$limit" $J bench rollout --batch-sizes 1 --duration 0.1 \
                --repeats 2 --out "$OUT/bench_rollout_gpu_b1.json" ;;
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \

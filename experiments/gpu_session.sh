@@ -26,11 +26,11 @@ for step in "$@"; do
     rollout_ns) timeout "$limit" $J bench rollout --batch-sizes 1024 8192 --duration 0.1 \
                --wbc-solvers nullspace --repeats 2 --out "$OUT/bench_rollout_gpu_nullspace.json" ;;
     rollout_admm) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 \
-               --wbc-solvers nullspace admm --repeats 2 --out "$OUT/bench_rollout_gpu_admm.json" ;;
+               --wbc-solvers nullspace admm admm:40 --repeats 2 --out "$OUT/bench_rollout_gpu_admm.json" ;;
     rollout_cb) # the loops' bodies as CUDA graphs with conditional nodes: no host round trip per
                # while-loop iteration (MJX's Newton and line-search loops, the QP and DMPC loops)
                XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
-               $J bench rollout --batch-sizes 8192 --duration 0.1 --wbc-solvers nullspace admm \
+               $J bench rollout --batch-sizes 8192 --duration 0.1 --wbc-solvers nullspace admm admm:40 \
                --repeats 2 --out "$OUT/bench_rollout_gpu_cb.json" ;;
     solver_cb) XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
                $J bench solver --no-ipopt --repeats 4 --methods dense --passes 12 \

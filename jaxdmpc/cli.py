@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--wbc-solvers", nargs="+", default=["nullspace"], metavar="SOLVER",
                    help="rollout: whole-body QP solvers to time (wbc.solver: qpax, "
-                   "nullspace, admm)")  # fmt: skip
+                   "nullspace, admm; admm:N for N ADMM iterations)")  # fmt: skip
     b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
     b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     b.add_argument(

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from .. import gait, wbc
 from ..baselines import zmp_preview
+from ..errors import ConfigError
 from ..linalg import matmul_precision, true_float32
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
@@ -45,9 +46,10 @@ def run(
     """Run the benchmark; return (and write to ``out``) the table as a dict.
 
     ``wbc_solvers``: the whole-body QP solvers (``WBCConfig.solver``) to time, one closed-loop
-    row each per batch size, all against the same plain-physics time of that batch."""
-    # a bad name is a ConfigError on wbc.solver, before any work
-    wcfgs = {name: wbc.WBCConfig(solver=name) for name in wbc_solvers}
+    row each per batch size, all against the same plain-physics time of that batch;
+    ``"admm:N"`` is ``solver="admm"`` with ``admm_iter=N``."""
+    # a bad name is a ConfigError on wbc.solver (or wbc.admm_iter), before any work
+    wcfgs = {name: _wbc_config(name) for name in wbc_solvers}
     sim = cl.SimConfig()
     dm = DMPCConfig()
     z_c = 0.53
@@ -167,6 +169,16 @@ def run(
             )
     _write(result, out)
     return result
+
+
+def _wbc_config(name: str) -> wbc.WBCConfig:
+    """``"admm:40"`` -> ``WBCConfig(solver="admm", admm_iter=40)``; a plain name -> its solver."""
+    solver, sep, iters = name.partition(":")
+    if not sep:
+        return wbc.WBCConfig(solver=solver)
+    if solver != "admm" or not iters.isdigit():
+        raise ConfigError("wbc_solvers", name, "a solver name, or admm:N with N an integer")
+    return wbc.WBCConfig(solver="admm", admm_iter=int(iters))
 
 
 def _write(result: dict, out: str | None) -> None:

@@ -11,11 +11,15 @@ stage of the DMPC framework's loop is jitted alone over B identical-shape enviro
 * two parts of ``wbc.solve``, for the cost model of the QP: ``wbc.build_qp`` (the QP's
   matrices) and one batched Cholesky factorisation of the QP's size (the interior-point
   method runs two a iteration, plus triangular solves);
-* the QP alone by qpax and by the two candidates of ``experiments/qp_variants.py``.
+* the QP alone by qpax and by the two candidates of ``experiments/qp_variants.py``;
+* ``wbc.solve`` with ``solver="admm"`` (the library's ADMM, ``wbc.admm_iter`` iterations)
+  and the ADMM alone at 0 iterations (its factorisation, the iteration matrix and the
+  recovery of x: the setup), so that the loop's cost is the difference.
 
 One planner period is ``substeps`` x (step + measure + QP) + one DMPC solve; the table gives
 each stage's share of it (the two parts: their share of the same period), with XLA's FLOP
-and byte counts (loop bodies once). Prints a table, writes JSON (``--out``).
+and byte counts (loop bodies once); the stage sum is given for both QP solvers. Prints a
+table, writes JSON (``--out``).
 
     python experiments/profile_closed_loop.py --batch 8192 --out profile.json
 """
@@ -63,6 +67,11 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     def qp_fn(meas):
         return wbc.solve(wcfg, robot.idx, meas, tgt, q_post, jnp.asarray(0.5, f32)).tau
 
+    acfg = wbc.WBCConfig(solver="admm")
+
+    def admm_qp_fn(meas):
+        return wbc.solve(acfg, robot.idx, meas, tgt, q_post, jnp.asarray(0.5, f32)).tau
+
     def dmpc_fn(p):
         return dd.solve(dm, p).U
 
@@ -82,6 +91,9 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     def admm_fn(qp):
         return qp_variants.admm(*qp, iters=50)[0]
 
+    def admm_setup_fn(qp):
+        return qp_variants.admm(*qp, iters=0)[0]
+
     qp0 = build_fn(meas0)
     n_qp = qp0.Q.shape[0]
     H0 = qp0.Q + qp0.G.T @ qp0.G + jnp.eye(n_qp, dtype=f32)
@@ -96,6 +108,8 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         "qpax.solve_qp (the QP alone)": (qpax_fn, qp0),
         "candidate: null-space interior point": (ip_fn, qp0),
         "candidate: ADMM, 50 iterations": (admm_fn, qp0),
+        f"wbc.solve, solver=admm ({acfg.admm_iter} iterations, cold)": (admm_qp_fn, meas0),
+        "ADMM, 0 iterations (setup and recovery of x)": (admm_setup_fn, qp0),
     }
     in_period = ("mjx.step", "measure", "wbc.solve", "dd.solve")
     rows = {}
@@ -121,6 +135,10 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         )
     steps_per_s = batch * n_sub / total
     print(f"\nstage sum: {steps_per_s:.4g} closed-loop steps/s (no scan, no host work)")
+    admm_key = f"wbc.solve, solver=admm ({acfg.admm_iter} iterations, cold)"
+    total_admm = total - per["wbc.solve"] + per[admm_key]
+    admm_steps_per_s = batch * n_sub / total_admm
+    print(f"stage sum with the ADMM QP: {admm_steps_per_s:.4g} closed-loop steps/s")
     result = {
         "device": getattr(dev, "device_kind", str(dev)),
         "jax": jax.__version__,
@@ -129,6 +147,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         "stages": rows,
         "share": {k: per[k] / total for k in per},  # the last two: parts of wbc.solve
         "stage_sum_steps_per_s": steps_per_s,
+        "stage_sum_steps_per_s_admm": admm_steps_per_s,
         "date": time.strftime("%Y-%m-%d"),
     }
     if out:

@@ -12,7 +12,9 @@ Errors: joint accelerations relative to the largest reference one, corner forces
 to F0 = Mg/8, and the net contact wrench's force relative to F0. "warm" rows start ADMM from
 the constraint values and multipliers of the QP one planner period (10 ms, five control
 steps) earlier, solved by 400 ADMM iterations: a pessimistic stand-in for the closed loop's
-warm start from the previous 2 ms step.
+warm start from the previous 2 ms step. ADMM runs on the library's form of the QP
+(``wbc.admm_form``: each torque limit one two-sided row); one row gives the earlier form
+(two one-sided rows a torque limit) for comparison.
 
     python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--out FILE]
 """
@@ -90,16 +92,27 @@ def main(argv=None):
     # each instant's QP and the one a planner period before it (its warm start), one rollout
     every = walking_qps(robot, sorted({k for j in args.instants for k in (j - 1, j)}))
     qps = [(j, *every[j]) for j in args.instants]
-    prev = jax.jit(lambda q: admmqp.solve_qp(*q, iters=400)[1:3])
-    warm = [prev(tuple(every[j - 1][0])) for j in args.instants]
+    nu = robot.idx.nu
+
+    def box(q, **kw):  # the library's form (wbc.admm_form: one two-sided row a torque limit)
+        return admmqp.solve_box(*wbc.admm_form(wbc.QP(*q), nu), **kw)
+
+    prev = jax.jit(lambda q: box(q, iters=400)[1:3])
+    prev_one = jax.jit(lambda q: admmqp.solve_qp(*q, iters=400)[1:3])
+    warm = [(prev(tuple(every[j - 1][0])), prev_one(tuple(every[j - 1][0])))
+            for j in args.instants]  # fmt: skip
     ip = jax.jit(lambda q: ipqp.solve_qp(*q, iters=wbc.WBCConfig().max_iter)[0])
     solvers = {"nullspace IP, 12 iterations": ip}
     for n in args.iters:
-        solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: admmqp.solve_qp(*q, iters=n))
+        solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: box(q, iters=n))
     for n in args.iters:
         solvers[f"ADMM warm, {n} iterations"] = jax.jit(
-            lambda q, w, n=n: admmqp.solve_qp(*q, iters=n, warm=w)
+            lambda q, w, n=n: box(q, iters=n, warm=w[0])
         )
+    # the form before 2026-12-16 (each torque limit as two one-sided rows), for comparison
+    solvers["ADMM warm, 50 iterations, one-sided rows"] = jax.jit(
+        lambda q, w: admmqp.solve_qp(*q, iters=50, warm=w[1])
+    )
     rows = []
     for (j, qp, mask), w in zip(qps, warm, strict=True):
         x_ref = wbc.solve_reference(qp)

@@ -63,24 +63,21 @@ def cold_start(m: int, p: int, dtype=jnp.float32):
 
 
 @true_float32
-def solve_qp(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
-             warm=None) -> ADMMResult:  # fmt: skip
-    """``iters`` ADMM iterations on the QP; ``warm = (z, y)`` from a previous solve (of a QP
-    of the same shapes), default :func:`cold_start`."""
+def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
+              warm=None) -> ADMMResult:  # fmt: skip
+    """``iters`` ADMM iterations on ``min ½xᵀQx + cᵀx  s.t.  lo <= Cx <= hi`` (OSQP's form:
+    rows with ``lo == hi`` are equalities, ``±inf`` bounds are absent); ``warm = (z, y)``
+    from a previous solve of the same shapes, default zeros."""
     dtype = Q.dtype
-    m = A.shape[0]
-    C = jnp.concatenate([A, G], 0)
     nc = C.shape[0]
-    r = jnp.where(jnp.arange(nc) < m, EQ_SCALE * rho, rho).astype(dtype)
-    lo = jnp.concatenate([b, jnp.full((nc - m,), -jnp.inf, dtype)])
-    hi = jnp.concatenate([b, h])
+    r = jnp.where(lo == hi, EQ_SCALE * rho, rho).astype(dtype)
     K = 0.5 * (Q + Q.T) + C.T @ (r[:, None] * C)
     Lk = jsl.cho_factor(K)
     P = jsl.cho_solve(Lk, C.T)  # K^-1 C^T, (n, nc)
     a = -jsl.cho_solve(Lk, c)  # K^-1 (-c)
     M = C @ P
     ca = C @ a
-    z, y = cold_start(m, nc - m, dtype) if warm is None else warm
+    z, y = (jnp.zeros((nc,), dtype), jnp.zeros((nc,), dtype)) if warm is None else warm
 
     def body(_, st):
         z, y, wbar = st
@@ -95,3 +92,16 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float =
     r_prim = jnp.max(jnp.abs(C @ x - z))
     r_dual = jnp.max(jnp.abs(Q @ x + c + C.T @ y))
     return ADMMResult(x, z, y, r_prim, r_dual)
+
+
+def solve_qp(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
+             warm=None) -> ADMMResult:  # fmt: skip
+    """``iters`` ADMM iterations on the QP ``Ax = b, Gx <= h`` (one row per constraint:
+    :func:`solve_box` with ``C = [A; G]``); ``warm = (z, y)`` from a previous solve (of a
+    QP of the same shapes), default :func:`cold_start`."""
+    dtype = Q.dtype
+    p = G.shape[0]
+    C = jnp.concatenate([A, G], 0)
+    lo = jnp.concatenate([b, jnp.full((p,), -jnp.inf, dtype)])
+    hi = jnp.concatenate([b, h])
+    return solve_box(Q, c, C, lo, hi, iters=iters, rho=rho, alpha=alpha, warm=warm)

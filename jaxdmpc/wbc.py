@@ -196,8 +196,9 @@ class QP(NamedTuple):
 class WBCResult(NamedTuple):
     """tau: (nu,) torques N·m; qdd: (nv,); force: (2, 4, 3) corner forces N; contact: (2,)
     the contact mask used; converged: () bool; iterations: () int32; finite: () bool;
-    warm: the next solve's warm start (``solver="admm"``: (z, y), shape (n_constraints,)
-    each, zeros after a non-finite solve; None for the other solvers)."""
+    warm: the next solve's warm start (``solver="admm"``: (z, y), one entry per row of
+    :func:`admm_form`, shape (:func:`n_admm_rows`,) each, zeros after a non-finite solve;
+    None for the other solvers)."""
 
     tau: jnp.ndarray
     qdd: jnp.ndarray
@@ -215,9 +216,36 @@ def n_constraints(idx: RobotIndex) -> tuple[int, int]:
     return 6 + 12, 2 * idx.nu + 5 * 2 * N_CORNERS
 
 
+def n_admm_rows(idx: RobotIndex) -> int:
+    """Rows of :func:`admm_form`: the equalities, one two-sided row per torque limit, the
+    pyramid rows (the QP's ``2 nu`` one-sided torque rows become ``nu``)."""
+    m, p = n_constraints(idx)
+    return m + p - idx.nu
+
+
+def admm_form(qp: QP, nu: int):
+    """The QP of :func:`build_qp` as ``lo <= C x <= hi`` for :func:`jaxdmpc.admmqp.solve_box`:
+    (Q, c, C, lo, hi).
+
+    :func:`build_qp` writes each torque limit as two rows, ``T x <= 1 - t0`` and
+    ``-T x <= 1 + t0`` (``G``'s first ``2 nu`` rows); here they are one row
+    ``-(1 + t0) <= T x <= 1 - t0``. Same feasible set, 32 rows fewer: the ADMM's iteration
+    matrix (rows squared) shrinks from 122^2 to 90^2 entries, the memory it reads each
+    iteration.
+    """
+    dtype = qp.Q.dtype
+    T, G_f = qp.G[:nu], qp.G[2 * nu :]
+    C = jnp.concatenate([qp.A, T, G_f], 0)
+    lo = jnp.concatenate([qp.b, -qp.h[nu : 2 * nu], jnp.full((G_f.shape[0],), -jnp.inf, dtype)])
+    hi = jnp.concatenate([qp.b, qp.h[:nu], qp.h[2 * nu :]])
+    return qp.Q, qp.c, C, lo, hi
+
+
 def cold_start(idx: RobotIndex, dtype=jnp.float32):
-    """The warm start of a first ``solver="admm"`` solve (zeros); None for the others."""
-    return admmqp.cold_start(*n_constraints(idx), dtype)
+    """The warm start of a first ``solver="admm"`` solve (zeros, one entry per row of
+    :func:`admm_form`)."""
+    n = n_admm_rows(idx)
+    return jnp.zeros((n,), dtype), jnp.zeros((n,), dtype)
 
 
 def _skew(v):
@@ -410,8 +438,8 @@ def solve(
 def _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm=None):
     qp, mask, F0 = build_qp(cfg, idx, meas, targets, q_posture, mu_hat)
     if cfg.solver == "admm":
-        r = admmqp.solve_qp(
-            qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, iters=cfg.admm_iter, rho=cfg.admm_rho, warm=warm
+        r = admmqp.solve_box(
+            *admm_form(qp, idx.nu), iters=cfg.admm_iter, rho=cfg.admm_rho, warm=warm
         )
         ok = jnp.all(jnp.isfinite(r.x)) & jnp.all(jnp.isfinite(r.z)) & jnp.all(jnp.isfinite(r.y))
         nxt = jax.tree.map(lambda a: jnp.where(ok, a, 0.0), (r.z, r.y))

@@ -101,11 +101,23 @@ def test_wbc_admm_warm_matches_quadprog_on_the_standing_qp():
     with jax.numpy_rank_promotion("allow"):
         qp, _, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, mu)
         assert (qp.A.shape[0], qp.G.shape[0]) == (m, p)
+    # admm_form's two-sided torque rows: the same feasible set as build_qp's one-sided pairs
+    # (each row's violation is the larger of its pair's), so the same QP
+    nu = idx.nu
+    np.testing.assert_array_equal(qp.G[nu : 2 * nu], -qp.G[:nu])
+    _, _, C, lo, hi = wbc.admm_form(qp, nu)
+    assert C.shape[0] == wbc.n_admm_rows(idx) and bool(jnp.all(lo[:m] == hi[:m]))
+    for x in np.random.default_rng(0).normal(size=(16, qp.Q.shape[0])) * 20.0:
+        x = jnp.asarray(x, jnp.float32)
+        one_sided = jnp.max(qp.G @ x - qp.h)
+        two_sided = jnp.max(jnp.maximum(C[m:] @ x - hi[m:], lo[m:] - C[m:] @ x))
+        np.testing.assert_allclose(two_sided, one_sided, rtol=1e-6)
         first = wbc.solve(cfg, idx, meas, tgt, q_post, mu, wbc.cold_start(idx))
         res = first
         for _ in range(3):  # three more control steps of the same QP
             res = wbc.solve(cfg, idx, meas, tgt, q_post, mu, res.warm)
-    assert res.warm[0].shape == (m + p,) and bool(res.finite)
+    assert res.warm[0].shape == (wbc.n_admm_rows(idx),) == (m + p - idx.nu,)
+    assert bool(res.finite)
     assert bool(res.converged) and int(res.iterations) == cfg.admm_iter
     qdd_ref = wbc.solve_reference(qp)[: idx.nv]
     scale = float(np.max(np.abs(qdd_ref)))

@@ -22,9 +22,12 @@ profile of 2026-12-16: 42.4 ms per batched call at batch 8192; 50 ADMM iteration
 ADMM converges slowly from a cold start but the closed loop's QPs change little between 2 ms
 steps: started from the previous step's constraint values and multipliers (``warm``), 50
 iterations reach the closed-loop tests' tolerance on walking QPs
-(``experiments/wbc_admm_accuracy.py``: joint accelerations within 1.9e-3 of quadprog's,
-relative, corner forces within 6.5e-3 F0, pyramids violated by at most 1.1e-4; the
+(``experiments/wbc_admm_accuracy.py``: joint accelerations within 2.0e-3 of quadprog's,
+relative, corner forces within 6.5e-3 F0, inequalities violated by at most 3.0e-4; the
 equalities hold to the penalty's 1e-3). ``WBCConfig(solver="admm")``; not the default.
+The whole-body QP reaches :func:`solve_box` through :func:`jaxdmpc.wbc.admm_form`, which
+writes each torque limit as one two-sided row: each iteration reads the
+:math:`(m+p)^2` iteration matrix, the loop's memory traffic, so fewer rows are faster.
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
 batched Cholesky is the deadlock of ``DESIGN.md``, as for the other solvers

@@ -25,7 +25,7 @@ for step in "$@"; do
                --repeats 2 --out "$OUT/bench_rollout_gpu.json" ;;
     rollout_ns) timeout "$limit" $J bench rollout --batch-sizes 1024 8192 --duration 0.1 \
                --wbc-solvers nullspace --repeats 2 --out "$OUT/bench_rollout_gpu_nullspace.json" ;;
-    rollout_admm) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 \
+    rollout_admm) timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
                --wbc-solvers nullspace admm admm:40 --repeats 2 --out "$OUT/bench_rollout_gpu_admm.json" ;;
     rollout_cb) # the loops' bodies as CUDA graphs with conditional nodes: no host round trip per
                # while-loop iteration (MJX's Newton and line-search loops, the QP and DMPC loops)

@@ -13,8 +13,8 @@ to F0 = Mg/8, and the net contact wrench's force relative to F0. "warm" rows sta
 the constraint values and multipliers of the QP one planner period (10 ms, five control
 steps) earlier, solved by 400 ADMM iterations: a pessimistic stand-in for the closed loop's
 warm start from the previous 2 ms step. ADMM runs on the library's form of the QP
-(``wbc.admm_form``: each torque limit one two-sided row, no f_z >= 0 rows); one row gives
-the earlier form (two one-sided rows a torque limit, 122 rows) for comparison.
+(``wbc.admm_form``: each torque limit one two-sided row); one row gives the earlier form
+(two one-sided rows a torque limit) for comparison.
 
     python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--out FILE]
 """
@@ -94,7 +94,7 @@ def main(argv=None):
     qps = [(j, *every[j]) for j in args.instants]
     nu = robot.idx.nu
 
-    def box(q, **kw):  # the library's form (wbc.admm_form: 82 rows)
+    def box(q, **kw):  # the library's form (wbc.admm_form: one two-sided row a torque limit)
         return admmqp.solve_box(*wbc.admm_form(wbc.QP(*q), nu), **kw)
 
     prev = jax.jit(lambda q: box(q, iters=400)[1:3])

@@ -218,35 +218,26 @@ def n_constraints(idx: RobotIndex) -> tuple[int, int]:
 
 def n_admm_rows(idx: RobotIndex) -> int:
     """Rows of :func:`admm_form`: the equalities, one two-sided row per torque limit, the
-    four facet rows per corner (the QP's ``2 nu`` one-sided torque rows become ``nu``, its
-    ``f_z >= 0`` rows go)."""
-    m, _ = n_constraints(idx)
-    return m + idx.nu + 4 * 2 * N_CORNERS
+    pyramid rows (the QP's ``2 nu`` one-sided torque rows become ``nu``)."""
+    m, p = n_constraints(idx)
+    return m + p - idx.nu
 
 
 def admm_form(qp: QP, nu: int):
     """The QP of :func:`build_qp` as ``lo <= C x <= hi`` for :func:`jaxdmpc.admmqp.solve_box`:
-    (Q, c, C, lo, hi), with the same feasible set in fewer rows.
+    (Q, c, C, lo, hi).
 
-    * :func:`build_qp` writes each torque limit as two rows, ``T x <= 1 - t0`` and
-      ``-T x <= 1 + t0`` (``G``'s first ``2 nu`` rows); here they are one row
-      ``-(1 + t0) <= T x <= 1 - t0``.
-    * Each corner's pyramid is four facet rows ``±f_x <= mu' f_z``, ``±f_y <= mu' f_z`` and
-      ``-f_z <= 0``; the facets imply ``f_z >= 0`` when ``mu' > 0`` (adding a facet pair
-      gives ``0 <= 2 mu' f_z``), and ``mu_hat > 0`` is checked where it is set
-      (``weights.mu``, a sweep's ``mu_hat``), so that row goes.
-
-    82 rows instead of 122: the ADMM's iteration matrix (rows squared), which each iteration
-    reads, shrinks from 14884 to 6724 entries.
+    :func:`build_qp` writes each torque limit as two rows, ``T x <= 1 - t0`` and
+    ``-T x <= 1 + t0`` (``G``'s first ``2 nu`` rows); here they are one row
+    ``-(1 + t0) <= T x <= 1 - t0``. Same feasible set, 32 rows fewer: the ADMM's iteration
+    matrix (rows squared) shrinks from 122^2 to 90^2 entries, the memory it reads each
+    iteration.
     """
     dtype = qp.Q.dtype
-    n = qp.Q.shape[0]
-    T = qp.G[:nu]
-    G_f = qp.G[2 * nu :].reshape(2 * N_CORNERS, 5, n)[:, :4].reshape(-1, n)
-    h_f = qp.h[2 * nu :].reshape(2 * N_CORNERS, 5)[:, :4].reshape(-1)
+    T, G_f = qp.G[:nu], qp.G[2 * nu :]
     C = jnp.concatenate([qp.A, T, G_f], 0)
-    lo = jnp.concatenate([qp.b, -qp.h[nu : 2 * nu], jnp.full(h_f.shape, -jnp.inf, dtype)])
-    hi = jnp.concatenate([qp.b, qp.h[:nu], h_f])
+    lo = jnp.concatenate([qp.b, -qp.h[nu : 2 * nu], jnp.full((G_f.shape[0],), -jnp.inf, dtype)])
+    hi = jnp.concatenate([qp.b, qp.h[:nu], qp.h[2 * nu :]])
     return qp.Q, qp.c, C, lo, hi
 
 

@@ -101,31 +101,22 @@ def test_wbc_admm_warm_matches_quadprog_on_the_standing_qp():
     with jax.numpy_rank_promotion("allow"):
         qp, _, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, mu)
         assert (qp.A.shape[0], qp.G.shape[0]) == (m, p)
-    # admm_form: the torque limits' one-sided pairs as one two-sided row each, the f_z >= 0
-    # rows dropped (the facets imply them for mu > 0). The same QP: quadprog (float64)
-    # solves the one-sided QP and the one-sided QP written back from admm_form alike.
+    # admm_form's two-sided torque rows: the same feasible set as build_qp's one-sided pairs
+    # (each row's violation is the larger of its pair's), so the same QP
     nu = idx.nu
     np.testing.assert_array_equal(qp.G[nu : 2 * nu], -qp.G[:nu])
-    fz_rows = np.asarray(qp.G[2 * nu :])[4::5]
-    assert np.all(fz_rows.min(1) == -1.0) and np.all((fz_rows != 0).sum(1) == 1)
-    Q, c, C, lo, hi = wbc.admm_form(qp, nu)
-    assert C.shape[0] == wbc.n_admm_rows(idx) == 82 and bool(jnp.all(lo[:m] == hi[:m]))
-    # where a corner's four facet rows hold, its f_z >= 0 row holds (random forces)
-    G_f = np.asarray(qp.G[2 * nu :], np.float64).reshape(8, 5, -1)
-    x = np.random.default_rng(0).normal(size=(20000, qp.Q.shape[0]))
-    rows = np.einsum("krn,sn->skr", G_f, x)  # (samples, corner, row); every h_f is 0
-    facets_hold = np.all(rows[..., :4] <= 0.0, axis=-1)
-    assert facets_hold.sum() > 100 and np.all(rows[..., 4][facets_hold] <= 0.0)
-    Cin, lo_in, hi_in = C[m:], lo[m:], hi[m:]
-    back = wbc.QP(Q, c, qp.A, qp.b, jnp.concatenate([Cin, -Cin[:nu]]),
-                  jnp.concatenate([hi_in, -lo_in[:nu]]))  # fmt: skip
-    np.testing.assert_allclose(wbc.solve_reference(back), wbc.solve_reference(qp), atol=1e-9)
-    with jax.numpy_rank_promotion("allow"):
+    _, _, C, lo, hi = wbc.admm_form(qp, nu)
+    assert C.shape[0] == wbc.n_admm_rows(idx) and bool(jnp.all(lo[:m] == hi[:m]))
+    for x in np.random.default_rng(0).normal(size=(16, qp.Q.shape[0])) * 20.0:
+        x = jnp.asarray(x, jnp.float32)
+        one_sided = jnp.max(qp.G @ x - qp.h)
+        two_sided = jnp.max(jnp.maximum(C[m:] @ x - hi[m:], lo[m:] - C[m:] @ x))
+        np.testing.assert_allclose(two_sided, one_sided, rtol=1e-6)
         first = wbc.solve(cfg, idx, meas, tgt, q_post, mu, wbc.cold_start(idx))
         res = first
         for _ in range(3):  # three more control steps of the same QP
             res = wbc.solve(cfg, idx, meas, tgt, q_post, mu, res.warm)
-    assert res.warm[0].shape == (wbc.n_admm_rows(idx),)
+    assert res.warm[0].shape == (wbc.n_admm_rows(idx),) == (m + p - idx.nu,)
     assert bool(res.finite)
     assert bool(res.converged) and int(res.iterations) == cfg.admm_iter
     qdd_ref = wbc.solve_reference(qp)[: idx.nv]

@@ -11,10 +11,12 @@ stage of the DMPC framework's loop is jitted alone over B identical-shape enviro
 * two parts of ``wbc.solve``, for the cost model of the QP: ``wbc.build_qp`` (the QP's
   matrices) and one batched Cholesky factorisation of the QP's size (the interior-point
   method runs two a iteration, plus triangular solves);
-* the QP alone by qpax and by the two candidates of ``experiments/qp_variants.py``;
+* the QP alone by qpax and by the null-space interior point of ``experiments/qp_variants.py``;
 * ``wbc.solve`` with ``solver="admm"`` (the library's ADMM, ``wbc.admm_iter`` iterations)
-  and the ADMM alone at 0 iterations (its factorisation, the iteration matrix and the
-  recovery of x: the setup), so that the loop's cost is the difference.
+  and the ADMM alone on the same form (``wbc.admm_form``) at 50 and at 0 iterations (its
+  factorisation, the iteration matrix and the recovery of x: the setup), so that the
+  loop's cost is the difference. Before 2026-12-16 afternoon the "candidate: ADMM" row
+  ran the one-sided form (122 rows, ``qp_variants.admm``).
 
 One planner period is ``substeps`` x (step + measure + QP) + one DMPC solve; the table gives
 each stage's share of it (the two parts: their share of the same period), with XLA's FLOP
@@ -36,8 +38,8 @@ import qp_variants
 import qpax
 from mujoco import mjx
 
+from jaxdmpc import admmqp, wbc
 from jaxdmpc import dual_decomposition as dd
-from jaxdmpc import wbc
 from jaxdmpc.benchmarks import roofline
 from jaxdmpc.benchmarks.states import PUSHES, standing_wbc_inputs, walking_problem
 from jaxdmpc.problem import DMPCConfig
@@ -88,11 +90,11 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     def ip_fn(qp):
         return qp_variants.nullspace_ip(*qp, iters=wcfg.max_iter).x
 
-    def admm_fn(qp):
-        return qp_variants.admm(*qp, iters=50)[0]
+    def admm_fn(qp):  # the library's form, as wbc.solve with solver="admm" runs it
+        return admmqp.solve_box(*wbc.admm_form(qp, robot.idx.nu), iters=50).x
 
     def admm_setup_fn(qp):
-        return qp_variants.admm(*qp, iters=0)[0]
+        return admmqp.solve_box(*wbc.admm_form(qp, robot.idx.nu), iters=0).x
 
     qp0 = build_fn(meas0)
     n_qp = qp0.Q.shape[0]
@@ -107,9 +109,9 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         f"cholesky {n_qp}x{n_qp}": (chol_fn, H0),
         "qpax.solve_qp (the QP alone)": (qpax_fn, qp0),
         "candidate: null-space interior point": (ip_fn, qp0),
-        "candidate: ADMM, 50 iterations": (admm_fn, qp0),
+        "ADMM alone (wbc.admm_form, 90 rows), 50 iterations": (admm_fn, qp0),
         f"wbc.solve, solver=admm ({acfg.admm_iter} iterations, cold)": (admm_qp_fn, meas0),
-        "ADMM, 0 iterations (setup and recovery of x)": (admm_setup_fn, qp0),
+        "ADMM alone, 0 iterations (setup and recovery of x)": (admm_setup_fn, qp0),
     }
     in_period = ("mjx.step", "measure", "wbc.solve", "dd.solve")
     rows = {}
@@ -145,7 +147,8 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         "batch": batch,
         "substeps": n_sub,
         "stages": rows,
-        "share": {k: per[k] / total for k in per},  # the last two: parts of wbc.solve
+        # shares of the default period; the parts and the QP solvers' rows are not summed
+        "share": {k: per[k] / total for k in per},
         "stage_sum_steps_per_s": steps_per_s,
         "stage_sum_steps_per_s_admm": admm_steps_per_s,
         "date": time.strftime("%Y-%m-%d"),

@@ -1,20 +1,17 @@
 r"""ADMM QP solver for the whole-body QP: one factorisation per QP, warm-startable.
 
-Solves the QP of :class:`jaxdmpc.wbc.QP`,
-
-.. math::
-
-    \min_x \tfrac12 x^\top Q x + c^\top x \quad\text{s.t.}\quad Ax = b,\; Gx \le h,
-
-written as :math:`l \le Cx \le u` with :math:`C = [A; G]`, by the ADMM of OSQP (Stellato et
+Solves :math:`\min_x \tfrac12 x^\top Q x + c^\top x` subject to :math:`l \le Cx \le u`
+(:func:`solve_box`; rows with :math:`l_i = u_i` are equalities), or the QP of
+:class:`jaxdmpc.wbc.QP`, :math:`Ax = b,\; Gx \le h`, written so with :math:`C = [A; G]`
+(:func:`solve_qp`), by the ADMM of OSQP (Stellato et
 al. 2020, Algorithm 1) with :math:`\sigma = 0` (:math:`Q` is positive definite on the whole
 space here: the whole-body QP regularises every variable), step :math:`\rho` per row
 (``EQ_SCALE`` times larger on equality rows, OSQP's rule) and over-relaxation
 :math:`\alpha`. Since :math:`\rho` is fixed, the KKT matrix :math:`Q + C^\top R C` is
 factored once per QP, and each iteration is the matrix-vector product
-:math:`z \mapsto C K^{-1} C^\top w` (precomputed as one :math:`(m+p)^2` matrix) and a clip:
-no factorisation inside the loop, which the interior point of :mod:`jaxdmpc.ipqp` needs at
-every iteration.
+:math:`z \mapsto C K^{-1} C^\top w` (precomputed as one square matrix, a row and a column
+per row of :math:`C`) and a clip: no factorisation inside the loop, which the interior
+point of :mod:`jaxdmpc.ipqp` needs at every iteration.
 
 Why beside the interior point. On an H100 the whole-body QP is three quarters of a closed-loop
 period and a batched 56-row Cholesky per interior-point iteration is its cost (BENCHMARKS.md,
@@ -26,8 +23,9 @@ iterations reach the closed-loop tests' tolerance on walking QPs
 relative, corner forces within 6.5e-3 F0, inequalities violated by at most 3.0e-4; the
 equalities hold to the penalty's 1e-3). ``WBCConfig(solver="admm")``; not the default.
 The whole-body QP reaches :func:`solve_box` through :func:`jaxdmpc.wbc.admm_form`, which
-writes each torque limit as one two-sided row: each iteration reads the
-:math:`(m+p)^2` iteration matrix, the loop's memory traffic, so fewer rows are faster.
+writes each torque limit as one two-sided row (90 rows, where ``[A; G]`` has 122): each
+iteration reads the iteration matrix (rows squared entries), the loop's memory traffic, so
+fewer rows are faster.
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
 batched Cholesky is the deadlock of ``DESIGN.md``, as for the other solvers
@@ -48,9 +46,10 @@ EQ_SCALE = 1e3  # rho on equality rows relative to inequality rows (OSQP's choic
 
 
 class ADMMResult(NamedTuple):
-    """x: (n,) primal solution; z: (m + p,) constraint values C x projected on [l, u];
-    y: (m + p,) multipliers (equalities first); r_prim: () max |C x - z|; r_dual: ()
-    max |Q x + c + C^T y|. ``(z, y)`` is the warm start of the next solve."""
+    """x: (n,) primal solution; z: constraint values C x projected on [l, u], one per row of
+    C in C's order (:func:`solve_qp`: (m + p,), equalities first); y: the multipliers, alike;
+    r_prim: () max |C x - z|; r_dual: () max |Q x + c + C^T y|. ``(z, y)`` is the warm start
+    of the next solve."""
 
     x: jnp.ndarray
     z: jnp.ndarray

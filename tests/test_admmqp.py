@@ -77,7 +77,8 @@ def test_bench_rollout_names_an_admm_iteration_count():
     assert _wbc_config("admm:40") == wbc.WBCConfig(solver="admm", admm_iter=40)
     assert _wbc_config("nullspace") == wbc.WBCConfig(solver="nullspace")
     for bad, field in (("admm:x", "wbc_solvers"), ("ipqp:3", "wbc_solvers"),
-                       ("admm:0", "wbc.admm_iter"), ("foo", "wbc.solver")):  # fmt: skip
+                       ("admm:\u00b2", "wbc_solvers"), ("admm:0", "wbc.admm_iter"),
+                       ("foo", "wbc.solver")):  # fmt: skip
         with pytest.raises(ConfigError) as info:
             _wbc_config(bad)
         assert info.value.field == field
@@ -101,22 +102,27 @@ def test_wbc_admm_warm_matches_quadprog_on_the_standing_qp():
     with jax.numpy_rank_promotion("allow"):
         qp, _, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, mu)
         assert (qp.A.shape[0], qp.G.shape[0]) == (m, p)
-    # admm_form's two-sided torque rows: the same feasible set as build_qp's one-sided pairs
-    # (each row's violation is the larger of its pair's), so the same QP
+    # admm_form's rows: the equalities, then each torque limit's one-sided pair of build_qp
+    # (G's rows [:nu] and [nu:2nu], the second the negated first) as one two-sided row, then
+    # the pyramid rows unchanged: the same feasible set, so the same QP
     nu = idx.nu
     np.testing.assert_array_equal(qp.G[nu : 2 * nu], -qp.G[:nu])
-    _, _, C, lo, hi = wbc.admm_form(qp, nu)
-    assert C.shape[0] == wbc.n_admm_rows(idx) and bool(jnp.all(lo[:m] == hi[:m]))
-    for x in np.random.default_rng(0).normal(size=(16, qp.Q.shape[0])) * 20.0:
-        x = jnp.asarray(x, jnp.float32)
-        one_sided = jnp.max(qp.G @ x - qp.h)
-        two_sided = jnp.max(jnp.maximum(C[m:] @ x - hi[m:], lo[m:] - C[m:] @ x))
-        np.testing.assert_allclose(two_sided, one_sided, rtol=1e-6)
-        first = wbc.solve(cfg, idx, meas, tgt, q_post, mu, wbc.cold_start(idx))
-        res = first
-        for _ in range(3):  # three more control steps of the same QP
-            res = wbc.solve(cfg, idx, meas, tgt, q_post, mu, res.warm)
-    assert res.warm[0].shape == (wbc.n_admm_rows(idx),) == (m + p - idx.nu,)
+    Q, c, C, lo, hi = wbc.admm_form(qp, nu)
+    assert C.shape[0] == wbc.n_admm_rows(idx) == m + p - nu
+    np.testing.assert_array_equal(C, jnp.concatenate([qp.A, qp.G[:nu], qp.G[2 * nu :]]))
+    np.testing.assert_array_equal(lo[:m], qp.b)
+    np.testing.assert_array_equal(hi[:m], qp.b)
+    np.testing.assert_array_equal(lo[m : m + nu], -qp.h[nu : 2 * nu])
+    np.testing.assert_array_equal(hi[m : m + nu], qp.h[:nu])
+    assert bool(jnp.all(lo[m:m + nu] < hi[m:m + nu]))  # fmt: skip
+    np.testing.assert_array_equal(hi[m + nu :], qp.h[2 * nu :])
+    assert bool(jnp.all(lo[m + nu :] == -jnp.inf))
+    assert Q is qp.Q and c is qp.c
+    first = wbc.solve(cfg, idx, meas, tgt, q_post, mu, wbc.cold_start(idx))
+    res = first
+    for _ in range(3):  # three more control steps of the same QP
+        res = wbc.solve(cfg, idx, meas, tgt, q_post, mu, res.warm)
+    assert res.warm[0].shape == (wbc.n_admm_rows(idx),)
     assert bool(res.finite)
     assert bool(res.converged) and int(res.iterations) == cfg.admm_iter
     qdd_ref = wbc.solve_reference(qp)[: idx.nv]

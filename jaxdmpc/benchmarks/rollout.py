@@ -48,7 +48,7 @@ def run(
     ``wbc_solvers``: the whole-body QP solvers (``WBCConfig.solver``) to time, one closed-loop
     row each per batch size, all against the same plain-physics time of that batch;
     ``"admm:N"`` is ``solver="admm"`` with ``admm_iter=N``."""
-    # a bad name is a ConfigError on wbc.solver (or wbc.admm_iter), before any work
+    # a bad name is a ConfigError (on wbc_solvers, wbc.solver or wbc.admm_iter) before any work
     wcfgs = {name: _wbc_config(name) for name in wbc_solvers}
     sim = cl.SimConfig()
     dm = DMPCConfig()
@@ -176,8 +176,9 @@ def _wbc_config(name: str) -> wbc.WBCConfig:
     solver, sep, iters = name.partition(":")
     if not sep:
         return wbc.WBCConfig(solver=solver)
-    if solver != "admm" or not iters.isdigit():
-        raise ConfigError("wbc_solvers", name, "a solver name, or admm:N with N an integer")
+    allowed = f"one of {', '.join(map(repr, wbc.SOLVERS))}, or 'admm:N' with N a positive integer"
+    if solver != "admm" or not (iters.isascii() and iters.isdecimal()):
+        raise ConfigError("wbc_solvers", name, allowed)
     return wbc.WBCConfig(solver="admm", admm_iter=int(iters))
 
 

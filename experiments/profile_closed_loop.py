@@ -29,6 +29,7 @@ table, writes JSON (``--out``).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 
@@ -70,6 +71,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         return wbc.solve(wcfg, robot.idx, meas, tgt, q_post, jnp.asarray(0.5, f32)).tau
 
     acfg = wbc.WBCConfig(solver="admm")
+    admm_key = f"wbc.solve, solver=admm ({acfg.admm_iter} iterations, cold)"
 
     def admm_qp_fn(meas):
         return wbc.solve(acfg, robot.idx, meas, tgt, q_post, jnp.asarray(0.5, f32)).tau
@@ -90,11 +92,8 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     def ip_fn(qp):
         return qp_variants.nullspace_ip(*qp, iters=wcfg.max_iter).x
 
-    def admm_fn(qp):  # the library's form, as wbc.solve with solver="admm" runs it
-        return admmqp.solve_box(*wbc.admm_form(qp, robot.idx.nu), iters=50).x
-
-    def admm_setup_fn(qp):
-        return admmqp.solve_box(*wbc.admm_form(qp, robot.idx.nu), iters=0).x
+    def admm_alone(qp, iters):  # the library's form, as wbc.solve with solver="admm" runs it
+        return admmqp.solve_box(*wbc.admm_form(qp, robot.idx.nu), iters=iters).x
 
     qp0 = build_fn(meas0)
     n_qp = qp0.Q.shape[0]
@@ -109,9 +108,11 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         f"cholesky {n_qp}x{n_qp}": (chol_fn, H0),
         "qpax.solve_qp (the QP alone)": (qpax_fn, qp0),
         "candidate: null-space interior point": (ip_fn, qp0),
-        "ADMM alone (wbc.admm_form, 90 rows), 50 iterations": (admm_fn, qp0),
-        f"wbc.solve, solver=admm ({acfg.admm_iter} iterations, cold)": (admm_qp_fn, meas0),
-        "ADMM alone, 0 iterations (setup and recovery of x)": (admm_setup_fn, qp0),
+        "ADMM alone (wbc.admm_form, 90 rows), 50 iterations": (
+            functools.partial(admm_alone, iters=50), qp0),
+        admm_key: (admm_qp_fn, meas0),
+        "ADMM alone, 0 iterations (setup and recovery of x)": (
+            functools.partial(admm_alone, iters=0), qp0),
     }
     in_period = ("mjx.step", "measure", "wbc.solve", "dd.solve")
     rows = {}
@@ -137,7 +138,6 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         )
     steps_per_s = batch * n_sub / total
     print(f"\nstage sum: {steps_per_s:.4g} closed-loop steps/s (no scan, no host work)")
-    admm_key = f"wbc.solve, solver=admm ({acfg.admm_iter} iterations, cold)"
     total_admm = total - per["wbc.solve"] + per[admm_key]
     admm_steps_per_s = batch * n_sub / total_admm
     print(f"stage sum with the ADMM QP: {admm_steps_per_s:.4g} closed-loop steps/s")

@@ -58,9 +58,10 @@ class ADMMResult(NamedTuple):
     r_dual: jnp.ndarray
 
 
-def cold_start(m: int, p: int, dtype=jnp.float32):
+def cold_start(m: int, p: int = 0, dtype=jnp.float32):
     """The ``warm`` argument equivalent to no warm start: zero constraint values and
-    multipliers, shape (m + p,) each."""
+    multipliers, shape (m + p,) each (:func:`solve_qp`'s m equality and p inequality rows;
+    for :func:`solve_box`, m its rows of C)."""
     return jnp.zeros((m + p,), dtype), jnp.zeros((m + p,), dtype)
 
 
@@ -79,7 +80,7 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
     a = -jsl.cho_solve(Lk, c)  # K^-1 (-c)
     M = C @ P
     ca = C @ a
-    z, y = (jnp.zeros((nc,), dtype), jnp.zeros((nc,), dtype)) if warm is None else warm
+    z, y = cold_start(nc, dtype=dtype) if warm is None else warm
 
     def body(_, st):
         z, y, wbar = st

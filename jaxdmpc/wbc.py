@@ -244,8 +244,7 @@ def admm_form(qp: QP, nu: int):
 def cold_start(idx: RobotIndex, dtype=jnp.float32):
     """The warm start of a first ``solver="admm"`` solve (zeros, one entry per row of
     :func:`admm_form`)."""
-    n = n_admm_rows(idx)
-    return jnp.zeros((n,), dtype), jnp.zeros((n,), dtype)
+    return admmqp.cold_start(n_admm_rows(idx), dtype=dtype)
 
 
 def _skew(v):

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: rollout rollout_ns rollout_admm rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: warp_install rollout_warp rollout rollout_ns rollout_admm rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -23,6 +23,16 @@ for step in "$@"; do
   case $name in
     rollout) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 --wbc-solvers qpax nullspace \
                --repeats 2 --out "$OUT/bench_rollout_gpu.json" ;;
+    warp_install) # warp-lang (mujoco-mjx[warp]'s pin, 149 MB) is over one call's 64 MiB: its
+               # warp.so comes xz-split in two pieces, ../.wa/ (carried by an earlier call on
+               # this warm machine, kept there as an ignored path) and ../.wb/ (with the rest)
+               cat ../.wa/wso.* ../.wb/wso.* | xz -d > /tmp/warp.so \
+               && echo "$(cut -d' ' -f1 ../.wb/warp.so.sha256)  /tmp/warp.so" | sha256sum -c \
+               && tar -C /tmp/site -xJf ../.wb/warp_pkg.tar.xz && mkdir -p /tmp/site/warp/bin \
+               && mv /tmp/warp.so /tmp/site/warp/bin/ && python3 -c "import warp; warp.init()" ;;
+    rollout_warp) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 \
+               --wbc-solvers nullspace --physics-impls jax warp --repeats 2 \
+               --out "$OUT/bench_rollout_gpu_warp.json" ;;
     rollout_ns) timeout "$limit" $J bench rollout --batch-sizes 1024 8192 --duration 0.1 \
                --wbc-solvers nullspace --repeats 2 --out "$OUT/bench_rollout_gpu_nullspace.json" ;;
     rollout_admm) timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \

@@ -81,6 +81,7 @@ def _cmd_bench(args) -> int:
             repeats=min(args.repeats, 5),
             out=args.out or "bench_rollout.json",
             wbc_solvers=tuple(args.wbc_solvers),
+            physics_impls=tuple(args.physics_impls),
         )
         return 0
     from .benchmarks import solver
@@ -201,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--wbc-solvers", nargs="+", default=["nullspace"], metavar="SOLVER",
                    help="rollout: whole-body QP solvers to time (wbc.solver: qpax, "
                    "nullspace, admm; admm:N for N ADMM iterations)")  # fmt: skip
+    b.add_argument("--physics-impls", nargs="+", default=["jax"], metavar="IMPL",
+                   help="rollout: MJX implementations of plain physics (jax, the closed "
+                   "loop's and the ratio's; warp: MuJoCo Warp, needs jaxdmpc[warp])")  # fmt: skip
     b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
     b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     b.add_argument(

@@ -34,6 +34,8 @@ from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
 
+PHYSICS_IMPLS = ("jax", "warp")
+
 
 def run(
     batch_sizes=(1, 4),
@@ -42,14 +44,21 @@ def run(
     repeats: int = 2,
     out: str | None = None,
     wbc_solvers=("nullspace",),
+    physics_impls=("jax",),
 ) -> dict:
     """Run the benchmark; return (and write to ``out``) the table as a dict.
 
     ``wbc_solvers``: the whole-body QP solvers (``WBCConfig.solver``) to time, one closed-loop
     row each per batch size, all against the same plain-physics time of that batch;
-    ``"admm:N"`` is ``solver="admm"`` with ``admm_iter=N``."""
+    ``"admm:N"`` is ``solver="admm"`` with ``admm_iter=N``.
+
+    ``physics_impls``: MJX implementations of the plain-physics rows. ``"jax"`` (always run:
+    the closed loop's own implementation, the reference of its ratio) and ``"warp"`` (MuJoCo
+    Warp through MJX, :mod:`jaxdmpc.sim.warp_physics`): the same model, start, controls and
+    steps, timed in the same process; its final ``qpos`` is compared with the JAX one's."""
     # a bad name is a ConfigError (on wbc_solvers, wbc.solver or wbc.admm_iter) before any work
     wcfgs = {name: _wbc_config(name) for name in wbc_solvers}
+    impls = _physics_impls(physics_impls)
     sim = cl.SimConfig()
     dm = DMPCConfig()
     z_c = 0.53
@@ -107,6 +116,7 @@ def run(
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "ceilings": ceil,
         "rows": rows,
+        "physics_impls": [],
         "date": time.strftime("%Y-%m-%d"),
     }
     for B in batch_sizes:
@@ -114,7 +124,22 @@ def run(
         batch = jax.tree.map(lambda x, B=B: jnp.broadcast_to(x, (B,) + x.shape), sched)
         batch = batch._replace(push=amp[:, None, None] * jnp.asarray([0.0, 1.0, 0.0])[None, None])
         qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
-        t_ph, c_ph, cost_ph = roofline.compile_and_time(cl.rollout_batch(plain), (qpos,), repeats)
+        plain_c, c_ph = roofline.compile_only(cl.rollout_batch(plain), (qpos,))
+        t_ph = roofline.best_time(plain_c, (qpos,), repeats)
+        others = {}
+        if "warp" in impls:
+            others["warp"] = _warp_row(robot, hold, T, qpos, plain_c(qpos), repeats)
+            result["physics_impls"].append({"batch": B, **others["warp"]})
+            _write(result, out)
+            w = others["warp"]
+            print(
+                f"B={B:6d}  plain physics, MJX warp {w['physics_steps_per_s']:10.1f} steps/s "
+                f"({w['physics_steps_per_s'] * t_ph / (B * T):.2f}x MJX jax's "
+                f"{B * T / t_ph:.1f}; compile {w['compile_s']:.0f} s + first call "
+                f"{w['first_call_s']:.0f} s; final qpos max |warp - jax| "
+                f"{w['max_abs_qpos_diff_vs_jax']:.1e})",
+                flush=True,
+            )
         # XLA's count of ONE physics step (no scan around it; the constraint solver's loop
         # body counted once), per environment.
         step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()
@@ -169,6 +194,45 @@ def run(
             )
     _write(result, out)
     return result
+
+
+def _physics_impls(names) -> tuple[str, ...]:
+    """The asked-for MJX implementations, checked (ConfigError) before any work."""
+    from ..sim import warp_physics
+
+    for name in names:
+        if name not in PHYSICS_IMPLS:
+            raise ConfigError("physics_impls", name, f"one of {', '.join(PHYSICS_IMPLS)}")
+    if "warp" in names:
+        warp_physics.require()
+    return tuple(names)
+
+
+def _warp_row(robot, hold, T: int, qpos, qpos_jax, repeats: int) -> dict:
+    """Plain physics on MJX's Warp implementation: steps/s, and its final qpos against the
+    JAX implementation's (``qpos_jax``) for the same start and controls."""
+    import numpy as np
+
+    from ..sim import warp_physics
+
+    B = int(qpos.shape[0])
+    fn = warp_physics.held_rollout(robot.model, robot.qpos0, hold, T)
+    compiled, t_compile = roofline.compile_only(fn, (qpos,))
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(compiled(qpos))  # Warp builds its kernels at the first call
+    t_first = time.perf_counter() - t0
+    t = roofline.best_time(compiled, (qpos,), repeats)
+    diff = np.abs(np.asarray(out, np.float64) - np.asarray(qpos_jax, np.float64))
+    return {
+        "impl": "warp",
+        "steps": T,
+        "physics_steps_per_s": B * T / t,
+        "physics_s": t,
+        "compile_s": t_compile,
+        "first_call_s": t_first,
+        "max_abs_qpos_diff_vs_jax": float(np.max(diff)),
+        "finite": bool(np.all(np.isfinite(np.asarray(out)))),
+    }
 
 
 def _wbc_config(name: str) -> wbc.WBCConfig:

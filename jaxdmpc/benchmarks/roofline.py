@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _best_time(f, args, repeats: int) -> float:
+def best_time(f, args, repeats: int) -> float:
+    """Best of ``repeats`` timed calls of ``f(*args)`` after one untimed warm-up call."""
     jax.block_until_ready(f(*args))
     best = np.inf
     for _ in range(repeats):
@@ -38,10 +39,15 @@ def _best_time(f, args, repeats: int) -> float:
 def compile_and_time(fn, args, repeats: int):
     """jit-compile ``fn`` for ``args``, then time it (best of ``repeats`` after a warm-up).
     Returns (seconds, compile seconds, :func:`xla_cost` of the compiled program)."""
+    compiled, t_compile = compile_only(fn, args)
+    return best_time(compiled, args, repeats), t_compile, xla_cost(compiled)
+
+
+def compile_only(fn, args):
+    """``(compiled, seconds)``: ``jax.jit(fn)`` lowered and compiled for ``args``."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
-    t_compile = time.perf_counter() - t0
-    return _best_time(compiled, args, repeats), t_compile, xla_cost(compiled)
+    return compiled, time.perf_counter() - t0
 
 
 def ceilings(repeats: int = 10) -> dict:
@@ -54,11 +60,11 @@ def ceilings(repeats: int = 10) -> dict:
     key = jax.random.PRNGKey(0)
     x = jax.random.uniform(key, (n_copy,), jnp.float32)
     scale = jax.jit(lambda v: v * jnp.float32(1.000001))  # one read, one write per element
-    t_copy = _best_time(scale, (x,), repeats)
+    t_copy = best_time(scale, (x,), repeats)
     a = jax.random.normal(key, (n_mm, n_mm), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(1), (n_mm, n_mm), jnp.float32)
     mm = jax.jit(lambda p, q: jnp.matmul(p, q, precision=jax.lax.Precision.HIGHEST))
-    t_mm = _best_time(mm, (a, b), max(3, repeats // 2))
+    t_mm = best_time(mm, (a, b), max(3, repeats // 2))
     dev = jax.devices()[0]
     return {
         "device": getattr(dev, "device_kind", str(dev)),

@@ -126,18 +126,16 @@ def run(
         qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
         plain_c, c_ph = roofline.compile_only(cl.rollout_batch(plain), (qpos,))
         t_ph = roofline.best_time(plain_c, (qpos,), repeats)
-        others = {}
-        if "warp" in impls:
-            others["warp"] = _warp_row(robot, hold, T, qpos, plain_c(qpos), repeats)
-            result["physics_impls"].append({"batch": B, **others["warp"]})
+        if "warp" in impls:  # (not ``w``: the closed loop's closures read the weights ``w``)
+            wr = _warp_row(robot, hold, T, qpos, plain_c(qpos), repeats)
+            result["physics_impls"].append({"batch": B, **wr})
             _write(result, out)
-            w = others["warp"]
             print(
-                f"B={B:6d}  plain physics, MJX warp {w['physics_steps_per_s']:10.1f} steps/s "
-                f"({w['physics_steps_per_s'] * t_ph / (B * T):.2f}x MJX jax's "
-                f"{B * T / t_ph:.1f}; compile {w['compile_s']:.0f} s + first call "
-                f"{w['first_call_s']:.0f} s; final qpos max |warp - jax| "
-                f"{w['max_abs_qpos_diff_vs_jax']:.1e})",
+                f"B={B:6d}  plain physics, MJX warp {wr['physics_steps_per_s']:10.1f} steps/s "
+                f"({wr['physics_steps_per_s'] * t_ph / (B * T):.2f}x MJX jax's "
+                f"{B * T / t_ph:.1f}; compile {wr['compile_s']:.0f} s + first call "
+                f"{wr['first_call_s']:.0f} s; final qpos max |warp - jax| "
+                f"{wr['max_abs_qpos_diff_vs_jax']:.1e})",
                 flush=True,
             )
         # XLA's count of ONE physics step (no scan around it; the constraint solver's loop

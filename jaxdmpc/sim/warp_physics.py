@@ -56,20 +56,27 @@ def put(model: mujoco.MjModel, qpos: np.ndarray):
     return m, d
 
 
-def held_rollout(model: mujoco.MjModel, qpos0: np.ndarray, ctrl: np.ndarray, n_steps: int):
-    """``qpos (B, nq) -> qpos (B, nq)`` after ``n_steps`` Warp ``mjx.step`` calls with ``ctrl``
-    held, each environment started at its own ``qpos`` (other state: ``qpos0``'s forward).
-    Pure and jit-able; the batch is one ``vmap``."""
+def rollout(model: mujoco.MjModel, qpos0: np.ndarray, control, n_steps: int):
+    """``qpos (B, nq) -> qpos (B, nq)`` after ``n_steps`` Warp ``mjx.step`` calls, each with
+    ``ctrl = control(qpos, qvel)`` (jax-traceable, one environment's arrays), each environment
+    started at its own ``qpos`` at rest (other state: ``qpos0``'s forward). Pure and jit-able;
+    the batch is one ``vmap``."""
     from mujoco import mjx
 
     m, d0 = put(model, qpos0)
-    hold = jnp.asarray(ctrl, d0.ctrl.dtype)
 
     def one(qpos):
         def step(d, _):
-            return mjx.step(m, d.replace(ctrl=hold)), None
+            ctrl = jnp.asarray(control(d.qpos, d.qvel), d0.ctrl.dtype)
+            return mjx.step(m, d.replace(ctrl=ctrl)), None
 
         d, _ = jax.lax.scan(step, d0.replace(qpos=qpos), None, length=n_steps)
         return d.qpos
 
     return jax.vmap(one)
+
+
+def held_rollout(model: mujoco.MjModel, qpos0: np.ndarray, ctrl: np.ndarray, n_steps: int):
+    """:func:`rollout` with ``ctrl`` held (the plain-physics reference of the benchmark)."""
+    hold = jnp.asarray(ctrl, jnp.float32)
+    return rollout(model, qpos0, lambda qpos, qvel: hold, n_steps)

@@ -30,7 +30,7 @@ for step in "$@"; do
                && echo "$(cut -d' ' -f1 ../.wb/warp.so.sha256)  /tmp/warp.so" | sha256sum -c \
                && tar -C /tmp/site -xJf ../.wb/warp_pkg.tar.xz && mkdir -p /tmp/site/warp/bin \
                && mv /tmp/warp.so /tmp/site/warp/bin/ && python3 -c "import warp; warp.init()" ;;
-    rollout_warp) timeout "$limit" $J bench rollout --batch-sizes 8192 1024 --duration 0.1 \
+    rollout_warp) timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
                --wbc-solvers nullspace --physics-impls jax warp --repeats 2 \
                --out "$OUT/bench_rollout_gpu_warp.json" ;;
     rollout_ns) timeout "$limit" $J bench rollout --batch-sizes 1024 8192 --duration 0.1 \

@@ -34,6 +34,10 @@ WARP_QPOS_ATOL = 1e-5
 # trajectory must differ from the first's by far more than the tolerance, so a batch rule that
 # mixed the worlds up would fail.
 OFFSET = np.array([0.01, 0.0, 0.02])
+# Warp against the JAX implementation: Warp is within 3e-7 of C (above), so their difference
+# is the JAX implementation's own error against C, which test_icub_model.py bounds by 1e-4
+# (MJX_QPOS_ATOL; measured 1e-5 at 200 steps). Measured here: 5.8e-6 after 10 steps.
+JAX_WARP_QPOS_ATOL = 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +86,35 @@ def test_bench_refuses_unknown_physics_impl():
     with pytest.raises(ConfigError, match="physics_impls.*'mjwarp'.*jax, warp"):
         _physics_impls(("jax", "mjwarp"))
     assert _physics_impls(("jax", "warp")) == ("jax", "warp")
+
+
+@needs_warp
+@pytest.mark.timeout(600)
+def test_bench_warp_row_times_the_same_physics_as_the_jax_row():
+    """The benchmark's Warp row against the JAX implementation's held-control rollout (the
+    ratio's reference), 10 steps from the standing start: the same physics to float32 noise
+    (before the held robot's collapse turns chaotic, ~25 steps)."""
+    from mujoco import mjx
+
+    from jaxdmpc.benchmarks.rollout import _warp_row
+    from jaxdmpc.sim import closed_loop as cl
+
+    robot = cl.make_robot(cl.SimConfig(), 0.53)
+    hold = jnp.zeros((robot.model.nu,), jnp.float32)
+    d0 = cl.initial_data(robot)
+    n = 10
+
+    def jax_plain(qpos):
+        def step(d, _):
+            with jax.numpy_rank_promotion("allow"):
+                return mjx.step(robot.mjx_model, d.replace(ctrl=hold)), None
+
+        return jax.lax.scan(step, d0.replace(qpos=qpos), None, length=n)[0].qpos
+
+    qpos = jnp.stack([d0.qpos, d0.qpos.at[2].add(0.01)])
+    ref = jax.jit(jax.vmap(jax_plain))(qpos)
+    row = _warp_row(robot, hold, n, qpos, ref, repeats=1)
+    assert row["impl"] == "warp" and row["steps"] == n and row["finite"]
+    assert row["physics_steps_per_s"] > 0 and row["first_call_s"] >= 0
+    print(f"warp vs jax, {n} steps: {row['max_abs_qpos_diff_vs_jax']:.1e}")
+    assert row["max_abs_qpos_diff_vs_jax"] < JAX_WARP_QPOS_ATOL

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: warp_install rollout_warp rollout rollout_ns rollout_admm rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: warp_install rollout_warp solver_cb_pair rollout rollout_ns rollout_admm rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -45,6 +45,13 @@ for step in "$@"; do
     solver_cb) XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
                $J bench solver --no-ipopt --repeats 4 --methods dense --passes 12 \
                --batch-sizes 16384 65536 524288 --out "$OUT/bench_solver_gpu_cb.json" ;;
+    solver_cb_pair) # the DMPC at batch 524288 without, then with, while loops as CUDA-graph
+               # conditional nodes: the flag's effect as a ratio of one machine's two runs
+               timeout "$limit" $J bench solver --no-ipopt --repeats 3 --methods dense --passes 12 \
+               --batch-sizes 524288 --out "$OUT/bench_solver_gpu_nocb.json"
+               XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
+               $J bench solver --no-ipopt --repeats 3 --methods dense --passes 12 \
+               --batch-sizes 524288 --out "$OUT/bench_solver_gpu_cb1.json" ;;
     rollout1) timeout "$limit" $J bench rollout --batch-sizes 1 --duration 0.1 \
                --repeats 2 --out "$OUT/bench_rollout_gpu_b1.json" ;;
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \

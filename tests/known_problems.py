@@ -5,7 +5,26 @@ import numpy as np
 from jaxdmpc import wbc
 from jaxdmpc.benchmarks.states import PUSHES, walking_problem, walking_reference
 
-__all__ = ["PUSHES", "random_qp", "walking_problem", "walking_reference"]
+__all__ = [
+    "PD_KD",
+    "PD_KP",
+    "PUSHES",
+    "pd_hold",
+    "random_qp",
+    "walking_problem",
+    "walking_reference",
+]
+
+# PD gains that hold the iCub's standing pose in MJX (either implementation) and MuJoCo C.
+# kd is bounded by explicit Euler: kd * dt / M_ii < 2, and the lightest joint (neck yaw) has
+# M_ii ≈ 6.4e-3 kg m², so kd = 2 (kd dt / M_ii = 0.6); kp = 300 N m/rad keeps the robot up
+# for 3 s (kp = 100 lets it fall).
+PD_KP, PD_KD = 300.0, 2.0
+
+
+def pd_hold(qpos, qvel, qref):
+    """Joint torques of the PD law holding ``qref`` (free base: qpos[7:], qvel[6:])."""
+    return PD_KP * (qref - qpos[7:]) - PD_KD * qvel[6:]
 
 
 def random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:

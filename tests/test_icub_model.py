@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from known_problems import pd_hold
 from mujoco import mjx
 
 from jaxdmpc.errors import ConfigError
@@ -24,10 +25,6 @@ ICUB_MASS = 33.06  # kg, DESIGN.md (sum of the URDF link masses)
 MASS_RTOL = 0.01
 N_STEPS = 200  # 0.4 s at 2 ms
 BATCH = 2  # two μ per call: the one compiled shape
-# PD gains that hold the standing pose in both simulators. kd is bounded by explicit Euler:
-# kd * dt / M_ii < 2, and the lightest joint (neck yaw) has M_ii ≈ 6.4e-3 kg m², so kd = 2
-# (kd dt / M_ii = 0.6); kp = 300 N m/rad keeps the robot up for 3 s (kp = 100 lets it fall).
-KP, KD = 300.0, 2.0
 # MJX (float32) against MuJoCo C (float64), same options, same PD law, 200 steps: measured
 # max |Δqpos| = 1.0e-5 rad with this vmapped step (7.3e-6 unbatched; base position 4.8e-7 m),
 # growing to 3.9e-5 by step 400 as contact dynamics amplify round-off. 1e-4 is a ~10x margin
@@ -55,8 +52,7 @@ def mx(model: mujoco.MjModel) -> mjx.Model:
     return mjx.put_model(model)
 
 
-def _pd_ctrl(qpos, qvel, qref):
-    return KP * (qref - qpos[7:]) - KD * qvel[6:]
+_pd_ctrl = pd_hold  # the PD law of known_problems.py (its gains: there)
 
 
 def _pd_step(mx: mjx.Model, dx: mjx.Data, qref: jax.Array) -> mjx.Data:

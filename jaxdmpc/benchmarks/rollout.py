@@ -10,8 +10,10 @@ For each batch size B, in the same process and on the same device:
   ``lax.scan`` with the standing pose's torques held (no controller).
 
 Both batches go through :func:`jaxdmpc.sim.closed_loop.rollout_batch` (one ``vmap`` on an
-accelerator; one environment after another on the CPU, the deadlock guard). Each is compiled
-first (compile time reported apart), then timed over ``repeats`` calls; steps per second
+accelerator; one environment after another on the CPU, the deadlock guard). With
+``--physics-impls warp``, plain physics also runs on MJX's Warp implementation
+(:mod:`jaxdmpc.sim.warp_physics`, one ``vmap`` everywhere: Warp's batch is one call). Each
+is compiled first (compile time reported apart), then timed over ``repeats`` calls; steps per second
 count physics steps of all environments. XLA's cost analysis of each compiled program gives
 FLOPs and bytes accessed per environment-step.
 """
@@ -76,19 +78,10 @@ def run(
 
         return closed
 
-    from mujoco import mjx
-
     d0 = cl.initial_data(robot)
     hold = jnp.zeros((robot.model.nu,), jnp.float32)
-
-    @true_float32  # as in the closed loop: the same products on both sides of the ratio
-    def step(d):
-        with jax.numpy_rank_promotion("allow"):
-            return mjx.step(robot.mjx_model, d.replace(ctrl=hold))
-
-    def plain(qpos):
-        d, _ = jax.lax.scan(lambda d, _: (step(d), None), d0.replace(qpos=qpos), None, length=T)
-        return d.qpos
+    step = held_step(robot, hold)
+    plain = held_physics(robot, d0, hold, T)
 
     ceil = roofline.ceilings()
     print(
@@ -128,14 +121,16 @@ def run(
         t_ph = roofline.best_time(plain_c, (qpos,), repeats)
         if "warp" in impls:  # (not ``w``: the closed loop's closures read the weights ``w``)
             wr = _warp_row(robot, hold, T, qpos, plain_c(qpos), repeats)
+            wr["jax_physics_steps_per_s"] = B * T / t_ph
+            wr["ratio_over_jax"] = wr["physics_steps_per_s"] / wr["jax_physics_steps_per_s"]
             result["physics_impls"].append({"batch": B, **wr})
             _write(result, out)
             print(
                 f"B={B:6d}  plain physics, MJX warp {wr['physics_steps_per_s']:10.1f} steps/s "
-                f"({wr['physics_steps_per_s'] * t_ph / (B * T):.2f}x MJX jax's "
-                f"{B * T / t_ph:.1f}; compile {wr['compile_s']:.0f} s + first call "
-                f"{wr['first_call_s']:.0f} s; final qpos max |warp - jax| "
-                f"{wr['max_abs_qpos_diff_vs_jax']:.1e})",
+                f"({wr['ratio_over_jax']:.2f}x MJX jax's {wr['jax_physics_steps_per_s']:.1f}; "
+                f"compile {wr['compile_s']:.0f} s + first call {wr['first_call_s']:.0f} s; "
+                f"final qpos max |warp - jax| {wr['max_abs_qpos_diff_vs_jax']:.1e}; worlds "
+                f"that overflowed Warp's capacities {wr['overflowed_worlds']})",
                 flush=True,
             )
         # XLA's count of ONE physics step (no scan around it; the constraint solver's loop
@@ -214,10 +209,10 @@ def _warp_row(robot, hold, T: int, qpos, qpos_jax, repeats: int) -> dict:
     from ..sim import warp_physics
 
     B = int(qpos.shape[0])
-    fn = warp_physics.held_rollout(robot.model, robot.qpos0, hold, T)
+    fn = warp_physics.held_rollout(robot.model, robot.qpos0, hold, T, n_worlds=B)
     compiled, t_compile = roofline.compile_only(fn, (qpos,))
     t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(qpos))  # Warp builds its kernels at the first call
+    out, overflow = jax.block_until_ready(compiled(qpos))  # Warp builds its kernels here
     t_first = time.perf_counter() - t0
     t = roofline.best_time(compiled, (qpos,), repeats)
     diff = np.abs(np.asarray(out, np.float64) - np.asarray(qpos_jax, np.float64))
@@ -228,9 +223,40 @@ def _warp_row(robot, hold, T: int, qpos, qpos_jax, repeats: int) -> dict:
         "physics_s": t,
         "compile_s": t_compile,
         "first_call_s": t_first,
+        # after T held-torque steps the robots are collapsing (chaotic): a sanity check
         "max_abs_qpos_diff_vs_jax": float(np.max(diff)),
         "finite": bool(np.all(np.isfinite(np.asarray(out)))),
+        # worlds whose contacts or constraint rows overflowed (0 for a valid timing)
+        "overflowed_worlds": int(np.count_nonzero(np.asarray(overflow))),
+        "naconmax": warp_physics.CONTACTS_PER_WORLD * B,
     }
+
+
+def held_step(robot, hold):
+    """One ``mjx.step`` (JAX implementation) of ``robot`` with ``hold`` as the controls."""
+    from mujoco import mjx
+
+    @true_float32  # as in the closed loop: the same products on both sides of the ratio
+    def step(d):
+        with jax.numpy_rank_promotion("allow"):
+            return mjx.step(robot.mjx_model, d.replace(ctrl=hold))
+
+    return step
+
+
+def held_physics(robot, d0, hold, n_steps: int):
+    """``qpos -> qpos``: the plain-physics reference, ``n_steps`` JAX-implementation steps from
+    ``d0`` at ``qpos`` with ``hold`` held (one environment; batch with
+    :func:`jaxdmpc.sim.closed_loop.rollout_batch`)."""
+    step = held_step(robot, hold)
+
+    def plain(qpos):
+        d, _ = jax.lax.scan(
+            lambda d, _: (step(d), None), d0.replace(qpos=qpos), None, length=n_steps
+        )
+        return d.qpos
+
+    return plain
 
 
 def _wbc_config(name: str) -> wbc.WBCConfig:

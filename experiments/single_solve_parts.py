@@ -1,0 +1,53 @@
+"""Where a lone DMPC solve's time goes on the CPU: the default solve against variants that
+isolate parts of it (parallel line search, metric period 6, and ``max_iter=1``: first guess,
+one metric refresh, one iteration, torso stage, flags). The five states of ``jaxdmpc bench
+solver``, ``--rounds`` rounds interleaved (the VM's noise hits every variant alike), median.
+
+    python experiments/single_solve_parts.py [--rounds 30]
+"""
+
+import argparse
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from jaxdmpc import dual_decomposition as dd
+from jaxdmpc.benchmarks.states import PUSHES, walking_problem
+from jaxdmpc.problem import DMPCConfig
+
+
+def main(rounds: int) -> None:
+    base = DMPCConfig()
+    variants = {
+        "default": base,
+        "parallel line search": dataclasses.replace(base, line_search="parallel"),
+        "metric period 6": dataclasses.replace(base, metric_period=6),
+        "max_iter 1 (the fixed part)": dataclasses.replace(base, max_iter=1, metric_period=1),
+    }
+    solves = {k: jax.jit(lambda p, c=c: dd.solve(c, p)) for k, c in variants.items()}
+    problems = [walking_problem(base, PUSHES[n]) for n in PUSHES]
+    for f in solves.values():
+        for p in problems:
+            jax.block_until_ready(f(p))
+    times = {k: [] for k in solves}
+    for _ in range(rounds):
+        for k, f in solves.items():
+            for p in problems:
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(p))
+                times[k].append(time.perf_counter() - t0)
+    ref = np.median(times["default"])
+    print(f"| variant | median ms | vs default | iterations ({', '.join(PUSHES)}) |")
+    print("|---|---|---|---|")
+    for k, f in solves.items():
+        its = [int(f(p).iterations) for p in problems]
+        med = np.median(times[k])
+        print(f"| {k} | {1e3 * med:.3f} | {med / ref:.2f} | {its} |")
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=30)
+    main(ap.parse_args().rounds)

@@ -119,9 +119,10 @@ def run(
         qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
         plain_c, c_ph = roofline.compile_only(cl.rollout_batch(plain), (qpos,))
         t_ph = roofline.best_time(plain_c, (qpos,), repeats)
+        ph_rate = B * T / t_ph
         if "warp" in impls:  # (not ``w``: the closed loop's closures read the weights ``w``)
             wr = _warp_row(robot, hold, T, qpos, plain_c(qpos), repeats)
-            wr["jax_physics_steps_per_s"] = B * T / t_ph
+            wr["jax_physics_steps_per_s"] = ph_rate
             wr["ratio_over_jax"] = wr["physics_steps_per_s"] / wr["jax_physics_steps_per_s"]
             result["physics_impls"].append({"batch": B, **wr})
             _write(result, out)
@@ -138,7 +139,6 @@ def run(
         step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()
         step_cost = roofline.xla_cost(step_c)
         fl_step, by_step = step_cost["flops"] / B, step_cost["bytes"] / B
-        ph_rate = B * T / t_ph
         for solver, wcfg in wcfgs.items():
             fn = cl.rollout_batch(closed_with(wcfg))
             t_cl, c_cl, cost_cl = roofline.compile_and_time(fn, (batch,), repeats)
@@ -228,7 +228,7 @@ def _warp_row(robot, hold, T: int, qpos, qpos_jax, repeats: int) -> dict:
         "finite": bool(np.all(np.isfinite(np.asarray(out)))),
         # worlds whose contacts or constraint rows overflowed (0 for a valid timing)
         "overflowed_worlds": int(np.count_nonzero(np.asarray(overflow))),
-        "naconmax": warp_physics.CONTACTS_PER_WORLD * B,
+        "naconmax": warp_physics.naconmax(B),
     }
 
 

@@ -52,17 +52,17 @@ def require(field: str = "physics_impls") -> None:
         raise ConfigError(field, "warp", f"'jax', or 'warp' once {WARP_REQUIREMENT} is installed")
 
 
-def _overflow_types():
-    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
-
-    return OverflowType
+def naconmax(n_worlds: int) -> int:
+    """Contacts :func:`put` allocates for ``n_worlds`` worlds together."""
+    return CONTACTS_PER_WORLD * int(n_worlds)
 
 
 def serious_overflows() -> int:
     """Warp's overflow bits that change the physics: all but the solver's and the line
     search's iteration limits, which the iCub model's 4 Newton iterations reach by design (the
     JAX implementation stops there too)."""
-    ot = _overflow_types()
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType as ot
+
     return int(ot.ALL & ~(ot.ITERATIONS | ot.LS_ITERATIONS))
 
 
@@ -81,9 +81,7 @@ def put(model: mujoco.MjModel, qpos: np.ndarray, n_worlds: int = 1):
     m = mjx.put_model(model, impl="warp")
     m = m.tree_replace({"opt._impl.warn_overflow": serious_overflows()})
     njmax = ROWS_PER_CONTACT * CONTACTS_PER_WORLD + model.nv + 6 * model.neq
-    d = mjx.put_data(
-        model, data, impl="warp", naconmax=CONTACTS_PER_WORLD * int(n_worlds), njmax=njmax
-    )
+    d = mjx.put_data(model, data, impl="warp", naconmax=naconmax(n_worlds), njmax=njmax)
     return m, d
 
 

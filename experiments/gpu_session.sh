@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: warp_install rollout_warp solver_cb_pair rollout rollout_ns rollout_admm rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it in snap/ (git archive of HEAD)
 # after linking them there, e.g. cd snap && ln -sfn ../.whl .whl && ln -sfn ../.wa .wa &&
@@ -56,6 +56,9 @@ for step in "$@"; do
                XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
                $J bench solver --no-ipopt --repeats 3 --methods dense --passes 12 \
                --batch-sizes 524288 --out "$OUT/bench_solver_gpu_cb1.json" ;;
+    solver_bytes) # XLA's per-part counts of the DMPC iteration as the GPU compiles it
+               timeout "$limit" python3 experiments/solver_bytes.py --batch 65536 \
+               --out "$OUT/solver_bytes_gpu.json" ;;
     rollout1) timeout "$limit" $J bench rollout --batch-sizes 1 --duration 0.1 \
                --repeats 2 --out "$OUT/bench_rollout_gpu_b1.json" ;;
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \

@@ -35,6 +35,11 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _mm(v) -> str:
+    """A length in m as mm for the console; '-' where it was not measured (None)."""
+    return "     -" if v is None else f"{1000 * v:6.2f}"
+
+
 def _cmd_run(args) -> int:
     from . import comparison
     from .config import load_config
@@ -44,8 +49,8 @@ def _cmd_run(args) -> int:
     print(f"wrote {os.path.join(args.out, 'report.md')} and summary.json")
     for planner, m in summary["metrics"].items():
         print(
-            f"  {planner:12s} CoP RMS {1000 * m['cop_rms']:6.2f} mm  critical "
-            f"{1000 * m['cop_rms_critical']:6.2f} mm  max nu {m['nu_max']:.3f}  "
+            f"  {planner:12s} CoP RMS {_mm(m['cop_rms'])} mm  critical "
+            f"{_mm(m['cop_rms_critical'])} mm  max nu {m['nu_max']:.3f}  "
             f"CoM height range {1000 * m['com_height_range']:.1f} mm"
             + (f"  FELL at {m['fall_time']:.2f} s" if m.get("fallen") else "")
         )
@@ -119,7 +124,7 @@ def _cmd_sweep(args) -> int:
         return 0
     out = args.out or os.path.join("sweeps", sw.name)
     print(f"wrote {out}/results.csv, summary.json, report.md: {summary['rollouts']} rollouts, "
-          f"{summary['rollouts_per_s']:.3g} rollouts/s")  # fmt: skip
+          f"{summary['rollouts_per_s'] or 0:.3g} rollouts/s")  # fmt: skip
     if summary.get("mu_min"):
         for planner, d in summary["mu_min"].items():
             print(f"  mu_min {planner:12s} " + "  ".join(f"amp {a}: {v}" for a, v in d.items()))

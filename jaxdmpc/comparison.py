@@ -143,7 +143,9 @@ def write_outputs(cfg: Config, out_dir: str, summary: dict, report_fn) -> dict:
 
 
 def gain(a: float, b: float) -> str:
-    """Relative improvement of a over b, as '+35%'."""
+    """Relative improvement of a over b, as '+35%' ('n/a' where either was not measured)."""
+    if a is None or b is None:
+        return "n/a"
     return f"{100 * (1 - a / b):+.0f}%" if b > 0 else "n/a"
 
 

@@ -1,7 +1,9 @@
 r"""Figures of merit of a rollout (the paper's section V.B), computed with numpy on the host.
 
 * CoP tracking: RMS of ||p - p^r|| over the run, and the max and RMS inside the critical
-  windows [t_push, t_push + CRITICAL_WINDOW] after each push onset (Fig. 10-11).
+  windows [t_push, t_push + CRITICAL_WINDOW] after each push onset (Fig. 10-11); None (not
+  measured, NaN in a sweep's table) for a walk without a critical window: unpushed, or
+  fallen before the first push.
 * Required friction nu = F_t / F_n (Fig. 12): max and its time series; ``slip_time`` the time
   with nu above the true floor friction mu (the contact would slide).
 * CoM height range (Fig. 13).
@@ -59,10 +61,10 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
     m = {
         "cop_rms": float(np.sqrt(np.mean(err**2))),
         "cop_max": float(np.max(err)),
-        "cop_rms_critical": float(np.sqrt(np.mean(err[crit] ** 2))) if crit.any() else 0.0,
-        "cop_max_critical": float(np.max(err[crit])) if crit.any() else 0.0,
+        "cop_rms_critical": float(np.sqrt(np.mean(err[crit] ** 2))) if crit.any() else None,
+        "cop_max_critical": float(np.max(err[crit])) if crit.any() else None,
         "nu_max": float(np.max(nu)),
-        "nu_max_critical": float(np.max(nu[crit])) if crit.any() else 0.0,
+        "nu_max_critical": float(np.max(nu[crit])) if crit.any() else None,
         "slip_time": float(np.sum(nu > mu_true) * dt),
         "com_height_min": float(np.min(z)),
         "com_height_max": float(np.max(z)),
@@ -92,8 +94,10 @@ def closed_loop_metrics(
     Beyond :func:`rollout_metrics`' figures of merit: foot slip (distance travelled by each
     sole while it carries more than ``CONTACT_FORCE_MIN`` N, m), fall and survival time,
     whole-body QP health (non-converged and failed steps) and the stop flag. Metrics of a
-    walk that fell are computed over its survival span only, so that a fall does not show
-    up as a CoP "tracking error" of a robot lying on the floor.
+    walk that fell are computed over its survival span only (the controllers' health over
+    the planner calls and QP steps of that span too), so that a fall does not show up as a
+    CoP "tracking error" of a robot lying on the floor. CoP, nu and CoM-height figures
+    leave out the first 0.1 s, where the soles settle into the floor.
     """
     s = roll.steps
     T = s.cop.shape[0]
@@ -120,8 +124,12 @@ def closed_loop_metrics(
     slip = np.sum(np.linalg.norm(fv, axis=-1) * loaded, axis=0) * dt  # (2,)
     settle = tt >= 0.1  # the first 0.1 s: the soles settle into the floor
     plans = roll.plans
-    iters = np.asarray(plans.iterations)
-    flags = np.asarray(plans.flags)
+    # the planner's calls of the survival span (one a planner period, from t = 0)
+    J = np.asarray(plans.iterations).shape[0]
+    calls = slice(0, max(1, -(-max(n_alive, 1) * J // T)))
+    iters = np.asarray(plans.iterations)[calls]
+    flags = np.asarray(plans.flags)[calls]
+    zs = z[settle] if settle.any() else z
     finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
     crit_any = bool(crit.any())
     return {
@@ -129,24 +137,24 @@ def closed_loop_metrics(
         "fall_time": float(t[np.argmax(fallen)]) if fallen.any() else None,
         "survival_time": float(n_alive * dt),
         "stopped": bool(stopped.any()),
-        "cop_rms": float(np.sqrt(np.mean(err[settle] ** 2))) if settle.any() else 0.0,
-        "cop_max": float(np.max(err[settle])) if settle.any() else 0.0,
-        "cop_rms_critical": float(np.sqrt(np.mean(err[crit] ** 2))) if crit_any else 0.0,
-        "cop_max_critical": float(np.max(err[crit])) if crit_any else 0.0,
-        "nu_max": float(np.max(nu[settle])) if settle.any() else 0.0,
-        "nu_max_critical": float(np.max(nu[crit])) if crit_any else 0.0,
+        "cop_rms": float(np.sqrt(np.mean(err[settle] ** 2))) if settle.any() else None,
+        "cop_max": float(np.max(err[settle])) if settle.any() else None,
+        "cop_rms_critical": float(np.sqrt(np.mean(err[crit] ** 2))) if crit_any else None,
+        "cop_max_critical": float(np.max(err[crit])) if crit_any else None,
+        "nu_max": float(np.max(nu[settle])) if settle.any() else None,
+        "nu_max_critical": float(np.max(nu[crit])) if crit_any else None,
         "slip_time": float(np.sum(nu[settle] > mu_true) * dt),
         "foot_slip_left": float(slip[0]),
         "foot_slip_right": float(slip[1]),
-        "com_height_min": float(np.min(z)),
-        "com_height_max": float(np.max(z)),
-        "com_height_range": float(np.ptp(z[settle])) if settle.any() else 0.0,
+        "com_height_min": float(np.min(zs)),
+        "com_height_max": float(np.max(zs)),
+        "com_height_range": float(np.ptp(zs)),
         "com_height_nominal": float(com_height),
         "cop_outside_support_max": float(np.max(out)),
         "cop_outside_support_time": float(np.sum(out > 1e-3) * dt),
         "wbc_not_converged_steps": int(np.sum(~np.asarray(s.wbc_converged, bool)[span])),
-        "wbc_failed_steps": int(np.sum(np.asarray(s.wbc_failed, bool))),
-        "planner_failed_calls": int(np.sum(np.asarray(plans.failed, bool))),
+        "wbc_failed_steps": int(np.sum(np.asarray(s.wbc_failed, bool)[span])),
+        "planner_failed_calls": int(np.sum(np.asarray(plans.failed, bool)[calls])),
         "solver_iterations_mean": float(np.mean(iters)),
         "solver_iterations_max": int(np.max(iters)),
         "solver_not_converged_steps": int(np.sum(iters > 0) - np.sum(flags[:, 0])),

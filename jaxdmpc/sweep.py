@@ -17,14 +17,17 @@ A sweep file (TOML, ``configs/sweeps/``) has two tables::
 Axes (``AXES``): array axes are ``vmap``-ed inside one compiled rollout, the true floor
 friction ``mu``, the controller's estimate ``mu_hat``, ``push_amplitude`` (factor on every
 push), ``push_direction`` (deg, rotates every push's horizontal force), ``push_time`` (s,
-added to every push's start) and ``seed`` (draws of the random axes); static axes form groups
-that each compile once: ``planner`` and the horizons ``n_b``, ``n_s``, ``n_t`` (steps). The
+added to every push's start); static axes form groups that each compile once: ``planner``
+and the horizons ``n_b``, ``n_s``, ``n_t`` (steps; max(n_b, n_s) of every group must be the
+base's ``dmpc.n_preview``, the schedule's preview length, checked when the file is read). The
 grid is the Cartesian product of all axes; a random axis contributes its ``samples`` draws
-(``numpy.random.default_rng(run.seed)``).
+(``numpy.random.default_rng(run.seed)``: other draws come from another ``run.seed``, more
+from more ``samples``; the rollouts themselves are deterministic, so there is no seed axis).
 
 Execution (:func:`run_sweep`): per group, chunks of rollouts split over every local device
 (the same number of rollouts per device whatever the device count, each device running the
 same single-device program on its slice, so that results do not depend on the device count;
+a resumed sweep keeps the rollouts per device of its checkpoint;
 inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments one by one on
 the CPU). Under ``jax.distributed`` (several hosts, one process each) the chunk is split over
 the devices of every process, and the metrics are gathered (:class:`_Hosts`). After every
@@ -60,11 +63,14 @@ from .config import Config, dump_toml, load_config
 from .errors import ConfigError, JaxdmpcError
 from .metrics import closed_loop_metrics
 
-ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time", "seed")
+ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time")
 STATIC_AXES = ("planner", "n_b", "n_s", "n_t")
 AXES = STATIC_AXES + ARRAY_AXES
 PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 SLIP_LIMIT = 0.02  # m: a sole sliding more than this while loaded is a slip (unpushed: ~8 mm)
+# A rollout succeeds when it neither falls nor stops, no sole slips, every recorded signal is
+# finite, and no controller call failed (a planner that returned no plan, or a whole-body QP
+# replaced by its fallback, is not the framework under test holding the robot up).
 METRICS = (
     "fallen",
     "survival_time",
@@ -114,6 +120,12 @@ class Sweep:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
 
 
+def _number(field: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ConfigError(field, v, "a finite number")
+    return float(v)
+
+
 def _values(name: str, spec: Any, rng: np.random.Generator) -> tuple:
     field = f"axes.{name}"
     if isinstance(spec, list):
@@ -126,9 +138,9 @@ def _values(name: str, spec: Any, rng: np.random.Generator) -> tuple:
             if set(spec) != keys or spec["distribution"] != "uniform":
                 raise ConfigError(field, spec, "{distribution = 'uniform', low, high, samples}")
             n = spec["samples"]
-            if not (isinstance(n, int) and n >= 1):
+            if not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
                 raise ConfigError(f"{field}.samples", n, "an integer >= 1")
-            lo, hi = float(spec["low"]), float(spec["high"])
+            lo, hi = _number(f"{field}.low", spec["low"]), _number(f"{field}.high", spec["high"])
             if not hi >= lo:
                 raise ConfigError(f"{field}.high", hi, f">= low = {lo}")
             vals = tuple(float(v) for v in rng.uniform(lo, hi, n))
@@ -136,9 +148,10 @@ def _values(name: str, spec: Any, rng: np.random.Generator) -> tuple:
             if set(spec) != {"start", "stop", "num"}:
                 raise ConfigError(field, spec, "{start, stop, num} (a range) or a distribution")
             n = spec["num"]
-            if not (isinstance(n, int) and n >= 1):
+            if not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
                 raise ConfigError(f"{field}.num", n, "an integer >= 1 (an empty range)")
-            a, b = float(spec["start"]), float(spec["stop"])
+            a = _number(f"{field}.start", spec["start"])
+            b = _number(f"{field}.stop", spec["stop"])
             if n > 1 and not b > a:
                 raise ConfigError(f"{field}.stop", b, f"> start = {a} (an empty range)")
             vals = tuple(float(v) for v in np.linspace(a, b, n))
@@ -154,11 +167,9 @@ def _check_axis(name: str, vals: tuple, base: Config) -> tuple:
         if bad or len(set(vals)) != len(vals):
             raise ConfigError(field, list(vals), f"distinct names among {list(PLANNERS)}")
         return vals
-    if name in ("n_b", "n_s", "n_t", "seed"):
+    if name in ("n_b", "n_s", "n_t"):
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
             raise ConfigError(field, list(vals), "integers")
-        if name == "seed":
-            return vals
         N = base.dmpc.n_preview
         bad = [v for v in vals if not 1 <= v <= N]
         if bad:
@@ -173,7 +184,43 @@ def _check_axis(name: str, vals: tuple, base: Config) -> tuple:
         raise ConfigError(field, min(vals), "friction coefficients > 0")
     if name == "push_amplitude" and min(vals) < 0:
         raise ConfigError(field, min(vals), "amplitudes >= 0")
+    if name == "push_time" and base.scenario.pushes:
+        first = min(p.t for p in base.scenario.pushes)
+        duration = base.scenario.resolved_duration(base.walk)
+        last = max(p.t for p in base.scenario.pushes)
+        bad = [v for v in vals if first + v < 0 or last + v >= duration]
+        if bad:
+            raise ConfigError(
+                field,
+                bad[0],
+                f"shifts in [{-first:g}, {duration - last:g}) s, so that every push (starts "
+                f"{first:g} to {last:g} s) starts inside the run (0 to {duration:g} s)",
+            )
     return vals
+
+
+def _check_groups(axes: dict, base: Config) -> None:
+    """Every (n_b, n_s, n_t) group builds a valid DMPCConfig of the base's preview length."""
+    N = base.dmpc.n_preview
+    names = [k for k in ("n_b", "n_s", "n_t") if k in axes]
+    for combo in itertools.product(*(axes[k] for k in names)):
+        kw = dict(zip(names, combo, strict=True))
+        n_b, n_s = kw.get("n_b", base.dmpc.n_b), kw.get("n_s", base.dmpc.n_s)
+        if max(n_b, n_s) != N:
+            field = "axes.n_b" if "n_b" in kw else "axes.n_s"
+            raise ConfigError(
+                field,
+                kw.get("n_b", n_s) if field == "axes.n_b" else n_s,
+                f"horizons with max(n_b, n_s) = dmpc.n_preview = {N} in every group (group "
+                f"n_b = {n_b}, n_s = {n_s}; the schedule previews {N} steps: set "
+                f"dmpc.n_preview in sweep.set for another length)",
+            )
+        try:
+            dataclasses.replace(base.dmpc, **kw)
+        except ConfigError as e:
+            key = e.field.split(".")[-1]
+            field = f"axes.{key}" if key in kw else e.field
+            raise ConfigError(field, e.value, f"{e.allowed} (in the group {kw})") from e
 
 
 def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str = ".") -> Sweep:
@@ -190,6 +237,19 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
     for key in sw:
         if key not in allowed:
             raise ConfigError(f"sweep.{key}", sw[key], f"one of {sorted(allowed)}")
+    for key in ("name", "base"):
+        if key in sw and not isinstance(sw[key], str):
+            raise ConfigError(f"sweep.{key}", sw[key], "a string")
+    if "set" in sw and not (
+        isinstance(sw["set"], list) and all(isinstance(x, str) for x in sw["set"])
+    ):
+        raise ConfigError("sweep.set", sw["set"], "a list of 'key=value' strings")
+    if "planners" in sw and not (
+        isinstance(sw["planners"], list)
+        and sw["planners"]
+        and all(isinstance(x, str) for x in sw["planners"])
+    ):
+        raise ConfigError("sweep.planners", sw["planners"], f"a non-empty list among {PLANNERS}")
     base_path = sw.get("base", "")
     sets = list(sw.get("set", [])) + list(overrides)
     path = os.path.join(base_dir, base_path) if base_path else None
@@ -198,6 +258,13 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
     if not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 0):
         raise ConfigError("sweep.chunk", chunk, "an integer >= 0 (0: automatic)")
     raw_axes = dict(data.get("axes", {}))
+    if "seed" in raw_axes:
+        raise ConfigError(
+            "axes.seed",
+            raw_axes["seed"],
+            "no seed axis: the rollouts are deterministic, and random axes are drawn from "
+            "run.seed (set it with sweep.set = ['run.seed=N']; more draws: more samples)",
+        )
     if "planners" in sw and "planner" in raw_axes:
         raise ConfigError("sweep.planners", sw["planners"], "absent when axes.planner is given")
     raw_axes.setdefault("planner", sw.get("planners", list(base.run.planners)))
@@ -209,6 +276,7 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
     for name in raw_axes:
         if name not in AXES:
             raise ConfigError(f"axes.{name}", raw_axes[name], f"one of {list(AXES)}")
+    _check_groups(axes, base)
     name = sw.get("name", "sweep")
     canon = (
         dump_toml(base) + "\n# axes\n" + json.dumps(axes, sort_keys=True) + f"\n# chunk {chunk}\n"
@@ -494,13 +562,14 @@ def _restore(mgr, sw: Sweep, n_rows: int):
         raise SweepError(f"checkpoint {step} in {mgr.directory} has the wrong shapes: partial")
     if _digest(values) != meta.get("digest"):
         raise SweepError(f"checkpoint {step} in {mgr.directory} is corrupt (digest mismatch)")
-    return step, values, done
+    return step, values, done, meta
 
 
-def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray):
+def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray, extra=None):
     import orbax.checkpoint as ocp
 
     meta = {"hash": sw.hash, "text": sw.text, "digest": _digest(values), "step": step}
+    meta.update(extra or {})
     mgr.save(
         step,
         args=ocp.args.Composite(
@@ -544,22 +613,27 @@ def run_sweep(
     # out so that the last chunk of the largest group carries little padding. Each device
     # runs one single-device program on its slice (no SPMD partitioning), so the results do
     # not depend on the device count.
+    # The automatic size does not depend on the device count (the vmap width, and with it the
+    # compiled program and its rounding, would), and a resume keeps the checkpoint's.
     if sw.chunk:
         per_device = sw.chunk
     else:
         cap = auto_chunk(steps_of(sw.base))
-        n_chunks = -(-largest // (cap * n_dev))
-        per_device = -(-largest // (n_chunks * n_dev))
-    chunk = per_device * n_dev
+        per_device = -(-largest // -(-largest // cap))
     mgr = _checkpoint_manager(out_dir)
     values = np.full((n_rows, len(METRICS)), np.nan)
     done = np.zeros(n_rows, bool)
     step = 0
+    ledger = {"compute_s": 0.0, "computed": 0}  # over every call of this sweep
     ckpts = os.path.join(out_dir, "checkpoints")
     if mgr.latest_step() is not None:
         if not resume:
             raise SweepError(f"{ckpts} holds a checkpoint: pass --resume, or use a new --out")
-        step, values, done = _restore(mgr, sw, n_rows)
+        step, values, done, meta = _restore(mgr, sw, n_rows)
+        per_device = int(meta.get("per_device", per_device))
+        ledger = {k: meta.get(k, v) for k, v in ledger.items()}
+    chunk = per_device * n_dev
+    resumed_from = int(done.sum())
     base = sw.base
     robot = cl.make_robot(base.sim, base.scenario.com_height, base.scenario.mu)
     duration = base.scenario.resolved_duration(base.walk)
@@ -582,6 +656,7 @@ def run_sweep(
     )
     chunks_run = 0
     t_start = time.perf_counter()
+    t_chunk = t_start
     for _key, idxs in groups.items():
         todo = [idxs[k : k + chunk] for k in range(0, len(idxs), chunk)]
         todo = [c for c in todo if not done[c].all()]
@@ -612,12 +687,20 @@ def run_sweep(
                 values[i] = chunk_values[j]
                 done[i] = True
             step += 1
-            _save(mgr, step, sw, values, done)
+            now = time.perf_counter()
+            ledger["compute_s"] += now - t_chunk
+            ledger["computed"] += len(c)
+            _save(mgr, step, sw, values, done, {"per_device": per_device, **ledger})
+            t_chunk = time.perf_counter()
             bar.update(len(c))
             chunks_run += 1
             if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
                 bar.close()
-                return {"stopped_after_chunks": chunks_run, "done": int(done.sum())}
+                return {
+                    "stopped_after_chunks": chunks_run,
+                    "done": int(done.sum()),
+                    "resumed_from": resumed_from,
+                }
     bar.close()
     wall = time.perf_counter() - t_start
     table = results_table(rows, values)
@@ -627,10 +710,12 @@ def run_sweep(
     write_results(out_dir, table)
     from . import sweep_report
 
-    summary = sweep_report.summarise(sw, table, wall, n_dev, chunk)
+    summary = sweep_report.summarise(sw, table, wall, n_dev, chunk, ledger, resumed_from)
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
-    with open(os.path.join(out_dir, "sweep.toml"), "w") as f:
+    # What the checkpoints are tied to (the resolved base scenario, the axes' values, the
+    # chunk): a record of the run, not a sweep file to run again.
+    with open(os.path.join(out_dir, "sweep_canonical.txt"), "w") as f:
         f.write(sw.text)
     sweep_report.write_report(out_dir, summary, table)
     hosts.barrier("jaxdmpc_sweep_done")
@@ -642,13 +727,22 @@ def results_table(rows: list[dict], values: np.ndarray) -> list[dict]:
     for i, (r, v) in enumerate(zip(rows, values, strict=True)):
         row = {"index": i, **r}
         row.update({k: float(x) for k, x in zip(METRICS, v, strict=True)})
-        row["success"] = float(
-            row["fallen"] == 0
-            and row["stopped"] == 0
-            and max(row["foot_slip_left"], row["foot_slip_right"]) < SLIP_LIMIT
-        )
+        row["success"] = float(success(row))
         out.append(row)
     return out
+
+
+def success(row: dict) -> bool:
+    """See :data:`SLIP_LIMIT`'s note; a NaN metric (a rollout that blew up) is a failure."""
+    slips = (row["foot_slip_left"], row["foot_slip_right"])
+    return bool(
+        row["fallen"] == 0
+        and row["stopped"] == 0
+        and row["finite"] == 1
+        and row["planner_failed_calls"] == 0
+        and row["wbc_failed_steps"] == 0
+        and all(math.isfinite(x) and x < SLIP_LIMIT for x in slips)
+    )
 
 
 def write_results(out_dir: str, table: list[dict]) -> None:

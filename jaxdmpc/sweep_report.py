@@ -81,8 +81,15 @@ def mu_min(table, random_axes=()) -> dict:
 
 
 def _median(rows, key):
-    vals = [r[key] for r in rows if r.get(key) not in (None, "")]
+    """Median of ``key`` over the rows that have it (NaN: not measured, e.g. a critical-window
+    metric of a walk without a push), None if none has."""
+    vals = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+    vals = [v for v in vals if np.isfinite(v)]
     return float(np.median(vals)) if vals else None
+
+
+def _mean(rows, pred) -> float:
+    return float(np.mean([bool(pred(r)) for r in rows])) if rows else float("nan")
 
 
 def _axis_text(name, values, max_levels: int = MAX_LEVELS) -> str:
@@ -92,15 +99,30 @@ def _axis_text(name, values, max_levels: int = MAX_LEVELS) -> str:
 
 
 def per_planner(table) -> dict:
-    """{planner: success and fall rates, medians of max nu, critical CoP RMS, WBC health}."""
+    """{planner: success, fall, stop and controller-failure rates, medians of max nu and of the
+    critical CoP RMS, WBC health}.
+
+    The critical CoP RMS median is over the walks that did not fall and have a critical window
+    (a pushed walk); max nu's over every walk (each measured over its survival span)."""
     per = {}
     for (planner,), rows in _by(table, "planner").items():
+        standing = [r for r in rows if r["fallen"] == 0]
         per[str(planner)] = {
             "rollouts": len(rows),
-            "success_rate": float(np.mean([r["success"] for r in rows])),
-            "fall_rate": float(np.mean([r["fallen"] for r in rows])),
-            "nu_max_median": float(np.median([r["nu_max"] for r in rows])),
-            "cop_rms_critical_median": float(np.median([r["cop_rms_critical"] for r in rows])),
+            "success_rate": _mean(rows, lambda r: r["success"] > 0.5),
+            "fall_rate": _mean(rows, lambda r: r["fallen"] > 0.5),
+            "stop_rate": _mean(rows, lambda r: r.get("stopped", 0) > 0.5),
+            # a planner call that returned no plan, a QP replaced by its fallback, a NaN
+            "controller_failure_rate": _mean(
+                rows,
+                lambda r: (
+                    r.get("planner_failed_calls", 0) > 0
+                    or r.get("wbc_failed_steps", 0) > 0
+                    or r.get("finite", 1) != 1
+                ),
+            ),
+            "nu_max_median": _median(rows, "nu_max"),
+            "cop_rms_critical_median": _median(standing, "cop_rms_critical"),
             # the whole-body QP's health: on a sound setup a walk that succeeds has none
             # (a float32 product on TF32 made them thousands, jaxdmpc.linalg.true_float32)
             "wbc_not_converged_steps_median": _median(rows, "wbc_not_converged_steps"),
@@ -109,18 +131,25 @@ def per_planner(table) -> dict:
     return per
 
 
-def summarise(sw, table, wall: float, n_dev: int, chunk: int) -> dict:
+def summarise(sw, table, wall: float, n_dev: int, chunk: int, ledger=None, resumed_from=0) -> dict:
+    """``wall``: this call's time; ``ledger``: {"compute_s", "computed"} over every call of the
+    sweep (a resumed sweep adds to its checkpoint's), from which the throughput is taken."""
     import jax
 
     n = len(table)
     per = per_planner(table)
+    ledger = ledger or {"compute_s": wall, "computed": n}
+    comp_s, computed = float(ledger["compute_s"]), int(ledger["computed"])
     return {
         "name": sw.name,
         "hash": sw.hash,
         "rollouts": n,
         "axes": {k: list(v) for k, v in sw.axes.items()},
         "wall_time_s": wall,
-        "rollouts_per_s": n / wall if wall > 0 else None,
+        "resumed_from": int(resumed_from),
+        "compute_time_s": comp_s,
+        "rollouts_computed": computed,
+        "rollouts_per_s": computed / comp_s if comp_s > 0 and computed else None,
         "devices": n_dev,
         "device_kind": jax.devices()[0].device_kind,
         "matmul_precision": matmul_precision(),
@@ -191,12 +220,10 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
                 "push_amplitude",
             )
             xs = sorted(a for (a,) in by)
-            ax.plot(
-                xs,
-                [1e3 * np.median([r["cop_rms_critical"] for r in by[(a,)]]) for a in xs],
-                "o-",
-                label=p,
-            )
+            ys = [_median(by[(a,)], "cop_rms_critical") for a in xs]
+            keep = [(x, 1e3 * y) for x, y in zip(xs, ys, strict=True) if y is not None]
+            if keep:  # unpushed walks have no critical window: no point
+                ax.plot(*zip(*keep, strict=True), "o-", label=p)
         ax.set_xlabel("push amplitude")
         ax.set_ylabel("CoP RMS error, critical windows (mm)")
         ax.legend(fontsize=8)
@@ -205,11 +232,10 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
     if hz:
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for (ns, nt), rows in sorted(_by(table, "n_s", "n_t").items(), key=lambda kv: str(kv[0])):
-            ax.scatter(
-                [ns if ns not in (None, "") else nt],
-                [1e3 * np.median([r["cop_rms_critical"] for r in rows])],
-                label=f"n_s={ns}, n_t={nt}",
-            )
+            y = _median([r for r in rows if r["fallen"] == 0], "cop_rms_critical")
+            if y is None:
+                continue
+            ax.scatter([ns if ns not in (None, "") else nt], [1e3 * y], label=f"n_s={ns}, n_t={nt}")
         ax.set_xlabel("horizon (steps of dmpc.dt)")
         ax.set_ylabel("CoP RMS error, critical windows (mm)")
         ax.legend(fontsize=6)
@@ -222,28 +248,44 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
     text; ``figs``: the figure paths if already drawn, else they are drawn here."""
     if figs is None:
         figs = figures(out_dir, table, summary.get("random_axes", ()))
+    rate = summary.get("rollouts_per_s")
+    resumed = summary.get("resumed_from", 0)
+    timing = (
+        f"in {summary['wall_time_s']:.1f} s"
+        if not resumed
+        else f"resumed with {resumed} done, this call {summary['wall_time_s']:.1f} s"
+    )
     lines = [
         f"# Sweep `{summary['name']}`",
         "",
         f"{summary['rollouts']} rollouts of {summary['duration_s']:.2f} s on "
-        f"{summary['devices']} x {summary['device_kind']} in {summary['wall_time_s']:.1f} s "
-        f"({summary['rollouts_per_s']:.3g} rollouts/s); chunk {summary['chunk']}; sweep hash "
+        f"{summary['devices']} x {summary['device_kind']} {timing} "
+        f"({'-' if rate is None else f'{rate:.3g}'} rollouts/s over "
+        f"{summary.get('rollouts_computed', summary['rollouts'])} computed in "
+        f"{summary.get('compute_time_s', summary['wall_time_s']):.1f} s); chunk "
+        f"{summary['chunk']}; sweep hash "
         f"`{summary['hash']}`; float32 products: "
         f"{summary.get('matmul_precision', 'not recorded')}. Axes: "
         + ", ".join(_axis_text(k, v) for k, v in summary["axes"].items()),
         "",
-        "| planner | rollouts | success rate | fall rate | median max nu "
-        "| median critical CoP RMS (mm) | WBC steps not converged / failed (median) |",
-        "|---|---|---|---|---|---|---|",
+        "| planner | rollouts | success rate | fall rate | stop rate | controller failures "
+        "| median max nu | median critical CoP RMS, standing walks (mm) "
+        "| WBC steps not converged / failed (median) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
 
     def _n(v):
         return "-" if v is None else f"{v:.0f}"
 
+    def _f(v, fmt, scale=1.0):
+        return "-" if v is None or not np.isfinite(v) else format(scale * v, fmt)
+
     for p, s in summary["per_planner"].items():
         lines.append(
             f"| {p} | {s['rollouts']} | {s['success_rate']:.2f} | {s['fall_rate']:.2f} | "
-            f"{s['nu_max_median']:.3f} | {1e3 * s['cop_rms_critical_median']:.1f} | "
+            f"{_f(s.get('stop_rate'), '.2f')} | {_f(s.get('controller_failure_rate'), '.2f')} | "
+            f"{_f(s['nu_max_median'], '.3f')} | "
+            f"{_f(s['cop_rms_critical_median'], '.1f', 1e3)} | "
             f"{_n(s.get('wbc_not_converged_steps_median'))} / "
             f"{_n(s.get('wbc_failed_steps_median'))} |"
         )
@@ -267,13 +309,22 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
             + " | paper |",
             "|---|" + "---|" * (len(next(iter(summary["mu_min"].values()))) + 1),
         ]
+        lowest = min((float(r["mu"]) for r in table if r.get("mu") not in (None, "")), default=None)
+
+        def _mu(v):  # the grid's lowest friction already succeeds: an upper bound
+            if v is None:
+                return "none"
+            return f"<= {v:.3f}" if lowest is not None and v <= lowest else f"{v:.3f}"
+
         for p, d in summary["mu_min"].items():
             paper = PAPER["mu_min"].get(p, "-")
-            lines.append(
-                f"| {p} | "
-                + " | ".join("none" if v is None else f"{v:.3f}" for v in d.values())
-                + f" | {paper} |"
-            )
+            lines.append(f"| {p} | " + " | ".join(_mu(v) for v in d.values()) + f" | {paper} |")
+        lines += [
+            "",
+            "mu_min is taken over every other axis of the sweep together (a friction counts "
+            "only when every rollout at it and above succeeds); the paper's values are for "
+            "its own walk and push.",
+        ]
     lines += ["", *[f"![{os.path.basename(f)}]({os.path.basename(f)})" for f in figs]]
     text = "\n".join(lines) + "\n"
     path = os.path.join(out_dir, "report.md")

@@ -38,7 +38,17 @@ def _tiny(extra_axes: str = "", sets: str = "") -> str:
         ("push_time = {start = 0.0, stop = 0.0, num = 3}\n", "axes.push_time.stop"),
         ("mu_hat = [0.5, -0.1]\n", "axes.mu_hat"),
         ("n_s = [10, 41]\n", "axes.n_s"),
-        ("seed = {distribution = 'normal', low = 0, high = 1, samples = 2}\n", "axes.seed"),
+        ("seed = [0, 1]\n", "axes.seed"),  # no seed axis: it would only repeat rollouts
+        ("n_b = [40, 20]\n", "axes.n_b"),  # n_b = 20 with n_s = 10: N = 20, not the 40 previewed
+        ("n_t = [10, 0]\n", "axes.n_t"),
+        ("push_time = [-0.3, 0.0]\n", "axes.push_time"),  # the push at 0.2 s would start at -0.1
+        ("push_time = [0.4]\n", "axes.push_time"),  # it would start after the 0.6 s run
+        (
+            "push_direction = {distribution = 'uniform', low = 'a', high = 1, samples = 2}\n",
+            "axes.push_direction.low",
+        ),
+        ("push_direction = {start = [0], stop = 1, num = 2}\n", "axes.push_direction.start"),
+        ("push_direction = {start = 0, stop = 1, num = true}\n", "axes.push_direction.num"),
     ],
 )
 def test_bad_sweep_files_name_the_field(axes, field):
@@ -52,6 +62,16 @@ def test_mu_must_be_positive_and_sections_known():
         loads_sweep(_tiny().replace("mu = [0.1, 0.5]", "mu = [0.0, 0.5]"))
     with pytest.raises(ConfigError, match="sweep.colour"):
         loads_sweep(_tiny().replace('name = "tiny"', 'name = "tiny"\ncolour = 1'))
+    for old, new, field in (
+        ('name = "tiny"', "name = 5", "sweep.name"),
+        ('name = "tiny"', 'name = "tiny"\nbase = 3', "sweep.base"),
+        ('planners = ["zmp_preview"]', 'planners = "zmp_preview"', "sweep.planners"),
+    ):
+        with pytest.raises(ConfigError) as e:
+            loads_sweep(_tiny().replace(old, new))
+        assert e.value.field == field, str(e.value)
+    # a horizon axis whose every group keeps N = max(n_b, n_s) = 40 is fine
+    assert len(grid(loads_sweep(_tiny("n_s = [5, 40]\n")))) == 2 * 2 * 2
 
 
 def test_grid_is_the_product_with_static_axes_first():
@@ -131,7 +151,10 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (out / "results.csv").exists(), "the sweep finished before the kill"
-    run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    assert any(p.name.isdigit() for p in ckpt.iterdir()), "killed before its first checkpoint"
+    summary = run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    assert 0 < summary["resumed_from"] < len(_csv(out1))  # it did resume, midway
+    assert summary["rollouts_computed"] == len(_csv(out1))  # over both calls, none twice
     assert _csv(out) == _csv(out1)
 
     other = loads_sweep(open(TINY).read().replace("mu = [0.1, 0.5]", "mu = [0.2, 0.5]"))
@@ -259,6 +282,50 @@ def test_a_redrawn_report_keeps_the_researchers_notes(tmp_path):
     assert again.endswith(notes) and again.count(NOTES_HEADING) == 1
     assert "in 3.0 s" in again and "in 1.0 s" not in again
     assert (tmp_path / "report.md").read_text() == again
+
+
+def test_success_needs_healthy_controllers_and_finite_slips():
+    from jaxdmpc.sweep import METRICS, success
+
+    ok = {k: 0.0 for k in METRICS} | {"finite": 1.0, "foot_slip_left": 0.01,
+                                       "foot_slip_right": 0.01}  # fmt: skip
+    assert success(ok)
+    for bad in ({"planner_failed_calls": 3.0}, {"wbc_failed_steps": 1.0}, {"finite": 0.0},
+                {"stopped": 1.0}, {"fallen": 1.0}, {"foot_slip_right": 0.03},
+                {"foot_slip_left": float("nan")}, {"foot_slip_right": float("nan")}):  # fmt: skip
+        assert not success(ok | bad), bad
+
+
+def test_critical_window_metrics_are_not_measured_without_a_push():
+    """An unpushed walk has no critical window: None (NaN in a table), not a perfect 0."""
+    import numpy as np
+
+    from jaxdmpc import gait
+    from jaxdmpc.gait import WalkPlan
+    from jaxdmpc.metrics import closed_loop_metrics
+    from jaxdmpc.sweep import _Slim
+
+    T, dt = 500, 0.002
+    plan = WalkPlan()
+    ref = gait.sample(plan, np.arange(T) * dt)
+    rng = np.random.default_rng(0)
+    steps = _Slim(cop=ref.zmp + 0.01 * rng.standard_normal((T, 2)), nu=np.full(T, 0.2),
+                  com=np.tile([[[0.0, 0.0, 0.5]], [[0.0, 0.0, 0.0]]], (T, 1, 1)),
+                  foot_force=np.ones((T, 2, 3)), foot_vel=np.zeros((T, 2, 3)),
+                  fallen=np.zeros(T, bool), stopped=np.zeros(T, bool),
+                  wbc_converged=np.ones(T, bool), wbc_failed=np.zeros(T, bool))  # fmt: skip
+    plans = _Slim(iterations=np.full(100, 8), flags=np.zeros((100, 5), bool),
+                  failed=np.zeros(100, bool))  # fmt: skip
+    roll = _Slim(steps=steps, plans=plans)
+    m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5, 0.5)
+    assert m["cop_rms_critical"] is None and m["nu_max_critical"] is None
+    assert m["cop_rms"] > 0.005
+    pushed = closed_loop_metrics(roll, ref.zmp, ref, dt, [0.4], 0.5, 0.5)
+    assert pushed["cop_rms_critical"] > 0.005 and pushed["nu_max_critical"] == pytest.approx(0.2)
+    # a walk that fell before its push is not credited with a perfect critical window
+    fell = _Slim(steps=_Slim(steps, fallen=np.arange(T) >= 150), plans=plans)
+    m = closed_loop_metrics(fell, ref.zmp, ref, dt, [0.4], 0.5, 0.5)
+    assert m["fallen"] and m["cop_rms_critical"] is None
 
 
 def test_random_axes_are_known():

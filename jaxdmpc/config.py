@@ -142,7 +142,11 @@ class ZMPPreviewConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Push:
-    """A constant external force on the CoM over ``[t, t + duration)``.
+    """A constant external force on the waist over ``[t, t + duration)``.
+
+    In the MJX plant it acts at the waist body's centre of mass (``xfrc_applied`` of
+    ``root_link``; :mod:`jaxdmpc.sim.icub`), as the paper pushes its iCub; the reduced plant
+    of :mod:`jaxdmpc.reduced_sim` has only the CoM to push.
 
     Attributes:
       t: start time, s (>= 0).

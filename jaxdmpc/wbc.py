@@ -33,10 +33,15 @@ Constraints:
   full row rank with static shapes (``vmap``), whatever the support phase;
 * torque limits: :math:`|\tau| \le \tau_{max}` (the actuators' ``ctrlrange``), through (W1);
 * linearised friction cones at the corners with the *controller's* estimate
-  :math:`\hat\mu`: the 4-sided pyramid inscribed in the cone,
-  :math:`|\tilde f_x|, |\tilde f_y| \le \hat\mu\tilde f_z/\sqrt 2`, and :math:`\tilde f_z \ge 0`
-  (unilateral). A swinging sole's forces do not enter the dynamics (:math:`m_i = 0`), and the
-  regularisation drives them to zero, where every cone constraint holds.
+  :math:`\hat\mu`: the 4-sided pyramid that MuJoCo's pyramidal cone is (edges
+  :math:`n \pm \mu t_1`, :math:`n \pm \mu t_2`, with :math:`t_1, t_2` the world y and x axes
+  on the flat floor), :math:`|\tilde f_x| + |\tilde f_y| \le \hat\mu\tilde f_z`, and
+  :math:`\tilde f_z \ge 0` (unilateral). (The axis-aligned square
+  :math:`|\tilde f_x|, |\tilde f_y| \le \hat\mu\tilde f_z/\sqrt 2` also lies inside the
+  circular cone, but its corners lie outside the simulator's pyramid: a diagonal force that
+  it allows at :math:`\hat\mu = \mu` would slide.) A swinging sole's forces do not enter
+  the dynamics (:math:`m_i = 0`), and the regularisation drives them to zero, where every
+  cone constraint holds.
 
 Cost: :math:`\tfrac12\sum_k w_k\lVert A_k\ddot q - b_k\rVert^2` plus small regularisers on
 :math:`\ddot q`, :math:`\tilde f`, :math:`s`, over the tasks of section V.A, each an
@@ -396,11 +401,11 @@ def build_qp(
     T_x = jnp.concatenate([meas.M[act], -JtW[act], jnp.zeros((idx.nu, N_SLACK), dtype)], 1)
     T_x = T_x / tmax[:, None]
     t0 = meas.h[act] / tmax
-    mu = jnp.asarray(mu_hat, dtype) / math.sqrt(2.0)
+    mu = jnp.asarray(mu_hat, dtype)
     one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
     cone = jnp.stack(
         [jnp.stack(r) for r in (
-            (one, zero, -mu), (-one, zero, -mu), (zero, one, -mu), (zero, -one, -mu),
+            (one, one, -mu), (one, -one, -mu), (-one, one, -mu), (-one, -one, -mu),
             (zero, zero, -one))]
     )  # fmt: skip
     G_f = jnp.kron(jnp.eye(2 * N_CORNERS, dtype=dtype), cone)  # (40, 24)
@@ -425,10 +430,10 @@ def solve(
 ) -> WBCResult:
     """Build and solve the QP; torques from (W1), clipped to the limits.
 
-    A non-finite solution (or measurement) gives ``finite = False`` and zero outputs: the
-    caller decides the safe mode (:mod:`jaxdmpc.sim.closed_loop`). ``warm``: the previous
-    result's ``warm`` (``solver="admm"``; default :func:`cold_start`); ignored by the other
-    solvers.
+    A non-finite solution (or measurement) gives ``finite = False`` and zero outputs (torques,
+    accelerations and forces): the caller decides the safe mode
+    (:mod:`jaxdmpc.sim.closed_loop`). ``warm``: the previous result's ``warm``
+    (``solver="admm"``; default :func:`cold_start`); ignored by the other solvers.
     """
     with jax.numpy_rank_promotion("allow"):
         return _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm)
@@ -464,7 +469,7 @@ def _result(idx, meas, x, mask, F0, conv, iters, warm):
     x = jnp.where(finite, x, 0.0)
     qdd = x[:nv]
     ft = x[nv : nv + N_FORCE]
-    tau = torques(idx, meas, qdd, ft, mask, F0)
+    tau = jnp.where(finite, torques(idx, meas, qdd, ft, mask, F0), 0.0)  # not bare bias torques
     force = (F0 * ft).reshape(2, N_CORNERS, 3) * mask[:, None, None]
     return WBCResult(
         tau=jnp.clip(tau, -idx.torque_limit, idx.torque_limit),

@@ -180,6 +180,27 @@ def test_nan_in_the_controller_is_caught(robot):
     assert m["wbc_failed_steps"] > 0 and m["finite"] and not m["stopped"]
 
 
+def test_a_failing_planner_holds_the_robot_at_rest(robot):
+    """A NaN preview from 0.5 s to the end (right after a push has set the plan moving) fails
+    the planner every period: flagged, and the reference holds the position at rest, so the
+    robot stands where it was (a hold that kept the plan's velocity and acceleration would run
+    the reference away, the robot after it)."""
+    push = Push(t=0.3, duration=0.15, force=(0.0, 40.0, 0.0))
+    sch = _schedule(robot, STAND, [push])
+    preview = np.asarray(sch.preview).copy()
+    preview[50:] = np.nan  # planner periods of 10 ms
+    roll, m = _run(robot, "linear_mpc", sch._replace(preview=jnp.asarray(preview)))
+    J = preview.shape[0]
+    assert m["planner_failed_calls"] == J - 50, m["planner_failed_calls"]
+    assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
+    com = np.asarray(roll.steps.com)[:, 0, :2]  # (T, 2) measured CoM position
+    k = int(0.5 / 0.002)
+    # within 2 cm of where it was when the planner failed (measured: see the run's output)
+    drift = np.abs(com[-1] - com[k]).max()
+    print(f"CoM drift after the planner failed: {1e3 * drift:.1f} mm")
+    assert drift < 0.02
+
+
 def test_qp_matches_quadprog_on_rollout_states(robot):
     """QPs rebuilt from walking states (double and single support) solved by qpax and by
     quadprog (float64 active set)."""

@@ -36,7 +36,9 @@ j\tau^3/6`:
 Failures are caught, flagged per step and handled in defined safe modes, never propagated:
 
 * whole-body QP non-finite → joint PD to the standing posture for that step (``wbc_failed``);
-* planner non-finite → the reference holds the measured state with zero jerk
+* planner non-finite → for that period the reference holds the current position (the
+  measured one; with ``sim.planner_state="planned"`` the plan's) at rest: zero velocity,
+  acceleration and jerk, so that the whole-body controller's PD stops the robot there
   (``planner_failed``);
 * non-finite physics state → the state freezes at the last finite one and the rollout is
   marked ``stopped`` for good;
@@ -434,7 +436,9 @@ def _rollout(
         win0 = gait.preview_window(
             schedule.zmp_planner, 0, zmp_gains.n_preview, include_current=True
         )
-        ctrl0 = zmp_preview.init(meas0.com[:, :2], zmp_gains, win0)
+        # The measured position and velocity, at zero acceleration: the initial forward runs
+        # without torques, and its CoM acceleration (0.8 m/s^2 forward) is a collapsing robot's.
+        ctrl0 = zmp_preview.init(meas0.com[:, :2].at[2].set(0.0), zmp_gains, win0)
     else:
         ctrl0 = jnp.zeros((), f32)
 
@@ -470,7 +474,14 @@ def _rollout(
                 c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
             )
             ok = _finite_tree(u)
-        hold = _Segment(c, jnp.zeros((2,), f32), z, jnp.zeros((), f32), a, jnp.zeros((2,), f32))
+        # At rest at the current position: a segment with the running plan's velocity or
+        # acceleration would carry them on for as long as the planner fails (the reference,
+        # and the robot after it, would run away).
+        rest = lambda x: x.at[1:].set(0.0)  # noqa: E731
+        hold = _Segment(
+            rest(c), jnp.zeros((2,), f32), rest(z), jnp.zeros((), f32), rest(a),
+            jnp.zeros((2,), f32),
+        )  # fmt: skip
         seg = jax.tree.map(lambda s, h: jnp.where(ok, s, h), seg, hold)
         return ctrl, seg, (iters, flags, ~ok, log)
 

@@ -42,7 +42,9 @@ Physics options (``opt``), chosen for MJX:
   model too makes the C reference use the same constraint algebra.
 
 The base link ``root_link`` is the iCub's waist (pelvis): pushes are applied to
-``WAIST_BODY`` (``xfrc_applied``), and the site ``WAIST_SITE`` marks its origin. The iCub's
+``WAIST_BODY`` (``xfrc_applied``, which acts at the body's own centre of mass, ``xipos``:
+about 4 cm behind and 2 cm above the whole robot's CoM at the standing pose, so a push also
+pitches the robot), and the site ``WAIST_SITE`` marks the body's origin. The iCub's
 ``root_link`` frame has **x pointing backwards**, y to the robot's right, z up; the standing
 pose keeps that orientation, so "forward" is world -x.
 

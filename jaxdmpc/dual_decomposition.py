@@ -209,6 +209,9 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
         tv = project(v + alpha * dv)
         Jt, Gt = fun(th, tv)
         decrease = jnp.sum(gh * (th - h)) + jnp.sum(gv * (tv - v))
+        # Where the projection on (2) turns the step uphill to first order (decrease > 0),
+        # Armijo's test would accept an increase of J: accept no increase at all there.
+        decrease = jnp.minimum(decrease, 0.0)
         ok = jnp.isfinite(Jt) & (Jt <= J0 + cfg.ls_sigma * decrease)
         return th, tv, Jt, Gt, ok
 
@@ -356,6 +359,11 @@ def torso_stage(cfg: DMPCConfig, p: PreviewProblem, U, V) -> jnp.ndarray:
 
 
 # ----------------------------------------------------------------------------- the solve
+def _finite(*trees) -> jnp.ndarray:
+    leaves = [x for t in trees for x in jax.tree.leaves(t)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
 def _residuals(s: DMPCState, n: int):
     ru = _norm(s.Phi[:n] - s.U[:n]) / jnp.maximum(_norm(s.U[:n]), CONSENSUS_FLOOR)
     rv = _norm(s.Theta[:n] - s.V[:n]) / jnp.maximum(_norm(s.V[:n]), CONSENSUS_FLOOR)
@@ -510,7 +518,9 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
 
     U, V = assemble(cfg, p, s)
     U0, V0 = assemble(cfg, p, s0)
-    finite = jnp.all(jnp.isfinite(U)) & jnp.all(jnp.isfinite(V))
+    # the whole final state (multipliers too: a NaN there leaves U, V finite but the
+    # iteration broken) and the problem's inputs (a NaN mu would read as "outside the cone")
+    finite = _finite(U, V, s) & _finite(p)
     U = jnp.where(finite, U, U0)
     V = jnp.where(finite, V, V0)
     W = torso_stage(cfg, p, U, V)

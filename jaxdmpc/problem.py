@@ -134,7 +134,13 @@ class DMPCConfig:
         _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")
         for name in ("tol_consensus", "tol_stationarity"):
             v = getattr(self, name)
-            _check(v > 0, f"dmpc.{name}", v, "a tolerance > 0")
+            _check(v > 0 and math.isfinite(v), f"dmpc.{name}", v, "a finite tolerance > 0")
+        _check(
+            self.dual_step > 0 and math.isfinite(self.dual_step),
+            "dmpc.dual_step",
+            self.dual_step,
+            "a finite factor > 0 (the dual ascent (14c), (14d))",
+        )
         _check(
             0 <= self.accel_margin < GRAVITY,
             "dmpc.accel_margin",

@@ -192,6 +192,20 @@ def test_nan_state_is_flagged_not_propagated():
         jd.validate_problem(cfg, p)
 
 
+def test_nan_weights_and_broken_multipliers_are_flagged():
+    """A NaN friction estimate is a non-finite input, not "outside the cone"; a zero slippage
+    weight under the dual scheme makes M_P singular and the multipliers NaN while U, V stay
+    finite: flagged too, and the first guess returned."""
+    cfg = jd.DMPCConfig(max_iter=5)
+    p = walking_problem(cfg)
+    sol = dd.solve_jit(cfg, p._replace(weights=p.weights._replace(mu=jnp.float32(jnp.nan))))
+    assert bool(sol.flags.nonfinite)
+    p0 = walking_problem(cfg, (0.0, 0.3), omega_s=0.0)
+    sol = dd.solve_jit(jd.DMPCConfig(max_iter=5, scheme="dual"), p0)
+    assert bool(sol.flags.nonfinite)
+    assert np.all(np.isfinite(np.asarray(sol.U))) and np.all(np.isfinite(np.asarray(sol.V)))
+
+
 def test_measured_state_outside_cone_is_reported():
     cfg = jd.DMPCConfig(max_iter=10)
     p = jd.make_problem(cfg, [[0, 0], [0, 0], [6.0, 0.0]], [0.53, 0, 0], np.zeros((40, 2)))
@@ -212,6 +226,10 @@ def test_measured_state_outside_cone_is_reported():
         (dict(scheme="newton"), "dmpc.scheme"),
         (dict(max_iter=0), "dmpc.max_iter"),
         (dict(line_search="wolfe"), "dmpc.line_search"),
+        (dict(dual_step=-1.0), "dmpc.dual_step"),
+        (dict(dual_step=float("nan")), "dmpc.dual_step"),
+        (dict(tol_consensus=float("inf")), "dmpc.tol_consensus"),
+        (dict(tol_stationarity=float("inf")), "dmpc.tol_stationarity"),
     ],
 )
 def test_bad_config_names_the_field(kwargs, field):

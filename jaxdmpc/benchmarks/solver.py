@@ -95,6 +95,8 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
                 "dmpc_converged": bool(sol.flags.converged),
                 "ipopt_iterations": int(ip[0].iterations),
                 "ipopt_status": ip[0].status,
+                # a time of a failed IPOPT solve is no reference: such rows leave the median
+                "ipopt_succeeded": all(r.status == "Solve_Succeeded" for r in ip),
                 "dmpc_cost": c_dmpc,
                 "ipopt_cost": c_ip,
                 "objective_gap_rel": (c_dmpc - c_ip) / abs(c_ip),
@@ -249,11 +251,14 @@ def main(
                 f"| {r['state']} | {r['dmpc_ms']:.3f} | {r['ipopt_ms']:.3f} | "
                 f"{r['speedup']:.1f}x | {r['dmpc_iterations']} | {r['ipopt_iterations']} | "
                 f"{r['objective_gap_rel']:.1e} |"
+                + ("" if r["ipopt_succeeded"] else f" IPOPT: {r['ipopt_status']}")
             )
-        result["median_speedup"] = float(np.median([r["speedup"] for r in rows]))
+        good = [r["speedup"] for r in rows if r["ipopt_succeeded"]]
+        result["median_speedup"] = float(np.median(good)) if good else None
         result["max_abs_gap"] = float(np.max([abs(r["objective_gap_rel"]) for r in rows]))
         print(
-            f"\nmedian speed-up {result['median_speedup']:.1f}x, max |gap| "
+            f"\nmedian speed-up {result['median_speedup'] or float('nan'):.1f}x (rows where "
+            f"IPOPT succeeded), max |gap| "
             f"{result['max_abs_gap']:.1e}"
         )
     ceil = roofline.ceilings()

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdmpc.config import load_config
+from jaxdmpc.metrics import fmt
 from jaxdmpc.mjx_comparison import metrics_of, pushed, rollout_fn, setup
 
 # name: (overrides, frameworks it applies to)
@@ -89,8 +90,9 @@ def main(argv=None):
                              "amplitude": amp, "wall_s": wall, **m})  # fmt: skip
                 print(
                     f"{name:13s} {planner:12s} amp {amp:3.1f} fallen {m['fallen']!s:5s} "
-                    f"CoP RMS {1e3 * m['cop_rms']:5.1f} critical {1e3 * m['cop_rms_critical']:5.1f}"
-                    f" / max {1e3 * m['cop_max_critical']:6.1f} mm  nu max {m['nu_max']:.3f} "
+                    f"CoP RMS {1e3 * m['cop_rms']:5.1f} critical "
+                    f"{fmt(m['cop_rms_critical'], '5.1f', 1e3)} / max "
+                    f"{fmt(m['cop_max_critical'], '6.1f', 1e3)} mm  nu max {m['nu_max']:.3f} "
                     f"dz {1e3 * m['com_height_range']:5.1f} mm  slip "
                     f"{1e3 * max(m['foot_slip_left'], m['foot_slip_right']):5.1f} mm",
                     flush=True,

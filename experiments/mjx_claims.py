@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdmpc.config import load_config
+from jaxdmpc.metrics import fmt
 from jaxdmpc.mjx_comparison import metrics_of, pushed, rollout_fn, setup
 
 VARIANTS = {
@@ -63,9 +64,11 @@ def main(argv=None):
             rows.append(row)
             print(
                 f"amp {amp:3.1f} {name:14s} fallen {m['fallen']!s:5s} CoP RMS "
-                f"{1e3 * m['cop_rms']:5.1f} mm  critical RMS {1e3 * m['cop_rms_critical']:5.1f}"
-                f" max {1e3 * m['cop_max_critical']:6.1f} mm  nu max {m['nu_max']:.3f} "
-                f"(critical {m['nu_max_critical']:.3f})  dz {1e3 * m['com_height_range']:.1f} mm",
+                f"{1e3 * m['cop_rms']:5.1f} mm  critical RMS "
+                f"{fmt(m['cop_rms_critical'], '5.1f', 1e3)} max "
+                f"{fmt(m['cop_max_critical'], '6.1f', 1e3)} mm  nu max {m['nu_max']:.3f} "
+                f"(critical {fmt(m['nu_max_critical'], '.3f')})  dz "
+                f"{1e3 * m['com_height_range']:.1f} mm",
                 flush=True,
             )
     with open(args.out, "w") as f:

@@ -4,7 +4,7 @@ import json
 import os
 
 from jaxdmpc import comparison, config
-from jaxdmpc.metrics import rollout_metrics
+from jaxdmpc.metrics import fmt, rollout_metrics
 
 OUT = os.path.join(os.path.dirname(__file__), "results")
 
@@ -22,7 +22,8 @@ def main(amplitudes=(0.0, 1.0, 2.0, 3.0, 4.0)):
             m = rollout_metrics(rec, ref, cfg.dmpc.dt, pushes, cfg.scenario.mu)
             rows.append({"amplitude": a, "planner": planner, **m})
             print(
-                f"| {a} | {planner} | {1e3 * m['cop_rms_critical']:.1f} | {m['nu_max']:.3f} | "
+                f"| {a} | {planner} | {fmt(m['cop_rms_critical'], scale=1e3)} | "
+                f"{m['nu_max']:.3f} | "
                 f"{1e3 * m['com_height_range']:.1f} |"
             )
     os.makedirs(OUT, exist_ok=True)

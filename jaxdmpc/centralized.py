@@ -10,13 +10,14 @@ iteration is
 with f the objective of (11a) (``cost_11a``) or (9) (``cost_9``), g and H its gradient and
 exact Hessian in y (``jax.hessian``, scaled by their mean diagonal), A the bound-active
 accelerations whose gradient pushes them further out (within eps of the bound, eps the
-projected-gradient step, capped), F the rest, and lambda a Levenberg damping raised until
-the step decreases f. On A the step is a gradient step, so the projected arc descends and
-its fixed points are KKT points of (11a) (a Newton step projected in another metric is
-neither: it can go uphill at every length). Every trial point outside the friction cone
-evaluates to +inf and is rejected, so the barrier (6) is never crossed. It is slow (a dense
-Hessian per iteration) and exists so that tests can show the dual decomposition reaches the
-same optimum (the paper's claim of strict equivalence of (12)-(13) with (11a)).
+projected-gradient step relative to max(1, ||y||), capped), F the rest, and lambda a
+Levenberg damping raised until the step decreases f. On A the step is a gradient step, so
+the projected arc descends and its fixed points are KKT points of (11a) (a Newton step
+projected in another metric is neither: it can go uphill at every length). Every trial point
+outside the friction cone evaluates to +inf and is rejected, so the barrier (6) is never
+crossed. It is slow (a dense Hessian per iteration) and exists so that tests can show the
+dual decomposition reaches the same optimum (the paper's claim of strict equivalence of
+(12)-(13) with (11a)).
 """
 
 from __future__ import annotations

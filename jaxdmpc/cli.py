@@ -37,7 +37,9 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 def _mm(v) -> str:
     """A length in m as mm for the console; '-' where it was not measured (None)."""
-    return "     -" if v is None else f"{1000 * v:6.2f}"
+    from .metrics import fmt
+
+    return fmt(v, "6.2f", 1000.0).rjust(6)
 
 
 def _cmd_run(args) -> int:

@@ -23,6 +23,14 @@ CRITICAL_WINDOW = 0.6  # s after each push onset: the paper's critical intervals
 SOLE_HALF = (0.08, 0.036)  # m, half-size of the iCub sole box (icub-models iCubGazeboV2_5)
 
 
+def fmt(value, spec: str = ".1f", scale: float = 1.0) -> str:
+    """``value * scale`` formatted by ``spec``; '-' where it was not measured (None or NaN,
+    e.g. a critical-window metric of an unpushed walk)."""
+    if value is None or not np.isfinite(value):
+        return "-"
+    return format(scale * value, spec)
+
+
 def support_box(ref: ZMPReference, k: np.ndarray):
     """(center (T, 2), half (T, 2)) of the support rectangle at steps k."""
     half = np.asarray(SOLE_HALF)
@@ -123,13 +131,15 @@ def closed_loop_metrics(
     fv = np.asarray(s.foot_vel, float)[span, :, :2]
     slip = np.sum(np.linalg.norm(fv, axis=-1) * loaded, axis=0) * dt  # (2,)
     settle = tt >= 0.1  # the first 0.1 s: the soles settle into the floor
+    if not settle.any():  # a walk that ended within 0.1 s: measured over what there is
+        settle = np.ones_like(settle)
     plans = roll.plans
     # the planner's calls of the survival span (one a planner period, from t = 0)
     J = np.asarray(plans.iterations).shape[0]
     calls = slice(0, max(1, -(-max(n_alive, 1) * J // T)))
     iters = np.asarray(plans.iterations)[calls]
     flags = np.asarray(plans.flags)[calls]
-    zs = z[settle] if settle.any() else z
+    zs = z[settle]
     finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
     crit_any = bool(crit.any())
     return {
@@ -137,11 +147,11 @@ def closed_loop_metrics(
         "fall_time": float(t[np.argmax(fallen)]) if fallen.any() else None,
         "survival_time": float(n_alive * dt),
         "stopped": bool(stopped.any()),
-        "cop_rms": float(np.sqrt(np.mean(err[settle] ** 2))) if settle.any() else None,
-        "cop_max": float(np.max(err[settle])) if settle.any() else None,
+        "cop_rms": float(np.sqrt(np.mean(err[settle] ** 2))),
+        "cop_max": float(np.max(err[settle])),
         "cop_rms_critical": float(np.sqrt(np.mean(err[crit] ** 2))) if crit_any else None,
         "cop_max_critical": float(np.max(err[crit])) if crit_any else None,
-        "nu_max": float(np.max(nu[settle])) if settle.any() else None,
+        "nu_max": float(np.max(nu[settle])),
         "nu_max_critical": float(np.max(nu[crit])) if crit_any else None,
         "slip_time": float(np.sum(nu[settle] > mu_true) * dt),
         "foot_slip_left": float(slip[0]),

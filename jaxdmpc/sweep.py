@@ -25,9 +25,9 @@ grid is the Cartesian product of all axes; a random axis contributes its ``sampl
 from more ``samples``; the rollouts themselves are deterministic, so there is no seed axis).
 
 Execution (:func:`run_sweep`): per group, chunks of rollouts split over every local device
-(the same number of rollouts per device whatever the device count, each device running the
-same single-device program on its slice, so that results do not depend on the device count;
-a resumed sweep keeps the rollouts per device of its checkpoint;
+(each device running the same single-device program on its slice; with an explicit
+``chunk``, the same number of rollouts per device whatever the device count, so that results
+do not depend on it; a resumed sweep keeps the rollouts per device of its checkpoint;
 inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments one by one on
 the CPU). Under ``jax.distributed`` (several hosts, one process each) the chunk is split over
 the devices of every process, and the metrics are gathered (:class:`_Hosts`). After every
@@ -98,6 +98,12 @@ METRICS = (
     "solver_nonfinite_steps",
     "finite",
 )
+
+
+# The meaning of the metric columns; a checkpoint of another format is refused on --resume
+# (2: no-window metrics NaN instead of 0, controller health over the survival span, success
+# needing healthy controllers).
+RESULTS_FORMAT = 2
 
 
 class SweepError(JaxdmpcError):
@@ -277,6 +283,17 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
         if name not in AXES:
             raise ConfigError(f"axes.{name}", raw_axes[name], f"one of {list(AXES)}")
     _check_groups(axes, base)
+    for name in ("push_amplitude", "push_direction", "push_time"):
+        if name in axes and not base.scenario.pushes:
+            raise ConfigError(
+                f"axes.{name}",
+                raw_axes[name],
+                "an axis of the pushes, and scenario.pushes is empty (every value would repeat "
+                "the same walk)",
+            )
+    spec = raw_axes.get("push_time")
+    if isinstance(spec, dict) and "distribution" in spec:  # the bounds, not only the draws
+        _check_axis("push_time", (float(spec["low"]), float(spec["high"]) - 1e-9), base)
     name = sw.get("name", "sweep")
     canon = (
         dump_toml(base) + "\n# axes\n" + json.dumps(axes, sort_keys=True) + f"\n# chunk {chunk}\n"
@@ -551,6 +568,12 @@ def _restore(mgr, sw: Sweep, n_rows: int):
             f"checkpoint {step} in {mgr.directory} is corrupt or partial ({type(e).__name__}: "
             f"{e}); delete the checkpoints folder to start over"
         ) from e
+    if meta.get("format") != RESULTS_FORMAT:
+        raise SweepError(
+            f"checkpoint {step} in {mgr.directory} holds results of format "
+            f"{meta.get('format', 1)}, this version writes format {RESULTS_FORMAT} (metrics "
+            f"computed otherwise): delete the checkpoints folder to start over"
+        )
     if meta.get("hash") != sw.hash:
         raise SweepError(
             f"the checkpoint in {mgr.directory} belongs to another sweep (hash "
@@ -569,6 +592,7 @@ def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray, extra
     import orbax.checkpoint as ocp
 
     meta = {"hash": sw.hash, "text": sw.text, "digest": _digest(values), "step": step}
+    meta["format"] = RESULTS_FORMAT
     meta.update(extra or {})
     mgr.save(
         step,
@@ -613,13 +637,17 @@ def run_sweep(
     # out so that the last chunk of the largest group carries little padding. Each device
     # runs one single-device program on its slice (no SPMD partitioning), so the results do
     # not depend on the device count.
-    # The automatic size does not depend on the device count (the vmap width, and with it the
-    # compiled program and its rounding, would), and a resume keeps the checkpoint's.
+    # Rollouts per device and chunk: the sweep's, else what fits the device memory, evened
+    # out over the devices so that the last chunk of the largest group carries little
+    # padding. The automatic size depends on the device count, and with it the vmap width and
+    # the compiled program: tables identical to the bit across device counts need an explicit
+    # ``chunk``. A resume keeps the checkpoint's size.
     if sw.chunk:
         per_device = sw.chunk
     else:
         cap = auto_chunk(steps_of(sw.base))
-        per_device = -(-largest // -(-largest // cap))
+        n_chunks = -(-largest // (cap * n_dev))
+        per_device = -(-largest // (n_chunks * n_dev))
     mgr = _checkpoint_manager(out_dir)
     values = np.full((n_rows, len(METRICS)), np.nan)
     done = np.zeros(n_rows, bool)
@@ -665,6 +693,7 @@ def run_sweep(
         cfg, planner = _group_config(sw, rows[idxs[0]])
         fn = _make_group_fn(cfg, planner, robot, devices)
         for c in todo:
+            done_before = done[c].copy()  # a resume recomputes a partly done chunk whole
             pad = np.asarray(c + [c[-1]] * (chunk - len(c)))
             mu = np.asarray([rows[i].get("mu", base.scenario.mu) for i in pad], np.float32)
             mu_hat = np.asarray([rows[i].get("mu_hat", base.weights.mu) for i in pad], np.float32)
@@ -689,7 +718,7 @@ def run_sweep(
             step += 1
             now = time.perf_counter()
             ledger["compute_s"] += now - t_chunk
-            ledger["computed"] += len(c)
+            ledger["computed"] += int(np.sum(~done_before))
             _save(mgr, step, sw, values, done, {"per_device": per_device, **ledger})
             t_chunk = time.perf_counter()
             bar.update(len(c))

@@ -2,8 +2,9 @@
 
 * success rate over mu x push amplitude, one heatmap per planner (``success_<planner>.png``);
 * mu_min against push amplitude per planner (``mu_min.png``): the lowest floor friction of
-  the grid from which every higher one succeeds (survives without falling or a sole slipping
-  more than ``SLIP_LIMIT`` while loaded);
+  the grid from which every higher one succeeds (:func:`jaxdmpc.sweep.success`: no fall or
+  stop, no loaded sole slipping more than ``SLIP_LIMIT``, every signal finite, no failed
+  controller call);
 * the distribution of max nu per planner (``nu_max_hist.png``);
 * CoP tracking error in the critical windows against push amplitude (``cop_vs_push.png``);
 * the horizon study (``horizons.png``) when the sweep has an ``n_s`` or ``n_t`` axis.
@@ -207,7 +208,10 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
         paths.append(save(fig, os.path.join(out_dir, "mu_min.png")))
     fig, ax = plt.subplots(figsize=(6, 3.4))
     for p in planners:
-        ax.hist([r["nu_max"] for r in table if str(r["planner"]) == p], bins=20, alpha=0.5, label=p)
+        vals = [float(r["nu_max"]) for r in table if str(r["planner"]) == p]
+        vals = [v for v in vals if np.isfinite(v)]  # NaN: a rollout whose signals were not
+        if vals:
+            ax.hist(vals, bins=20, alpha=0.5, label=p)
     ax.set_xlabel("max required friction nu")
     ax.set_ylabel("rollouts")
     ax.legend(fontsize=8)

@@ -43,6 +43,11 @@ def _tiny(extra_axes: str = "", sets: str = "") -> str:
         ("n_t = [10, 0]\n", "axes.n_t"),
         ("push_time = [-0.3, 0.0]\n", "axes.push_time"),  # the push at 0.2 s would start at -0.1
         ("push_time = [0.4]\n", "axes.push_time"),  # it would start after the 0.6 s run
+        # the bounds of a distribution are checked, not only this seed's draws
+        (
+            "push_time = {distribution = 'uniform', low = 0.0, high = 0.45, samples = 1}\n",
+            "axes.push_time",
+        ),
         (
             "push_direction = {distribution = 'uniform', low = 'a', high = 1, samples = 2}\n",
             "axes.push_direction.low",
@@ -70,6 +75,10 @@ def test_mu_must_be_positive_and_sections_known():
         with pytest.raises(ConfigError) as e:
             loads_sweep(_tiny().replace(old, new))
         assert e.value.field == field, str(e.value)
+    # axes of the pushes without a push would only repeat the same walk
+    with pytest.raises(ConfigError) as e:
+        loads_sweep(_tiny(), overrides=["scenario.pushes=[]"])
+    assert e.value.field == "axes.push_amplitude", str(e.value)
     # a horizon axis whose every group keeps N = max(n_b, n_s) = 40 is fine
     assert len(grid(loads_sweep(_tiny("n_s = [5, 40]\n")))) == 2 * 2 * 2
 
@@ -131,7 +140,7 @@ def test_two_devices_give_the_results_of_one(uninterrupted, tmp_path):
     assert a == b
 
 
-def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path):
+def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path, monkeypatch):
     """A subprocess runs the sweep and is SIGKILLed once its first checkpoint exists; the
     resumed sweep's table is identical to the uninterrupted one; a resume of another sweep's
     checkpoint, or of a corrupted one, is refused."""
@@ -162,6 +171,12 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path):
         run_sweep(other, str(out), resume=True, progress=False, devices=jax.devices()[:1])
     with pytest.raises(SweepError, match="--resume"):
         run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1])
+    import jaxdmpc.sweep as sweep_module
+
+    with monkeypatch.context() as mp:  # a checkpoint whose metrics meant something else
+        mp.setattr(sweep_module, "RESULTS_FORMAT", sweep_module.RESULTS_FORMAT + 1)
+        with pytest.raises(SweepError, match="format"):
+            run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
     bad = tmp_path / "corrupt"
     shutil.copytree(out, bad)
     step = max(int(p.name) for p in (bad / "checkpoints").iterdir() if p.name.isdigit())
@@ -310,7 +325,7 @@ def test_critical_window_metrics_are_not_measured_without_a_push():
     ref = gait.sample(plan, np.arange(T) * dt)
     rng = np.random.default_rng(0)
     steps = _Slim(cop=ref.zmp + 0.01 * rng.standard_normal((T, 2)), nu=np.full(T, 0.2),
-                  com=np.tile([[[0.0, 0.0, 0.5]], [[0.0, 0.0, 0.0]]], (T, 1, 1)),
+                  com=np.tile([[[0.0, 0.0, 0.5]]], (T, 1, 1)),
                   foot_force=np.ones((T, 2, 3)), foot_vel=np.zeros((T, 2, 3)),
                   fallen=np.zeros(T, bool), stopped=np.zeros(T, bool),
                   wbc_converged=np.ones(T, bool), wbc_failed=np.zeros(T, bool))  # fmt: skip

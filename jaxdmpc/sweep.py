@@ -126,8 +126,13 @@ class Sweep:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
 
 
+def _is_number(v: Any) -> bool:
+    """A finite int or float (TOML's booleans are not numbers here)."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _number(field: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+    if not _is_number(v):
         raise ConfigError(field, v, "a finite number")
     return float(v)
 
@@ -181,9 +186,7 @@ def _check_axis(name: str, vals: tuple, base: Config) -> tuple:
         if bad:
             raise ConfigError(field, bad[0], f"a horizon in [1, dmpc.n_preview = {N}] steps")
         return vals
-    if not all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in vals
-    ):
+    if not all(_is_number(v) for v in vals):
         raise ConfigError(field, list(vals), "finite numbers")
     vals = tuple(float(v) for v in vals)
     if name in ("mu", "mu_hat") and min(vals) <= 0:
@@ -216,7 +219,7 @@ def _check_groups(axes: dict, base: Config) -> None:
             field = "axes.n_b" if "n_b" in kw else "axes.n_s"
             raise ConfigError(
                 field,
-                kw.get("n_b", n_s) if field == "axes.n_b" else n_s,
+                n_b if field == "axes.n_b" else n_s,
                 f"horizons with max(n_b, n_s) = dmpc.n_preview = {N} in every group (group "
                 f"n_b = {n_b}, n_s = {n_s}; the schedule previews {N} steps: set "
                 f"dmpc.n_preview in sweep.set for another length)",
@@ -591,9 +594,8 @@ def _restore(mgr, sw: Sweep, n_rows: int):
 def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray, extra=None):
     import orbax.checkpoint as ocp
 
-    meta = {"hash": sw.hash, "text": sw.text, "digest": _digest(values), "step": step}
-    meta["format"] = RESULTS_FORMAT
-    meta.update(extra or {})
+    meta = {"hash": sw.hash, "text": sw.text, "digest": _digest(values), "step": step,
+            "format": RESULTS_FORMAT, **(extra or {})}  # fmt: skip
     mgr.save(
         step,
         args=ocp.args.Composite(
@@ -633,10 +635,6 @@ def run_sweep(
         sum(1 for r in rows if tuple(r.get(k) for k in STATIC_AXES) == key)
         for key in {tuple(r.get(k) for k in STATIC_AXES) for r in rows}
     )
-    # Rollouts per device and chunk: the sweep's, else what fits the device memory, evened
-    # out so that the last chunk of the largest group carries little padding. Each device
-    # runs one single-device program on its slice (no SPMD partitioning), so the results do
-    # not depend on the device count.
     # Rollouts per device and chunk: the sweep's, else what fits the device memory, evened
     # out over the devices so that the last chunk of the largest group carries little
     # padding. The automatic size depends on the device count, and with it the vmap width and
@@ -761,15 +759,23 @@ def results_table(rows: list[dict], values: np.ndarray) -> list[dict]:
     return out
 
 
+def controller_failed(row: dict) -> bool:
+    """A planner call returned no plan, a QP was replaced by its fallback, or a signal was
+    not finite (a row lacking a column counts as healthy there)."""
+    return bool(
+        row.get("planner_failed_calls", 0) > 0
+        or row.get("wbc_failed_steps", 0) > 0
+        or row.get("finite", 1) != 1
+    )
+
+
 def success(row: dict) -> bool:
     """See :data:`SLIP_LIMIT`'s note; a NaN metric (a rollout that blew up) is a failure."""
     slips = (row["foot_slip_left"], row["foot_slip_right"])
     return bool(
         row["fallen"] == 0
         and row["stopped"] == 0
-        and row["finite"] == 1
-        and row["planner_failed_calls"] == 0
-        and row["wbc_failed_steps"] == 0
+        and not controller_failed(row)
         and all(math.isfinite(x) and x < SLIP_LIMIT for x in slips)
     )
 

@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .linalg import matmul_precision  # noqa: E402
+from .metrics import fmt  # noqa: E402
 from .plotting import save  # noqa: E402
 
 PAPER = {"mu_min": {"dmpc": 0.25, "zmp_preview": 0.34}, "horizon": "n_t = n_s = 0.25 s best"}
@@ -100,11 +101,14 @@ def _axis_text(name, values, max_levels: int = MAX_LEVELS) -> str:
 
 
 def per_planner(table) -> dict:
-    """{planner: success, fall, stop and controller-failure rates, medians of max nu and of the
-    critical CoP RMS, WBC health}.
+    """{planner: success, fall, stop and controller-failure rates
+    (:func:`jaxdmpc.sweep.controller_failed`), medians of max nu and of the critical CoP RMS,
+    WBC health}.
 
     The critical CoP RMS median is over the walks that did not fall and have a critical window
     (a pushed walk); max nu's over every walk (each measured over its survival span)."""
+    from .sweep import controller_failed
+
     per = {}
     for (planner,), rows in _by(table, "planner").items():
         standing = [r for r in rows if r["fallen"] == 0]
@@ -113,15 +117,7 @@ def per_planner(table) -> dict:
             "success_rate": _mean(rows, lambda r: r["success"] > 0.5),
             "fall_rate": _mean(rows, lambda r: r["fallen"] > 0.5),
             "stop_rate": _mean(rows, lambda r: r.get("stopped", 0) > 0.5),
-            # a planner call that returned no plan, a QP replaced by its fallback, a NaN
-            "controller_failure_rate": _mean(
-                rows,
-                lambda r: (
-                    r.get("planner_failed_calls", 0) > 0
-                    or r.get("wbc_failed_steps", 0) > 0
-                    or r.get("finite", 1) != 1
-                ),
-            ),
+            "controller_failure_rate": _mean(rows, controller_failed),
             "nu_max_median": _median(rows, "nu_max"),
             "cop_rms_critical_median": _median(standing, "cop_rms_critical"),
             # the whole-body QP's health: on a sound setup a walk that succeeds has none
@@ -209,7 +205,7 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
     fig, ax = plt.subplots(figsize=(6, 3.4))
     for p in planners:
         vals = [float(r["nu_max"]) for r in table if str(r["planner"]) == p]
-        vals = [v for v in vals if np.isfinite(v)]  # NaN: a rollout whose signals were not
+        vals = [v for v in vals if np.isfinite(v)]  # NaN: a rollout with non-finite signals
         if vals:
             ax.hist(vals, bins=20, alpha=0.5, label=p)
     ax.set_xlabel("max required friction nu")
@@ -281,15 +277,12 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
     def _n(v):
         return "-" if v is None else f"{v:.0f}"
 
-    def _f(v, fmt, scale=1.0):
-        return "-" if v is None or not np.isfinite(v) else format(scale * v, fmt)
-
     for p, s in summary["per_planner"].items():
         lines.append(
             f"| {p} | {s['rollouts']} | {s['success_rate']:.2f} | {s['fall_rate']:.2f} | "
-            f"{_f(s.get('stop_rate'), '.2f')} | {_f(s.get('controller_failure_rate'), '.2f')} | "
-            f"{_f(s['nu_max_median'], '.3f')} | "
-            f"{_f(s['cop_rms_critical_median'], '.1f', 1e3)} | "
+            f"{fmt(s.get('stop_rate'), '.2f')} | {fmt(s.get('controller_failure_rate'), '.2f')} | "
+            f"{fmt(s['nu_max_median'], '.3f')} | "
+            f"{fmt(s['cop_rms_critical_median'], '.1f', 1e3)} | "
             f"{_n(s.get('wbc_not_converged_steps_median'))} / "
             f"{_n(s.get('wbc_failed_steps_median'))} |"
         )

@@ -43,7 +43,7 @@ from . import objectives as obj
 from . import preconditioning
 from .baselines import linear_mpc
 from .constraints import project_vertical, vertical_violation
-from .linalg import spd_solve, true_float32
+from .linalg import spd_inverse, spd_solve, true_float32
 from .preview import condensed_maps, preview, preview_many
 from .problem import DMPCConfig, PreviewProblem
 
@@ -53,6 +53,13 @@ ADMM_FACTOR = 2.0  # factor by which rho is raised or lowered.
 # The slippage step starts at this fraction of the distance to the friction-cone boundary, so
 # that h^s (6) is finite at the first trial and a halving never crosses the boundary.
 CONE_STEP_FRACTION = 0.9
+# The bound-constrained height QP of the first guess: at most this many two-metric projected
+# Newton steps, stopping at this relative projected step (float32 resolves ~1e-6).
+# A subproblem step whose first-order decrease is below this many ulps of J counts as
+# stationary to the dtype's precision (float32: 1e-5 relative).
+FLAT_ROUNDING = 100.0
+HEIGHT_QP_ITERS = 20
+HEIGHT_QP_TOL = 1e-5
 
 
 class DMPCState(NamedTuple):
@@ -182,6 +189,7 @@ class _Step(NamedTuple):
     evals: jnp.ndarray
     stat: jnp.ndarray
     failed: jnp.ndarray
+    flat: jnp.ndarray
 
 
 def _norm(*xs):
@@ -200,6 +208,10 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
     dh, dv = direction(gh, gv)
     full_v = project(v + dv)
     stat = _norm(dh, full_v - v) / jnp.maximum(_norm(h, v), CONSENSUS_FLOOR)
+    # The full step's first-order decrease is within the rounding of J: no line search can
+    # tell a better point from this one in this dtype (stationary to its precision).
+    predicted = -(jnp.sum(gh * dh) + jnp.sum(gv * (full_v - v)))
+    flat = predicted <= FLAT_ROUNDING * jnp.finfo(h.dtype).eps * jnp.abs(J0)
     alpha0 = jnp.asarray(1.0, h.dtype)
     if cap is not None:
         alpha0 = jnp.minimum(alpha0, cap(dh, dv))
@@ -244,12 +256,20 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
     Jt = jnp.where(ok, Jt, J0)
     Gt = jnp.where(ok, Gt, G0)
     alpha = jnp.where(ok, alpha, 0.0)
-    return _Step((th, tv), Jt, Gt, alpha, k + 1, stat, ~ok)
+    return _Step((th, tv), Jt, Gt, alpha, k + 1, stat, ~ok, flat)
 
 
 # ----------------------------------------------------------------------------- first guess
 def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
-    """argmin_V H^z_{N}(V) + H^v_{N}(V): the height-tracking first guess, shape=(N,)."""
+    """argmin_V H^z_N(V) + H^v_N(V) s.t. (2): the height-tracking first guess, shape=(N,).
+
+    The unconstrained minimiser clipped by the projector is no guess where (2) binds: with a
+    stiff height reference below the CoM it drops at -g for a step and then accelerates at
+    +300 m/s^2 (the clip removes the fall and keeps the rebound; G^b then starts at 3e8, beyond
+    what float32 line searches resolve). So the bound-constrained QP is solved, by the
+    two-metric projected Newton method of the DMPC's own steps from the clipped minimiser;
+    where nothing binds it is that minimiser and the loop stops at once.
+    """
     N, w, dtype = cfg.n_preview, p.weights, p.c0.dtype
     m = condensed_maps(cfg.dt, N)
     mats = [
@@ -263,8 +283,32 @@ def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
         H = H + 2 * wj * jnp.dot(P.T, P, precision="highest")
         free = jnp.dot(X, p.z0, precision="highest") - p.z_ref[:, j]
         rhs = rhs - 2 * wj * jnp.dot(P.T, free, precision="highest")
-    V = spd_solve(H, rhs)
-    return project_vertical(p.z0[2], V, cfg.dt, -w.gravity + cfg.accel_margin)
+    K = spd_inverse(H)
+    Ky = preconditioning.in_acceleration_coordinates(K, cfg.dt)
+    lb = -w.gravity + cfg.accel_margin
+    proj = lambda V: project_vertical(p.z0[2], V, cfg.dt, lb)  # noqa: E731
+    none = jnp.zeros((0, 2), dtype)
+
+    def f(_, V):
+        J = 0.5 * jnp.dot(V, jnp.dot(H, V, precision="highest")) - jnp.dot(rhs, V)
+        return J, J
+
+    def body(c):
+        V, k, _ = c
+
+        def direction(gh, gV):
+            d0 = -jnp.dot(K, gV, precision="highest")
+            return gh, preconditioning.two_metric(Ky, p.z0[2], V, gV, d0, cfg.dt, lb)[0]
+
+        st = _projected_step(f, (none, V), direction, proj, cfg)
+        return st.x[1], k + 1, st.stat
+
+    V0 = proj(jnp.dot(K, rhs, precision="highest"))
+    inf = jnp.asarray(jnp.inf, dtype)
+    V, _, _ = jax.lax.while_loop(
+        lambda c: (c[1] < HEIGHT_QP_ITERS) & (c[2] > HEIGHT_QP_TOL), body, (V0, 0, inf)
+    )
+    return V
 
 
 @true_float32
@@ -383,14 +427,26 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
     lb = -w.gravity + cfg.accel_margin
     proj = lambda V: project_vertical(p.z0[2], V, cfg.dt, lb)  # noqa: E731
 
+    two_metric = cfg.bound_step == "two_metric"
+
+    def dir_b(gU, gT):
+        dU, dT = preconditioning.balance_direction(metrics, gU, gT)
+        if two_metric:
+            dU, dT = preconditioning.balance_two_metric(
+                metrics, dU, dT, p.z0[2], s.Theta, gT, cfg.dt, lb
+            )
+        return dU, dT
+
+    def dir_s(gP, gV):
+        dP, dV = preconditioning.slippage_direction(metrics, gP, gV)
+        if two_metric:
+            dP, dV = preconditioning.slippage_two_metric(
+                metrics, dP, dV, p.z0[2], s.V, gV, cfg.dt, lb
+            )
+        return dP, dV
+
     fb = lambda U, T: J_balance(cfg, p, U, T, s.phi, s.theta, s.Phi, s.V, s.rho)  # noqa: E731
-    sb = _projected_step(
-        fb,
-        (s.U, s.Theta),
-        lambda gU, gT: preconditioning.balance_direction(metrics, gU, gT),
-        proj,
-        cfg,
-    )
+    sb = _projected_step(fb, (s.U, s.Theta), dir_b, proj, cfg)
     U, Theta = sb.x
     # ADMM runs the subproblems Gauss-Seidel; the paper's scheme runs them in parallel.
     U_c, T_c = (U, Theta) if cfg.scheme == "admm" else (s.U, s.Theta)
@@ -410,14 +466,7 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
         limit = obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
         return CONE_STEP_FRACTION * limit
 
-    ss = _projected_step(
-        fs,
-        (s.Phi, s.V),
-        lambda gP, gV: preconditioning.slippage_direction(metrics, gP, gV),
-        proj,
-        cfg,
-        cap,
-    )
+    ss = _projected_step(fs, (s.Phi, s.V), dir_s, proj, cfg, cap)
     Phi, V = ss.x
 
     rho = s.rho
@@ -443,7 +492,7 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
     rec = IterationLog(
         sb.J, ss.J, sb.G, ss.G, ru, rv, sb.alpha, ss.alpha, sb.evals, ss.evals, sb.stat, ss.stat
     )
-    return new, rec, sb.failed | ss.failed
+    return new, rec, sb.failed | ss.failed, (sb.flat, ss.flat)
 
 
 @true_float32
@@ -462,7 +511,7 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
 
     def body(metrics, carry):
         s, done, k, failed, it = carry
-        new, rec, ls_fail = _iterate(cfg, p, metrics, s)
+        new, rec, ls_fail, (flat_b, flat_s) = _iterate(cfg, p, metrics, s)
         frozen = done | (it >= cfg.max_iter)  # the last block may overrun max_iter
         change = _norm(new.U - s.U, new.Theta - s.Theta, new.Phi - s.Phi, new.V - s.V) / (
             jnp.maximum(_norm(new.U, new.Theta, new.Phi, new.V), CONSENSUS_FLOOR)
@@ -472,9 +521,9 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
         conv = (
             (rec.res_u < cfg.tol_consensus)
             & (rec.res_v < cfg.tol_consensus)
-            & (rec.stat_b < cfg.tol_stationarity)
-            & (rec.stat_s < cfg.tol_stationarity)
-            & (change < cfg.tol_stationarity)
+            & ((rec.stat_b < cfg.tol_stationarity) | flat_b)
+            & ((rec.stat_s < cfg.tol_stationarity) | flat_s)
+            & ((change < cfg.tol_stationarity) | (flat_b & flat_s))
         )
         k = jnp.where(frozen, k, k + 1)
         return (new, done | (conv & ~frozen), k, failed, it + 1), rec

@@ -74,7 +74,9 @@ def sweep_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     M = _regularise(M, jitter)
 
     def sweep(k, A):
-        p = A[k, k]
+        # a pivot <= 0: M is not (numerically) positive definite; NaN says so, as LAPACK's
+        # Cholesky does, instead of an indefinite "inverse"
+        p = jnp.where(A[k, k] > 0, A[k, k], jnp.nan)
         col = A[:, k]
         row = A[k, :]
         A = A - jnp.outer(col, row) / p
@@ -131,6 +133,40 @@ def _spd_inverse(jitter: float):
         return X, -jnp.dot(jnp.dot(X, dR, precision="highest"), X, precision="highest")
 
     return differentiable
+
+
+GUARD_FACTOR = 10.0  # each retry of spd_inverse_guarded raises the Tikhonov term this much
+GUARD_MAX_JITTER = 1e-3  # ... up to this times the mean diagonal
+
+
+def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
+    """:func:`spd_inverse`, retried with a Tikhonov term GUARD_FACTOR times larger (up to
+    GUARD_MAX_JITTER times the mean diagonal) while the inverse is not finite with a positive
+    diagonal: for a matrix that is positive definite in exact arithmetic but not in float32
+    (a Schur complement of condition 1e9, formed by a subtraction, measured on a stiff
+    height-tracking state). For a metric (a preconditioner) the larger term only damps the
+    step along the nearly flat directions. The retries run in a ``lax.while_loop``: none
+    where the first inverse is good (under ``vmap``: in the whole batch).
+    """
+    n = M.shape[-1]
+    mean_diag = jnp.trace(M) / n
+    eye = jnp.eye(n, dtype=M.dtype)
+
+    def bad(X):
+        return ~(jnp.all(jnp.isfinite(X)) & jnp.all(jnp.diag(X) > 0))
+
+    def retry(c):
+        _, j = c
+        j = j * GUARD_FACTOR
+        return spd_inverse(M + j * mean_diag * eye, jitter), j
+
+    X0 = spd_inverse(M, jitter)
+    X, _ = jax.lax.while_loop(
+        lambda c: bad(c[0]) & (c[1] < GUARD_MAX_JITTER),
+        retry,
+        (X0, jnp.asarray(jitter, M.dtype)),
+    )
+    return X
 
 
 def spd_solve(M: jnp.ndarray, b: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:

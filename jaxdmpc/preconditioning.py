@@ -17,15 +17,29 @@ For ``scheme="admm"`` each metric gains rho on its coupled entries. The same mat
 dual step S = ([M_U^-1]_nn + [M_Phi^-1]_nn)^-1 (and likewise for theta), the Newton step of the
 dual function when the subproblems are quadratic. A small Tikhonov term (``JITTER`` times the
 mean diagonal, :mod:`jaxdmpc.linalg`) keeps each metric positive definite.
+
+Where constraint (2) binds, a step in one of these metrics followed by the projector (a clip in
+acceleration coordinates, another metric) is not a descent method: its fixed points are not the
+KKT points of the subproblem, and it stalled 76 % above the optimum on a falling CoM (measured,
+BENCHMARKS.md). :func:`two_metric` turns the direction into the two-metric projection of
+Bertsekas (1982): in acceleration coordinates y = z''_{1..m}, the bound-active set
+I = {y_i <= bound + eps, dJ/dy_i > 0} takes the diagonally scaled gradient step
+d_I = -diag(K)_I g_I, and the rest of the variables (the horizontal jerks too) the metric's
+step with d_I held at zero, d_F = -(M_FF)^-1 g_F = d0_F - K_FI K_II^-1 d0_I (K = M^-1 in
+those coordinates, d0 the unconstrained direction). The projected arc then descends and its
+fixed points are KKT points. K_II^-1 d0_I is computed by sweeping the active pivots only, in a
+``lax.while_loop`` whose length is |I|: no work at all where nothing binds (under ``vmap``,
+where nothing binds in the whole batch).
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
-from .linalg import spd_inverse
+from .linalg import spd_inverse, spd_inverse_guarded
 from .objectives import friction_ratio_sq
 from .preview import Trajectory, condensed_maps
 
@@ -47,6 +61,9 @@ class Metrics(NamedTuple):
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
+      Ky_b: shape=(n_b, n_b), the Theta block of the inverse balance metric in acceleration
+        coordinates, dt^2 T S^-1 T^T (T the lower-triangular ones: z'' = z''_0 + dt T Theta).
+      Ky_s: shape=(n_s, n_s), the same of M_V: dt^2 T M_V^-1 T^T.
     """
 
     iA: jnp.ndarray
@@ -57,6 +74,15 @@ class Metrics(NamedTuple):
     iV: jnp.ndarray
     S_phi: jnp.ndarray
     S_theta: jnp.ndarray
+    Ky_b: jnp.ndarray
+    Ky_s: jnp.ndarray
+
+
+# m/s^2: an acceleration within this of the bound of (2), its gradient pushing it out, counts as
+# bound-active (float32 rounding of the jerk <-> acceleration maps is ~1e-5 m/s^2 there).
+EPS_ACTIVE = 1e-3
+# A swept pivot below this fraction of the largest diagonal of K is left free (float32).
+PIVOT_FLOOR = 1e-6
 
 
 def _dot(a, b):
@@ -143,7 +169,7 @@ def build(
     iA = _spd_inverse(A)
     AiB = jnp.stack([_dot(iA, B[ax]) for ax in range(2)])
     S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
-    iS = _spd_inverse(S)
+    iS = spd_inverse_guarded(S)  # S is formed by a subtraction: see the function
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
         S_phi = S_theta = jnp.zeros((n, n), dtype)
@@ -152,8 +178,96 @@ def build(
         iU = sum(iA[:n, :n] + _dot(AiB[ax][:n], _dot(iS, AiB[ax][:n].T)) for ax in range(2))
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
-        S_theta = _spd_inverse(iS[:n, :n] + iV[:n, :n])
-    return Metrics(iA, AiB, B, iS, iP, iV, S_phi, S_theta)
+        S_theta = spd_inverse_guarded(iS[:n, :n] + iV[:n, :n])
+    return Metrics(
+        iA,
+        AiB,
+        B,
+        iS,
+        iP,
+        iV,
+        S_phi,
+        S_theta,
+        in_acceleration_coordinates(iS, cfg.dt),
+        in_acceleration_coordinates(iV, cfg.dt),
+    )
+
+
+def in_acceleration_coordinates(K, dt):
+    """dt^2 T K T^T: an inverse metric on jerks carried to acceleration coordinates."""
+    return (dt * dt) * jnp.cumsum(jnp.cumsum(K, axis=0), axis=1)
+
+
+def _sweep_active(K, b, active):
+    """Sweep the pivots of K in ``active`` (one after another, Goodnight 1979), carrying b.
+
+    Returns (b', swept): on the swept indices b' = K_II^-1 b_I, elsewhere b_F - K_FI K_II^-1 b_I.
+    A pivot that has fallen below PIVOT_FLOOR of K's largest diagonal (float32 rounding on an
+    ill-conditioned K) is not swept, and its index is left free.
+    """
+    floor = PIVOT_FLOOR * jnp.max(jnp.diag(K))
+
+    def body(c):
+        K, b, left, swept = c
+        k = jnp.argmax(left)
+        p = K[k, k]
+        ok = p > floor
+        p = jnp.where(ok, p, 1.0)
+        col, row, bk = K[:, k], K[k, :], b[k]
+        Kn = K - jnp.outer(col, row) / p
+        Kn = Kn.at[k, :].set(row / p).at[:, k].set(col / p).at[k, k].set(-1.0 / p)
+        bn = (b - col * bk / p).at[k].set(bk / p)
+        K, b = jnp.where(ok, Kn, K), jnp.where(ok, bn, b)
+        return K, b, left.at[k].set(False), swept.at[k].set(ok)
+
+    _, b, _, swept = jax.lax.while_loop(
+        lambda c: jnp.any(c[2]), body, (K, b, active, jnp.zeros_like(active))
+    )
+    return b, swept
+
+
+def two_metric(Ky, z_acc0, v, gv, dv, dt, lower_bound):
+    """The two-metric projection's direction in the constrained jerks (see the module note).
+
+    Args:
+      Ky: shape=(m, m), the inverse metric of v in acceleration coordinates (``Ky_b``, ``Ky_s``).
+      z_acc0: the measured z''. v, gv, dv: shape=(m,), the jerks, the gradient in them and the
+        metric's direction. dt: period. lower_bound: the bound of (2) on z''.
+
+    Returns:
+      (dv', zI): the corrected direction in v, and K_II^-1 d0_I in acceleration coordinates
+      (zeros off the active set), from which a caller whose metric couples v with other
+      variables corrects theirs by -K_{x, I} zI.
+    """
+    dtype = v.dtype
+    y = jnp.asarray(z_acc0, dtype) + dt * jnp.cumsum(v)
+    gy = (gv - jnp.concatenate([gv[1:], jnp.zeros((1,), dtype)])) / dt  # (dt T)^-T gv
+    active = (y <= lower_bound + EPS_ACTIVE) & (gy > 0)
+    d0y = dt * jnp.cumsum(dv)
+    b, swept = _sweep_active(Ky, d0y, active)
+    zI = jnp.where(swept, b, 0.0)
+    dy = jnp.where(swept, -jnp.diag(Ky) * gy, b)
+    dv = (dy - jnp.concatenate([jnp.zeros((1,), dtype), dy[:-1]])) / dt
+    return dv, zI
+
+
+def _from_acc(zI, dt):
+    """dt T^T zI: an acceleration-coordinate multiplier carried back to jerks."""
+    return dt * jnp.cumsum(zI[::-1])[::-1]
+
+
+def balance_two_metric(m: Metrics, dU, dT, z_acc0, T, gT, dt, lower_bound):
+    """:func:`two_metric` on Theta, the horizontal jerks corrected through the coupling."""
+    dT_new, zI = two_metric(m.Ky_b, z_acc0, T, gT, dT, dt, lower_bound)
+    dTh = _dot(m.iS, _from_acc(zI, dt))  # K_{Theta, I} zI in jerks
+    dU_new = dU + jnp.stack([_dot(m.AiB[ax], dTh) for ax in range(2)], axis=-1)
+    return dU_new, dT_new
+
+
+def slippage_two_metric(m: Metrics, dP, dV, z_acc0, V, gV, dt, lower_bound):
+    """:func:`two_metric` on V (the slippage metric does not couple Phi with V)."""
+    dV_new, _ = two_metric(m.Ky_s, z_acc0, V, gV, dV, dt, lower_bound)
+    return dP, dV_new
 
 
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):

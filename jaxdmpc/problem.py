@@ -62,6 +62,11 @@ class DMPCConfig:
       dual_step: factor on the dual step of the paper's scheme (1: the dual Newton step).
       admm_adaptive: adapt rho by residual balancing (``scheme="admm"``).
       admm_relaxation: over-relaxation factor of ADMM, in (0, 2); 1 is plain ADMM.
+      bound_step: how a step meets constraint (2): ``"two_metric"`` (Bertsekas' two-metric
+        projection, :func:`preconditioning.two_metric`: the bound-active accelerations take a
+        diagonally scaled gradient step, the rest the metric's step; fixed points are KKT
+        points) or ``"project"`` (the metric's step clipped by the projector, Fig. 4 as
+        written: where (2) binds its fixed points are not optimal).
     """
 
     dt: float = 0.025
@@ -84,6 +89,7 @@ class DMPCConfig:
     dual_step: float = 1.0
     admm_adaptive: bool = False
     admm_relaxation: float = 1.5
+    bound_step: Literal["two_metric", "project"] = "two_metric"
 
     def __post_init__(self):
         _check(self.dt > 0 and math.isfinite(self.dt), "dmpc.dt", self.dt, "a finite period > 0 s")
@@ -129,6 +135,12 @@ class DMPCConfig:
             "dmpc.line_search",
             self.line_search,
             "'sequential' or 'parallel'",
+        )
+        _check(
+            self.bound_step in ("two_metric", "project"),
+            "dmpc.bound_step",
+            self.bound_step,
+            "'two_metric' or 'project'",
         )
         _check(0 < self.ls_beta < 1, "dmpc.ls_beta", self.ls_beta, "a factor in (0, 1)")
         _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")

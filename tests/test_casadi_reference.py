@@ -20,6 +20,7 @@ pytest.importorskip("casadi")
 import jaxdmpc  # noqa: E402
 from jaxdmpc import centralized  # noqa: E402
 from jaxdmpc import objectives as obj  # noqa: E402
+from jaxdmpc.benchmarks.states import bound_active_problems  # noqa: E402
 from jaxdmpc.casadi_reference import IpoptReference  # noqa: E402
 
 CENTRAL_TOL = 1e-6
@@ -71,29 +72,12 @@ def test_matches_centralized(reference, push):
         assert _rel(res.cost, float(cen.cost)) <= CENTRAL_TOL
 
 
-def _active_problems():
-    """States at whose optimum constraint (2) is active (found in review): a CoM falling at
-    nearly g, and a height reference 8 cm below the measured height with stiff tracking."""
-    w = jaxdmpc.default_weights(jnp.float64)
-    falling = jaxdmpc.make_problem(
-        CFG, [[0, 0], [0.1, 0], [0, 0]], [0.8, 0.5, -9.0], np.zeros((CFG.n_preview, 2)),
-        z_ref=[0.53, 0, 0], dtype=jnp.float64, weights=w,
-    )  # fmt: skip
-    zmp_ref = _problem(0.0).zmp_ref
-    dropping = jaxdmpc.make_problem(
-        CFG, [[0, 0], [0.1, 0.05], [0, 0]], [0.53, 0, 0], zmp_ref, z_ref=[0.45, 0, 0],
-        dtype=jnp.float64,
-        weights=jaxdmpc.default_weights(jnp.float64, Omega_z=(300.0, 10.0, 0.05)),
-    )  # fmt: skip
-    return {"falling": falling, "dropping": dropping}
-
-
 @pytest.mark.parametrize("name", ["falling", "dropping"])
 def test_matches_centralized_with_constraint_2_active(reference, name):
     """The centralized projected Newton reaches IPOPT's optimum where (2) binds (a Newton step
     projected in the acceleration metric stalled there 4 % above it after 1000 iterations)."""
     with jax.enable_x64(True):
-        p = _active_problems()[name]
+        p = bound_active_problems(CFG, jnp.float64)[name]
         res = reference.solve(p)
         cen = centralized.solve_jit(CFG, p, "11a", 200)
         assert res.status == "Solve_Succeeded" and bool(cen.converged)

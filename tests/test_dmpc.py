@@ -5,6 +5,7 @@ solve exactly the same problem (11a). The DMPC runs in float32, its production d
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -15,8 +16,9 @@ from hypothesis import strategies as st
 from known_problems import PUSHES, walking_problem
 
 import jaxdmpc as jd
-from jaxdmpc import centralized
+from jaxdmpc import centralized, preconditioning
 from jaxdmpc import dual_decomposition as dd
+from jaxdmpc.benchmarks.states import bound_active_problems
 from jaxdmpc.errors import ConfigError, StateError
 
 # float32 DMPC against the float64 optimum: the objective is flat (omega_u-sized curvature)
@@ -247,3 +249,104 @@ def test_bad_weights_name_the_field(field, value):
         jd.validate_problem(cfg, p)
     with pytest.raises(ConfigError, match="weights.nope"):
         jd.default_weights(nope=1.0)
+
+
+def _flat_direction(direction, m, shape, a, b):
+    return direction(m, jnp.asarray(a).reshape(shape), jnp.asarray(b))
+
+
+def _inverse_metric_in_accelerations(direction, n_h, n_v, dt):
+    """K = M^-1 in (h, y) coordinates, y = z''_0 + dt T v: the columns of -direction(e_i),
+    carried to accelerations by J = blockdiag(I, dt T)."""
+    eye = np.eye(n_h + n_v)
+    cols = [np.concatenate([np.ravel(a) for a in direction(e[:n_h], e[n_h:])]) for e in eye]
+    K = -np.stack(cols, axis=1)
+    J = np.eye(n_h + n_v)
+    J[n_h:, n_h:] = dt * np.tril(np.ones((n_v, n_v)))
+    return J @ K @ J.T, J
+
+
+@pytest.mark.parametrize("name", ["falling", "dropping"])
+def test_two_metric_direction_is_the_reduced_newton_step(name):
+    """Where (2) binds, the balance and slippage directions are Bertsekas' two-metric step:
+    in acceleration coordinates, d_F = -(M_FF)^-1 g_F on the free variables (the horizontal
+    jerks among them) and d_I = -diag(K)_I g_I on the bound-active ones, against a dense
+    float64 construction of the same step (tolerance 1e-8 relative: two float64 routes to
+    one solution of a system of condition up to 1e9)."""
+    cfg = jd.DMPCConfig()
+    with jax.enable_x64(True):
+        p = bound_active_problems(cfg, jnp.float64)[name]
+        s = dd.init_state(cfg, p)
+        m = dd._metrics_at(cfg, p, s, preconditioning.height_tracking_hessian(cfg, p))
+        lb = float(-p.weights.gravity + cfg.accel_margin)
+        za0 = float(p.z0[2])
+        blocks = {
+            "balance": (s.U, s.Theta, preconditioning.balance_direction,
+                        preconditioning.balance_two_metric),
+            "slippage": (s.Phi, s.V, preconditioning.slippage_direction,
+                         preconditioning.slippage_two_metric),
+        }  # fmt: skip
+        n_active = 0
+        for h, v, direction, two_metric in blocks.values():
+            rng = np.random.default_rng(0)
+            gh = jnp.asarray(rng.normal(size=h.shape))
+            gv = jnp.asarray(rng.normal(size=v.shape))
+            dh0, dv0 = direction(m, gh, gv)
+            dh, dv = two_metric(m, dh0, dv0, za0, v, gv, cfg.dt, lb)
+            nh = h.size
+            flat = functools.partial(_flat_direction, direction, m, h.shape)
+            Ky, J = _inverse_metric_in_accelerations(flat, nh, v.size, cfg.dt)
+            g = np.linalg.solve(J.T, np.concatenate([np.ravel(gh), np.asarray(gv)]))
+            y = za0 + cfg.dt * np.cumsum(np.asarray(v))
+            active = np.zeros(nh + v.size, bool)
+            active[nh:] = (y <= lb + preconditioning.EPS_ACTIVE) & (g[nh:] > 0)
+            n_active += int(active.sum())
+            F = ~active
+            d = np.zeros_like(g)
+            d[F] = -np.linalg.solve(np.linalg.inv(Ky)[np.ix_(F, F)], g[F])
+            d[active] = -np.diag(Ky)[active] * g[active]
+            ref = np.linalg.solve(J, d)
+            got = np.concatenate([np.ravel(dh), np.asarray(dv)])
+            np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
+        assert n_active > 0  # the bound is active at the first guess of these states
+
+
+def test_two_metric_changes_nothing_where_the_bound_is_inactive():
+    cfg = jd.DMPCConfig()
+    p = walking_problem(cfg, PUSHES["lateral_0.6"])
+    s = dd.init_state(cfg, p)
+    m = dd._metrics_at(cfg, p, s, preconditioning.height_tracking_hessian(cfg, p))
+    lb = -p.weights.gravity + cfg.accel_margin
+    gU, gT = jnp.ones_like(s.U), jnp.ones_like(s.Theta)
+    dU, dT = preconditioning.balance_direction(m, gU, gT)
+    dU2, dT2 = preconditioning.balance_two_metric(m, dU, dT, p.z0[2], s.Theta, gT, cfg.dt, lb)
+    np.testing.assert_array_equal(np.asarray(dU2), np.asarray(dU))
+    np.testing.assert_allclose(np.asarray(dT2), np.asarray(dT), rtol=1e-5, atol=1e-6)
+
+
+# Where (2) binds the ADMM scheme needs more iterations than max_iter = 50 to reach the
+# consensus tolerance (the falling CoM's horizontal jerks are small, so the relative residual
+# is slow); 200 is what both states take (measured, BENCHMARKS.md).
+BOUND_MAX_ITER = 200
+
+
+# The paper's dual scheme only on the falling CoM: on the stiff dropping state, as on the
+# pushed ones above, its multipliers diverge (measured: consensus residual 1.25 after 200).
+@pytest.mark.parametrize(
+    "name, scheme", [("falling", "admm"), ("dropping", "admm"), ("falling", "dual")]
+)
+def test_distributed_matches_centralized_where_constraint_2_binds(name, scheme):
+    cfg = jd.DMPCConfig(scheme=scheme, max_iter=BOUND_MAX_ITER)
+    with jax.enable_x64(True):
+        ref = centralized.solve_jit(cfg, bound_active_problems(cfg, jnp.float64)[name], "11a", 200)
+        assert bool(ref.converged)
+    p = bound_active_problems(cfg)[name]
+    sol = jd.solve_jit(cfg, p)
+    acc = jd.constraints.vertical_accelerations(p.z0[2], sol.V, cfg.dt)
+    lb = float(-p.weights.gravity + cfg.accel_margin)
+    assert float(jnp.min(acc)) <= lb + 1e-3  # (2) is active at the returned solution
+    assert bool(sol.flags.converged), int(sol.iterations)
+    assert abs(float(sol.cost) - float(ref.cost)) <= OBJECTIVE_RTOL * float(ref.cost)
+    last = int(sol.iterations) - 1
+    assert float(sol.log.res_u[last]) < CONSENSUS_TOL
+    assert float(sol.log.res_v[last]) < CONSENSUS_TOL

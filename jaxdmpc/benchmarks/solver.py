@@ -1,10 +1,12 @@
 """``jaxdmpc bench solver``: the DMPC against CasADi + IPOPT on problem (11a), and throughput.
 
 Part 1, same problem, same states, one run: for every state of
-:data:`jaxdmpc.benchmarks.states.PUSHES`, the median wall time of one jitted DMPC solve
-(float32, ``block_until_ready``) and of one IPOPT solve of the sparse multiple-shooting NLP
-(:mod:`jaxdmpc.casadi_reference`, built once, timed around the IPOPT call alone), their ratio,
-and the relative objective gap (both solutions evaluated with ``cost_11a`` in float64).
+:data:`jaxdmpc.benchmarks.states.PUSHES` and the two where constraint (2) binds
+(:func:`jaxdmpc.benchmarks.states.bound_active_problems`), the median wall time of one jitted
+DMPC solve (float32, ``block_until_ready``) and of one IPOPT solve of the sparse
+multiple-shooting NLP (:mod:`jaxdmpc.casadi_reference`, built once, timed around the IPOPT call
+alone), their ratio, and the relative objective gap (both solutions evaluated with
+``cost_11a`` in float64).
 
 Part 2, batched throughput: ``jax.vmap`` of the solve over random pushed states (on the CPU
 in chunks of :data:`jaxdmpc.batching.CPU_CHUNK`, the guard against the batched-LAPACK
@@ -35,7 +37,7 @@ from ..linalg import matmul_precision
 from ..many import pad_to_bucket, pass_bounds, solve_many
 from ..problem import DMPCConfig
 from . import roofline
-from .states import PUSHES, random_pushed_problems, walking_problem
+from .states import PUSHES, bound_active_problems, random_pushed_problems, walking_problem
 
 
 def _median_time(f, *args, repeats: int) -> float:
@@ -48,10 +50,19 @@ def _median_time(f, *args, repeats: int) -> float:
     return float(np.median(ts))
 
 
-def _cost64(cfg, name, U, V) -> float:
+def ipopt_states(cfg: DMPCConfig, dtype) -> dict:
+    """The states of the IPOPT comparison: the walking state and its pushes
+    (:data:`states.PUSHES`), and the two at whose optimum constraint (2) binds
+    (:func:`states.bound_active_problems`)."""
+    probs = {name: walking_problem(cfg, push, dtype) for name, push in PUSHES.items()}
+    return probs | bound_active_problems(cfg, dtype)
+
+
+def _cost64(cfg, p64, U, V) -> float:
     with jax.enable_x64(True):
-        p = walking_problem(cfg, PUSHES[name], jnp.float64)
-        return float(obj.cost_11a(cfg, p, jnp.asarray(U, jnp.float64), jnp.asarray(V, jnp.float64)))
+        return float(
+            obj.cost_11a(cfg, p64, jnp.asarray(U, jnp.float64), jnp.asarray(V, jnp.float64))
+        )
 
 
 def machine() -> dict:
@@ -75,15 +86,15 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
     ref = IpoptReference(cfg)
     solve = jax.jit(lambda p: dd.solve(cfg, p))
     rows = []
-    for name, push in PUSHES.items():
-        p = walking_problem(cfg, push)
+    with jax.enable_x64(True):
+        probs64 = ipopt_states(cfg, jnp.float64)
+    for name, p in ipopt_states(cfg, jnp.float32).items():
         t_dmpc = _median_time(solve, p, repeats=repeats)
         sol = solve(p)
         with jax.enable_x64(True):
-            p64 = walking_problem(cfg, push, jnp.float64)
-            ip = [ref.solve(p64) for _ in range(max(3, repeats // 2))]
+            ip = [ref.solve(probs64[name]) for _ in range(max(3, repeats // 2))]
         t_ip = float(np.median([r.solve_time_s for r in ip]))
-        c_dmpc = _cost64(cfg, name, sol.U, sol.V)
+        c_dmpc = _cost64(cfg, probs64[name], sol.U, sol.V)
         c_ip = float(ip[0].cost_jax)
         rows.append(
             {

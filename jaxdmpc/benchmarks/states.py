@@ -39,6 +39,27 @@ def walking_problem(cfg: DMPCConfig, push=(0.0, 0.0), dtype=jnp.float32, **weigh
     return make_problem(cfg, c0, [0.53, 0.0, 0.0], walking_reference(cfg), weights=w, dtype=dtype)
 
 
+def bound_active_problems(cfg: DMPCConfig, dtype=jnp.float32) -> dict:
+    """States at whose optimum of (11a) constraint (2) binds (found in review).
+
+    ``falling``: the CoM 0.8 m high, falling at 0.5 m/s and accelerating down at -9 m/s^2
+    (the bound is -g + margin = -9.31), the CoP reference at the origin. ``dropping``: the
+    walking state with a height reference 8 cm below the CoM and stiff height tracking,
+    Omega_z = (300, 10, 0.05): the optimum drops at the bound for the first steps.
+    """
+    w = default_weights(dtype)
+    falling = make_problem(
+        cfg, [[0, 0], [0.1, 0], [0, 0]], [0.8, 0.5, -9.0], np.zeros((cfg.n_preview, 2)),
+        z_ref=[0.53, 0, 0], dtype=dtype, weights=w,
+    )  # fmt: skip
+    dropping = make_problem(
+        cfg, [[0, 0], [0.1, 0.05], [0, 0]], [0.53, 0, 0], walking_reference(cfg),
+        z_ref=[0.45, 0, 0], dtype=dtype,
+        weights=default_weights(dtype, Omega_z=(300.0, 10.0, 0.05)),
+    )  # fmt: skip
+    return {"falling": falling, "dropping": dropping}
+
+
 def random_pushed_problems(cfg: DMPCConfig, n: int, seed: int = 0, dtype=jnp.float32):
     """n walking states with pushes drawn uniformly in a disc of 0.6 m/s, stacked for vmap."""
     rng = np.random.default_rng(seed)

@@ -114,6 +114,44 @@ def test_measurement_matches_mujoco_c(robot):
     assert meas.M.shape == (m.nv, m.nv)
 
 
+# Arm and neck joint accelerations: planned by the whole-body QP, realised by one MuJoCo C
+# Euler step of its torques. What is left (2.8 % measured, on a shoulder roll) is the base's
+# and torso's acceleration, which the step's soft contacts set a little off the plan.
+ARM_NECK_ACC_RTOL = 0.05
+
+
+def test_wbc_joint_accelerations_are_what_the_euler_step_realises():
+    """MuJoCo's Euler step integrates joint damping implicitly, (M + dt D) qdd = forces; the
+    whole-body QP plans with that inertia (``RobotIndex.implicit_damping``). With the bare M
+    the arms' and neck's accelerations come out 10-28 % short (dt D / M_ii = 0.31 on the
+    neck yaw), which this test sees too."""
+    import dataclasses
+
+    from jaxdmpc.benchmarks.states import standing_wbc_inputs
+
+    cfg = wbc.WBCConfig()
+    robot, d0, _, tgt, posture = standing_wbc_inputs(cfg)
+    m, idx = robot.model, robot.idx
+    bodies = np.r_[idx.foot_bodies, idx.torso_body]  # dofs moving neither: arms and neck
+    upper = idx.actuated_dofs[~idx.ancestors[bodies].any(0)[idx.actuated_dofs]]
+    assert upper.size == 17
+    bare = dataclasses.replace(idx, implicit_damping=np.zeros(idx.nv))
+    worst = {}
+    for name, ix in (("integrator", idx), ("bare", bare)):
+        with jax.numpy_rank_promotion("allow"):
+            meas = measure.measure(ix, d0, d0.qacc)
+        res = wbc.solve(cfg, ix, meas, tgt, posture + 0.2, 0.5)  # every joint accelerates
+        assert bool(res.converged)
+        d = mujoco.MjData(m)
+        d.qpos[:] = robot.qpos0
+        d.ctrl[:] = np.asarray(res.tau)
+        mujoco.mj_step(m, d)  # from rest: the realised acceleration is qvel / dt
+        qdd = np.asarray(res.qdd)[upper]
+        worst[name] = np.max(np.abs(d.qvel[upper] / m.opt.timestep - qdd) / np.abs(qdd))
+    assert worst["integrator"] < ARM_NECK_ACC_RTOL, worst
+    assert worst["bare"] > 0.2, worst  # the defect the inertia of the integrator removes
+
+
 # ----------------------------------------------------------------------------- rollouts
 @pytest.mark.parametrize("planner", PLANNERS)
 def test_stands_two_seconds(robot, planner):

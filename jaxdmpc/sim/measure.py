@@ -24,7 +24,13 @@ the bodies' Jacobians (for the CoM) come from one broadcast expression.
   carries it; 6-D Jacobian rows (linear; angular), world frame.
 * Torso: the ``chest`` body orientation; its angular Jacobian.
 * Dynamics: :math:`M(q)\ddot q + h = S^\top\tau + J^\top f`, with
-  :math:`h = ` ``qfrc_bias`` :math:`-` ``qfrc_passive`` (Coriolis, gravity, joint damping).
+  :math:`h = ` ``qfrc_bias`` :math:`-` ``qfrc_passive`` (Coriolis, gravity, joint damping),
+  and M the inertia *of the integrator*: MuJoCo's Euler step integrates joint damping D
+  implicitly, its acceleration is :math:`(M + \Delta t D)^{-1}` times the forces, so
+  ``measure`` returns :math:`M + \Delta t\,\mathrm{diag}(D)` (``RobotIndex.implicit_damping``;
+  zero for other integrators or with ``eulerdamp`` disabled). With the bare M the whole-body
+  controller's joint accelerations came out 24 % short on the neck yaw (M_ii = 6.4e-3 kg m^2,
+  dt D / M_ii = 0.31) and 28 % on the wrists (measured against MuJoCo C's step).
 * Contact forces: MuJoCo's pyramidal-cone rows decoded per contact (4 rows for condim 3:
   :math:`f_n = \sum_i p_i`, :math:`f_{t,j} = (p_{2j} - p_{2j+1})\mu_j`) and rotated to the
   world; per foot the total force and the CoP on the floor, and for the whole robot the CoP
@@ -62,6 +68,8 @@ class RobotIndex:
       quat_dofs: shape=(nv,) bool, the free joint's rotational dofs (MuJoCo's quaternion case
         of ``mj_jacDot``).
       contact_efc: shape=(ncon,) first efc row of each contact; contact_dim: condim.
+      implicit_damping: shape=(nv,) timestep * dof_damping where the integrator treats joint
+        damping implicitly (Euler without ``eulerdamp`` disabled), else zeros.
     """
 
     nv: int
@@ -79,6 +87,7 @@ class RobotIndex:
     quat_dofs: np.ndarray
     dof_bodyid: np.ndarray
     body_rootid: np.ndarray
+    implicit_damping: np.ndarray
 
     def __hash__(self):  # static argument of jitted functions: identity is enough
         return id(self)
@@ -117,7 +126,18 @@ def robot_index(model: mujoco.MjModel) -> RobotIndex:
         quat_dofs=quat,
         dof_bodyid=model.dof_bodyid.copy(),
         body_rootid=model.body_rootid.copy(),
+        implicit_damping=implicit_damping(model),
     )
+
+
+def implicit_damping(model: mujoco.MjModel) -> np.ndarray:
+    """timestep * dof_damping, shape=(nv,), where MuJoCo's step integrates damping implicitly
+    (the Euler integrator unless ``eulerdamp`` is disabled); zeros otherwise."""
+    euler = model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    off = model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    if not euler or off:
+        return np.zeros(model.nv)
+    return model.opt.timestep * model.dof_damping.copy()
 
 
 class Measurement(NamedTuple):
@@ -128,7 +148,8 @@ class Measurement(NamedTuple):
     foot_pos: (2, 3) sole centres (left, right); foot_rot: (2, 3, 3); foot_vel: (2, 6)
     (linear; angular); J_foot: (2, 6, nv); dJdq_foot: (2, 6).
     torso_rot: (3, 3); torso_omega: (3,); J_torso: (3, nv); dJdq_torso: (3,).
-    M: (nv, nv) joint-space inertia; h: (nv,) bias minus passive forces.
+    M: (nv, nv) joint-space inertia of the integrator, M + dt diag(D) under Euler (module
+    note); h: (nv,) bias minus passive forces.
     q: (nv + 1,) qpos; qd: (nv,) qvel.
     foot_force: (2, 3) total contact force on each sole, N (world); in_contact: (2,) bool.
     cop: (2,) CoP of the whole contact, m (the CoM's ground projection when airborne); nu: ()
@@ -250,6 +271,8 @@ def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
     M = d._impl.M
     if M.ndim != 2:
         raise ValueError("measure: needs the dense mass matrix (build_icub sets jacobian=dense)")
+    # the inertia the Euler step integrates with (see the module note)
+    M = M + jnp.diag(jnp.asarray(idx.implicit_damping, M.dtype))
     h = d.qfrc_bias - d.qfrc_passive
 
     force, pos, foot = contact_forces(idx, d)

@@ -80,10 +80,18 @@ def machine() -> dict:
     }
 
 
+# IPOPT's tol for the second, looser reference: the DMPC stops at a consensus residual of
+# 1e-3 and relative steps of 5e-4 (objective gaps 1e-8 to 3e-5 measured), so against
+# IPOPT's default 1e-8 the comparison favours IPOPT's accuracy; at 1e-4 IPOPT stops about
+# as early as the DMPC does (its own gap, against the 1e-8 solve, is in the row).
+IPOPT_LOOSE_TOL = 1e-4
+
+
 def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
     from ..casadi_reference import IpoptReference
 
     ref = IpoptReference(cfg)
+    loose = IpoptReference(cfg, tol=IPOPT_LOOSE_TOL)
     solve = jax.jit(lambda p: dd.solve(cfg, p))
     rows = []
     with jax.enable_x64(True):
@@ -93,7 +101,9 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
         sol = solve(p)
         with jax.enable_x64(True):
             ip = [ref.solve(probs64[name]) for _ in range(max(3, repeats // 2))]
+            lo = [loose.solve(probs64[name]) for _ in range(max(3, repeats // 2))]
         t_ip = float(np.median([r.solve_time_s for r in ip]))
+        t_lo = float(np.median([r.solve_time_s for r in lo]))
         c_dmpc = _cost64(cfg, probs64[name], sol.U, sol.V)
         c_ip = float(ip[0].cost_jax)
         rows.append(
@@ -111,6 +121,12 @@ def compare_ipopt(cfg: DMPCConfig, repeats: int) -> list[dict]:
                 "dmpc_cost": c_dmpc,
                 "ipopt_cost": c_ip,
                 "objective_gap_rel": (c_dmpc - c_ip) / abs(c_ip),
+                "ipopt_loose_tol": IPOPT_LOOSE_TOL,
+                "ipopt_loose_ms": 1e3 * t_lo,
+                "speedup_loose": t_lo / t_dmpc,
+                "ipopt_loose_iterations": int(lo[0].iterations),
+                "ipopt_loose_succeeded": all(r.status == "Solve_Succeeded" for r in lo),
+                "ipopt_loose_gap_rel": (float(lo[0].cost_jax) - c_ip) / abs(c_ip),
             }
         )
     return rows
@@ -255,22 +271,29 @@ def main(
     if ipopt:
         rows = compare_ipopt(cfg, repeats)
         result["ipopt"] = rows
-        print("\n| state | DMPC ms | IPOPT ms | speed-up | DMPC it | IPOPT it | gap (rel) |")
-        print("|---|---|---|---|---|---|---|")
+        print(
+            "\n| state | DMPC ms | IPOPT ms | speed-up | DMPC it | IPOPT it | gap (rel) "
+            f"| IPOPT tol {IPOPT_LOOSE_TOL:g} ms | speed-up | it | its gap |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             print(
                 f"| {r['state']} | {r['dmpc_ms']:.3f} | {r['ipopt_ms']:.3f} | "
                 f"{r['speedup']:.1f}x | {r['dmpc_iterations']} | {r['ipopt_iterations']} | "
-                f"{r['objective_gap_rel']:.1e} |"
+                f"{r['objective_gap_rel']:.1e} | {r['ipopt_loose_ms']:.3f} | "
+                f"{r['speedup_loose']:.1f}x | {r['ipopt_loose_iterations']} | "
+                f"{r['ipopt_loose_gap_rel']:.1e} |"
                 + ("" if r["ipopt_succeeded"] else f" IPOPT: {r['ipopt_status']}")
             )
         good = [r["speedup"] for r in rows if r["ipopt_succeeded"]]
         result["median_speedup"] = float(np.median(good)) if good else None
+        good = [r["speedup_loose"] for r in rows if r["ipopt_loose_succeeded"]]
+        result["median_speedup_loose"] = float(np.median(good)) if good else None
         result["max_abs_gap"] = float(np.max([abs(r["objective_gap_rel"]) for r in rows]))
         print(
             f"\nmedian speed-up {result['median_speedup'] or float('nan'):.1f}x (rows where "
-            f"IPOPT succeeded), max |gap| "
-            f"{result['max_abs_gap']:.1e}"
+            f"IPOPT succeeded; {result['median_speedup_loose'] or float('nan'):.1f}x against "
+            f"IPOPT at tol {IPOPT_LOOSE_TOL:g}), max |gap| {result['max_abs_gap']:.1e}"
         )
     ceil = roofline.ceilings()
     result["ceilings"] = ceil

@@ -298,7 +298,7 @@ def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
 
         def direction(gh, gV):
             d0 = -jnp.dot(K, gV, precision="highest")
-            return gh, preconditioning.two_metric(Ky, p.z0[2], V, gV, d0, cfg.dt, lb)[0]
+            return preconditioning.two_metric(Ky, p.z0[2], V, gV, gh, d0, cfg.dt, lb)
 
         st = _projected_step(f, (none, V), direction, proj, cfg)
         return st.x[1], k + 1, st.stat

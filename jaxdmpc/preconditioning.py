@@ -24,7 +24,7 @@ KKT points of the subproblem, and it stalled 76 % above the optimum on a falling
 BENCHMARKS.md). :func:`two_metric` turns the direction into the two-metric projection of
 Bertsekas (1982): in acceleration coordinates y = z''_{1..m}, the bound-active set
 I = {y_i <= bound + eps, dJ/dy_i > 0} takes the diagonally scaled gradient step
-d_I = -diag(K)_I g_I, and the rest of the variables (the horizontal jerks too) the metric's
+d_I = -diag(K)_I g_I (stopped at the bound), and the rest of the variables (the horizontal jerks too) the metric's
 step with d_I held at zero, d_F = -(M_FF)^-1 g_F = d0_F - K_FI K_II^-1 d0_I (K = M^-1 in
 those coordinates, d0 the unconstrained direction). The projected arc then descends and its
 fixed points are KKT points. K_II^-1 d0_I is computed by sweeping the active pivots only, in a
@@ -226,29 +226,42 @@ def _sweep_active(K, b, active):
     return b, swept
 
 
-def two_metric(Ky, z_acc0, v, gv, dv, dt, lower_bound):
-    """The two-metric projection's direction in the constrained jerks (see the module note).
+def two_metric(Ky, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
+    """The two-metric projection's direction (see the module note).
 
     Args:
       Ky: shape=(m, m), the inverse metric of v in acceleration coordinates (``Ky_b``, ``Ky_s``).
       z_acc0: the measured z''. v, gv, dv: shape=(m,), the jerks, the gradient in them and the
-        metric's direction. dt: period. lower_bound: the bound of (2) on z''.
+        metric's direction; dh: the metric's direction in the other variables of the step.
+      dt: period. lower_bound: the bound of (2) on z''.
+      couple: ``couple(dh, zI) -> dh``, for a metric that couples v with the other variables:
+        their correction -K_{h, I} zI, with zI = K_II^-1 d0_I in acceleration coordinates
+        (zeros off the active set). None: the metric is block diagonal, dh is kept.
 
     Returns:
-      (dv', zI): the corrected direction in v, and K_II^-1 d0_I in acceleration coordinates
-      (zeros off the active set), from which a caller whose metric couples v with other
-      variables corrects theirs by -K_{x, I} zI.
+      (dh', dv'). Where no acceleration is bound-active (under ``vmap``: in no instance of the
+      batch), the correction is skipped: it runs in a ``lax.while_loop`` of at most one
+      iteration, entered only then.
     """
     dtype = v.dtype
     y = jnp.asarray(z_acc0, dtype) + dt * jnp.cumsum(v)
     gy = (gv - jnp.concatenate([gv[1:], jnp.zeros((1,), dtype)])) / dt  # (dt T)^-T gv
     active = (y <= lower_bound + EPS_ACTIVE) & (gy > 0)
-    d0y = dt * jnp.cumsum(dv)
-    b, swept = _sweep_active(Ky, d0y, active)
-    zI = jnp.where(swept, b, 0.0)
-    dy = jnp.where(swept, -jnp.diag(Ky) * gy, b)
-    dv = (dy - jnp.concatenate([jnp.zeros((1,), dtype), dy[:-1]])) / dt
-    return dv, zI
+
+    def correct(c):
+        dh, dv, _ = c
+        b, swept = _sweep_active(Ky, dt * jnp.cumsum(dv), active)
+        # the active ones' scaled gradient step, stopped at the bound: at alpha = 1 the
+        # unprojected direction then meets (2) on I (a step limit taken along it, the
+        # friction cone's, is not shortened by a move the projector would undo)
+        dy = jnp.where(swept, jnp.maximum(-jnp.diag(Ky) * gy, lower_bound - y), b)
+        dv = (dy - jnp.concatenate([jnp.zeros((1,), dtype), dy[:-1]])) / dt
+        if couple is not None:
+            dh = couple(dh, jnp.where(swept, b, 0.0))
+        return dh, dv, jnp.asarray(False)
+
+    dh, dv, _ = jax.lax.while_loop(lambda c: c[2], correct, (dh, dv, jnp.any(active)))
+    return dh, dv
 
 
 def _from_acc(zI, dt):
@@ -258,16 +271,17 @@ def _from_acc(zI, dt):
 
 def balance_two_metric(m: Metrics, dU, dT, z_acc0, T, gT, dt, lower_bound):
     """:func:`two_metric` on Theta, the horizontal jerks corrected through the coupling."""
-    dT_new, zI = two_metric(m.Ky_b, z_acc0, T, gT, dT, dt, lower_bound)
-    dTh = _dot(m.iS, _from_acc(zI, dt))  # K_{Theta, I} zI in jerks
-    dU_new = dU + jnp.stack([_dot(m.AiB[ax], dTh) for ax in range(2)], axis=-1)
-    return dU_new, dT_new
+
+    def couple(dU, zI):
+        dTh = _dot(m.iS, _from_acc(zI, dt))  # K_{Theta, I} zI in jerks
+        return dU + jnp.stack([_dot(m.AiB[ax], dTh) for ax in range(2)], axis=-1)
+
+    return two_metric(m.Ky_b, z_acc0, T, gT, dU, dT, dt, lower_bound, couple)
 
 
 def slippage_two_metric(m: Metrics, dP, dV, z_acc0, V, gV, dt, lower_bound):
     """:func:`two_metric` on V (the slippage metric does not couple Phi with V)."""
-    dV_new, _ = two_metric(m.Ky_s, z_acc0, V, gV, dV, dt, lower_bound)
-    return dP, dV_new
+    return two_metric(m.Ky_s, z_acc0, V, gV, dP, dV, dt, lower_bound)
 
 
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):

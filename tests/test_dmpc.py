@@ -270,7 +270,8 @@ def _inverse_metric_in_accelerations(direction, n_h, n_v, dt):
 def test_two_metric_direction_is_the_reduced_newton_step(name):
     """Where (2) binds, the balance and slippage directions are Bertsekas' two-metric step:
     in acceleration coordinates, d_F = -(M_FF)^-1 g_F on the free variables (the horizontal
-    jerks among them) and d_I = -diag(K)_I g_I on the bound-active ones, against a dense
+    jerks among them) and d_I = -diag(K)_I g_I, stopped at the bound, on the bound-active
+    ones, against a dense
     float64 construction of the same step (tolerance 1e-8 relative: two float64 routes to
     one solution of a system of condition up to 1e9)."""
     cfg = jd.DMPCConfig()
@@ -304,7 +305,7 @@ def test_two_metric_direction_is_the_reduced_newton_step(name):
             F = ~active
             d = np.zeros_like(g)
             d[F] = -np.linalg.solve(np.linalg.inv(Ky)[np.ix_(F, F)], g[F])
-            d[active] = -np.diag(Ky)[active] * g[active]
+            d[active] = np.maximum(-np.diag(Ky)[active] * g[active], lb - y[active[nh:]])
             ref = np.linalg.solve(J, d)
             got = np.concatenate([np.ravel(dh), np.asarray(dv)])
             np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
@@ -320,14 +321,16 @@ def test_two_metric_changes_nothing_where_the_bound_is_inactive():
     gU, gT = jnp.ones_like(s.U), jnp.ones_like(s.Theta)
     dU, dT = preconditioning.balance_direction(m, gU, gT)
     dU2, dT2 = preconditioning.balance_two_metric(m, dU, dT, p.z0[2], s.Theta, gT, cfg.dt, lb)
+    # the correction is skipped altogether: the same arrays, bit for bit
     np.testing.assert_array_equal(np.asarray(dU2), np.asarray(dU))
-    np.testing.assert_allclose(np.asarray(dT2), np.asarray(dT), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(dT2), np.asarray(dT))
 
 
 # Where (2) binds the ADMM scheme needs more iterations than max_iter = 50 to reach the
-# consensus tolerance (the falling CoM's horizontal jerks are small, so the relative residual
-# is slow); 200 is what both states take (measured, BENCHMARKS.md).
-BOUND_MAX_ITER = 200
+# consensus tolerance: its multiplier step rho = 1e-4 closes the horizontal consensus slowly
+# while J^b sits at its float32 resolution (measured: 175 iterations falling, 180 dropping;
+# float64 151 and 118; the paper's dual scheme 22 on the falling CoM; BENCHMARKS.md).
+BOUND_MAX_ITER = 300
 
 
 # The paper's dual scheme only on the falling CoM: on the stiff dropping state, as on the

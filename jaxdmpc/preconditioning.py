@@ -22,12 +22,12 @@ Where constraint (2) binds, a step in one of these metrics followed by the proje
 acceleration coordinates, another metric) is not a descent method: its fixed points are not the
 KKT points of the subproblem, and it stalled 76 % above the optimum on a falling CoM (measured,
 BENCHMARKS.md). :func:`two_metric` turns the direction into the two-metric projection of
-Bertsekas (1982): in acceleration coordinates y = z''_{1..m}, the bound-active set
-I = {y_i <= bound + eps, dJ/dy_i > 0} takes the diagonally scaled gradient step
-d_I = -diag(K)_I g_I (stopped at the bound), and the rest of the variables (the horizontal jerks too) the metric's
-step with d_I held at zero, d_F = -(M_FF)^-1 g_F = d0_F - K_FI K_II^-1 d0_I (K = M^-1 in
-those coordinates, d0 the unconstrained direction). The projected arc then descends and its
-fixed points are KKT points. K_II^-1 d0_I is computed by sweeping the active pivots only, in a
+Bertsekas (1982): in acceleration coordinates y = z''_{1..m}, the bound-active set I = {y_i <=
+bound + eps, dJ/dy_i > 0} takes the diagonally scaled gradient step d_I = -diag(K)_I g_I
+(stopped at the bound), and the rest of the variables (the horizontal jerks too) the metric's
+step with d_I held at zero, d_F = -(M_FF)^-1 g_F = d0_F - K_FI K_II^-1 d0_I (K = M^-1 in those
+coordinates, d0 the unconstrained direction). The projected arc then descends and its fixed
+points are KKT points. K_II^-1 d0_I is computed by sweeping the active pivots only, in a
 ``lax.while_loop`` whose length is |I|: no work at all where nothing binds (under ``vmap``,
 where nothing binds in the whole batch).
 """

@@ -43,7 +43,7 @@ from . import objectives as obj
 from . import preconditioning
 from .baselines import linear_mpc
 from .constraints import project_vertical, vertical_violation
-from .linalg import spd_inverse, spd_solve, true_float32
+from .linalg import spd_inverse_guarded, spd_solve, true_float32
 from .preview import condensed_maps, preview, preview_many
 from .problem import DMPCConfig, PreviewProblem
 
@@ -53,11 +53,11 @@ ADMM_FACTOR = 2.0  # factor by which rho is raised or lowered.
 # The slippage step starts at this fraction of the distance to the friction-cone boundary, so
 # that h^s (6) is finite at the first trial and a halving never crosses the boundary.
 CONE_STEP_FRACTION = 0.9
-# The bound-constrained height QP of the first guess: at most this many two-metric projected
-# Newton steps, stopping at this relative projected step (float32 resolves ~1e-6).
 # A subproblem step whose first-order decrease is below this many ulps of J counts as
 # stationary to the dtype's precision (float32: 1e-5 relative).
 FLAT_ROUNDING = 100.0
+# The bound-constrained height QP of the first guess: at most this many two-metric projected
+# Newton steps, stopping at this relative projected step (float32 resolves ~1e-6).
 HEIGHT_QP_ITERS = 20
 HEIGHT_QP_TOL = 1e-5
 
@@ -202,16 +202,27 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
     x = (h, v): horizontal jerks (m, 2) and vertical jerks (m,); ``direction(gh, gv)`` the
     scaled descent direction; ``project`` applies constraint (2) to v; ``cap(dh, dv)`` an
     upper bound on the step (the friction-cone boundary), or None.
+
+    ``flat`` in the result: the line search found no sufficient decrease, J is finite and
+    the direction's first-order decrease -(g . d), non-negative for a descent direction
+    (both metrics' steps, the two-metric one on the active set too), is below FLAT_ROUNDING
+    ulps of |J|: the iterate is at the rounding of J in this dtype, and the convergence test
+    takes that as stationary (elsewhere the tolerances decide, as before).
     """
     h, v = x
     (J0, G0), (gh, gv) = jax.value_and_grad(fun, argnums=(0, 1), has_aux=True)(h, v)
     dh, dv = direction(gh, gv)
     full_v = project(v + dv)
     stat = _norm(dh, full_v - v) / jnp.maximum(_norm(h, v), CONSENSUS_FLOOR)
-    # The full step's first-order decrease is within the rounding of J: no line search can
-    # tell a better point from this one in this dtype (stationary to its precision).
-    predicted = -(jnp.sum(gh * dh) + jnp.sum(gv * (full_v - v)))
-    flat = predicted <= FLAT_ROUNDING * jnp.finfo(h.dtype).eps * jnp.abs(J0)
+    # The direction's first-order decrease is within the rounding of J (see the docstring).
+    # Unprojected: a clip that turns the step uphill (the "project" step's stall away from
+    # the optimum) must not read as flat.
+    predicted = -(jnp.sum(gh * dh) + jnp.sum(gv * dv))
+    tiny = (
+        jnp.isfinite(J0)
+        & (predicted >= 0)
+        & (predicted <= FLAT_ROUNDING * jnp.finfo(h.dtype).eps * jnp.abs(J0))
+    )
     alpha0 = jnp.asarray(1.0, h.dtype)
     if cap is not None:
         alpha0 = jnp.minimum(alpha0, cap(dh, dv))
@@ -256,7 +267,8 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
     Jt = jnp.where(ok, Jt, J0)
     Gt = jnp.where(ok, Gt, G0)
     alpha = jnp.where(ok, alpha, 0.0)
-    return _Step((th, tv), Jt, Gt, alpha, k + 1, stat, ~ok, flat)
+    # flat: the line search found no decrease, and none was there to find in this dtype
+    return _Step((th, tv), Jt, Gt, alpha, k + 1, stat, ~ok, tiny & ~ok)
 
 
 # ----------------------------------------------------------------------------- first guess
@@ -283,7 +295,7 @@ def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
         H = H + 2 * wj * jnp.dot(P.T, P, precision="highest")
         free = jnp.dot(X, p.z0, precision="highest") - p.z_ref[:, j]
         rhs = rhs - 2 * wj * jnp.dot(P.T, free, precision="highest")
-    K = spd_inverse(H)
+    K = spd_inverse_guarded(H)  # condition 1.5e8 on a stiff height reference, in float32
     Ky = preconditioning.in_acceleration_coordinates(K, cfg.dt)
     lb = -w.gravity + cfg.accel_margin
     proj = lambda V: project_vertical(p.z0[2], V, cfg.dt, lb)  # noqa: E731

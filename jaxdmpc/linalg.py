@@ -75,7 +75,8 @@ def sweep_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
 
     def sweep(k, A):
         # a pivot <= 0: M is not (numerically) positive definite; NaN says so, as LAPACK's
-        # Cholesky does, instead of an indefinite "inverse"
+        # Cholesky does (the unbatched and GPU paths), instead of an indefinite "inverse"
+        # (before 2026-12-17 this path returned one); the solvers flag it as nonfinite
         p = jnp.where(A[k, k] > 0, A[k, k], jnp.nan)
         col = A[:, k]
         row = A[k, :]
@@ -136,17 +137,18 @@ def _spd_inverse(jitter: float):
 
 
 GUARD_FACTOR = 10.0  # each retry of spd_inverse_guarded raises the Tikhonov term this much
-GUARD_MAX_JITTER = 1e-3  # ... up to this times the mean diagonal
+GUARD_RETRIES = 4  # ... this many times at most: from JITTER = 1e-7 to 1e-3 of the mean diagonal
 
 
 def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
-    """:func:`spd_inverse`, retried with a Tikhonov term GUARD_FACTOR times larger (up to
-    GUARD_MAX_JITTER times the mean diagonal) while the inverse is not finite with a positive
-    diagonal: for a matrix that is positive definite in exact arithmetic but not in float32
-    (a Schur complement of condition 1e9, formed by a subtraction, measured on a stiff
-    height-tracking state). For a metric (a preconditioner) the larger term only damps the
-    step along the nearly flat directions. The retries run in a ``lax.while_loop``: none
-    where the first inverse is good (under ``vmap``: in the whole batch).
+    """:func:`spd_inverse`, retried with a Tikhonov term GUARD_FACTOR times larger (at most
+    GUARD_RETRIES times) while the inverse is not finite with a positive diagonal: for a
+    matrix that is positive definite in exact arithmetic but not in float32 (a Schur
+    complement of condition 1e9, formed by a subtraction, measured on a stiff height-tracking
+    state). For a metric (a preconditioner) the larger term only damps the step along the
+    nearly flat directions. The retries run in a ``lax.while_loop``: none where the first
+    inverse is good (under ``vmap``: in the whole batch). Forward-mode differentiable;
+    reverse mode is not (``while_loop``), unlike :func:`spd_inverse`: no caller needs it.
     """
     n = M.shape[-1]
     mean_diag = jnp.trace(M) / n
@@ -156,15 +158,14 @@ def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
         return ~(jnp.all(jnp.isfinite(X)) & jnp.all(jnp.diag(X) > 0))
 
     def retry(c):
-        _, j = c
-        j = j * GUARD_FACTOR
-        return spd_inverse(M + j * mean_diag * eye, jitter), j
+        _, k = c
+        k = k + 1
+        j = jitter * GUARD_FACTOR ** k.astype(M.dtype)
+        return spd_inverse(M + j * mean_diag * eye, jitter), k
 
     X0 = spd_inverse(M, jitter)
     X, _ = jax.lax.while_loop(
-        lambda c: bad(c[0]) & (c[1] < GUARD_MAX_JITTER),
-        retry,
-        (X0, jnp.asarray(jitter, M.dtype)),
+        lambda c: bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (X0, jnp.int32(0))
     )
     return X
 

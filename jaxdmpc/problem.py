@@ -66,7 +66,8 @@ class DMPCConfig:
         projection, :func:`preconditioning.two_metric`: the bound-active accelerations take a
         diagonally scaled gradient step, the rest the metric's step; fixed points are KKT
         points) or ``"project"`` (the metric's step clipped by the projector, Fig. 4 as
-        written: where (2) binds its fixed points are not optimal).
+        written: where (2) binds its fixed points are not optimal). The first guess's height
+        QP and the stop at the dtype's precision are the same in both.
     """
 
     dt: float = 0.025

@@ -68,6 +68,12 @@ def test_paper_convergence_claim_nominal():
         assert bool(sol.flags.converged) and int(sol.iterations) < 30, (scheme, sol.iterations)
 
 
+# From the fifth iteration on the nominal state, J^b (0.2201) changes by a few ulps per
+# step, so Armijo's test decides on rounding and the two searches' last-bit different iterates
+# take different steps from there (measured: 8 and 11 iterations, the same optimum).
+ITERATION_SLACK = 4
+
+
 @pytest.mark.parametrize("name", ["nominal", "lateral_0.6"])
 def test_parallel_line_search_takes_the_sequential_step(name):
     """All trial steps at once, the first sufficient one taken: the sequential search's step.
@@ -75,7 +81,7 @@ def test_parallel_line_search_takes_the_sequential_step(name):
     Same iterates up to float32 rounding of alpha0 beta^k against k halvings (exact for
     beta = 0.5, but the iterates then differ in the last bits through the cone cap), so the
     solutions agree within the objective tolerance and the halving counts on the first
-    iterations exactly."""
+    iterations exactly; the iteration counts within ITERATION_SLACK."""
     cfg = jd.DMPCConfig()
     p = walking_problem(cfg, PUSHES[name])
     seq = jd.solve_jit(cfg, p)
@@ -84,7 +90,7 @@ def test_parallel_line_search_takes_the_sequential_step(name):
     assert abs(float(par.cost) - float(seq.cost)) <= OBJECTIVE_RTOL * abs(float(seq.cost))
     np.testing.assert_array_equal(np.asarray(par.log.ls_b[:3]), np.asarray(seq.log.ls_b[:3]))
     np.testing.assert_array_equal(np.asarray(par.log.ls_s[:3]), np.asarray(seq.log.ls_s[:3]))
-    assert abs(int(par.iterations) - int(seq.iterations)) <= 1
+    assert abs(int(par.iterations) - int(seq.iterations)) <= ITERATION_SLACK
 
 
 def test_full_problem_9_is_close_to_sequential_split():
@@ -271,9 +277,11 @@ def test_two_metric_direction_is_the_reduced_newton_step(name):
     """Where (2) binds, the balance and slippage directions are Bertsekas' two-metric step:
     in acceleration coordinates, d_F = -(M_FF)^-1 g_F on the free variables (the horizontal
     jerks among them) and d_I = -diag(K)_I g_I, stopped at the bound, on the bound-active
-    ones, against a dense
-    float64 construction of the same step (tolerance 1e-8 relative: two float64 routes to
-    one solution of a system of condition up to 1e9)."""
+    ones, against a dense float64 construction of the same step: the metric's inverse from
+    its action on unit vectors, carried to accelerations, M_FF solved by numpy. Tolerance
+    1e-8 of the largest entry: two float64 routes to one solution (the dense one inverts K,
+    whose acceleration block has condition up to 4.5e5 here: cond * eps ~ 1e-10).
+    The active-set rule itself is the implementation's (EPS_ACTIVE, the gradient's sign)."""
     cfg = jd.DMPCConfig()
     with jax.enable_x64(True):
         p = bound_active_problems(cfg, jnp.float64)[name]

@@ -13,23 +13,28 @@ from jaxdmpc.benchmarks.states import random_pushed_problems
 from jaxdmpc.errors import ConfigError
 from jaxdmpc.many import pass_bounds, solve_many
 
-# Of 2048 random pushed states (seed 2048) these 14 need more than 12 iterations (13-50,
-# measured on the CPU, 2026-12-15); the first ten states converge in 8-11.
-SLOW = [235, 243, 302, 395, 637, 822, 860, 880, 1128, 1205, 1364, 1615, 1750, 1941]
+# The batch: ten states that converge within the first pass (12 iterations) and N_SLOW that
+# need more, found among 2048 random pushed states (seed 2048) by solving them all once (a
+# fixed list of indices went stale whenever the solver's iteration counts moved).
+FIRST_PASS, N_SLOW = 12, 14
 
 
 @pytest.fixture(scope="module")
 def batch():
     cfg = jd.DMPCConfig()
     every = random_pushed_problems(cfg, 2048, seed=2048)
-    pick = jnp.asarray(list(range(10)) + SLOW)
-    return cfg, jax.tree.map(lambda x: x[pick], every)
+    solve_all = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p).iterations, default_chunk()))
+    it = np.asarray(solve_all(every))
+    fast = np.flatnonzero(it <= FIRST_PASS)[:10]
+    slow = np.flatnonzero(it > FIRST_PASS)[:N_SLOW]
+    assert fast.size == 10 and slow.size >= 10, "too few stragglers among the 2048 states"
+    return cfg, jax.tree.map(lambda x: x[jnp.asarray(np.r_[fast, slow])], every)
 
 
 def test_passes_give_the_uninterrupted_solve(batch):
     cfg, b = batch
     ref = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p), default_chunk()))(b)
-    slow = np.asarray(ref.iterations) > 12
+    slow = np.asarray(ref.iterations) > FIRST_PASS
     assert slow.sum() >= 10, "the states lost their stragglers"
     for passes in ((12,), (6, 12, 24)):
         got = solve_many(cfg, b, passes=passes)
@@ -51,7 +56,7 @@ def test_passes_give_the_uninterrupted_solve(batch):
             a, r = np.asarray(getattr(got, f)), np.asarray(getattr(ref, f))
             np.testing.assert_allclose(a, r, rtol=0, atol=2e-4 * np.abs(r).max(), err_msg=f)
         np.testing.assert_allclose(got.cost, ref.cost, rtol=2e-6)
-        assert np.all(np.asarray(got.iterations)[slow] > 12)
+        assert np.all(np.asarray(got.iterations)[slow] > FIRST_PASS)
         assert int(np.sum(got.flags.converged)) >= int(np.sum(ref.flags.converged)) - 1
 
 

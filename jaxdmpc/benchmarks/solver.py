@@ -284,15 +284,21 @@ def main(
                 f"{r['speedup_loose']:.1f}x | {r['ipopt_loose_iterations']} | "
                 f"{r['ipopt_loose_gap_rel']:.1e} |"
                 + ("" if r["ipopt_succeeded"] else f" IPOPT: {r['ipopt_status']}")
+                + ("" if r["ipopt_loose_succeeded"] else " loose IPOPT failed")
+                + ("" if r["dmpc_converged"] else " DMPC: max_iter")
             )
-        good = [r["speedup"] for r in rows if r["ipopt_succeeded"]]
+        # medians over rows where both solvers met their own stopping tests (the
+        # bound-active states need more than max_iter = 50 DMPC iterations: shown, not counted)
+        good = [r["speedup"] for r in rows if r["ipopt_succeeded"] and r["dmpc_converged"]]
         result["median_speedup"] = float(np.median(good)) if good else None
-        good = [r["speedup_loose"] for r in rows if r["ipopt_loose_succeeded"]]
+        good = [
+            r["speedup_loose"] for r in rows if r["ipopt_loose_succeeded"] and r["dmpc_converged"]
+        ]
         result["median_speedup_loose"] = float(np.median(good)) if good else None
         result["max_abs_gap"] = float(np.max([abs(r["objective_gap_rel"]) for r in rows]))
         print(
             f"\nmedian speed-up {result['median_speedup'] or float('nan'):.1f}x (rows where "
-            f"IPOPT succeeded; {result['median_speedup_loose'] or float('nan'):.1f}x against "
+            f"both converged; {result['median_speedup_loose'] or float('nan'):.1f}x against "
             f"IPOPT at tol {IPOPT_LOOSE_TOL:g}), max |gap| {result['max_abs_gap']:.1e}"
         )
     ceil = roofline.ceilings()

@@ -132,10 +132,12 @@ def robot_index(model: mujoco.MjModel) -> RobotIndex:
 
 def implicit_damping(model: mujoco.MjModel) -> np.ndarray:
     """timestep * dof_damping, shape=(nv,), where MuJoCo's step integrates damping implicitly
-    (the Euler integrator unless ``eulerdamp`` is disabled); zeros otherwise."""
-    euler = model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    (Euler unless ``eulerdamp`` is disabled, ``implicit``, ``implicitfast``); zeros for RK4."""
+    it = mujoco.mjtIntegrator
+    integ = model.opt.integrator
+    euler = integ == it.mjINT_EULER
     off = model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-    if not euler or off:
+    if integ == it.mjINT_RK4 or (euler and off):
         return np.zeros(model.nv)
     return model.opt.timestep * model.dof_damping.copy()
 

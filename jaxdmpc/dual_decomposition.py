@@ -439,23 +439,19 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
     lb = -w.gravity + cfg.accel_margin
     proj = lambda V: project_vertical(p.z0[2], V, cfg.dt, lb)  # noqa: E731
 
-    two_metric = cfg.bound_step == "two_metric"
+    def scaled(direction, two_metric, v):
+        # the metric's direction, as the two-metric step where (2) binds (cfg.bound_step)
+        def d(gh, gv):
+            dh, dv = direction(metrics, gh, gv)
+            if cfg.bound_step == "two_metric":
+                dh, dv = two_metric(metrics, dh, dv, p.z0[2], v, gv, cfg.dt, lb)
+            return dh, dv
 
-    def dir_b(gU, gT):
-        dU, dT = preconditioning.balance_direction(metrics, gU, gT)
-        if two_metric:
-            dU, dT = preconditioning.balance_two_metric(
-                metrics, dU, dT, p.z0[2], s.Theta, gT, cfg.dt, lb
-            )
-        return dU, dT
+        return d
 
-    def dir_s(gP, gV):
-        dP, dV = preconditioning.slippage_direction(metrics, gP, gV)
-        if two_metric:
-            dP, dV = preconditioning.slippage_two_metric(
-                metrics, dP, dV, p.z0[2], s.V, gV, cfg.dt, lb
-            )
-        return dP, dV
+    pc = preconditioning
+    dir_b = scaled(pc.balance_direction, pc.balance_two_metric, s.Theta)
+    dir_s = scaled(pc.slippage_direction, pc.slippage_two_metric, s.V)
 
     fb = lambda U, T: J_balance(cfg, p, U, T, s.phi, s.theta, s.Phi, s.V, s.rho)  # noqa: E731
     sb = _projected_step(fb, (s.U, s.Theta), dir_b, proj, cfg)

@@ -77,15 +77,19 @@ def sweep_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
         # a pivot <= 0: M is not (numerically) positive definite; NaN says so, as LAPACK's
         # Cholesky does (the unbatched and GPU paths), instead of an indefinite "inverse"
         # (before 2026-12-17 this path returned one); the solvers flag it as nonfinite
-        p = jnp.where(A[k, k] > 0, A[k, k], jnp.nan)
-        col = A[:, k]
-        row = A[k, :]
-        A = A - jnp.outer(col, row) / p
-        A = A.at[k, :].set(row / p).at[:, k].set(col / p)
-        return A.at[k, k].set(-1.0 / p)
+        return sweep_pivot(A, k, jnp.where(A[k, k] > 0, A[k, k], jnp.nan))
 
     # After sweeping all pivots the matrix holds -M^-1.
     return -jax.lax.fori_loop(0, n, sweep, M)
+
+
+def sweep_pivot(A: jnp.ndarray, k, p) -> jnp.ndarray:
+    """One step of the sweep operator (Goodnight 1979): pivot k of A, with pivot value p."""
+    col = A[:, k]
+    row = A[k, :]
+    A = A - jnp.outer(col, row) / p
+    A = A.at[k, :].set(row / p).at[:, k].set(col / p)
+    return A.at[k, k].set(-1.0 / p)
 
 
 def cholesky_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:

@@ -39,9 +39,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .linalg import spd_inverse, spd_inverse_guarded
+from .constraints import vertical_accelerations
+from .linalg import spd_inverse, spd_inverse_guarded, sweep_pivot
 from .objectives import friction_ratio_sq
-from .preview import Trajectory, condensed_maps
+from .preview import Trajectory, condensed_maps, jerks_from_accelerations
 
 
 class Metrics(NamedTuple):
@@ -213,9 +214,8 @@ def _sweep_active(K, b, active):
         p = K[k, k]
         ok = p > floor
         p = jnp.where(ok, p, 1.0)
-        col, row, bk = K[:, k], K[k, :], b[k]
-        Kn = K - jnp.outer(col, row) / p
-        Kn = Kn.at[k, :].set(row / p).at[:, k].set(col / p).at[k, k].set(-1.0 / p)
+        col, bk = K[:, k], b[k]
+        Kn = sweep_pivot(K, k, p)
         bn = (b - col * bk / p).at[k].set(bk / p)
         K, b = jnp.where(ok, Kn, K), jnp.where(ok, bn, b)
         return K, b, left.at[k].set(False), swept.at[k].set(ok)
@@ -244,7 +244,7 @@ def two_metric(Ky, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
       iteration, entered only then.
     """
     dtype = v.dtype
-    y = jnp.asarray(z_acc0, dtype) + dt * jnp.cumsum(v)
+    y = vertical_accelerations(z_acc0, v, dt)
     gy = (gv - jnp.concatenate([gv[1:], jnp.zeros((1,), dtype)])) / dt  # (dt T)^-T gv
     active = (y <= lower_bound + EPS_ACTIVE) & (gy > 0)
 
@@ -255,7 +255,7 @@ def two_metric(Ky, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
         # unprojected direction then meets (2) on I (a step limit taken along it, the
         # friction cone's, is not shortened by a move the projector would undo)
         dy = jnp.where(swept, jnp.maximum(-jnp.diag(Ky) * gy, lower_bound - y), b)
-        dv = (dy - jnp.concatenate([jnp.zeros((1,), dtype), dy[:-1]])) / dt
+        dv = jerks_from_accelerations(jnp.zeros((), dtype), dy, dt)
         if couple is not None:
             dh = couple(dh, jnp.where(swept, b, 0.0))
         return dh, dv, jnp.asarray(False)

@@ -2,6 +2,7 @@
 amplitude-2 falls): CoM, torso tilt, CoP, contact and DMPC iterations around the pushes.
 
     python experiments/push_recovery_trace.py [--planner dmpc] [--amplitude 2.0] [--mu 0.5]
+        [--set key=value ...]
 """
 
 from __future__ import annotations
@@ -22,8 +23,17 @@ def main(argv=None):
     ap.add_argument("--amplitude", type=float, default=2.0)
     ap.add_argument("--mu", type=float, default=0.5)
     ap.add_argument("--from-time", type=float, default=1.9)
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="further config overrides, e.g. sim.planner_state=planned",
+    )
     a = ap.parse_args(argv)
-    cfg = load_config(overrides=[f"scenario.push_amplitude={a.amplitude}", f"scenario.mu={a.mu}"])
+    cfg = load_config(
+        overrides=[f"scenario.push_amplitude={a.amplitude}", f"scenario.mu={a.mu}", *a.set]
+    )
     robot, sched, _ = setup(cfg)
     fn = rollout_fn(cfg, robot, a.planner)
     r = jax.tree.map(np.asarray, fn(cfg.weights.to_weights(jnp.float32), sched))

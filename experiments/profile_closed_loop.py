@@ -109,10 +109,14 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         "qpax.solve_qp (the QP alone)": (qpax_fn, qp0),
         "candidate: null-space interior point": (ip_fn, qp0),
         "ADMM alone (wbc.admm_form, 90 rows), 50 iterations": (
-            functools.partial(admm_alone, iters=50), qp0),
+            functools.partial(admm_alone, iters=50),
+            qp0,
+        ),
         admm_key: (admm_qp_fn, meas0),
         "ADMM alone, 0 iterations (setup and recovery of x)": (
-            functools.partial(admm_alone, iters=0), qp0),
+            functools.partial(admm_alone, iters=0),
+            qp0,
+        ),
     }
     in_period = ("mjx.step", "measure", "wbc.solve", "dd.solve")
     rows = {}

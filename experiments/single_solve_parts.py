@@ -1,9 +1,10 @@
 """Where a lone DMPC solve's time goes on the CPU: the default solve against variants that
-isolate parts of it (parallel line search, metric period 6, and ``max_iter=1``: first guess,
-one metric refresh, one iteration, torso stage, flags). The five states of ``jaxdmpc bench
-solver``, ``--rounds`` rounds interleaved (the VM's noise hits every variant alike), median.
-Then the fixed parts jitted alone on the nominal state (median of 200 calls): an empty jitted
-call (the dispatch floor), the first guess, one metric refresh, the torso stage.
+isolate parts of it (parallel line search, metric period 6, the clipped ``bound_step =
+"project"``, and ``max_iter=1``: first guess, one metric refresh, one iteration, torso stage,
+flags). The five states of ``jaxdmpc bench solver``, ``--rounds`` rounds interleaved (the VM's
+noise hits every variant alike), median. Then the fixed parts jitted alone on the nominal
+state (median of 200 calls): an empty jitted call (the dispatch floor), the first guess, one
+metric refresh, the torso stage.
 
     python experiments/single_solve_parts.py [--rounds 30]
 """
@@ -19,6 +20,13 @@ from jaxdmpc import dual_decomposition as dd
 from jaxdmpc import preconditioning
 from jaxdmpc.benchmarks.states import PUSHES, walking_problem
 from jaxdmpc.problem import DMPCConfig
+
+
+def _seconds(f, *args) -> float:
+    """Wall time of one call of the jitted ``f``, its result ready."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    return time.perf_counter() - t0
 
 
 def main(rounds: int) -> None:
@@ -38,10 +46,7 @@ def main(rounds: int) -> None:
     times = {k: [] for k in solves}
     for _ in range(rounds):
         for k, f in solves.items():
-            for p in problems:
-                t0 = time.perf_counter()
-                jax.block_until_ready(f(p))
-                times[k].append(time.perf_counter() - t0)
+            times[k] += [_seconds(f, p) for p in problems]
     ref = np.median(times["default"])
     print(f"| variant | median ms | vs default | iterations ({', '.join(PUSHES)}) |")
     print("|---|---|---|---|")
@@ -63,11 +68,7 @@ def main(rounds: int) -> None:
     print("\n| part, jitted alone | median ms |\n|---|---|")
     for k, (f, args) in parts.items():
         jax.block_until_ready(f(*args))
-        ts = []
-        for _ in range(200):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(*args))
-            ts.append(time.perf_counter() - t0)
+        ts = [_seconds(f, *args) for _ in range(200)]
         print(f"| {k} | {1e3 * np.median(ts):.3f} |")
 
 

@@ -142,6 +142,33 @@ def write_outputs(cfg: Config, out_dir: str, summary: dict, report_fn) -> dict:
     return summary
 
 
+def _fmt(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def metrics_table(m: dict, keys) -> list[str]:
+    """A markdown table, a row per metric of ``keys`` and a column per planner of ``m``."""
+    rows = ["| metric | " + " | ".join(m) + " |", "|---|" + "---|" * len(m)]
+    return rows + [f"| {k} | " + " | ".join(_fmt(m[p][k]) for p in m) + " |" for k in keys]
+
+
+def paper_claims(d: dict, z: dict) -> list[str]:
+    """The table of the paper's figures of merit against the measured DMPC (``d``) and ZMP
+    Preview Control (``z``) metrics."""
+    return [
+        "| claim | paper | measured here |",
+        "|---|---|---|",
+        f"| required friction (max nu), DMPC | 0.25 | {d['nu_max']:.3f} |",
+        f"| required friction (max nu), ZMP Preview Control | 0.34 | {z['nu_max']:.3f} |",
+        f"| CoP tracking better in critical intervals (RMS) | > 50% | "
+        f"{gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
+        f"| CoP tracking better in critical intervals (max) | > 50% | "
+        f"{gain(d['cop_max_critical'], z['cop_max_critical'])} |",
+        f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
+        f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |",
+    ]
+
+
 def gain(a: float, b: float) -> str:
     """Relative improvement of a over b, as '+35%' ('n/a' where either was not measured)."""
     if a is None or b is None:
@@ -155,30 +182,12 @@ def report(summary: dict) -> str:
 
         return mjx_comparison.report(summary)
     m = summary["metrics"]
-    rows = ["| metric | " + " | ".join(m) + " |", "|---|" + "---|" * len(m)]
-    keys = [
-        "cop_rms",
-        "cop_rms_critical",
-        "cop_max_critical",
-        "nu_max",
-        "nu_max_critical",
-        "slip_time",
-        "com_height_range",
-        "cop_outside_support_max",
-        "cop_outside_support_time",
-        "solver_iterations_mean",
-        "solver_iterations_max",
-        "solver_not_converged_steps",
+    keys = (
+        "cop_rms", "cop_rms_critical", "cop_max_critical", "nu_max", "nu_max_critical",
+        "slip_time", "com_height_range", "cop_outside_support_max", "cop_outside_support_time",
+        "solver_iterations_mean", "solver_iterations_max", "solver_not_converged_steps",
         "finite",
-    ]
-    for k in keys:
-        rows.append(
-            f"| {k} | "
-            + " | ".join(
-                f"{m[p][k]:.4g}" if isinstance(m[p][k], float) else str(m[p][k]) for p in m
-            )
-            + " |"
-        )
+    )  # fmt: skip
     lines = [
         "# DMPC against the baselines: pushed walk (reduced model)",
         "",
@@ -188,25 +197,14 @@ def report(summary: dict) -> str:
         f"{summary['true_mu']}. Machine: {summary['machine']}. Config hash "
         f"`{summary['config_hash']}`.",
         "",
-        *rows,
+        *metrics_table(m, keys),
         "",
         "## Against the paper's figures of merit",
         "",
     ]
     if "dmpc" in m and "zmp_preview" in m:
-        d, z = m["dmpc"], m["zmp_preview"]
         lines += [
-            "| claim | paper | measured here |",
-            "|---|---|---|",
-            f"| lowest friction keeping control of the contact (max nu), DMPC | 0.25 | "
-            f"{d['nu_max']:.3f} |",
-            f"| same, ZMP Preview Control | 0.34 | {z['nu_max']:.3f} |",
-            f"| CoP tracking better in critical intervals (RMS) | > 50% | "
-            f"{gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
-            f"| CoP tracking better in critical intervals (max) | > 50% | "
-            f"{gain(d['cop_max_critical'], z['cop_max_critical'])} |",
-            f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
-            f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |",
+            *paper_claims(m["dmpc"], m["zmp_preview"]),
             "",
             "The paper's numbers come from a full iCub under a whole-body controller in "
             "Arboris; these come from the reduced model, where each planner's own model is "

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from . import gait, plotting
 from .baselines import zmp_preview
-from .comparison import gain, write_outputs
+from .comparison import metrics_table, paper_claims, write_outputs
 from .config import Config, config_hash
 from .metrics import CRITICAL_WINDOW, closed_loop_metrics
 from .sim import closed_loop as cl
@@ -244,16 +244,8 @@ KEYS = (
 )  # fmt: skip
 
 
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
 def report(summary: dict) -> str:
     m = summary["metrics"]
-    rows = ["| metric | " + " | ".join(m) + " |", "|---|" + "---|" * len(m)]
-    rows += [f"| {k} | " + " | ".join(_fmt(m[p][k]) for p in m) + " |" for k in KEYS]
     lines = [
         "# DMPC against the baselines: the pushed walk of the iCub in MJX",
         "",
@@ -264,7 +256,7 @@ def report(summary: dict) -> str:
         f"{summary['controller_mu']}. Machine: {summary['machine']}. Config hash "
         f"`{summary['config_hash']}`. Lengths in m, times in s.",
         "",
-        *rows,
+        *metrics_table(m, KEYS),
         "",
         "## Against the paper's figures of merit",
         "",
@@ -272,16 +264,7 @@ def report(summary: dict) -> str:
     if "dmpc" in m and "zmp_preview" in m:
         d, z = m["dmpc"], m["zmp_preview"]
         lines += [
-            "| claim | paper | measured here |",
-            "|---|---|---|",
-            f"| required friction (max nu), DMPC | 0.25 | {d['nu_max']:.3f} |",
-            f"| required friction (max nu), ZMP Preview Control | 0.34 | {z['nu_max']:.3f} |",
-            f"| CoP tracking better in critical intervals (RMS) | > 50% | "
-            f"{gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
-            f"| CoP tracking better in critical intervals (max) | > 50% | "
-            f"{gain(d['cop_max_critical'], z['cop_max_critical'])} |",
-            f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
-            f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |",
+            *paper_claims(d, z),
             f"| both walk the pushed plan without falling | yes | DMPC fell: {d['fallen']}, "
             f"ZMP preview fell: {z['fallen']} |",
             "",

@@ -71,7 +71,7 @@ for step in "$@"; do
     solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
                --passes none 12 --batch-sizes 131072 524288 --out "$OUT/bench_solver_gpu.json" ;;
     solver_mp) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
-               --passes 12 9,12 --metric-periods 3 --batch-sizes 524288 \
+               --passes 12 9,12,15 --metric-periods 3 --batch-sizes 524288 \
                --out "$OUT/bench_solver_gpu_mp3.json"
                timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
                --passes 12 --metric-periods 6 --batch-sizes 524288 \

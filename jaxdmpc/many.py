@@ -35,16 +35,20 @@ from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
 from .problem import DMPCConfig, PreviewProblem
 
-DEFAULT_BLOCKS = 4  # first pass of 4 metric blocks (12 iterations by default): 99.3 % of
-# 2048 random pushed states converge within them (CPU, 2026-12-15)
+# Passes end after 3, 4 and 5 metric blocks (9, 12, 15 iterations by default). Of 16384 random
+# pushed states 67 % converge within 9 iterations, 99.2 % within 12: the batch then runs 10.7
+# iterations per instance, against 12.6 for one boundary at 12 (executed_iterations of
+# jaxdmpc.benchmarks.solver on the counts, no chunks; CPU, 2026-12-17, BENCHMARKS.md)
+DEFAULT_BLOCKS = (3, 4, 5)
 MIN_BUCKET = 8  # smallest padded batch of a later pass
 
 
 def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
-    """One pass boundary after ``DEFAULT_BLOCKS`` metric blocks, or none if that reaches
+    """Pass boundaries after each of ``DEFAULT_BLOCKS`` metric blocks, those below
     ``max_iter``."""
-    b = DEFAULT_BLOCKS * cfg.metric_period
-    return (b,) if b < cfg.max_iter else ()
+    return tuple(
+        b * cfg.metric_period for b in DEFAULT_BLOCKS if b * cfg.metric_period < cfg.max_iter
+    )
 
 
 def pass_bounds(cfg: DMPCConfig, passes) -> list[int]:

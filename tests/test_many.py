@@ -63,9 +63,10 @@ def test_passes_give_the_uninterrupted_solve(batch):
 def test_default_passes_fit_the_config():
     from jaxdmpc.many import default_passes
 
-    assert default_passes(jd.DMPCConfig()) == (12,)
-    assert default_passes(jd.DMPCConfig(metric_period=5)) == (20,)
-    assert default_passes(jd.DMPCConfig(max_iter=10)) == ()
+    assert default_passes(jd.DMPCConfig()) == (9, 12, 15)
+    assert default_passes(jd.DMPCConfig(metric_period=5)) == (15, 20, 25)
+    assert default_passes(jd.DMPCConfig(max_iter=13)) == (9, 12)
+    assert default_passes(jd.DMPCConfig(max_iter=9)) == ()
 
 
 @pytest.mark.parametrize(

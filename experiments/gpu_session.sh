@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree, or in snap/ (git archive of HEAD; snap/ must not be git-ignored, or the device
@@ -46,6 +46,9 @@ for step in "$@"; do
                # plain-physics run (one closed-loop compile)
                timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
                --wbc-solvers admm:40 --repeats 2 --out "$OUT/bench_rollout_gpu_admm40.json" ;;
+    rollout_ip) # the interior point at 12 (the default) and 8 iterations, one plain-physics run
+               timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
+               --wbc-solvers nullspace nullspace:8 --repeats 2 --out "$OUT/bench_rollout_gpu_ip8.json" ;;
     rollout_cb) # the loops' bodies as CUDA graphs with conditional nodes: no host round trip per
                # while-loop iteration (MJX's Newton and line-search loops, the QP and DMPC loops)
                XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \

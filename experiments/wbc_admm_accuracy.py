@@ -16,7 +16,8 @@ warm start from the previous 2 ms step. ADMM runs on the library's form of the Q
 (``wbc.admm_form``: each torque limit one two-sided row); one row gives the earlier form
 (two one-sided rows a torque limit) for comparison.
 
-    python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--out FILE]
+    python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--ip-iters 12]
+        [--out FILE]
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ def errors(idx, qp, mask, x, x_ref):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iters", type=int, nargs="+", default=[25, 50, 100, 200, 400])
+    ap.add_argument("--ip-iters", type=int, nargs="+", default=[wbc.WBCConfig().max_iter],
+                    help="interior-point iteration counts (wbc.max_iter) to compare")  # fmt: skip
     ap.add_argument("--instants", type=int, nargs="+",
                     default=[10, 40, 60, 80, 100, 120, 140, 160, 200])  # fmt: skip
     ap.add_argument("--out", default="experiments/results/wbc_admm_accuracy.json")
@@ -101,8 +104,11 @@ def main(argv=None):
     prev_one = jax.jit(lambda q: admmqp.solve_qp(*q, iters=400)[1:3])
     warm = [(prev(tuple(every[j - 1][0])), prev_one(tuple(every[j - 1][0])))
             for j in args.instants]  # fmt: skip
-    ip = jax.jit(lambda q: ipqp.solve_qp(*q, iters=wbc.WBCConfig().max_iter)[0])
-    solvers = {"nullspace IP, 12 iterations": ip}
+    solvers = {
+        f"nullspace IP, {n} iterations": jax.jit(lambda q, n=n: ipqp.solve_qp(*q, iters=n)[0])
+        for n in args.ip_iters
+    }
+    ips = set(solvers.values())
     for n in args.iters:
         solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: box(q, iters=n))
     for n in args.iters:
@@ -117,10 +123,11 @@ def main(argv=None):
     for (j, qp, mask), w in zip(qps, warm, strict=True):
         x_ref = wbc.solve_reference(qp)
         for name, fn in solvers.items():
-            out = fn(tuple(qp)) if fn is ip else fn(tuple(qp), w)
-            x = np.asarray(out if fn is ip else out.x, np.float64)
+            is_ip = fn in ips
+            out = fn(tuple(qp)) if is_ip else fn(tuple(qp), w)
+            x = np.asarray(out if is_ip else out.x, np.float64)
             e = errors(robot.idx, qp, mask, x, x_ref)
-            if fn is not ip:  # the residuals the controller's convergence test reads
+            if not is_ip:  # the residuals the controller's convergence test reads
                 e |= {"r_prim": float(out.r_prim), "r_dual": float(out.r_dual)}
             rows.append({"instant_s": j * cl.SimConfig().planner_period, "support":
                          int(mask.sum()), "solver": name, **e})  # fmt: skip

@@ -207,8 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="batch sizes of the throughput table (default depends on the device)",
     )
     b.add_argument("--wbc-solvers", nargs="+", default=["nullspace"], metavar="SOLVER",
-                   help="rollout: whole-body QP solvers to time (wbc.solver: qpax, "
-                   "nullspace, admm; admm:N for N ADMM iterations)")  # fmt: skip
+                   help="rollout: whole-body QP solvers to time (wbc.solver: qpax, nullspace, "
+                   "admm; SOLVER:N for N iterations, e.g. admm:40, nullspace:8)")  # fmt: skip
     b.add_argument("--physics-impls", nargs="+", default=["jax"], metavar="IMPL",
                    help="rollout: MJX implementations of plain physics (jax, the closed "
                    "loop's and the ratio's; warp: MuJoCo Warp, needs jaxdmpc[warp])")  # fmt: skip

@@ -71,14 +71,15 @@ def test_wbc_admm_config_and_warm_start_shapes():
         assert info.value.field == f"wbc.{field}" and f"wbc.{field}" in str(info.value)
 
 
-def test_bench_rollout_names_an_admm_iteration_count():
+def test_bench_rollout_names_an_iteration_count():
     from jaxdmpc.benchmarks.rollout import _wbc_config
 
     assert _wbc_config("admm:40") == wbc.WBCConfig(solver="admm", admm_iter=40)
     assert _wbc_config("nullspace") == wbc.WBCConfig(solver="nullspace")
+    assert _wbc_config("nullspace:8") == wbc.WBCConfig(solver="nullspace", max_iter=8)
     for bad, field in (("admm:x", "wbc_solvers"), ("ipqp:3", "wbc_solvers"),
                        ("admm:\u00b2", "wbc_solvers"), ("admm:0", "wbc.admm_iter"),
-                       ("foo", "wbc.solver")):  # fmt: skip
+                       ("nullspace:0", "wbc.max_iter"), ("foo", "wbc.solver")):  # fmt: skip
         with pytest.raises(ConfigError) as info:
             _wbc_config(bad)
         assert info.value.field == field

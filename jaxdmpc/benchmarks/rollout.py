@@ -52,7 +52,8 @@ def run(
 
     ``wbc_solvers``: the whole-body QP solvers (``WBCConfig.solver``) to time, one closed-loop
     row each per batch size, all against the same plain-physics time of that batch;
-    ``"admm:N"`` is ``solver="admm"`` with ``admm_iter=N``.
+    ``"admm:N"`` is ``solver="admm"`` with ``admm_iter=N``, ``"nullspace:N"`` the interior
+    point with ``max_iter=N``.
 
     ``physics_impls``: MJX implementations of the plain-physics rows. ``"jax"`` (always run:
     the closed loop's own implementation, the reference of its ratio) and ``"warp"`` (MuJoCo
@@ -260,14 +261,20 @@ def held_physics(robot, d0, hold, n_steps: int):
 
 
 def _wbc_config(name: str) -> wbc.WBCConfig:
-    """``"admm:40"`` -> ``WBCConfig(solver="admm", admm_iter=40)``; a plain name -> its solver."""
+    """``"admm:40"`` -> ``WBCConfig(solver="admm", admm_iter=40)``; ``"nullspace:8"`` (or
+    ``"qpax:8"``) -> that solver with ``max_iter=8`` interior-point iterations; a plain name ->
+    its solver."""
     solver, sep, iters = name.partition(":")
     if not sep:
         return wbc.WBCConfig(solver=solver)
-    allowed = f"one of {', '.join(map(repr, wbc.SOLVERS))}, or 'admm:N' with N a positive integer"
-    if solver != "admm" or not (iters.isascii() and iters.isdecimal()):
+    allowed = (
+        f"one of {', '.join(map(repr, wbc.SOLVERS))}, or 'SOLVER:N' with N a positive integer "
+        "(ADMM or interior-point iterations)"
+    )
+    if solver not in wbc.SOLVERS or not (iters.isascii() and iters.isdecimal()):
         raise ConfigError("wbc_solvers", name, allowed)
-    return wbc.WBCConfig(solver="admm", admm_iter=int(iters))
+    field = "admm_iter" if solver == "admm" else "max_iter"
+    return wbc.WBCConfig(solver=solver, **{field: int(iters)})
 
 
 def _write(result: dict, out: str | None) -> None:

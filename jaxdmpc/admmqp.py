@@ -17,11 +17,13 @@ Why beside the interior point. On an H100 the whole-body QP is three quarters of
 period and a batched 56-row Cholesky per interior-point iteration is its cost (BENCHMARKS.md,
 profile of 2026-12-16: 42.4 ms per batched call at batch 8192; 50 ADMM iterations 17.9 ms).
 ADMM converges slowly from a cold start but the closed loop's QPs change little between 2 ms
-steps: started from the previous step's constraint values and multipliers (``warm``), 50
-iterations reach the closed-loop tests' tolerance on walking QPs
-(``experiments/wbc_admm_accuracy.py``: joint accelerations within 2.0e-3 of quadprog's,
-relative, corner forces within 6.5e-3 F0, inequalities violated by at most 3.0e-4; the
-equalities hold to the penalty's 1e-3). ``WBCConfig(solver="admm")``; not the default.
+steps: it is started from the previous step's constraint values and multipliers (``warm``).
+On the QPs of the whole-body controller since it plans with MuJoCo's Euler inertia
+M + dt diag(D) (2026-12-17), 50 warm iterations leave joint accelerations 7.3e-3 of
+quadprog's (relative to the largest; corner forces 2.0e-2 F0, inequalities violated by
+4.4e-4), above the closed-loop tests' 2e-3, and no (rho, ``EQ_SCALE``) tried reaches it
+(``experiments/wbc_admm_accuracy.py``; BENCHMARKS.md). Before that change the same
+iterations gave 2.0e-3. ``WBCConfig(solver="admm")``; not the default.
 The whole-body QP reaches :func:`solve_box` through :func:`jaxdmpc.wbc.admm_form`, which
 writes each torque limit as one two-sided row (90 rows, where ``[A; G]`` has 122): each
 iteration reads the iteration matrix (rows squared entries), the loop's memory traffic, so

@@ -135,8 +135,8 @@ class WBCConfig:
     solver: str = "nullspace"  # one of SOLVERS
     # solver "admm" (jaxdmpc.admmqp), warm-started from the previous control step: iterations
     # (fixed), step rho, and the residual max(r_prim, r_dual) judged converged. 1e-3: its
-    # dual residual floors at ~1e-4 in float32, and 50 warm iterations reach 8.4e-4 on
-    # walking QPs with qdd within 2.0e-3 of quadprog's (experiments/wbc_admm_accuracy.py).
+    # dual residual floors at ~1e-4 in float32; 50 warm iterations reach r_dual 1.0e-3 on
+    # walking QPs, qdd within 7.3e-3 of quadprog's (experiments/wbc_admm_accuracy.py).
     admm_iter: int = 50
     admm_rho: float = 0.1
     admm_tol: float = 1e-3

@@ -16,8 +16,15 @@ warm start from the previous 2 ms step. ADMM runs on the library's form of the Q
 (``wbc.admm_form``: each torque limit one two-sided row); one row gives the earlier form
 (two one-sided rows a torque limit) for comparison.
 
+"ADMM on the null space" rows eliminate the equalities first (x = x_p + Z u, Z a basis of
+null(A) from a QR of A^T, as ``jaxdmpc.ipqp`` does) and run the same ADMM on u with the
+inequality rows alone, at step ``--nullspace-rho``: no equality rows, so no ``EQ_SCALE``
+penalty in the matrix the setup factors. That matrix's float32 Cholesky is what floors the
+library's ADMM at qdd 3.3e-3 (its float64 setup reaches 7.8e-6; BENCHMARKS.md). A candidate
+form for ``wbc.solver="admm"``, not the library's yet.
+
     python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--ip-iters 12]
-        [--out FILE]
+        [--nullspace-rho 0.03] [--out FILE]
 """
 
 from __future__ import annotations
@@ -70,6 +77,23 @@ def walking_qps(robot, instants):
     return out
 
 
+def nullspace_form(qp, nu):
+    """(Q_r, c_r, C_r, lo_r, hi_r), x_p, Z: the QP in u, x = x_p + Z u, with A x = b
+    eliminated; C_r the inequality rows of ``wbc.admm_form`` (torque limits two-sided)."""
+    hp = jax.lax.Precision.HIGHEST
+    Q, c, C, lo, hi = wbc.admm_form(qp, nu)
+    m = qp.A.shape[0]
+    Qf, R = jnp.linalg.qr(qp.A.T, mode="complete")
+    Y, Z = Qf[:, :m], Qf[:, m:]
+    xp = Y @ jax.scipy.linalg.solve_triangular(R[:m].T, qp.b, lower=True)
+    Q = 0.5 * (Q + Q.T)
+    Qr = jnp.matmul(Z.T, jnp.matmul(Q, Z, precision=hp), precision=hp)
+    cr = jnp.matmul(Z.T, jnp.matmul(Q, xp, precision=hp) + c, precision=hp)
+    Cr = jnp.matmul(C[m:], Z, precision=hp)
+    shift = jnp.matmul(C[m:], xp, precision=hp)
+    return (Qr, cr, Cr, lo[m:] - shift, hi[m:] - shift), xp, Z
+
+
 def errors(idx, qp, mask, x, x_ref):
     nv, F0 = idx.nv, 1.0  # forces are scaled by F0 in the QP's variables
     qdd_err = np.max(np.abs(x[:nv] - x_ref[:nv])) / np.max(np.abs(x_ref[:nv]))
@@ -87,6 +111,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, nargs="+", default=[25, 50, 100, 200, 400])
     ap.add_argument("--ip-iters", type=int, nargs="+", default=[wbc.WBCConfig().max_iter],
                     help="interior-point iteration counts (wbc.max_iter) to compare")  # fmt: skip
+    ap.add_argument("--nullspace-rho", type=float, default=0.03,
+                    help="ADMM step of the null-space rows")  # fmt: skip
     ap.add_argument("--instants", type=int, nargs="+",
                     default=[10, 40, 60, 80, 100, 120, 140, 160, 200])  # fmt: skip
     ap.add_argument("--out", default="experiments/results/wbc_admm_accuracy.json")
@@ -102,8 +128,15 @@ def main(argv=None):
 
     prev = jax.jit(lambda q: box(q, iters=400)[1:3])
     prev_one = jax.jit(lambda q: admmqp.solve_qp(*q, iters=400)[1:3])
-    warm = [(prev(tuple(every[j - 1][0])), prev_one(tuple(every[j - 1][0])))
-            for j in args.instants]  # fmt: skip
+
+    def ns(q, **kw):  # the candidate: ADMM on the null space of the equalities
+        f, xp, Z = nullspace_form(wbc.QP(*q), nu)
+        r = admmqp.solve_box(*f, rho=args.nullspace_rho, **kw)
+        return r._replace(x=xp + Z @ r.x)
+
+    prev_ns = jax.jit(lambda q: ns(q, iters=400)[1:3])
+    warm = [(prev(tuple(every[j - 1][0])), prev_one(tuple(every[j - 1][0])),
+             prev_ns(tuple(every[j - 1][0]))) for j in args.instants]  # fmt: skip
     solvers = {
         f"nullspace IP, {n} iterations": jax.jit(lambda q, n=n: ipqp.solve_qp(*q, iters=n)[0])
         for n in args.ip_iters
@@ -114,6 +147,13 @@ def main(argv=None):
     for n in args.iters:
         solvers[f"ADMM warm, {n} iterations"] = jax.jit(
             lambda q, w, n=n: box(q, iters=n, warm=w[0])
+        )
+    for n in args.iters:
+        solvers[f"ADMM on the null space, {n} iterations"] = jax.jit(
+            lambda q, w, n=n: ns(q, iters=n)
+        )
+        solvers[f"ADMM on the null space, warm, {n} iterations"] = jax.jit(
+            lambda q, w, n=n: ns(q, iters=n, warm=w[2])
         )
     # the form before 2026-12-16 (each torque limit as two one-sided rows), for comparison
     solvers["ADMM warm, 50 iterations, one-sided rows"] = jax.jit(

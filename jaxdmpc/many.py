@@ -46,9 +46,8 @@ MIN_BUCKET = 8  # smallest padded batch of a later pass
 def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
     """Pass boundaries after each of ``DEFAULT_BLOCKS`` metric blocks, those below
     ``max_iter``."""
-    return tuple(
-        b * cfg.metric_period for b in DEFAULT_BLOCKS if b * cfg.metric_period < cfg.max_iter
-    )
+    ends = (b * cfg.metric_period for b in DEFAULT_BLOCKS)
+    return tuple(e for e in ends if e < cfg.max_iter)
 
 
 def pass_bounds(cfg: DMPCConfig, passes) -> list[int]:

@@ -13,10 +13,12 @@ stage of the DMPC framework's loop is jitted alone over B identical-shape enviro
   method runs two a iteration, plus triangular solves);
 * the QP alone by qpax and by the null-space interior point of ``experiments/qp_variants.py``;
 * ``wbc.solve`` with ``solver="admm"`` (the library's ADMM, ``wbc.admm_iter`` iterations)
-  and the ADMM alone on the same form (``wbc.admm_form``) at 50 and at 0 iterations (its
-  factorisation, the iteration matrix and the recovery of x: the setup), so that the
-  loop's cost is the difference. Before 2026-12-16 afternoon the "candidate: ADMM" row
-  ran the one-sided form (122 rows, ``qp_variants.admm``).
+  and the ADMM alone on the same form (``wbc.admm_form``) at ``admm_iter`` and at 0
+  iterations (the elimination of the equalities, its factorisation, the iteration matrix
+  and the recovery of x: the setup), so that the loop's cost is the difference. Before
+  2026-12-16 afternoon the "candidate: ADMM" row ran the one-sided form (122 rows,
+  ``qp_variants.admm``); before 2026-12-17 evening the equalities were rows (90 rows, 50
+  iterations), now they are eliminated (72 rows, 40 iterations).
 
 One planner period is ``substeps`` x (step + measure + QP) + one DMPC solve; the table gives
 each stage's share of it (the two parts: their share of the same period), with XLA's FLOP
@@ -93,7 +95,8 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         return qp_variants.nullspace_ip(*qp, iters=wcfg.max_iter).x
 
     def admm_alone(qp, iters):  # the library's form, as wbc.solve with solver="admm" runs it
-        return admmqp.solve_box(*wbc.admm_form(qp, robot.idx.nu), iters=iters).x
+        return admmqp.solve_eq_box(*wbc.admm_form(qp, robot.idx.nu), iters=iters,
+                                   rho=wcfg.admm_rho).x  # fmt: skip
 
     qp0 = build_fn(meas0)
     n_qp = qp0.Q.shape[0]
@@ -108,8 +111,9 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         f"cholesky {n_qp}x{n_qp}": (chol_fn, H0),
         "qpax.solve_qp (the QP alone)": (qpax_fn, qp0),
         "candidate: null-space interior point": (ip_fn, qp0),
-        "ADMM alone (wbc.admm_form, 90 rows), 50 iterations": (
-            functools.partial(admm_alone, iters=50),
+        f"ADMM alone (wbc.admm_form, {wbc.n_admm_rows(robot.idx)} rows), "
+        f"{wcfg.admm_iter} iterations": (
+            functools.partial(admm_alone, iters=wcfg.admm_iter),
             qp0,
         ),
         admm_key: (admm_qp_fn, meas0),

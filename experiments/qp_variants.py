@@ -21,8 +21,9 @@ __all__ = ["admm", "nullspace_ip"]
 
 
 def admm(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float = 1.6, warm=None):
-    """(x, z, y) after ``iters`` OSQP iterations on ``[A; G]`` (:func:`jaxdmpc.admmqp.solve_qp`,
-    one row per constraint: the form the library's ``WBCConfig(solver="admm")`` used before
-    it moved to ``wbc.admm_form``); ``warm`` = (z, y) of a previous solve."""
-    r = admmqp.solve_qp(Q, c, A, b, G, h, iters=iters, rho=rho, alpha=alpha, warm=warm)
+    """(x, z, y) after ``iters`` OSQP iterations on ``[A; G]``
+    (:func:`jaxdmpc.admmqp.solve_stacked`, one row per constraint: the form the library's
+    ``WBCConfig(solver="admm")`` used before it moved to ``wbc.admm_form``); ``warm`` =
+    (z, y) of a previous solve."""
+    r = admmqp.solve_stacked(Q, c, A, b, G, h, iters=iters, rho=rho, alpha=alpha, warm=warm)
     return r.x, r.z, r.y

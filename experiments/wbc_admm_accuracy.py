@@ -12,19 +12,18 @@ Errors: joint accelerations relative to the largest reference one, corner forces
 to F0 = Mg/8, and the net contact wrench's force relative to F0. "warm" rows start ADMM from
 the constraint values and multipliers of the QP one planner period (10 ms, five control
 steps) earlier, solved by 400 ADMM iterations: a pessimistic stand-in for the closed loop's
-warm start from the previous 2 ms step. ADMM runs on the library's form of the QP
-(``wbc.admm_form``: each torque limit one two-sided row); one row gives the earlier form
-(two one-sided rows a torque limit) for comparison.
+warm start from the previous 2 ms step.
 
-"ADMM on the null space" rows eliminate the equalities first (x = x_p + Z u, Z a basis of
-null(A) from a QR of A^T, as ``jaxdmpc.ipqp`` does) and run the same ADMM on u with the
-inequality rows alone, at step ``--nullspace-rho``: no equality rows, so no ``EQ_SCALE``
-penalty in the matrix the setup factors. That matrix's float32 Cholesky is what floors the
-library's ADMM at qdd 3.3e-3 (its float64 setup reaches 7.8e-6; BENCHMARKS.md). A candidate
-form for ``wbc.solver="admm"``, not the library's yet.
+"ADMM" rows are the library's ``wbc.solver="admm"`` (:func:`jaxdmpc.admmqp.solve_eq_box` on
+``wbc.admm_form``): the equalities eliminated first (x = x_p + Z u, as ``jaxdmpc.ipqp``
+does), then the ADMM on u with the inequality rows alone (each torque limit one two-sided
+row), at step ``--rho``. "equalities as rows" rows are the form before 2026-12-17: the
+equalities kept as rows of C with ``EQ_SCALE`` times the step, at 0.1, whose float32
+Cholesky floors the error at qdd 3.3e-3 (its float64 setup reaches 7.8e-6; BENCHMARKS.md);
+one row gives the form before 2026-12-16 (two one-sided rows a torque limit).
 
     python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--ip-iters 12]
-        [--nullspace-rho 0.03] [--out FILE]
+        [--rho 0.03] [--out FILE]
 """
 
 from __future__ import annotations
@@ -77,21 +76,12 @@ def walking_qps(robot, instants):
     return out
 
 
-def nullspace_form(qp, nu):
-    """(Q_r, c_r, C_r, lo_r, hi_r), x_p, Z: the QP in u, x = x_p + Z u, with A x = b
-    eliminated; C_r the inequality rows of ``wbc.admm_form`` (torque limits two-sided)."""
-    hp = jax.lax.Precision.HIGHEST
-    Q, c, C, lo, hi = wbc.admm_form(qp, nu)
-    m = qp.A.shape[0]
-    Qf, R = jnp.linalg.qr(qp.A.T, mode="complete")
-    Y, Z = Qf[:, :m], Qf[:, m:]
-    xp = Y @ jax.scipy.linalg.solve_triangular(R[:m].T, qp.b, lower=True)
-    Q = 0.5 * (Q + Q.T)
-    Qr = jnp.matmul(Z.T, jnp.matmul(Q, Z, precision=hp), precision=hp)
-    cr = jnp.matmul(Z.T, jnp.matmul(Q, xp, precision=hp) + c, precision=hp)
-    Cr = jnp.matmul(C[m:], Z, precision=hp)
-    shift = jnp.matmul(C[m:], xp, precision=hp)
-    return (Qr, cr, Cr, lo[m:] - shift, hi[m:] - shift), xp, Z
+def stacked_form(qp, nu):
+    """``wbc.admm_form`` before 2026-12-17, for :func:`jaxdmpc.admmqp.solve_box`: the
+    equalities as the first rows of C (``lo = hi = b``), then the inequality rows."""
+    Q, c, A, b, C, lo, hi = wbc.admm_form(qp, nu)
+    rows = jnp.concatenate([A, C]), jnp.concatenate([b, lo]), jnp.concatenate([b, hi])
+    return Q, c, *rows
 
 
 def errors(idx, qp, mask, x, x_ref):
@@ -111,8 +101,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, nargs="+", default=[25, 50, 100, 200, 400])
     ap.add_argument("--ip-iters", type=int, nargs="+", default=[wbc.WBCConfig().max_iter],
                     help="interior-point iteration counts (wbc.max_iter) to compare")  # fmt: skip
-    ap.add_argument("--nullspace-rho", type=float, default=0.03,
-                    help="ADMM step of the null-space rows")  # fmt: skip
+    ap.add_argument("--rho", type=float, default=wbc.WBCConfig().admm_rho,
+                    help="the library ADMM's step (wbc.admm_rho)")  # fmt: skip
     ap.add_argument("--instants", type=int, nargs="+",
                     default=[10, 40, 60, 80, 100, 120, 140, 160, 200])  # fmt: skip
     ap.add_argument("--out", default="experiments/results/wbc_admm_accuracy.json")
@@ -123,41 +113,37 @@ def main(argv=None):
     qps = [(j, *every[j]) for j in args.instants]
     nu = robot.idx.nu
 
-    def box(q, **kw):  # the library's form (wbc.admm_form: one two-sided row a torque limit)
-        return admmqp.solve_box(*wbc.admm_form(wbc.QP(*q), nu), **kw)
+    def lib(q, **kw):  # the library's form (wbc.admm_form, null space of the equalities)
+        return admmqp.solve_eq_box(*wbc.admm_form(wbc.QP(*q), nu), rho=args.rho, **kw)
 
-    prev = jax.jit(lambda q: box(q, iters=400)[1:3])
-    prev_one = jax.jit(lambda q: admmqp.solve_qp(*q, iters=400)[1:3])
+    def stacked(q, **kw):  # the equalities as rows (before 2026-12-17)
+        return admmqp.solve_box(*stacked_form(wbc.QP(*q), nu), **kw)
 
-    def ns(q, **kw):  # the candidate: ADMM on the null space of the equalities
-        f, xp, Z = nullspace_form(wbc.QP(*q), nu)
-        r = admmqp.solve_box(*f, rho=args.nullspace_rho, **kw)
-        return r._replace(x=xp + Z @ r.x)
+    def prev(f):  # the warm start: 400 iterations on the QP a planner period earlier
+        return jax.jit(lambda q: f(q, iters=400)[1:3])
 
-    prev_ns = jax.jit(lambda q: ns(q, iters=400)[1:3])
-    warm = [(prev(tuple(every[j - 1][0])), prev_one(tuple(every[j - 1][0])),
-             prev_ns(tuple(every[j - 1][0]))) for j in args.instants]  # fmt: skip
+    starts = (prev(lib), prev(stacked), prev(lambda q, **kw: admmqp.solve_stacked(*q, **kw)))
+    warm = [tuple(f(tuple(every[j - 1][0])) for f in starts) for j in args.instants]
     solvers = {
         f"nullspace IP, {n} iterations": jax.jit(lambda q, n=n: ipqp.solve_qp(*q, iters=n)[0])
         for n in args.ip_iters
     }
     ips = set(solvers.values())
     for n in args.iters:
-        solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: box(q, iters=n))
-    for n in args.iters:
+        solvers[f"ADMM, {n} iterations"] = jax.jit(lambda q, w, n=n: lib(q, iters=n))
         solvers[f"ADMM warm, {n} iterations"] = jax.jit(
-            lambda q, w, n=n: box(q, iters=n, warm=w[0])
+            lambda q, w, n=n: lib(q, iters=n, warm=w[0])
         )
     for n in args.iters:
-        solvers[f"ADMM on the null space, {n} iterations"] = jax.jit(
-            lambda q, w, n=n: ns(q, iters=n)
+        solvers[f"ADMM, equalities as rows, {n} iterations"] = jax.jit(
+            lambda q, w, n=n: stacked(q, iters=n)
         )
-        solvers[f"ADMM on the null space, warm, {n} iterations"] = jax.jit(
-            lambda q, w, n=n: ns(q, iters=n, warm=w[2])
+        solvers[f"ADMM, equalities as rows, warm, {n} iterations"] = jax.jit(
+            lambda q, w, n=n: stacked(q, iters=n, warm=w[1])
         )
     # the form before 2026-12-16 (each torque limit as two one-sided rows), for comparison
-    solvers["ADMM warm, 50 iterations, one-sided rows"] = jax.jit(
-        lambda q, w: admmqp.solve_qp(*q, iters=50, warm=w[1])
+    solvers["ADMM, equalities as rows, warm, 50 iterations, one-sided rows"] = jax.jit(
+        lambda q, w: admmqp.solve_stacked(*q, iters=50, warm=w[2])
     )
     rows = []
     for (j, qp, mask), w in zip(qps, warm, strict=True):

@@ -1,33 +1,36 @@
 r"""ADMM QP solver for the whole-body QP: one factorisation per QP, warm-startable.
 
-Solves :math:`\min_x \tfrac12 x^\top Q x + c^\top x` subject to :math:`l \le Cx \le u`
-(:func:`solve_box`; rows with :math:`l_i = u_i` are equalities), or the QP of
-:class:`jaxdmpc.wbc.QP`, :math:`Ax = b,\; Gx \le h`, written so with :math:`C = [A; G]`
-(:func:`solve_qp`), by the ADMM of OSQP (Stellato et
-al. 2020, Algorithm 1) with :math:`\sigma = 0` (:math:`Q` is positive definite on the whole
-space here: the whole-body QP regularises every variable), step :math:`\rho` per row
-(``EQ_SCALE`` times larger on equality rows, OSQP's rule) and over-relaxation
-:math:`\alpha`. Since :math:`\rho` is fixed, the KKT matrix :math:`Q + C^\top R C` is
-factored once per QP, and each iteration is the matrix-vector product
-:math:`z \mapsto C K^{-1} C^\top w` (precomputed as one square matrix, a row and a column
-per row of :math:`C`) and a clip: no factorisation inside the loop, which the interior
-point of :mod:`jaxdmpc.ipqp` needs at every iteration.
+:func:`solve_box` solves :math:`\min_x \tfrac12 x^\top Q x + c^\top x` subject to
+:math:`l \le Cx \le u` (rows with :math:`l_i = u_i` are equalities) by the ADMM of OSQP
+(Stellato et al. 2020, Algorithm 1) with :math:`\sigma = 0` (:math:`Q` is positive definite
+here: the whole-body QP regularises every variable), step :math:`\rho` per row (``EQ_SCALE``
+times larger on equality rows, OSQP's rule) and over-relaxation :math:`\alpha`. Since
+:math:`\rho` is fixed, the KKT matrix :math:`Q + C^\top R C` is factored once per QP, and
+each iteration is the matrix-vector product :math:`z \mapsto C K^{-1} C^\top w`
+(precomputed as one square matrix, a row and a column per row of :math:`C`) and a clip: no
+factorisation inside the loop, which the interior point of :mod:`jaxdmpc.ipqp` needs at
+every iteration.
 
-Why beside the interior point. On an H100 the whole-body QP is three quarters of a closed-loop
-period and a batched 56-row Cholesky per interior-point iteration is its cost (BENCHMARKS.md,
-profile of 2026-12-16: 42.4 ms per batched call at batch 8192; 50 ADMM iterations 17.9 ms).
-ADMM converges slowly from a cold start but the closed loop's QPs change little between 2 ms
-steps: it is started from the previous step's constraint values and multipliers (``warm``).
-On the QPs of the whole-body controller since it plans with MuJoCo's Euler inertia
-M + dt diag(D) (2026-12-17), 50 warm iterations leave joint accelerations 7.3e-3 of
-quadprog's (relative to the largest; corner forces 2.0e-2 F0, inequalities violated by
-4.4e-4), above the closed-loop tests' 2e-3, and no (rho, ``EQ_SCALE``) tried reaches it
-(``experiments/wbc_admm_accuracy.py``; BENCHMARKS.md). Before that change the same
-iterations gave 2.0e-3. ``WBCConfig(solver="admm")``; not the default.
-The whole-body QP reaches :func:`solve_box` through :func:`jaxdmpc.wbc.admm_form`, which
-writes each torque limit as one two-sided row (90 rows, where ``[A; G]`` has 122): each
-iteration reads the iteration matrix (rows squared entries), the loop's memory traffic, so
-fewer rows are faster.
+Equalities on the null space. :func:`solve_eq_box` (and :func:`solve_qp`, qpax's form
+:math:`Ax = b,\; Gx \le h`) eliminates :math:`Ax = b` first, as the interior point does
+(:func:`jaxdmpc.ipqp.null_space`: :math:`x = x_p + Zu`), and runs :func:`solve_box` on
+:math:`u` with the inequality rows :math:`CZ` alone. This is the whole-body QP's
+``solver="admm"``. Why: with the equalities as rows (:func:`solve_stacked`, OSQP's way)
+their step is ``EQ_SCALE`` :math:`\rho` and the float32 Cholesky of :math:`K` then floors
+the error. On the whole-body QP since it plans with MuJoCo's Euler inertia (2026-12-17),
+cold 400 and 2000 iterations both stopped 3.3e-3 from quadprog's joint accelerations, and
+50 warm ones 7.3e-3, whatever (rho, ``EQ_SCALE``); the same loop with a float64 setup
+reached 7.8e-6. On the null space, at rho 0.03, 40 warm iterations leave 6.5e-5 (corner
+forces 1.8e-3 of F0, inequalities violated by up to 4.1e-4), where the interior point's 12
+iterations leave 6.9e-5 (``experiments/wbc_admm_accuracy.py``; BENCHMARKS.md). The loop
+also reads a smaller matrix: 72 rows squared instead of 90.
+
+Why beside the interior point. On an H100 the whole-body QP is three quarters of a
+closed-loop period and a batched Cholesky per interior-point iteration is its cost
+(BENCHMARKS.md, profile of 2026-12-16: 42.4 ms per batched call at batch 8192; 50 ADMM
+iterations 17.9 ms). ADMM converges slowly from a cold start, but the closed loop's QPs
+change little between 2 ms steps: it is started from the previous step's constraint values
+and multipliers (``warm``). ``WBCConfig(solver="admm")``; not the default.
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
 batched Cholesky is the deadlock of ``DESIGN.md``, as for the other solvers
@@ -42,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from . import ipqp
 from .linalg import true_float32
 
 EQ_SCALE = 1e3  # rho on equality rows relative to inequality rows (OSQP's choice)
@@ -49,9 +53,11 @@ EQ_SCALE = 1e3  # rho on equality rows relative to inequality rows (OSQP's choic
 
 class ADMMResult(NamedTuple):
     """x: (n,) primal solution; z: constraint values C x projected on [l, u], one per row of
-    C in C's order (:func:`solve_qp`: (m + p,), equalities first); y: the multipliers, alike;
-    r_prim: () max |C x - z|; r_dual: () max |Q x + c + C^T y|. ``(z, y)`` is the warm start
-    of the next solve."""
+    C in C's order (:func:`solve_eq_box`, :func:`solve_qp`: (p,), the reduced problem's,
+    C x - C x_p; :func:`solve_stacked`: (m + p,), equalities first); y: the multipliers,
+    alike; r_prim: () max |C x - z| (reduced: the same); r_dual: () max |Q x + c + C^T y|
+    (:func:`solve_eq_box`: its projection on the null space of A). ``(z, y)`` is the warm
+    start of the next solve."""
 
     x: jnp.ndarray
     z: jnp.ndarray
@@ -62,8 +68,9 @@ class ADMMResult(NamedTuple):
 
 def cold_start(m: int, p: int = 0, dtype=jnp.float32):
     """The ``warm`` argument equivalent to no warm start: zero constraint values and
-    multipliers, shape (m + p,) each (:func:`solve_qp`'s m equality and p inequality rows;
-    for :func:`solve_box`, m its rows of C)."""
+    multipliers, shape (m + p,) each: one entry per row of C (:func:`solve_box`,
+    :func:`solve_eq_box`), of G (:func:`solve_qp`: p), or of [A; G] (:func:`solve_stacked`:
+    m + p)."""
     return jnp.zeros((m + p,), dtype), jnp.zeros((m + p,), dtype)
 
 
@@ -99,11 +106,43 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
     return ADMMResult(x, z, y, r_prim, r_dual)
 
 
-def solve_qp(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
+@true_float32
+def solve_eq_box(Q, c, A, b, C, lo, hi, iters: int = 40, rho: float = 0.03, alpha: float = 1.6,
+                 warm=None) -> ADMMResult:  # fmt: skip
+    """``iters`` ADMM iterations on ``min ½xᵀQx + cᵀx  s.t.  Ax = b, lo <= Cx <= hi`` with
+    the equalities eliminated first (the module docstring's null-space form): A (m, n) of
+    full row rank, C (p, n), ``lo``/``hi`` (p,) with ``±inf`` for absent bounds.
+
+    ``x = x_p + Z u`` (:func:`jaxdmpc.ipqp.null_space`) and :func:`solve_box` runs on u with
+    the rows ``C Z`` and the bounds shifted by ``C x_p``. The result's ``z`` and ``warm``'s
+    are that reduced problem's constraint values, ``C Z u = C x - C x_p``; ``y`` the
+    multipliers of the rows of C; ``r_dual`` the reduced dual residual
+    ``max |Zᵀ(Q x + c + Cᵀ y)|`` (the part the equalities' multipliers do not absorb),
+    ``r_prim`` as :func:`solve_box`'s. Why reduced values: between consecutive walking QPs
+    (10 ms apart) they moved less than ``C x`` did at 7 of 9 instants (max change 1.4e-2
+    against 2.6e-2 in double support), and warm 40 iterations from them reached qdd 6.5e-5
+    of quadprog's, from ``C x`` 1.6e-4 (``experiments/wbc_admm_accuracy.py``, 2026-12-17)."""
+    ns = ipqp.null_space(Q, c, A, b)
+    shift = C @ ns.xp
+    r = solve_box(ns.H, ns.g, C @ ns.Z, lo - shift, hi - shift, iters=iters, rho=rho,
+                  alpha=alpha, warm=warm)  # fmt: skip
+    return r._replace(x=ns.xp + ns.Z @ r.x)
+
+
+def solve_qp(Q, c, A, b, G, h, iters: int = 40, rho: float = 0.03, alpha: float = 1.6,
              warm=None) -> ADMMResult:  # fmt: skip
-    """``iters`` ADMM iterations on the QP ``Ax = b, Gx <= h`` (one row per constraint:
-    :func:`solve_box` with ``C = [A; G]``); ``warm = (z, y)`` from a previous solve (of a
-    QP of the same shapes), default :func:`cold_start`."""
+    """``iters`` ADMM iterations on the QP ``Ax = b, Gx <= h`` (:func:`solve_eq_box` with
+    ``C = G``, no lower bounds); ``warm = (z, y)`` from a previous solve (of a QP of the
+    same shapes), default :func:`cold_start` of G's rows."""
+    lo = jnp.full((G.shape[0],), -jnp.inf, Q.dtype)
+    return solve_eq_box(Q, c, A, b, G, lo, h, iters=iters, rho=rho, alpha=alpha, warm=warm)
+
+
+def solve_stacked(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
+                  warm=None) -> ADMMResult:  # fmt: skip
+    """The equalities kept as rows: :func:`solve_box` with ``C = [A; G]``, their step
+    ``EQ_SCALE`` times ``rho`` (OSQP's form; ``solver="admm"`` before 2026-12-17, kept for the
+    experiments that compare with it). ``warm = (z, y)``, (m + p,) each, equalities first."""
     dtype = Q.dtype
     p = G.shape[0]
     C = jnp.concatenate([A, G], 0)

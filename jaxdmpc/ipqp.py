@@ -70,6 +70,40 @@ def _step_to_boundary(v, dv):
     return jnp.minimum(1.0, jnp.min(jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), 1.0)))
 
 
+class NullSpace(NamedTuple):
+    """The equalities ``Ax = b`` eliminated (:func:`null_space`): ``x = xp + Z u`` for every
+    ``u``, with ``A^T = [Y Z] [R1; 0]`` (a complete QR); ``H = ZᵀQZ`` and ``g = Zᵀ(Q xp + c)``
+    the reduced Hessian and gradient; ``Q`` the symmetrised Hessian they came from."""
+
+    xp: jnp.ndarray
+    Y: jnp.ndarray
+    Z: jnp.ndarray
+    R1: jnp.ndarray
+    H: jnp.ndarray
+    g: jnp.ndarray
+    Q: jnp.ndarray
+
+
+@true_float32
+def null_space(Q, c, A, b) -> NullSpace:
+    """Eliminate ``Ax = b`` (A (m, n) of full row rank) from ``min ½xᵀQx + cᵀx``: the
+    quadratic in u of ``x = xp + Z u`` (the module docstring's first step; shared by this
+    solver and the null-space ADMM, :func:`jaxdmpc.admmqp.solve_eq_box`)."""
+    m = A.shape[0]
+    Qf, R = jnp.linalg.qr(A.T, mode="complete")
+    Y, Z, R1 = Qf[:, :m], Qf[:, m:], R[:m]
+    xp = Y @ jsl.solve_triangular(R1.T, b, lower=True)
+    Q = 0.5 * (Q + Q.T)
+    return NullSpace(xp=xp, Y=Y, Z=Z, R1=R1, H=Z.T @ Q @ Z, g=Z.T @ (Q @ xp + c), Q=Q)
+
+
+def equality_multipliers(ns: NullSpace, c, x, Ct_y):
+    """The multipliers of ``Ax = b`` at ``x`` from the stationarity rows
+    ``Q x + c + Aᵀ y_eq + Ct_y = 0`` projected on range(Aᵀ) (``Ct_y``: the other
+    constraints' transposed rows times their multipliers)."""
+    return -jsl.solve_triangular(ns.R1, ns.Y.T @ (ns.Q @ x + c + Ct_y))
+
+
 @true_float32
 def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
     """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
@@ -78,13 +112,8 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
     No convergence test (the iterations are fixed): judge the result by its KKT residual
     (:func:`jaxdmpc.wbc.kkt_residual`).
     """
-    m = A.shape[0]
-    Qf, R = jnp.linalg.qr(A.T, mode="complete")
-    Y, Z, R1 = Qf[:, :m], Qf[:, m:], R[:m]
-    xp = Y @ jsl.solve_triangular(R1.T, b, lower=True)
-    Q = 0.5 * (Q + Q.T)
-    Hr = Z.T @ Q @ Z
-    gr = Z.T @ (Q @ xp + c)
+    ns = null_space(Q, c, A, b)
+    xp, Z, Hr, gr = ns.xp, ns.Z, ns.H, ns.g
     Gr = G @ Z
     hr = h - G @ xp
     L0 = jsl.cho_factor(Hr + Gr.T @ Gr)
@@ -117,5 +146,5 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
 
     u, s, z = jax.lax.fori_loop(0, iters, body, (u, s, z))
     x = xp + Z @ u
-    y = -jsl.solve_triangular(R1, Y.T @ (Q @ x + c + G.T @ z))
+    y = equality_multipliers(ns, c, x, G.T @ z)
     return IPResult(x=x, s=s, z=z, y=y, iterations=jnp.asarray(iters, jnp.int32))

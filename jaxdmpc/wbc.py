@@ -56,9 +56,9 @@ acceleration with PD feedback:
 * posture: :math:`\ddot q_j = K_p(q^0_j - q_j) - K_d\dot q_j` around the standing pose,
   weight ``w_posture`` (low priority).
 
-Solver (``WBCConfig.solver``), either of two primal-dual interior-point methods (Mehrotra
-predictor-corrector, Cholesky solves, a fixed number of iterations ``max_iter``), pure JAX
-and ``vmap``-able:
+Solver (``WBCConfig.solver``), one of two primal-dual interior-point methods (Mehrotra
+predictor-corrector, Cholesky solves, a fixed number of iterations ``max_iter``) or an
+ADMM, pure JAX and ``vmap``-able:
 
 * ``"nullspace"`` (the default): :mod:`jaxdmpc.ipqp`, the equalities eliminated once per
   QP, then one Cholesky of the null space's size an iteration: 2.2x faster on the QP and
@@ -66,9 +66,14 @@ and ``vmap``-able:
   docstring and BENCHMARKS.md). Written here because no maintained JAX QP solver exploits
   equalities that stay fixed over the iterations;
 * ``"qpax"``: ``qpax`` (PyPI, maintained), the full KKT system each iteration; the
-  reference the tests compare ``"nullspace"`` with.
+  reference the tests compare ``"nullspace"`` with;
+* ``"admm"``: :func:`jaxdmpc.admmqp.solve_eq_box`, ADMM on the same null space
+  (:func:`admm_form`), ``admm_iter`` iterations warm-started from the previous control
+  step's (:attr:`WBCResult.warm`): one factorisation per QP and none in the loop, for the
+  GPU, where the interior point's batched Cholesky per iteration is the closed loop's cost.
 
-Convergence is judged here on the KKT residual (:func:`kkt_residual`), the same for both.
+Convergence is judged here on the KKT residual (:func:`kkt_residual`) for the interior
+points, on ADMM's primal and dual residuals (``admm_tol``) for the ADMM.
 The problem is scaled so that its KKT residual is O(1): the cost is divided by ``w_com``, the
 dynamics rows by :math:`Mg`, the torque rows by :math:`\tau_{max}`. On the CPU, batched
 Cholesky is the deadlock of ``DESIGN.md``: the closed loop never ``vmap``-s this QP there
@@ -97,8 +102,9 @@ N_FORCE = 2 * N_CORNERS * 3  # 24 corner-force components
 N_SLACK = 12
 _NEVER = 1e-12  # a qpax tolerance float32 never reaches: run max_iter iterations
 SOLVERS = ("qpax", "nullspace", "admm")
+"""``WBCConfig.solver`` values: qpax, :func:`jaxdmpc.ipqp.solve_qp`, or
+:func:`jaxdmpc.admmqp.solve_eq_box`."""
 STRICTLY_POSITIVE = ("tol", "w_com", "w_qdd", "w_force", "w_slack", "admm_rho", "admm_tol")
-"""``WBCConfig.solver`` values: qpax, or :func:`jaxdmpc.ipqp.solve_qp`."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,12 +139,13 @@ class WBCConfig:
     tol: float = 1e-4  # KKT residual of the scaled QP judged converged
     max_iter: int = 12  # interior-point iterations (fixed)
     solver: str = "nullspace"  # one of SOLVERS
-    # solver "admm" (jaxdmpc.admmqp), warm-started from the previous control step: iterations
-    # (fixed), step rho, and the residual max(r_prim, r_dual) judged converged. 1e-3: its
-    # dual residual floors at ~1e-4 in float32; 50 warm iterations reach r_dual 1.0e-3 on
-    # walking QPs, qdd within 7.3e-3 of quadprog's (experiments/wbc_admm_accuracy.py).
-    admm_iter: int = 50
-    admm_rho: float = 0.1
+    # solver "admm" (jaxdmpc.admmqp.solve_eq_box: ADMM on the null space of the equalities),
+    # warm-started from the previous control step: iterations (fixed), step rho, and the
+    # residual max(r_prim, r_dual) judged converged. 40 warm iterations at rho 0.03 reach
+    # r_prim 4.2e-4, r_dual 2.2e-4 on walking QPs, qdd within 6.5e-5 of quadprog's
+    # (experiments/wbc_admm_accuracy.py); 1e-3 leaves them a margin of 2.4.
+    admm_iter: int = 40
+    admm_rho: float = 0.03
     admm_tol: float = 1e-3
 
     def __post_init__(self):
@@ -222,28 +229,29 @@ def n_constraints(idx: RobotIndex) -> tuple[int, int]:
 
 
 def n_admm_rows(idx: RobotIndex) -> int:
-    """Rows of :func:`admm_form`: the equalities, one two-sided row per torque limit, the
-    pyramid rows (the QP's ``2 nu`` one-sided torque rows become ``nu``)."""
-    m, p = n_constraints(idx)
-    return m + p - idx.nu
+    """Rows of :func:`admm_form`'s C: one two-sided row per torque limit and the pyramid
+    rows (the QP's ``2 nu`` one-sided torque rows become ``nu``; the equalities are
+    eliminated, not rows)."""
+    _, p = n_constraints(idx)
+    return p - idx.nu
 
 
 def admm_form(qp: QP, nu: int):
-    """The QP of :func:`build_qp` as ``lo <= C x <= hi`` for :func:`jaxdmpc.admmqp.solve_box`:
-    (Q, c, C, lo, hi).
+    """The QP of :func:`build_qp` as ``Ax = b, lo <= C x <= hi`` for
+    :func:`jaxdmpc.admmqp.solve_eq_box`: (Q, c, A, b, C, lo, hi).
 
     :func:`build_qp` writes each torque limit as two rows, ``T x <= 1 - t0`` and
     ``-T x <= 1 + t0`` (``G``'s first ``2 nu`` rows); here they are one row
     ``-(1 + t0) <= T x <= 1 - t0``. Same feasible set, 32 rows fewer: the ADMM's iteration
-    matrix (rows squared) shrinks from 122^2 to 90^2 entries, the memory it reads each
+    matrix (rows squared) has 72^2 entries instead of 104^2, the memory it reads each
     iteration.
     """
     dtype = qp.Q.dtype
     T, G_f = qp.G[:nu], qp.G[2 * nu :]
-    C = jnp.concatenate([qp.A, T, G_f], 0)
-    lo = jnp.concatenate([qp.b, -qp.h[nu : 2 * nu], jnp.full((G_f.shape[0],), -jnp.inf, dtype)])
-    hi = jnp.concatenate([qp.b, qp.h[:nu], qp.h[2 * nu :]])
-    return qp.Q, qp.c, C, lo, hi
+    C = jnp.concatenate([T, G_f], 0)
+    lo = jnp.concatenate([-qp.h[nu : 2 * nu], jnp.full((G_f.shape[0],), -jnp.inf, dtype)])
+    hi = jnp.concatenate([qp.h[:nu], qp.h[2 * nu :]])
+    return qp.Q, qp.c, qp.A, qp.b, C, lo, hi
 
 
 def cold_start(idx: RobotIndex, dtype=jnp.float32):
@@ -442,7 +450,7 @@ def solve(
 def _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm=None):
     qp, mask, F0 = build_qp(cfg, idx, meas, targets, q_posture, mu_hat)
     if cfg.solver == "admm":
-        r = admmqp.solve_box(
+        r = admmqp.solve_eq_box(
             *admm_form(qp, idx.nu), iters=cfg.admm_iter, rho=cfg.admm_rho, warm=warm
         )
         ok = jnp.all(jnp.isfinite(r.x)) & jnp.all(jnp.isfinite(r.z)) & jnp.all(jnp.isfinite(r.y))

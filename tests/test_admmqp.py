@@ -1,5 +1,6 @@
-"""The ADMM QP solver (jaxdmpc.admmqp) against quadprog, and as the whole-body QP's
-``solver="admm"``: warm start, convergence flag, configuration."""
+"""The ADMM QP solver (jaxdmpc.admmqp) against quadprog, on the null space of the
+equalities and with them as rows, and as the whole-body QP's ``solver="admm"``: warm start,
+convergence flag, configuration."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 from known_problems import random_qp
 
-from jaxdmpc import admmqp, wbc
+from jaxdmpc import admmqp, ipqp, wbc
 from jaxdmpc.errors import ConfigError
 
 # Random strictly convex QPs in float64, 4000 iterations, error relative to max(1,
@@ -23,17 +24,67 @@ SIZES = [(20, 5, 30), (74, 18, 92)]  # (n, m, p); 74: the whole-body QP's size
 
 
 _solve = jax.jit(admmqp.solve_qp, static_argnames="iters")
+_stacked = jax.jit(admmqp.solve_stacked, static_argnames="iters")
 
 
+@pytest.mark.parametrize("form", ["null space", "stacked"])
 @pytest.mark.parametrize("seed", range(8))
-def test_random_qp_float64_reaches_quadprog(seed):
+def test_random_qp_float64_reaches_quadprog(seed, form):
     qp = random_qp(seed, *SIZES[seed % 2])
+    solve = _solve if form == "null space" else _stacked
     with jax.enable_x64(True):
-        r = _solve(*(jnp.asarray(a, jnp.float64) for a in qp), iters=4000)
+        r = solve(*(jnp.asarray(a, jnp.float64) for a in qp), iters=4000)
         x = np.asarray(r.x)
     x_ref = wbc.solve_reference(qp)
     assert np.max(np.abs(x - x_ref)) / max(1.0, np.max(np.abs(x_ref))) < F64_TOL
     assert float(r.r_prim) < F64_TOL and float(r.r_dual) < F64_TOL
+    n, m, p = SIZES[seed % 2]
+    assert r.z.shape == ((p,) if form == "null space" else (m + p,))
+
+
+def test_null_space_parametrises_the_equalities_and_keeps_the_cost():
+    """x_p + Z u satisfies A x = b for every u, Z spans A's null space orthonormally, and
+    the reduced quadratic H, g is the cost along it (up to a constant)."""
+    qp = random_qp(5, 20, 5, 30)
+    with jax.enable_x64(True):
+        ns = ipqp.null_space(*(jnp.asarray(a, jnp.float64) for a in qp[:4]))
+        xp, Z, H, g = (np.asarray(a) for a in (ns.xp, ns.Z, ns.H, ns.g))
+    Q, c, A, b = (np.asarray(a) for a in qp[:4])
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((Z.shape[1], 3))
+    x = xp[:, None] + Z @ u
+    np.testing.assert_allclose(A @ x, np.repeat(b[:, None], 3, 1), atol=1e-12)
+    np.testing.assert_allclose(Z.T @ Z, np.eye(Z.shape[1]), atol=1e-12)
+    np.testing.assert_allclose(A @ Z, 0.0, atol=1e-12)
+    cost = 0.5 * np.einsum("iu,ij,ju->u", x, Q, x) + c @ x
+    reduced = 0.5 * np.einsum("iu,ij,ju->u", u, H, u) + g @ u
+    np.testing.assert_allclose(cost - reduced, cost[0] - reduced[0], atol=1e-10)
+
+
+def test_two_sided_rows_equal_their_one_sided_pairs():
+    """solve_eq_box's ``lo <= Cx <= hi`` (the whole-body QP's torque limits, one row each)
+    against solve_qp on the same set written as ``Cx <= hi, -Cx <= -lo`` (float64, 4000
+    iterations: both at quadprog's solution)."""
+    qp = random_qp(2, 20, 5, 30)
+    Q, c, A, b, G, h = qp
+    # a lower bound on every row, five of them cutting off the solution without them: between
+    # it and a point feasible with a margin (random_qp's h leaves each row a slack >= 0.1)
+    x_f = wbc.solve_reference(wbc.QP(np.eye(20), np.zeros(20), A, b, G, h - 0.05))
+    gf, gr = G @ x_f, G @ wbc.solve_reference(qp)
+    lo = gf - 1.0
+    cut = np.flatnonzero(gr < gf - 0.02)[:5]
+    assert cut.size == 5
+    lo[cut] = 0.5 * (gf[cut] + gr[cut])
+    pairs = wbc.QP(Q, c, A, b, np.concatenate([G, -G]), np.concatenate([h, -lo]))
+    with jax.enable_x64(True):
+        box = jax.jit(admmqp.solve_eq_box, static_argnames="iters")(
+            *(jnp.asarray(a, jnp.float64) for a in (Q, c, A, b, G, lo, h)), iters=4000
+        )
+        one = _solve(*(jnp.asarray(a, jnp.float64) for a in pairs), iters=4000)
+    x_ref = wbc.solve_reference(pairs)
+    assert np.max(np.abs(np.asarray(box.x) - x_ref)) < F64_TOL * max(1, np.abs(x_ref).max())
+    np.testing.assert_allclose(np.asarray(box.x), np.asarray(one.x), atol=1e-9, rtol=0)
+    assert np.max(np.abs(G[cut] @ np.asarray(box.x) - lo[cut])) < 1e-6  # the lower bounds bind
 
 
 def test_warm_start_from_the_solution_stays_there_and_saves_iterations():
@@ -48,8 +99,8 @@ def test_warm_start_from_the_solution_stays_there_and_saves_iterations():
     near = _solve(*qp, iters=50, warm=(full.z * 1.01, full.y * 1.01))
     assert float(near.r_prim) < 0.1 * float(cold.r_prim)
     assert np.max(np.abs(np.asarray(full.x) - x_ref)) < 5e-3
-    # no warm start is the cold start
-    z0, y0 = admmqp.cold_start(18, 92)
+    # no warm start is the cold start (one entry per inequality row)
+    z0, y0 = admmqp.cold_start(92)
     np.testing.assert_array_equal(_solve(*qp, iters=50, warm=(z0, y0)).x, cold.x)
 
 
@@ -57,13 +108,13 @@ def test_vmap_traces():
     qps = [wbc.QP(*(jnp.asarray(a, jnp.float32) for a in random_qp(s, 20, 5, 30))) for s in (0, 1)]
     batch = jax.tree.map(lambda *x: jnp.stack(x), *qps)
     out = jax.vmap(lambda *q: admmqp.solve_qp(*q, iters=10))(*batch)
-    assert out.x.shape == (2, 20) and out.z.shape == (2, 35) and out.r_prim.shape == (2,)
+    assert out.x.shape == (2, 20) and out.z.shape == (2, 30) and out.r_prim.shape == (2,)
 
 
 def test_wbc_admm_config_and_warm_start_shapes():
     assert "admm" in wbc.SOLVERS and wbc.WBCConfig().solver == "nullspace"
     cfg = wbc.WBCConfig(solver="admm")
-    assert (cfg.admm_iter, cfg.admm_rho, cfg.admm_tol) == (50, 0.1, 1e-3)
+    assert (cfg.admm_iter, cfg.admm_rho, cfg.admm_tol) == (40, 0.03, 1e-3)
     for field, bad in (("admm_iter", 0), ("admm_iter", 2.5), ("admm_rho", 0.0),
                        ("admm_tol", -1.0), ("admm_rho", float("nan"))):  # fmt: skip
         with pytest.raises(ConfigError) as info:
@@ -87,10 +138,10 @@ def test_bench_rollout_names_an_iteration_count():
 
 @pytest.mark.timeout(420)  # initial_data compiles ~70 s, measure ~40 s
 def test_wbc_admm_warm_matches_quadprog_on_the_standing_qp():
-    """The standing iCub's QP with a 1 cm CoM offset: cold 50 iterations are not converged,
-    warm-started from them (as the closed loop does from the previous step) they are, and
-    agree with quadprog within the closed-loop tests' tolerance (2e-3 of the largest joint
-    acceleration)."""
+    """The standing iCub's QP with a 1 cm CoM offset: the default iterations from a cold
+    start, and 5 iterations after three solves each warm-started from the last (as the
+    closed loop does from the previous step), converge and agree with quadprog within the
+    closed-loop tests' tolerance (2e-3 of the largest joint acceleration)."""
     from jaxdmpc.benchmarks.states import standing_wbc_inputs
 
     robot, _, meas, tgt, q_post = standing_wbc_inputs(wbc.WBCConfig())
@@ -103,30 +154,39 @@ def test_wbc_admm_warm_matches_quadprog_on_the_standing_qp():
     with jax.numpy_rank_promotion("allow"):
         qp, _, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, mu)
         assert (qp.A.shape[0], qp.G.shape[0]) == (m, p)
-    # admm_form's rows: the equalities, then each torque limit's one-sided pair of build_qp
-    # (G's rows [:nu] and [nu:2nu], the second the negated first) as one two-sided row, then
-    # the pyramid rows unchanged: the same feasible set, so the same QP
+    # admm_form: the equalities kept as (A, b), to be eliminated; then each torque limit's
+    # one-sided pair of build_qp (G's rows [:nu] and [nu:2nu], the second the negated first)
+    # as one two-sided row, then the pyramid rows unchanged: the same feasible set, so the
+    # same QP
     nu = idx.nu
     np.testing.assert_array_equal(qp.G[nu : 2 * nu], -qp.G[:nu])
-    Q, c, C, lo, hi = wbc.admm_form(qp, nu)
-    assert C.shape[0] == wbc.n_admm_rows(idx) == m + p - nu
-    np.testing.assert_array_equal(C, jnp.concatenate([qp.A, qp.G[:nu], qp.G[2 * nu :]]))
-    np.testing.assert_array_equal(lo[:m], qp.b)
-    np.testing.assert_array_equal(hi[:m], qp.b)
-    np.testing.assert_array_equal(lo[m : m + nu], -qp.h[nu : 2 * nu])
-    np.testing.assert_array_equal(hi[m : m + nu], qp.h[:nu])
-    assert bool(jnp.all(lo[m:m + nu] < hi[m:m + nu]))  # fmt: skip
-    np.testing.assert_array_equal(hi[m + nu :], qp.h[2 * nu :])
-    assert bool(jnp.all(lo[m + nu :] == -jnp.inf))
-    assert Q is qp.Q and c is qp.c
-    first = wbc.solve(cfg, idx, meas, tgt, q_post, mu, wbc.cold_start(idx))
-    res = first
-    for _ in range(3):  # three more control steps of the same QP
-        res = wbc.solve(cfg, idx, meas, tgt, q_post, mu, res.warm)
-    assert res.warm[0].shape == (wbc.n_admm_rows(idx),)
-    assert bool(res.finite)
-    assert bool(res.converged) and int(res.iterations) == cfg.admm_iter
+    Q, c, A, b, C, lo, hi = wbc.admm_form(qp, nu)
+    assert C.shape[0] == wbc.n_admm_rows(idx) == p - nu
+    assert Q is qp.Q and c is qp.c and A is qp.A and b is qp.b
+    np.testing.assert_array_equal(C, jnp.concatenate([qp.G[:nu], qp.G[2 * nu :]]))
+    np.testing.assert_array_equal(lo[:nu], -qp.h[nu : 2 * nu])
+    np.testing.assert_array_equal(hi[:nu], qp.h[:nu])
+    assert bool(jnp.all(lo[:nu] < hi[:nu]))
+    np.testing.assert_array_equal(hi[nu:], qp.h[2 * nu :])
+    assert bool(jnp.all(lo[nu:] == -jnp.inf))
     qdd_ref = wbc.solve_reference(qp)[: idx.nv]
     scale = float(np.max(np.abs(qdd_ref)))
-    np.testing.assert_allclose(res.qdd, qdd_ref, atol=2e-3 * scale, rtol=0)
+
+    def close(res):
+        np.testing.assert_allclose(res.qdd, qdd_ref, atol=2e-3 * scale, rtol=0)
+
+    # the default 40 iterations converge from a cold start here (measured: qdd 1.3e-4 off)
+    first = wbc.solve(cfg, idx, meas, tgt, q_post, mu, wbc.cold_start(idx))
+    assert bool(first.finite) and bool(first.converged) and int(first.iterations) == 40
+    assert first.warm[0].shape == first.warm[1].shape == (wbc.n_admm_rows(idx),)
+    close(first)
+    # 5 do not (measured: r_prim 6.7e-2, qdd 4.7e-2 off); three more control steps of the
+    # same QP, each warm-started from the last, do (measured: r_prim 2.0e-4, qdd 3.0e-4 off)
+    cfg5 = dataclasses.replace(cfg, admm_iter=5)
+    res = wbc.solve(cfg5, idx, meas, tgt, q_post, mu, wbc.cold_start(idx))
+    assert not bool(res.converged)
+    for _ in range(3):
+        res = wbc.solve(cfg5, idx, meas, tgt, q_post, mu, res.warm)
+    assert bool(res.finite) and bool(res.converged) and int(res.iterations) == 5
+    close(res)
     assert wbc.solve(wbc.WBCConfig(), idx, meas, tgt, q_post, mu).warm is None

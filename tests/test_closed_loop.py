@@ -38,6 +38,9 @@ QP_TOL = 2e-3
 # cost) once the wrench is: a stationarity residual of 1e-5 moves them by up to ~1e-2 of
 # F0 = Mg/8 = 40.5 N. 3e-2 F0 = 1.2 N.
 FORCE_TOL = 3e-2
+# CoM of the ADMM QP's two-step walk against the interior point's, m: both solve the same
+# QPs to ~1e-4 of quadprog's accelerations; measured 1.5e-5 (2026-12-17), margin 13
+ADMM_WALK_TOL = 2e-4
 
 
 @pytest.fixture(scope="module")
@@ -193,9 +196,12 @@ def test_walks_two_steps(robot, planner):
 def test_walks_two_steps_with_the_warm_started_admm_qp(robot):
     """``wbc.solver = "admm"``: the QP's warm start is carried through the scan; the walk
     succeeds with the QP converged (max(r_prim, r_dual) < wbc.admm_tol) in nearly every step
-    (the default pushed main job: 2-6 of 3400 steps not converged, BENCHMARKS.md)."""
+    (measured 2026-12-17: every one of the 1200 here), and its CoM stays on the interior
+    point's walk (measured: within 1.5e-5 m)."""
     sch = _schedule(robot, WALK)
     roll, m = _run(robot, "zmp_preview", sch, wbc_solver="admm")
+    ip, _ = _run(robot, "zmp_preview", sch)
+    np.testing.assert_allclose(roll.steps.com[:, 0], ip.steps.com[:, 0], atol=ADMM_WALK_TOL)
     assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
     assert m["wbc_not_converged_steps"] <= 0.01 * roll.steps.com.shape[0]
     assert np.all(np.asarray(roll.steps.wbc_iterations) == wbc.WBCConfig().admm_iter)

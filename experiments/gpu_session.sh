@@ -41,9 +41,10 @@ for step in "$@"; do
     rollout_ns) timeout "$limit" $J bench rollout --batch-sizes 1024 8192 --duration 0.1 \
                --wbc-solvers nullspace --repeats 2 --out "$OUT/bench_rollout_gpu_nullspace.json" ;;
     rollout_admm) timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
-               --wbc-solvers nullspace admm admm:40 --repeats 2 --out "$OUT/bench_rollout_gpu_admm.json" ;;
-    rollout_admm40) # the shortest measurement of the closed-loop target: admm:40 against one
-               # plain-physics run (one closed-loop compile)
+               --wbc-solvers nullspace admm admm:30 --repeats 2 --out "$OUT/bench_rollout_gpu_admm.json" ;;
+    rollout_admm40) # the shortest measurement of the closed-loop target: admm:40 (the default
+               # admm since 2026-12-17: null space, 40 iterations) against one plain-physics
+               # run (one closed-loop compile)
                timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
                --wbc-solvers admm:40 --repeats 2 --out "$OUT/bench_rollout_gpu_admm40.json" ;;
     rollout_ip) # the interior point at 12 (the default) and 8 iterations, one plain-physics run
@@ -52,7 +53,7 @@ for step in "$@"; do
     rollout_cb) # the loops' bodies as CUDA graphs with conditional nodes: no host round trip per
                # while-loop iteration (MJX's Newton and line-search loops, the QP and DMPC loops)
                XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
-               $J bench rollout --batch-sizes 8192 --duration 0.1 --wbc-solvers nullspace admm admm:40 \
+               $J bench rollout --batch-sizes 8192 --duration 0.1 --wbc-solvers nullspace admm \
                --repeats 2 --out "$OUT/bench_rollout_gpu_cb.json" ;;
     solver_cb) XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
                $J bench solver --no-ipopt --repeats 4 --methods dense --passes 12 \

@@ -36,6 +36,9 @@ def _by(table, *keys):
     return out
 
 
+# the share of a walk's control steps in which the ADMM whole-body QP may miss wbc.admm_tol
+# before the report warns: the main job's pushed walks miss it in 5-7 of 3400 (0.2 %)
+ADMM_NOT_CONVERGED_SHARE = 0.01
 MAX_LEVELS = 10  # an axis with more distinct values (a random draw) is shown in this many bins
 
 
@@ -137,6 +140,7 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int, ledger=None, resum
     per = per_planner(table)
     ledger = ledger or {"compute_s": wall, "computed": n}
     comp_s, computed = float(ledger["compute_s"]), int(ledger["computed"])
+    duration = sw.base.scenario.resolved_duration(sw.base.walk)
     return {
         "name": sw.name,
         "hash": sw.hash,
@@ -151,7 +155,9 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int, ledger=None, resum
         "device_kind": jax.devices()[0].device_kind,
         "matmul_precision": matmul_precision(),
         "chunk": chunk,
-        "duration_s": sw.base.scenario.resolved_duration(sw.base.walk),
+        "duration_s": duration,
+        "wbc_solver": sw.base.wbc.solver,
+        "control_steps": round(duration / sw.base.sim.physics_dt),
         "per_planner": per,
         "mu_min": mu_min(table, sw.random_axes) if "mu" in sw.axes else None,
         "random_axes": list(sw.random_axes),
@@ -288,13 +294,19 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
         )
     ok = [r for r in table if r.get("success", 0) > 0.5]
     sick = _median(ok, "wbc_not_converged_steps") if ok else None
-    if sick is not None and sick >= 1:
+    admm = summary.get("wbc_solver") == "admm"
+    # the interior points converge in every step of a sound walk; the warm-started ADMM
+    # misses admm_tol in a few steps of 3400 (ADMM_NOT_CONVERGED_SHARE)
+    limit = 1 if not admm else max(1, ADMM_NOT_CONVERGED_SHARE * summary.get("control_steps", 0))
+    if sick is not None and sick >= limit:
+        knobs = "`wbc.admm_iter` and `wbc.admm_tol`" if admm else "`wbc.max_iter`"
         lines += [
             "",
             f"**Warning: the whole-body QP did not converge in a median of {sick:.0f} steps of "
-            "the walks that succeeded** (none on a sound setup). Its solutions are suspect: "
-            "check the float32 matrix-product precision (`jaxdmpc.linalg.true_float32`) and "
-            "`wbc.max_iter`.",
+            "the walks that succeeded** ("
+            + ("under 1 % of the steps" if admm else "none")
+            + " on a sound setup). Its solutions are suspect: check the float32 "
+            f"matrix-product precision (`jaxdmpc.linalg.true_float32`) and {knobs}.",
         ]
     if summary.get("mu_min"):
         lines += [

@@ -39,7 +39,7 @@ QP_TOL = 2e-3
 # F0 = Mg/8 = 40.5 N. 3e-2 F0 = 1.2 N.
 FORCE_TOL = 3e-2
 # CoM of the ADMM QP's two-step walk against the interior point's, m: both solve the same
-# QPs to ~1e-4 of quadprog's accelerations; measured 1.5e-5 (2026-12-17), margin 13
+# QPs to ~1e-4 of quadprog's accelerations; measured 1.4e-5 (2026-12-17), margin 14
 ADMM_WALK_TOL = 2e-4
 
 
@@ -197,7 +197,7 @@ def test_walks_two_steps_with_the_warm_started_admm_qp(robot):
     """``wbc.solver = "admm"``: the QP's warm start is carried through the scan; the walk
     succeeds with the QP converged (max(r_prim, r_dual) < wbc.admm_tol) in nearly every step
     (measured 2026-12-17: every one of the 1200 here), and its CoM stays on the interior
-    point's walk (measured: within 1.5e-5 m)."""
+    point's walk (measured: within 1.4e-5 m)."""
     sch = _schedule(robot, WALK)
     roll, m = _run(robot, "zmp_preview", sch, wbc_solver="admm")
     ip, _ = _run(robot, "zmp_preview", sch)

@@ -277,6 +277,13 @@ def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):
     )
     healthy = [dict(r, wbc_not_converged_steps=0.0) for r in table]
     assert "Warning" not in write_report(str(tmp_path), summary, healthy)
+    # the ADMM QP may miss its tolerance in under 1 % of the steps (7 of 3400 on the main job)
+    admm = dict(summary, wbc_solver="admm", control_steps=3400)
+    few = [dict(r, wbc_not_converged_steps=7.0) for r in table]
+    assert "Warning" not in write_report(str(tmp_path), admm, few)
+    assert "Warning" in write_report(str(tmp_path), summary, few)
+    text = write_report(str(tmp_path), admm, table)
+    assert "median of 900 steps" in text and "`wbc.admm_iter` and `wbc.admm_tol`" in text
 
 
 def test_a_redrawn_report_keeps_the_researchers_notes(tmp_path):

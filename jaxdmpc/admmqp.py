@@ -15,10 +15,12 @@ Equalities on the null space. :func:`solve_eq_box` (and :func:`solve_qp`, qpax's
 :math:`Ax = b,\; Gx \le h`) eliminates :math:`Ax = b` first, as the interior point does
 (:func:`jaxdmpc.ipqp.null_space`: :math:`x = x_p + Zu`), and runs :func:`solve_box` on
 :math:`u` with the inequality rows :math:`CZ` alone. This is the whole-body QP's
-``solver="admm"``. Why: with the equalities as rows (:func:`solve_stacked`, OSQP's way)
-their step is ``EQ_SCALE`` :math:`\rho` and the float32 Cholesky of :math:`K` then floors
-the error. On the whole-body QP since it plans with MuJoCo's Euler inertia (2026-12-17),
-cold 400 and 2000 iterations both stopped 3.3e-3 from quadprog's joint accelerations, and
+``solver="admm"``. Why: with the equalities as rows of :math:`C` (OSQP's way; the library's
+form until 2026-12-17, 90 rows, each torque limit one two-sided row; :func:`solve_stacked`
+is the one before it, 122 one-sided rows) their step is ``EQ_SCALE`` :math:`\rho` and the
+float32 Cholesky of :math:`K` then floors the error. On the whole-body QP since it plans
+with MuJoCo's Euler inertia (2026-12-17), the 90-row form's cold 400 and 2000 iterations
+both stopped 3.3e-3 from quadprog's joint accelerations, and
 50 warm ones 7.3e-3, whatever (rho, ``EQ_SCALE``); the same loop with a float64 setup
 reached 7.8e-6. On the null space, at rho 0.03, 40 warm iterations leave 6.5e-5 (corner
 forces 1.8e-3 of F0, inequalities violated by up to 4.1e-4), where the interior point's 12
@@ -55,9 +57,9 @@ class ADMMResult(NamedTuple):
     """x: (n,) primal solution; z: constraint values C x projected on [l, u], one per row of
     C in C's order (:func:`solve_eq_box`, :func:`solve_qp`: (p,), the reduced problem's,
     C x - C x_p; :func:`solve_stacked`: (m + p,), equalities first); y: the multipliers,
-    alike; r_prim: () max |C x - z| (reduced: the same); r_dual: () max |Q x + c + C^T y|
-    (:func:`solve_eq_box`: its projection on the null space of A). ``(z, y)`` is the warm
-    start of the next solve."""
+    alike; r_prim: () max |C x - z| (reduced: max |C x - C x_p - z|); r_dual: ()
+    max |Q x + c + C^T y| (:func:`solve_eq_box`: its projection on the null space of A).
+    ``(z, y)`` is the warm start of the next solve."""
 
     x: jnp.ndarray
     z: jnp.ndarray
@@ -68,7 +70,8 @@ class ADMMResult(NamedTuple):
 
 def cold_start(m: int, p: int = 0, dtype=jnp.float32):
     """The ``warm`` argument equivalent to no warm start: zero constraint values and
-    multipliers, shape (m + p,) each: one entry per row of C (:func:`solve_box`,
+    multipliers, shape (m + p,) each (the two counts are summed, so ``cold_start(rows)``
+    serves every form): one entry per row of C (:func:`solve_box`,
     :func:`solve_eq_box`), of G (:func:`solve_qp`: p), or of [A; G] (:func:`solve_stacked`:
     m + p)."""
     return jnp.zeros((m + p,), dtype), jnp.zeros((m + p,), dtype)
@@ -140,9 +143,11 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 40, rho: float = 0.03, alpha: float 
 
 def solve_stacked(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
                   warm=None) -> ADMMResult:  # fmt: skip
-    """The equalities kept as rows: :func:`solve_box` with ``C = [A; G]``, their step
-    ``EQ_SCALE`` times ``rho`` (OSQP's form; ``solver="admm"`` before 2026-12-17, kept for the
-    experiments that compare with it). ``warm = (z, y)``, (m + p,) each, equalities first."""
+    """The equalities kept as rows: :func:`solve_box` with ``C = [A; G]`` (122 rows on the
+    whole-body QP), their step ``EQ_SCALE`` times ``rho`` (OSQP's form; ``solver="admm"``
+    before 2026-12-16, when each torque limit became one two-sided row, and before
+    2026-12-17, when the equalities moved to the null space; kept for the experiments that
+    compare with it). ``warm = (z, y)``, (m + p,) each, equalities first."""
     dtype = Q.dtype
     p = G.shape[0]
     C = jnp.concatenate([A, G], 0)

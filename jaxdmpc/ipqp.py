@@ -97,6 +97,7 @@ def null_space(Q, c, A, b) -> NullSpace:
     return NullSpace(xp=xp, Y=Y, Z=Z, R1=R1, H=Z.T @ Q @ Z, g=Z.T @ (Q @ xp + c), Q=Q)
 
 
+@true_float32
 def equality_multipliers(ns: NullSpace, c, x, Ct_y):
     """The multipliers of ``Ax = b`` at ``x`` from the stationarity rows
     ``Q x + c + Aᵀ y_eq + Ct_y = 0`` projected on range(Aᵀ) (``Ct_y``: the other

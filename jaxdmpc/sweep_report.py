@@ -37,7 +37,8 @@ def _by(table, *keys):
 
 
 # the share of a walk's control steps in which the ADMM whole-body QP may miss wbc.admm_tol
-# before the report warns: the main job's pushed walks miss it in 5-7 of 3400 (0.2 %)
+# before the report warns: the main job's pushed walks miss it in 1 of 3400, the walks that
+# succeed in the ADMM sweep (configs/sweeps/wbc_admm_cpu.toml) in 0-2 (2026-12-17)
 ADMM_NOT_CONVERGED_SHARE = 0.01
 MAX_LEVELS = 10  # an axis with more distinct values (a random draw) is shown in this many bins
 

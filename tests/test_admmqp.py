@@ -94,11 +94,12 @@ def test_warm_start_from_the_solution_stays_there_and_saves_iterations():
     again = _solve(*qp, iters=5, warm=(full.z, full.y))
     np.testing.assert_allclose(np.asarray(again.x), np.asarray(full.x), atol=1e-4)
     # a warm start near the solution beats a cold start of the same length (in the primal
-    # residual: x itself is within float32's floor, ~2e-3 of quadprog's here, either way)
+    # residual); 2000 float32 iterations reach quadprog's x (measured 1.7e-6; 1e-4 allows
+    # float32 rounding on another CPU)
     cold = _solve(*qp, iters=50)
     near = _solve(*qp, iters=50, warm=(full.z * 1.01, full.y * 1.01))
     assert float(near.r_prim) < 0.1 * float(cold.r_prim)
-    assert np.max(np.abs(np.asarray(full.x) - x_ref)) < 5e-3
+    assert np.max(np.abs(np.asarray(full.x) - x_ref)) < 1e-4
     # no warm start is the cold start (one entry per inequality row)
     z0, y0 = admmqp.cold_start(92)
     np.testing.assert_array_equal(_solve(*qp, iters=50, warm=(z0, y0)).x, cold.x)

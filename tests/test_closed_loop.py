@@ -203,7 +203,7 @@ def test_walks_two_steps_with_the_warm_started_admm_qp(robot):
     ip, _ = _run(robot, "zmp_preview", sch)
     np.testing.assert_allclose(roll.steps.com[:, 0], ip.steps.com[:, 0], atol=ADMM_WALK_TOL)
     assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
-    assert m["wbc_not_converged_steps"] <= 0.01 * roll.steps.com.shape[0]
+    assert m["wbc_not_converged_steps"] <= 2  # measured 0 of 1200
     assert np.all(np.asarray(roll.steps.wbc_iterations) == wbc.WBCConfig().admm_iter)
     assert roll.steps.com[-1, 0, 0] > 0.6 * WALK.step_length
     assert m["foot_slip_left"] < 0.015 and m["foot_slip_right"] < 0.015

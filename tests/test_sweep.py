@@ -277,13 +277,23 @@ def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):
     )
     healthy = [dict(r, wbc_not_converged_steps=0.0) for r in table]
     assert "Warning" not in write_report(str(tmp_path), summary, healthy)
-    # the ADMM QP may miss its tolerance in under 1 % of the steps (7 of 3400 on the main job)
+    # the ADMM QP may miss its tolerance in under 1 % of the steps (1 of 3400 on the main job):
+    # 33 of 3400 pass, 34 warn
     admm = dict(summary, wbc_solver="admm", control_steps=3400)
-    few = [dict(r, wbc_not_converged_steps=7.0) for r in table]
+    few = [dict(r, wbc_not_converged_steps=33.0) for r in table]
     assert "Warning" not in write_report(str(tmp_path), admm, few)
+    edge = [dict(r, wbc_not_converged_steps=34.0) for r in table]
+    assert "median of 34 steps" in write_report(str(tmp_path), admm, edge)
     assert "Warning" in write_report(str(tmp_path), summary, few)
     text = write_report(str(tmp_path), admm, table)
     assert "median of 900 steps" in text and "`wbc.admm_iter` and `wbc.admm_tol`" in text
+    # summarise gives the report the solver and the walk's control steps it judges by
+    from jaxdmpc.sweep import load_sweep
+    from jaxdmpc.sweep_report import summarise
+
+    sw = load_sweep(os.path.join(REPO, "configs", "sweeps", "wbc_admm_cpu.toml"))
+    got = summarise(sw, table, wall=1.0, n_dev=1, chunk=4)
+    assert got["wbc_solver"] == "admm" and got["control_steps"] == 3400  # 6.8 s at 2 ms
 
 
 def test_a_redrawn_report_keeps_the_researchers_notes(tmp_path):

@@ -305,7 +305,7 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
             "",
             f"**Warning: the whole-body QP did not converge in a median of {sick:.0f} steps of "
             "the walks that succeeded** ("
-            + ("under 1 % of the steps" if admm else "none")
+            + (f"under {ADMM_NOT_CONVERGED_SHARE:.0%} of the steps" if admm else "none")
             + " on a sound setup). Its solutions are suspect: check the float32 "
             f"matrix-product precision (`jaxdmpc.linalg.true_float32`) and {knobs}.",
         ]

@@ -68,7 +68,10 @@ def test_default_file_has_a_comment_per_key():
             assert "#" in s, f"no comment (units) on: {line!r}"
 
 
-def test_top_level_default_equals_embedded():
+def test_top_level_default_is_the_embedded_file():
+    # one file, not two copies kept equal by hand (a stale copy once fed a run old values)
+    assert TOP_DEFAULT.is_symlink()
+    assert TOP_DEFAULT.resolve() == (REPO / "jaxdmpc" / "configs" / "default.toml").resolve()
     assert TOP_DEFAULT.read_text() == C.default_toml()
     assert C.load_config(TOP_DEFAULT) == C.load_config()
 

@@ -232,6 +232,8 @@ class RunConfig:
     seed: int = 0
 
     def __post_init__(self):
+        if self.plant not in ("mjx", "reduced"):
+            raise ConfigError("run.plant", self.plant, "one of ['mjx', 'reduced']")
         p = self.planners
         ok = isinstance(p, tuple | list) and len(p) >= 1 and len(set(p)) == len(p)
         if not (ok and all(isinstance(x, str) and x in PLANNERS for x in p)):
@@ -269,6 +271,16 @@ class Config:
                 self.zmp_preview.preview,
                 f"a span >= dmpc.dt = {dt} s (at least one preview sample)",
             )
+        # A push that starts after the run ends would never act, silently.
+        end = self.scenario.resolved_duration(self.walk)
+        if self.scenario.push_amplitude > 0:
+            for i, push in enumerate(self.scenario.pushes):
+                if push.t >= end:
+                    raise ConfigError(
+                        f"scenario.pushes[{i}].t", push.t,
+                        f"a start time < the run's duration, {end:g} s (scenario.duration, "
+                        "or the walk's when it is 0)",
+                    )  # fmt: skip
 
 
 # --- reading -----------------------------------------------------------------------------

@@ -10,18 +10,19 @@ from __future__ import annotations
 import subprocess
 import sys
 
+# casadi is in the test extra: a plain import, so that a broken install fails these tests
+# instead of skipping the IPOPT reference silently
+import casadi
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-pytest.importorskip("casadi")
-
-import jaxdmpc  # noqa: E402
-from jaxdmpc import centralized  # noqa: E402
-from jaxdmpc import objectives as obj  # noqa: E402
-from jaxdmpc.benchmarks.states import bound_active_problems  # noqa: E402
-from jaxdmpc.casadi_reference import IpoptReference  # noqa: E402
+import jaxdmpc
+from jaxdmpc import centralized
+from jaxdmpc import objectives as obj
+from jaxdmpc.benchmarks.states import bound_active_problems
+from jaxdmpc.casadi_reference import IpoptReference
 
 CENTRAL_TOL = 1e-6
 """Relative gap between IPOPT's optimum and the centralized Newton optimum (measured
@@ -110,7 +111,6 @@ def test_constraints_hold(reference, push):
 
 
 def test_nlp_built_once(reference, monkeypatch):
-    import casadi
 
     solver = reference._solver
 

@@ -238,10 +238,25 @@ _PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
         (['wbc.solver="QPAX"'], "wbc.solver"),
         (["scenario.pushes=[{t=1, duration=0, force=[0, 1, 0]}]"], "scenario.pushes[0].duration"),
         ([f"scenario.pushes=[{_PUSH}, {_PUSH.replace('t=0', 't=-1')}]"], "scenario.pushes[1].t"),
+        # a push after the run's end (6.8 s, the walk's) would never act
+        (["scenario.pushes=[{t=100, duration=0.1, force=[0, 1, 0]}]"], "scenario.pushes[0].t"),
+        (["scenario.duration=2.5"], "scenario.pushes[1].t"),  # the default's second, at 3 s
+        (['sim.robot="iCubNowhere"'], "sim.robot"),
     ],
 )
 def test_out_of_range(overrides, field):
     _raises(field, overrides=overrides)
+
+
+def test_push_after_the_end_is_allowed_when_pushes_are_off():
+    cfg = C.load_config(None, ["scenario.duration=2.5", "scenario.push_amplitude=0"])
+    assert cfg.scenario.pushes[1].t == 3.0
+
+
+def test_run_plant_is_checked_on_direct_construction():
+    with pytest.raises(ConfigError) as info:
+        C.RunConfig(plant="foo")
+    assert info.value.field == "run.plant" and "reduced" in info.value.allowed
 
 
 def test_bad_planner_lists_choices():

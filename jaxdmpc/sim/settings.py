@@ -6,7 +6,7 @@ import dataclasses
 import math
 
 from ..errors import ConfigError
-from .icub import DEFAULT_ROBOT
+from .icub import DEFAULT_ROBOT, available_robots
 
 PLANNER_STATES = ("measured", "planned")
 
@@ -41,6 +41,9 @@ class SimConfig:
     planner_state: str = "measured"
 
     def __post_init__(self):
+        robots = available_robots()
+        if self.robot not in robots:
+            raise ConfigError("sim.robot", self.robot, f"one of {', '.join(robots)}")
         if self.planner_state not in PLANNER_STATES:
             raise ConfigError(
                 "sim.planner_state",

@@ -4,6 +4,10 @@ Tests that compare with numpy float64 references run under ``jax.enable_x64(True
 test, not module-wide): the gains reach ~3e4, so float32 rounding in the jerk (~1e-3 m/s^3)
 would hide the 1e-9 m agreement that we check. The vmap/jit test runs in the default float32
 to check that the dtype is kept.
+
+The model matrices of (Z1) and (Z3) are written out by hand here (:func:`_model`) and checked
+against the module's; the numpy references use the hand-written ones, so a wrong sign of
+z_c/g or a wrong dt in the module's model cannot cancel out of a comparison.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from jaxdmpc.errors import ConfigError, StateError
 
 DT = 0.01  # s
 Z_C = 0.53  # m, iCub CoM height
+G = 9.81  # m/s^2, design()'s default
 N_L = int(round(1.6 / DT))  # 1.6 s of preview, as in Kajita 2003
 
 RICCATI_TOL = 1e-10
@@ -49,6 +54,39 @@ WALK_MAX_TOL_STEADY = 5e-3
 at the single-to-double-support corners of the piecewise-linear reference)."""
 COM_RANGE_TOL = 1e-6
 """m: the CoM may touch the extreme footstep x (it ends exactly there)."""
+MODEL_TOL = 1e-15
+"""Relative: the module's A, B, C, A~, B~ against the hand-written ones. Both are a few
+float64 products of dt and z_c/g (dt*dt vs dt**2 may differ by an ulp; measured equal); an
+error in sign or dt is O(1) relative."""
+AUG_TOL = 1e-14
+"""Relative to the state's size: (Z3) against one step of the original model (Z1) written
+with the error and increments; the same float64 sums in another order (measured 1.1e-16)."""
+ZMP_TOL = 1e-12
+"""m: the rollout's ZMP against c - (z_c/g) c'' of its CoM state; rounding of CoM positions
+of ~0.5 m only (measured 1.4e-17)."""
+
+
+def _model(dt, z_c, g=G):
+    """(A, B, C, A~, B~) of (Z1) and (Z3) written out from the definitions, numpy float64.
+
+    Constant jerk u over dt: c+ = c + dt c' + dt^2/2 c'' + dt^3/6 u, c'+ = c' + dt c'' +
+    dt^2/2 u, c''+ = c'' + dt u; cart-table ZMP p = c - (z_c/g) c''. Then C A = [1, dt,
+    dt^2/2 - z_c/g] and C B = dt^3/6 - dt z_c/g, expanded by hand.
+    """
+    k = z_c / g
+    A = np.array([[1.0, dt, dt**2 / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    B = np.array([dt**3 / 6, dt**2 / 2, dt])
+    C = np.array([1.0, 0.0, -k])
+    At = np.array(
+        [
+            [1.0, 1.0, dt, dt**2 / 2 - k],
+            [0.0, 1.0, dt, dt**2 / 2],
+            [0.0, 0.0, 1.0, dt],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+    Bt = np.array([dt**3 / 6 - dt * k, dt**3 / 6, dt**2 / 2, dt])
+    return A, B, C, At, Bt
 
 
 def _gains(**kw) -> zp.ZMPPreviewGains:
@@ -56,20 +94,67 @@ def _gains(**kw) -> zp.ZMPPreviewGains:
 
 
 def _numpy_rollout(g: zp.ZMPPreviewGains, x0, ref, e_sum0=None):
-    """Independent float64 loop of (Z6)."""
+    """Independent float64 loop of (Z6), on the hand-written model of (Z1)."""
     n_t = ref.shape[0] - g.n_preview
+    A, B, C, _, _ = _model(g.dt, g.z_c, g.g)
     x = np.array(x0, np.float64)
     e_sum = np.zeros(2) if e_sum0 is None else np.array(e_sum0, np.float64)
     com, jerk, zmp = [], [], []
     for k in range(n_t):
-        p = g.C @ x
+        p = C @ x
         e_sum = e_sum + p - ref[k]
         u = -g.g_i * e_sum - g.g_x @ x - g.g_d @ ref[k + 1 : k + 1 + g.n_preview]
         com.append(x.copy())
         jerk.append(u)
         zmp.append(p)
-        x = g.A @ x + np.outer(g.B, u)
+        x = A @ x + np.outer(B, u)
     return np.array(com), np.array(jerk), np.array(zmp)
+
+
+@pytest.mark.parametrize("dt, z_c, g", [(0.01, 0.53, G), (0.005, 0.814, G), (0.02, 0.53, 1.62)])
+def test_model_matrices_match_definition(dt, z_c, g):
+    """A, B, C of (Z1) and A~, B~ of (Z3), from augmented_system and kept in the gains.
+
+    Against the hand-written matrices of :func:`_model`: a wrong sign of -z_c/g in C (or in
+    C A, C B), or a dt power off in A, B, would change an entry by O(1) relative.
+    """
+    A, B, C, At, Bt = _model(dt, z_c, g)
+    got_at, got_bt, got_c = zp.augmented_system(dt, z_c, g)
+    gains = zp.design(dt, z_c, 5, g=g)
+    for name, have, want in [
+        ("A~", got_at, At),
+        ("B~", got_bt, Bt),
+        ("C", got_c, C),
+        ("gains.A", gains.A, A),
+        ("gains.B", gains.B, B),
+        ("gains.C", gains.C, C),
+    ]:
+        assert np.shape(have) == want.shape, name
+        np.testing.assert_allclose(have, want, rtol=MODEL_TOL, atol=0, err_msg=name)
+
+
+def test_augmented_system_is_the_error_increment_form():
+    """(Z3) propagates (e, Delta x) as one step of (Z1) does, for random inputs.
+
+    Runs the original model x+ = A x + B u, p = C x on the hand-written matrices with
+    u_k = u_{k-1} + Delta u_k, and checks x~_{k+1} = A~ x~_k + B~ Delta u_k - I~ Delta p_{k+1}
+    for x~ = (C x - p^ref, x_k - x_{k-1}). Guards :func:`_model`'s expansion of C A, C B and,
+    through test_model_matrices_match_definition, the module's.
+    """
+    A, B, C, At, Bt = _model(DT, Z_C)
+    rng = np.random.default_rng(2)
+    n = 50
+    du = rng.normal(size=n) * 10.0  # m/s^3
+    pref = np.cumsum(rng.normal(size=n + 1) * 1e-3)  # m
+    x_prev = np.array([0.01, 0.1, -0.5])
+    x, u = A @ x_prev + B * 3.0, 3.0  # u_{-1} = 3 m/s^3
+    for k in range(n):
+        xt = np.concatenate([[C @ x - pref[k]], x - x_prev])
+        u = u + du[k]
+        x_prev, x = x, A @ x + B * u
+        want = np.concatenate([[C @ x - pref[k + 1]], x - x_prev])
+        got = At @ xt + Bt * du[k] - np.array([1.0, 0, 0, 0]) * (pref[k + 1] - pref[k])
+        np.testing.assert_allclose(got, want, rtol=0, atol=AUG_TOL * max(1.0, np.abs(x).max()))
 
 
 @pytest.mark.parametrize(
@@ -78,7 +163,7 @@ def _numpy_rollout(g: zp.ZMPPreviewGains, x0, ref, e_sum0=None):
 )
 def test_dare_residual(dt, z_c, r, q_x):
     g = zp.design(dt, z_c, 10, r=r, q_x=q_x)
-    At, Bt, _ = zp.augmented_system(dt, z_c, g.g)
+    *_, At, Bt = _model(dt, z_c, g.g)
     Qt = np.zeros((4, 4))
     Qt[0, 0], Qt[1:, 1:] = g.q_e, g.q_x
     P = g.p_dare
@@ -96,7 +181,7 @@ def test_dare_matches_scipy():
     linalg = pytest.importorskip("scipy.linalg")
     for dt, z_c, r in [(0.01, 0.53, 1e-6), (0.005, 0.814, 1e-6), (0.02, 0.53, 1e-3)]:
         g = zp.design(dt, z_c, 5, r=r)
-        At, Bt, _ = zp.augmented_system(dt, z_c, g.g)
+        *_, At, Bt = _model(dt, z_c, g.g)
         ref = linalg.solve_discrete_are(At, Bt[:, None], np.diag([1.0, 0, 0, 0]), [[r]])
         assert np.linalg.norm(g.p_dare - ref) / np.linalg.norm(ref) < SCIPY_TOL
 
@@ -111,7 +196,7 @@ def test_preview_gains_equal_batch_optimum(q_x, r):
     """
     n_l = 60
     g = _gains(n_preview=n_l, q_x=q_x, r=r)
-    At, Bt, _ = zp.augmented_system(DT, Z_C, g.g)
+    *_, At, Bt = _model(DT, Z_C, g.g)
     I4 = np.array([1.0, 0.0, 0.0, 0.0])
     rng = np.random.default_rng(0)
     X0 = rng.normal(size=4) * np.array([1e-2, 1e-3, 1e-2, 1e-1])
@@ -207,6 +292,11 @@ def test_preview_gains_decay():
 
 
 def test_walking_tracking():
+    """Kajita's law tracks the walking ZMP, with the ZMP computed as c - (z_c/g) c''.
+
+    The error is measured on the ZMP of the rolled-out CoM state (A, B are pinned by
+    test_model_matrices_match_definition), so gains designed for a wrong C would fail here.
+    """
     with jax.enable_x64(True):
         g = _gains()
         plan = gait.WalkPlan()
@@ -216,7 +306,11 @@ def test_walking_tracking():
             roll = zp.track(g, jnp.zeros((3, 2)), jnp.asarray(wref.zmp), bumpless=bumpless)
             n_t = roll.zmp.shape[0]
             assert n_t == int(round(plan.duration / DT)) + 1
-            err = np.linalg.norm(np.asarray(roll.zmp) - wref.zmp[:n_t], axis=1)
+            # The ZMP of the cart-table model from the CoM state, not through the module's C.
+            state = np.asarray(roll.com)
+            zmp = state[:, 0, :] - Z_C / G * state[:, 2, :]
+            np.testing.assert_allclose(np.asarray(roll.zmp), zmp, rtol=0, atol=ZMP_TOL)
+            err = np.linalg.norm(zmp - wref.zmp[:n_t], axis=1)
             assert np.sqrt(np.mean(err**2)) < rms_tol
             assert err.max() < (WALK_MAX_TOL_STEADY if bumpless else WALK_MAX_TOL)
             assert err[int(0.5 / DT) :].max() < WALK_MAX_TOL_STEADY

@@ -118,7 +118,8 @@ class DMPCFlags(NamedTuple):
       converged: tolerances met within max_iter.
       measured_outside_cone: the measured (c'', z'') already violates F_t < mu F_n (eq. (6)
         is undefined at step 0; the preview from step 1 is still kept inside).
-      nonfinite: a NaN or inf appeared; the returned trajectories are the first guess.
+      nonfinite: a NaN or inf appeared; the returned trajectories are the first guess
+        (the initial state's; zero jerks and torso where that is non-finite too).
       line_search_failed: some step found no sufficient decrease within ls_max halvings.
       outside_cone: the returned (U, V) leaves the friction cone on the n_s steps.
     """
@@ -575,6 +576,11 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
 
     U, V = assemble(cfg, p, s)
     U0, V0 = assemble(cfg, p, s0)
+    # A non-finite first guess (a NaN measured state, or warm start) falls back to zero jerks
+    # (and torso, below). Not to the linear-MPC guess: NaN too for a NaN state, and under
+    # vmap a lax.cond would compute it on every warm-started solve.
+    guess_ok = _finite(U0, V0)
+    U0, V0 = (jnp.where(guess_ok, x, jnp.zeros_like(x)) for x in (U0, V0))
     # the whole final state (multipliers too: a NaN there leaves U, V finite but the
     # iteration broken) and the problem's inputs (a NaN mu would read as "outside the cone")
     finite = _finite(U, V, s) & _finite(p)
@@ -589,6 +595,7 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
     measured_out = ~obj.in_cone(p.c0[2][None], p.z0[2][None], w.mu, w.gravity)[0]
     # An infinite cost outside the cone is reported as outside_cone, not as a NaN.
     nonfinite = (~finite) | (~jnp.isfinite(cost) & ~outside) | ~jnp.all(jnp.isfinite(W))
+    W = jnp.where(_finite(W), W, jnp.zeros_like(W))
     flags = DMPCFlags(done, measured_out, nonfinite, ls_failed, outside)
     return DMPCSolution(U, V, W, cost, cost_t, k, s, log, flags)
 

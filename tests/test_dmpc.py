@@ -25,18 +25,33 @@ from jaxdmpc.errors import ConfigError, StateError
 # along the divergent mode, so 1e-4 relative is what float32 iterates resolve.
 OBJECTIVE_RTOL = 1e-4
 CONSENSUS_TOL = 1e-3  # the issue's target for ||Phi - U|| / ||U|| and ||Theta - V|| / ||V||
+# ||U - U*|| / ||U*|| and ||V - V*|| / ||V*|| against the float64 optimum: the float32 DMPC
+# is within 3.8e-6 (U) and 1.6e-5 (V) on the nominal state, 2.3e-4 and 3.7e-4 on lateral_0.6
+# (the worst pushed state); the un-iterated first guess is 3.2e-3 off in U on the nominal
+# state, 0.19-0.39 on the pushed ones, and 1.0 in V everywhere (its height LQ gives V = 0).
+TRAJECTORY_RTOL = 1e-3
+# (2) on the returned z'' = z''_0 + dt cumsum(V), float32: rounding of the cumsum.
+ACCEL_ATOL = 1e-4 * 9.81
+
+
+def _rel(x, ref):
+    return float(np.linalg.norm(np.asarray(x, np.float64) - ref) / np.linalg.norm(ref))
 
 
 @pytest.fixture(scope="module")
-def central_costs():
+def central_refs():
+    """The float64 centralized optimum of (11a) per state: converged, or no reference."""
     cfg = jd.DMPCConfig()
+    refs = {}
     with jax.enable_x64(True):
-        return {
-            name: float(
-                centralized.solve_jit(cfg, walking_problem(cfg, push, jnp.float64), "11a", 200).cost
-            )
-            for name, push in PUSHES.items()
-        }
+        for name, push in PUSHES.items():
+            ref = centralized.solve_jit(cfg, walking_problem(cfg, push, jnp.float64), "11a", 200)
+            assert bool(ref.converged), (name, float(ref.grad_norm))
+            refs[name] = (float(ref.cost), np.asarray(ref.U), np.asarray(ref.V))
+    return refs
+
+
+_first_guess = jax.jit(lambda cfg, p: dd.assemble(cfg, p, dd.init_state(cfg, p)), static_argnums=0)
 
 
 # The paper's dual scheme is checked on the nominal state only: on pushed states it does not
@@ -45,12 +60,18 @@ CASES = [(n, "admm") for n in PUSHES] + [("nominal", "dual")]
 
 
 @pytest.mark.parametrize("name, scheme", CASES)
-def test_distributed_matches_centralized(name, scheme, central_costs):
+def test_distributed_matches_centralized(name, scheme, central_refs):
     cfg = jd.DMPCConfig(scheme=scheme)
-    sol = jd.solve_jit(cfg, walking_problem(cfg, PUSHES[name]))
-    ref = central_costs[name]
+    p = walking_problem(cfg, PUSHES[name])
+    sol = jd.solve_jit(cfg, p)
+    ref, U_ref, V_ref = central_refs[name]
     assert bool(sol.flags.converged)
     assert abs(float(sol.cost) - ref) <= OBJECTIVE_RTOL * abs(ref), (float(sol.cost), ref)
+    assert _rel(sol.U, U_ref) <= TRAJECTORY_RTOL and _rel(sol.V, V_ref) <= TRAJECTORY_RTOL
+    # the test discriminates: the first guess alone would fail it (its cost alone would pass
+    # the objective check on the nominal state: 9.8e-4 relative, under 10 OBJECTIVE_RTOL)
+    U0, V0 = _first_guess(jd.DMPCConfig(), p)  # the scheme plays no part: one compile
+    assert max(_rel(U0, U_ref), _rel(V0, V_ref)) > TRAJECTORY_RTOL
     last = int(sol.iterations) - 1
     assert float(sol.log.res_u[last]) < CONSENSUS_TOL
     assert float(sol.log.res_v[last]) < CONSENSUS_TOL
@@ -115,10 +136,14 @@ def test_torso_stage_is_the_exact_minimiser():
     with jax.enable_x64(True):
         p = walking_problem(cfg, PUSHES["diagonal"], jnp.float64)
         sol = jd.solve_jit(cfg, p)
-        g = jax.grad(
+        grad = jax.grad(
             lambda W: jd.objectives.G_tipover(cfg, p, sol.U[: cfg.n_t], sol.V[: cfg.n_t], W)
-        )(sol.W)
-        assert float(jnp.max(jnp.abs(g))) < 1e-9
+        )
+        g, g0 = jnp.max(jnp.abs(grad(sol.W))), jnp.max(jnp.abs(grad(jnp.zeros_like(sol.W))))
+        # spd_solve's Tikhonov term (linalg.JITTER = 1e-7 of the mean diagonal) leaves
+        # grad = jitter * W* at the solve: measured 6.4e-8 of the gradient at W = 0
+        # (float64 rounding alone: cond 1.1e3 * eps ~ 2e-13).
+        assert float(g) < 1e-6 * float(g0), (float(g), float(g0))
         assert float(jnp.max(jnp.abs(sol.W))) > 0  # the torso does move under a push
 
 
@@ -138,7 +163,7 @@ def test_constraint_2_holds_on_every_returned_trajectory(vy, vx, zdd, zd, ay, z)
     sol = _solve_small(cfg, p)
     lb = -p.weights.gravity + cfg.accel_margin
     acc = jd.constraints.vertical_accelerations(p.z0[2], sol.V, cfg.dt)
-    assert float(jnp.min(acc)) >= float(lb) - 1e-4 * 9.81  # float32 cumsum rounding
+    assert float(jnp.min(acc)) >= float(lb) - ACCEL_ATOL
     assert np.isfinite(np.asarray(sol.U)).all() and np.isfinite(np.asarray(sol.V)).all()
 
 
@@ -188,6 +213,13 @@ def test_vmap_over_weights_and_mu_without_recompiling():
     sols = f(batch)
     costs = np.asarray(sols.cost)
     assert costs[0] > costs[1] > costs[2]  # less friction: a costlier slippage term
+    # other values of mu and of a weight: the same compiled function (jit's cache, one entry)
+    other = batch._replace(
+        weights=batch.weights._replace(mu=mus + 0.1, omega_b=batch.weights.omega_b * 2)
+    )
+    other_costs = np.asarray(f(other).cost)
+    assert f._cache_size() == 1
+    assert not np.array_equal(other_costs, costs)  # the new values were used
 
 
 def test_nan_state_is_flagged_not_propagated():
@@ -196,6 +228,8 @@ def test_nan_state_is_flagged_not_propagated():
     p = p._replace(c0=p.c0.at[1, 0].set(jnp.nan))
     sol = dd.solve_jit(cfg, p)
     assert bool(sol.flags.nonfinite)
+    for x in (sol.U, sol.V, sol.W):  # the fallback (zeros: the first guess is NaN too)
+        assert np.isfinite(np.asarray(x)).all()
     with pytest.raises(StateError, match="problem.c0"):
         jd.validate_problem(cfg, p)
 
@@ -355,7 +389,9 @@ def test_distributed_matches_centralized_where_constraint_2_binds(name, scheme):
     sol = jd.solve_jit(cfg, p)
     acc = jd.constraints.vertical_accelerations(p.z0[2], sol.V, cfg.dt)
     lb = float(-p.weights.gravity + cfg.accel_margin)
-    assert float(jnp.min(acc)) <= lb + 1e-3  # (2) is active at the returned solution
+    # (2) is active at the returned solution: the projection lands on the bound (measured
+    # min z'' - lb = 0.0 on all three; the next-lowest step is 8.0 m/s^2 above)
+    assert float(jnp.min(acc)) <= lb + ACCEL_ATOL
     assert bool(sol.flags.converged), int(sol.iterations)
     assert abs(float(sol.cost) - float(ref.cost)) <= OBJECTIVE_RTOL * float(ref.cost)
     last = int(sol.iterations) - 1

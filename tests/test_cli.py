@@ -26,7 +26,12 @@ def test_run_mjx_writes_summary_report_and_figures(tmp_path, capsys):
     assert s["plant_kind"] == "mjx" and set(s["metrics"]) == {"dmpc", "zmp_preview"}
     for m in s["metrics"].values():
         assert m["finite"] and not m["fallen"] and m["cop_rms"] > 0 and m["nu_max"] > 0
-        assert m["cop_max_critical"] >= m["cop_rms"]  # the push is seen
+        # the push is seen, in the friction the soles need within its critical window.
+        # Measured, this 20 N push / the same run pushed with 1e-6 N: nu_max_critical dmpc
+        # 0.0210 / 0.0030, zmp_preview 0.0550 / 0.0064. (The CoP error is no sign of it
+        # here: standing unpushed it already reaches 27 mm in the window, 31 mm pushed.)
+        # An unpushed run to compare against would add minutes of MJX, so the bar is fixed.
+        assert m["nu_max_critical"] > 0.012, m
     for f in ["report.md", "cop_x.png", "nu.png", "com_height.png", "convergence.png"]:
         assert (out / f).stat().st_size > 0, f
     report = (out / "report.md").read_text()
@@ -37,27 +42,30 @@ def test_run_mjx_writes_summary_report_and_figures(tmp_path, capsys):
 
 def test_run_reduced_writes_summary_report_and_figures(tmp_path):
     out = tmp_path / "out"
-    rc = main(
-        [
-            "run",
-            "--out",
-            str(out),
-            "--no-progress",
-            "--set",
-            "run.plant=reduced",
-            "--set",
-            "walk.n_steps=2",
-            "--set",
-            "scenario.pushes=[{t=1.2, duration=0.1, force=[0.0, 60.0, 0.0]}]",
-        ]
-    )
-    assert rc == 0
+    args = [
+        "run",
+        "--no-progress",
+        "--set",
+        "run.plant=reduced",
+        "--set",
+        "walk.n_steps=2",
+        "--set",
+        "scenario.pushes=[{t=1.2, duration=0.1, force=[0.0, 60.0, 0.0]}]",
+    ]
+    assert main([*args, "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert set(s["metrics"]) == {"dmpc", "zmp_preview", "linear_mpc"}
     for m in s["metrics"].values():
         assert m["finite"] and m["cop_rms"] > 0 and m["nu_max"] > 0
-    # the push is seen: critical-window error above the whole-run RMS for every planner
-    assert all(m["cop_max_critical"] >= m["cop_rms"] for m in s["metrics"].values())
+    # the push is seen: against the same walk unpushed (a few seconds, the planners being
+    # compiled by now) every planner's largest CoP error grows more than 5 times. Measured,
+    # pushed / unpushed: dmpc 105.6 / 7.2 mm, zmp_preview 117.8 / 4.9, linear_mpc 106.2 / 7.6
+    # (x 14.7, 23.9, 14.1); a 1e-6 N push gives the unpushed figures (x 1.0).
+    calm = tmp_path / "unpushed"
+    assert main([*args, "--out", str(calm), "--set", "scenario.push_amplitude=0"]) == 0
+    c = json.loads((calm / "summary.json").read_text())["metrics"]
+    for planner, m in s["metrics"].items():
+        assert m["cop_max"] > 5 * c[planner]["cop_max"], (planner, m["cop_max"], c[planner])
     assert s["metrics"]["zmp_preview"]["com_height_range"] < 1e-6  # height held by the PD
     for f in [
         "report.md",

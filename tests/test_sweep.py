@@ -161,9 +161,41 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path, monk
     proc.wait()
     assert not (out / "results.csv").exists(), "the sweep finished before the kill"
     assert any(p.name.isdigit() for p in ckpt.iterdir()), "killed before its first checkpoint"
-    summary = run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    import jaxdmpc.sweep as sweep_module
+
+    # What the resumed call must run: every chunk not wholly done at the kill, each padded to
+    # the full chunk (run_sweep's grouping by the static axes and its chunking, with the
+    # checkpoint's chunk size), and nothing else.
+    rows = grid(sw)
+    mgr = sweep_module._checkpoint_manager(str(out))
+    _, _, done_at_kill, meta = sweep_module._restore(mgr, sw, len(rows))
+    mgr.close()
+    chunk = int(meta["per_device"])  # one device
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(rows):
+        groups.setdefault(tuple(r.get(k) for k in sweep_module.STATIC_AXES), []).append(i)
+    todo = [idxs[k : k + chunk] for idxs in groups.values() for k in range(0, len(idxs), chunk)]
+    expected = chunk * sum(not done_at_kill[c].all() for c in todo)
+    passed = []  # rollouts (batch rows) handed to the group functions by the resumed call
+    make_group_fn = sweep_module._make_group_fn
+
+    def counting_make_group_fn(*args, **kwargs):
+        fn = make_group_fn(*args, **kwargs)
+
+        def counted(mu, mu_hat, push, schedule):
+            passed.append(int(mu.shape[0]))
+            return fn(mu, mu_hat, push, schedule)
+
+        return counted
+
+    with monkeypatch.context() as mp:
+        mp.setattr(sweep_module, "_make_group_fn", counting_make_group_fn)
+        summary = run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
     assert 0 < summary["resumed_from"] < len(_csv(out1))  # it did resume, midway
-    assert summary["rollouts_computed"] == len(_csv(out1))  # over both calls, none twice
+    assert summary["resumed_from"] == int(done_at_kill.sum()) and summary["chunk"] == chunk
+    assert 0 < expected < len(rows) and sum(passed) == expected, (passed, done_at_kill)
+    # the ledger carries the killed call's count over: both calls together, once each
+    assert summary["rollouts_computed"] == len(_csv(out1))
     assert _csv(out) == _csv(out1)
 
     other = loads_sweep(open(TINY).read().replace("mu = [0.1, 0.5]", "mu = [0.2, 0.5]"))
@@ -171,8 +203,6 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path, monk
         run_sweep(other, str(out), resume=True, progress=False, devices=jax.devices()[:1])
     with pytest.raises(SweepError, match="--resume"):
         run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1])
-    import jaxdmpc.sweep as sweep_module
-
     with monkeypatch.context() as mp:  # a checkpoint whose metrics meant something else
         mp.setattr(sweep_module, "RESULTS_FORMAT", sweep_module.RESULTS_FORMAT + 1)
         with pytest.raises(SweepError, match="format"):

@@ -31,9 +31,18 @@ PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 # Jacobians in float32 MJX against MuJoCo C in float64: entries are O(1) m/rad, float32
 # accumulates ~1e-6 relative over the 33 bodies; 1e-4 leaves a margin.
 JAC_TOL = 1e-4
+# M and h (measure) in float32 against MuJoCo C in float64, at the random state below: M's
+# entries to 1e-4 of their scale sqrt(M_ii M_jj) (measured 5e-6; the damping term dt D is
+# 0.31 of M_ii on the neck yaw), h to 1e-4 relative plus 1e-4 N (N m) (measured 3e-5 N on
+# the base's 327 N, at most 0.7 % of the tolerance; the damping force is up to 1.1 N m).
+DYN_TOL = 1e-4
 # QP: float32 interior point (12 iterations) against quadprog's float64 active set, on
 # variables scaled to O(1): 2e-3 absolute (measured 1e-5 standing, a few 1e-4 in swing).
 QP_TOL = 2e-3
+# Joint accelerations of the QP against quadprog's, relative to the largest of them (1.2-3
+# rad/s^2 here; qdd is not scaled to O(1)): measured 5.3e-5 (2e-3 absolute would have let
+# a zero answer pass on 21-37 % of the entries, this on 3-8 %, all below 3e-3 rad/s^2).
+QDD_TOL = 1e-3
 # Corner forces are fixed only by their regulariser (w_force / w_com = 1e-3 in the scaled
 # cost) once the wrench is: a stationarity residual of 1e-5 moves them by up to ~1e-2 of
 # F0 = Mg/8 = 40.5 N. 3e-2 F0 = 1.2 N.
@@ -86,6 +95,14 @@ def _run(robot, planner, schedule, weights=None, wbc_solver="nullspace"):
     return roll, m
 
 
+@pytest.fixture(scope="module")
+def zmp_walk(robot):
+    """(schedule, rollout, metrics) of the two-step walk under ZMP preview control, the
+    nullspace QP: run once for the tests that read it."""
+    sch = _schedule(robot, WALK)
+    return (sch, *_run(robot, "zmp_preview", sch))
+
+
 # ----------------------------------------------------------------------------- measurement
 def test_measurement_matches_mujoco_c(robot):
     """CoM, CoM Jacobian, sole Jacobians and Jdot qdot against mj_jacSubtreeCom / mj_jac /
@@ -114,7 +131,65 @@ def test_measurement_matches_mujoco_c(robot):
         mujoco.mj_jacDot(m, d, jpd, jrd, d.geom_xpos[g], m.geom_bodyid[g])
         np.testing.assert_allclose(meas.dJdq_foot[i], np.concatenate([jpd, jrd]) @ d.qvel,
                                    atol=10 * JAC_TOL, rtol=1e-3)  # fmt: skip
-    assert meas.M.shape == (m.nv, m.nv)
+    # Dynamics (measure's module note): M is the Euler step's inertia M + dt diag(D), h the bias
+    # minus the passive forces (joint damping at this velocity).
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER and m.dof_damping.max() > 0
+    M_ref = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M_ref)
+    M_ref += np.diag(m.opt.timestep * m.dof_damping)
+    scale = np.sqrt(np.outer(np.diag(M_ref), np.diag(M_ref)))  # bounds |M_ij| (M is SPD)
+    np.testing.assert_array_less(np.abs(np.asarray(meas.M) - M_ref), DYN_TOL * scale)
+    h_ref = d.qfrc_bias - d.qfrc_passive
+    np.testing.assert_allclose(meas.h, h_ref, rtol=DYN_TOL, atol=DYN_TOL)
+
+
+# The closed loop's measured contact forces against MuJoCo C's solve at the same state and
+# input: the same soft-contact problem (Newton converges in 1-3 iterations here), float32
+# against float64 on corner forces of ~80 N: measured 3.5e-3 N at most (1.1e-5 Mg); 1e-4 Mg.
+CONTACT_TOL = 1e-4
+# CoP, m: the record pairs a step's forces with the contacts found one step later (the force
+# sensor's one-sample delay, closed_loop's module note); a loaded sole moves micrometres in
+# 2 ms: measured 7e-6 m at most (1e-7 with C's contacts of the next step); 5e-5 m.
+COP_TOL = 5e-5
+
+
+def test_measured_contact_forces_match_mujoco_c(robot, zmp_walk):
+    """Sole forces, total normal force, CoP and required friction nu = |F_xy| / F_z (measure's
+    module note) as the walk recorded them, against mj_contactForce summed per sole in
+    numpy: standing (both feet loaded), single support, and a foot touching the floor
+    unloaded. The measurement at step k + 1 carries the solve of step k: C solves that step's
+    state (qpos, qvel kept at each planner instant) under its torques and push."""
+    sch, roll, _ = zmp_walk
+    m, idx = robot.model, robot.idx
+    s = roll.steps
+    Mg = idx.total_mass * 9.81
+    loaded = set()
+    for j in (5, 30, 100, 120, 200):  # 0.05, 0.3 s standing, 1.0 s single, 1.2, 2.0 s
+        k = j * cl.SimConfig().substeps
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:], d.ctrl[:] = roll.plans.qpos[j], roll.plans.qvel[j], s.tau[k]
+        d.xfrc_applied[idx.waist_body, :3] = s.push[k]
+        mujoco.mj_forward(m, d)
+        sole = np.zeros((2, 3))
+        force, pos = np.zeros((d.ncon, 3)), np.zeros((d.ncon, 3))
+        for i in range(d.ncon):
+            c = d.contact[i]
+            f = np.zeros(6)
+            mujoco.mj_contactForce(m, d, i, f)  # contact frame: normal, two tangents
+            force[i], pos[i] = c.frame.reshape(3, 3).T @ f[:3], c.pos
+            for foot, g in enumerate(idx.sole_geoms):
+                sole[foot] += force[i] * (g in (c.geom1, c.geom2))
+        np.testing.assert_allclose(sole.sum(0), force.sum(0), atol=1e-9)  # only soles touch
+        fz = force[:, 2].sum()
+        cop = force[:, 2] @ pos[:, :2] / fz
+        nu = np.linalg.norm(force[:, :2].sum(0)) / fz
+        np.testing.assert_allclose(s.foot_force[k + 1], sole, atol=CONTACT_TOL * Mg)
+        np.testing.assert_allclose(s.fz[k + 1], fz, atol=CONTACT_TOL * Mg)
+        np.testing.assert_allclose(s.cop[k + 1], cop, atol=COP_TOL)
+        # nu's error is the tangential force's over F_z (~Mg): measured 1.4e-6
+        np.testing.assert_allclose(s.nu[k + 1], nu, atol=2 * CONTACT_TOL)
+        loaded.add(tuple(sole[:, 2] > measure.CONTACT_FORCE_MIN))
+    assert loaded >= {(True, True), (True, False), (False, True)}, loaded
 
 
 # Arm and neck joint accelerations: planned by the whole-body QP, realised by one MuJoCo C
@@ -193,14 +268,13 @@ def test_walks_two_steps(robot, planner):
     assert (~feet[:, 0]).any() and (~feet[:, 1]).any()  # each foot left the floor
 
 
-def test_walks_two_steps_with_the_warm_started_admm_qp(robot):
+def test_walks_two_steps_with_the_warm_started_admm_qp(robot, zmp_walk):
     """``wbc.solver = "admm"``: the QP's warm start is carried through the scan; the walk
     succeeds with the QP converged (max(r_prim, r_dual) < wbc.admm_tol) in nearly every step
     (measured 2026-12-17: every one of the 1200 here), and its CoM stays on the interior
     point's walk (measured: within 1.4e-5 m)."""
-    sch = _schedule(robot, WALK)
+    sch, ip, _ = zmp_walk
     roll, m = _run(robot, "zmp_preview", sch, wbc_solver="admm")
-    ip, _ = _run(robot, "zmp_preview", sch)
     np.testing.assert_allclose(roll.steps.com[:, 0], ip.steps.com[:, 0], atol=ADMM_WALK_TOL)
     assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
     assert m["wbc_not_converged_steps"] <= 2  # measured 0 of 1200
@@ -211,8 +285,9 @@ def test_walks_two_steps_with_the_warm_started_admm_qp(robot):
 
 def test_nan_in_the_controller_is_caught(robot):
     """NaN swing references make the QP non-finite for those steps: flagged, safe mode (joint
-    PD), the robot keeps standing; a NaN friction estimate fails the planner: flagged, the
-    reference holds."""
+    PD), the robot keeps standing. A NaN friction estimate (``weights.mu``: the DMPC's cones
+    and the QP's) fails the DMPC at every call and the QP at every step: both flagged, the
+    loop stays finite (the safe mode's joint PD alone lets the robot fall after ~1 s)."""
     sch = _schedule(robot, STAND)
     swing = np.asarray(sch.swing).copy()
     swing[500:505] = np.nan
@@ -220,8 +295,36 @@ def test_nan_in_the_controller_is_caught(robot):
     assert m["wbc_failed_steps"] == 5 and not m["fallen"] and m["finite"]
     assert np.all(np.isfinite(roll.steps.tau))
     w = default_weights(jnp.float32, mu=jnp.float32(np.nan))
-    roll, m = _run(robot, "zmp_preview", sch, weights=w)  # NaN mu: NaN cones in the QP
-    assert m["wbc_failed_steps"] > 0 and m["finite"] and not m["stopped"]
+    roll, m = _run(robot, "dmpc", sch, weights=w)  # NaN mu: NaN cones in the DMPC and the QP
+    # every planner call and QP step of the survival span (the metrics' span) fails
+    n_alive = round(m["survival_time"] / 0.002)
+    assert m["wbc_failed_steps"] == n_alive > 0
+    assert m["planner_failed_calls"] == -(-n_alive // cl.SimConfig().substeps)
+    assert m["finite"] and not m["stopped"] and np.all(np.isfinite(roll.steps.tau))
+
+
+def test_a_non_finite_physics_state_stops_the_rollout_frozen(robot):
+    """A NaN push at one step makes that step's physics non-finite: the rollout is stopped from
+    that step on, for good, and the state (so every record) stays at the last finite one."""
+    sch = _schedule(robot, STAND)
+    k0 = 600  # 1.2 s
+    push = np.asarray(sch.push).copy()
+    push[k0, 1] = np.nan
+    roll, m = _run(robot, "linear_mpc", sch._replace(push=jnp.asarray(push)))
+    s = roll.steps
+    assert not s.stopped[:k0].any() and s.stopped[k0:].all()
+    assert m["stopped"] and m["finite"] and m["survival_time"] == pytest.approx(k0 * 0.002)
+    assert np.isfinite(s.tau).all()  # the controller goes on, on the frozen measurement
+    for name in ("com", "cop", "nu", "fz", "foot_force", "foot_vel", "torso"):
+        rec = np.asarray(getattr(s, name))
+        assert np.isfinite(rec).all(), name
+        # the measurement of the state at k0, recorded from k0 on
+        np.testing.assert_array_equal(rec[k0:], np.broadcast_to(rec[k0], rec[k0:].shape), name)
+    j0 = k0 // cl.SimConfig().substeps + 1  # planner instants after the failed step
+    for frame in (roll.plans.qpos, roll.plans.qvel):
+        assert np.isfinite(frame).all()
+        np.testing.assert_array_equal(frame[j0:], np.broadcast_to(frame[j0], frame[j0:].shape))
+    assert not np.array_equal(s.com[k0 - 1], s.com[k0])  # it was moving before
 
 
 def test_a_failing_planner_holds_the_robot_at_rest(robot):
@@ -245,11 +348,10 @@ def test_a_failing_planner_holds_the_robot_at_rest(robot):
     assert drift < 0.02
 
 
-def test_qp_matches_quadprog_on_rollout_states(robot):
+def test_qp_matches_quadprog_on_rollout_states(robot, zmp_walk):
     """QPs rebuilt from walking states (double and single support) solved by qpax and by
     quadprog (float64 active set)."""
-    sch = _schedule(robot, WALK)
-    roll, _ = _run(robot, "zmp_preview", sch)
+    sch, roll, _ = zmp_walk
     idx = robot.idx
     cfg = wbc.WBCConfig()
     checked = 0
@@ -261,7 +363,8 @@ def test_qp_matches_quadprog_on_rollout_states(robot):
         x_ref = wbc.solve_reference(qp)
         x = np.concatenate([np.asarray(res.qdd), np.zeros(qp.Q.shape[0] - idx.nv)])
         assert bool(res.converged) and bool(res.finite)
-        np.testing.assert_allclose(x[: idx.nv], x_ref[: idx.nv], atol=QP_TOL * 10, rtol=QP_TOL)
+        qdd_ref = x_ref[: idx.nv]
+        np.testing.assert_allclose(x[: idx.nv], qdd_ref, atol=QDD_TOL * np.abs(qdd_ref).max())
         f_ref = x_ref[idx.nv : idx.nv + 24].reshape(2, 4, 3) * (idx.total_mass * 9.81 / 8)
         f_ref = f_ref * np.asarray(mask)[:, None, None]
         F0 = idx.total_mass * 9.81 / 8

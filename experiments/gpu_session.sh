@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree, or in snap/ (git archive of HEAD; snap/ must not be git-ignored, or the device
@@ -88,6 +88,17 @@ for step in "$@"; do
                --out "$OUT/bench_rollout_gpu_tf32.json" ;;
     solver_all) timeout "$limit" $J bench solver --no-ipopt --repeats 4 \
                --batch-sizes 1 131072 524288 --out "$OUT/bench_solver_gpu_all.json" ;;
+    sweep_fall) # 256 pushed DMPC walks (most fall) with the DMPC solving on after a fall and
+               # without (sim.plan_after_fall): wall times, and the two tables must agree
+               for paf in true false; do
+                 d=sweeps_gpu/fall_skip_$paf
+                 s0=$(date +%s)
+                 timeout "$limit" $J sweep configs/sweeps/fall_skip_gpu.toml --no-progress \
+                   --set sim.plan_after_fall=$paf --out "$d"
+                 echo "plan_after_fall=$paf rc $? wall $(( $(date +%s) - s0 )) s"
+                 cp "$d/summary.json" "$OUT/fall_skip_summary_$paf.json"
+                 cp "$d/results.csv" "$OUT/fall_skip_results_$paf.csv"
+               done ;;
     paper|horizons|ten)
       cfg=paper_mu_push; [ "$name" = horizons ] && cfg=horizons; [ "$name" = ten ] && cfg=ten_thousand
       d=sweeps_gpu/$cfg; resume=""; [ -d "$d/checkpoints" ] && resume=--resume

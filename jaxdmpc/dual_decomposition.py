@@ -505,7 +505,9 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
 
 
 @true_float32
-def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> DMPCSolution:
+def solve(
+    cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None, active=None
+) -> DMPCSolution:
     """Solve (11a) by dual decomposition, then (11b). Pure, jit-able (``cfg`` static), vmap-able.
 
     Args:
@@ -513,6 +515,10 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
       p: the :class:`PreviewProblem` (one instance; vmap for batches).
       init: optional initial :class:`DMPCState` (e.g. from :func:`warm_start`); default the
         linear-MPC first guess.
+      active: optional boolean scalar; False runs no iteration (the result is the initial
+        state's plan, ``iterations`` 0, not converged), so that under ``vmap`` an instance
+        whose plan is not wanted (the closed loop's fallen robot) does not hold the batch's
+        ``while_loop``. None: True.
     """
     w = p.weights
     dtype = p.c0.dtype
@@ -557,7 +563,8 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
     period = cfg.metric_period
     n_blocks = -(-cfg.max_iter // period)
     Hz = preconditioning.height_tracking_hessian(cfg, p)
-    carry0 = (s0, jnp.asarray(False), jnp.int32(0), jnp.asarray(False), jnp.int32(0))
+    skip = jnp.asarray(False) if active is None else ~jnp.asarray(active, bool)
+    carry0 = (s0, skip, jnp.int32(0), jnp.asarray(False), jnp.int32(0))
     zero = jnp.zeros((n_blocks * period,), dtype)
     logbuf0 = IterationLog(
         *(
@@ -596,7 +603,7 @@ def solve(cfg: DMPCConfig, p: PreviewProblem, init: DMPCState | None = None) -> 
     # An infinite cost outside the cone is reported as outside_cone, not as a NaN.
     nonfinite = (~finite) | (~jnp.isfinite(cost) & ~outside) | ~jnp.all(jnp.isfinite(W))
     W = jnp.where(_finite(W), W, jnp.zeros_like(W))
-    flags = DMPCFlags(done, measured_out, nonfinite, ls_failed, outside)
+    flags = DMPCFlags(done & ~skip, measured_out, nonfinite, ls_failed, outside)
     return DMPCSolution(U, V, W, cost, cost_t, k, s, log, flags)
 
 

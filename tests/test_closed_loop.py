@@ -68,8 +68,8 @@ WALK = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.4,
 
 
 @functools.cache
-def _rollout_fn(robot, planner, wbc_solver="nullspace"):
-    sim = cl.SimConfig()
+def _rollout_fn(robot, planner, wbc_solver="nullspace", plan_after_fall=False):
+    sim = cl.SimConfig(plan_after_fall=plan_after_fall)
     gains = zmp_preview.design(sim.planner_period, Z_C, 100, 1.0, 1e-6)
     return jax.jit(
         lambda w, s: cl.rollout(
@@ -87,9 +87,10 @@ def _rollout_fn(robot, planner, wbc_solver="nullspace"):
     )
 
 
-def _run(robot, planner, schedule, weights=None, wbc_solver="nullspace"):
+def _run(robot, planner, schedule, weights=None, wbc_solver="nullspace", plan_after_fall=False):
     w = default_weights(jnp.float32) if weights is None else weights
-    roll = jax.tree.map(np.asarray, _rollout_fn(robot, planner, wbc_solver)(w, schedule))
+    fn = _rollout_fn(robot, planner, wbc_solver, plan_after_fall)
+    roll = jax.tree.map(np.asarray, fn(w, schedule))
     ref = gait.sample(STAND, np.arange(schedule.zmp.shape[0]) * 0.002)
     m = closed_loop_metrics(roll, np.asarray(schedule.zmp), ref, 0.002, [], 0.5, Z_C)
     return roll, m
@@ -301,6 +302,25 @@ def test_nan_in_the_controller_is_caught(robot):
     assert m["wbc_failed_steps"] == n_alive > 0
     assert m["planner_failed_calls"] == -(-n_alive // cl.SimConfig().substeps)
     assert m["finite"] and not m["stopped"] and np.all(np.isfinite(roll.steps.tau))
+
+
+def test_no_dmpc_iteration_after_a_fall_and_nothing_measured_changes(robot):
+    """``sim.plan_after_fall=False`` (the default): from the first planner period that starts
+    fallen the DMPC runs no iteration. Everything the metrics read (the survival span) is
+    bitwise that of the walk whose DMPC solves on (``True``)."""
+    sch = _schedule(robot, STAND, (Push(t=0.3, duration=0.1, force=(0.0, 150.0, 0.0)),))
+    roll, m = _run(robot, "dmpc", sch)
+    roll_on, m_on = _run(robot, "dmpc", sch, plan_after_fall=True)
+    assert m["fallen"] and not m["stopped"]
+    n_alive = round(m["survival_time"] / 0.002)
+    first = n_alive // cl.SimConfig().substeps + 1  # the first period that starts fallen
+    for a, b in zip(jax.tree.leaves(roll.steps), jax.tree.leaves(roll_on.steps), strict=True):
+        np.testing.assert_array_equal(a[: n_alive + 1], b[: n_alive + 1])
+    it, it_on = roll.plans.iterations, roll_on.plans.iterations
+    np.testing.assert_array_equal(it[:first], it_on[:first])
+    assert np.all(it[first:] == 0) and np.all(it_on[first:] > 0)
+    assert not roll.plans.flags[first:, 0].any()  # none reads as converged
+    assert m == m_on
 
 
 def test_a_non_finite_physics_state_stops_the_rollout_frozen(robot):

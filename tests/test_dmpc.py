@@ -222,6 +222,35 @@ def test_vmap_over_weights_and_mu_without_recompiling():
     assert not np.array_equal(other_costs, costs)  # the new values were used
 
 
+def test_inactive_instance_does_not_hold_the_batch():
+    """``active=False`` (the closed loop's fallen robot): no iteration, the initial state's
+    plan; under vmap the other instances' results are those of their own solves, and the
+    batch stops when they have converged (the inactive one would need more)."""
+    cfg = jd.DMPCConfig()
+    probs = [walking_problem(cfg, PUSHES[n]) for n in ("nominal", "lateral_0.3", "lateral_0.6")]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *probs)
+    f = jax.jit(jax.vmap(lambda p, a: dd.solve(cfg, p, None, a)))
+    every = f(batch, jnp.asarray([True, True, True]))
+    some = f(batch, jnp.asarray([True, True, False]))
+    slow = int(np.argmax(every.iterations))
+    assert slow == 2 and int(every.iterations[2]) > int(every.iterations[:2].max())
+    # the active instances: bitwise their results in the all-active batch (frozen once
+    # converged, so the batch's length does not touch them)
+    for field in ("U", "V", "W", "cost", "iterations"):
+        np.testing.assert_array_equal(getattr(some, field)[:2], getattr(every, field)[:2])
+    np.testing.assert_array_equal(some.flags.converged[:2], every.flags.converged[:2])
+    # the inactive one: no iteration, the first guess's plan, not converged
+    assert int(some.iterations[2]) == 0 and not bool(some.flags.converged[2])
+    # (the first guess of the same vmapped program: a program of its own rounds the float32
+    # least squares, condition ~1e5, differently, by up to 8e-4 relative here)
+    guess = jax.jit(jax.vmap(lambda p: dd.assemble(cfg, p, dd.init_state(cfg, p))))(batch)
+    np.testing.assert_allclose(some.U[2], guess[0][2], rtol=0, atol=1e-5 * np.abs(guess[0]).max())
+    np.testing.assert_array_equal(some.log.J_b[2], np.zeros(cfg.max_iter))
+    # None is active
+    one = dd.solve_jit(cfg, probs[0])
+    assert int(one.iterations) == int(every.iterations[0])
+
+
 def test_nan_state_is_flagged_not_propagated():
     cfg = jd.DMPCConfig(max_iter=5)
     p = walking_problem(cfg)

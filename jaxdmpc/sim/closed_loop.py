@@ -442,13 +442,17 @@ def _rollout(
     else:
         ctrl0 = jnp.zeros((), f32)
 
-    def plan(ctrl, meas, prev, k):
+    def plan(ctrl, meas, prev, k, status):
         p, c, z, a = problem(meas, prev, k)
         iters = jnp.int32(0)
         flags = jnp.zeros((5,), bool)
         log = None
         if planner == "dmpc":
-            sol = dd.solve(dmpc_cfg, p, dd.warm_start(dmpc_cfg, p, ctrl, 0))
+            # Once fallen (or stopped) no iteration, unless sim.plan_after_fall: the plan is
+            # outside every metric's span, and under vmap its max_iter solves would hold the
+            # batch (SimConfig.plan_after_fall).
+            active = None if sim.plan_after_fall else ~(status[0] | status[1])
+            sol = dd.solve(dmpc_cfg, p, dd.warm_start(dmpc_cfg, p, ctrl, 0), active)
             seg = _Segment(c, sol.U[0], z, sol.V[0], a, sol.W[0])
             ok = _finite_tree((sol.U[0], sol.V[0], sol.W[0])) & ~sol.flags.nonfinite
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), sol.state, ctrl)
@@ -555,7 +559,7 @@ def _rollout(
 
     def period(carry, j):
         d, meas, ctrl, prev, status, warm = carry
-        ctrl, seg, prec = plan(ctrl, meas, prev, j)
+        ctrl, seg, prec = plan(ctrl, meas, prev, j, status)
         steps = j * n_sub + jnp.arange(n_sub)
         frame = (d.qpos, d.qvel) if keep_frames else (None, None)
         (d, meas, _, status, warm), recs = jax.lax.scan(

@@ -28,6 +28,14 @@ class SimConfig:
         accelerations) or ``"planned"`` (the running plan's end state, as a pattern
         generator; only the whole-body controller's feedback sees the robot). ZMP preview
         always runs on its own cart-table state.
+      plan_after_fall: whether the DMPC keeps solving once the robot has fallen (or the
+        rollout stopped). Every metric is of the survival span (:mod:`jaxdmpc.metrics`), so
+        those solves are never read; but a falling robot's plan runs to ``dmpc.max_iter``
+        each period, and under ``vmap`` the batch's ``while_loop`` waits for it. False (the
+        default): from the first planner period that starts fallen the solve does no
+        iteration and the plan is the previous one, shifted (the WBC and the physics run on).
+        Measured on the 16 walks of ``experiments/closed_loop_dmpc_iterations.py`` (11 fell):
+        a batched period executes 21.5 DMPC iterations a walk against 41.6.
     """
 
     robot: str = DEFAULT_ROBOT
@@ -39,11 +47,14 @@ class SimConfig:
     safe_kp: float = 100.0
     safe_kd: float = 5.0
     planner_state: str = "measured"
+    plan_after_fall: bool = False
 
     def __post_init__(self):
         robots = available_robots()
         if self.robot not in robots:
             raise ConfigError("sim.robot", self.robot, f"one of {', '.join(robots)}")
+        if not isinstance(self.plan_after_fall, bool):
+            raise ConfigError("sim.plan_after_fall", self.plan_after_fall, "true or false")
         if self.planner_state not in PLANNER_STATES:
             raise ConfigError(
                 "sim.planner_state",

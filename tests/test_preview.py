@@ -52,9 +52,12 @@ def test_dense_equals_cumsum_float32():
 def test_condensed_maps_are_lower_triangular_toeplitz():
     m = condensed_maps(0.01, 12)
     for P in (m.u_pos, m.u_vel, m.u_acc):
-        assert np.allclose(np.triu(P, 1), 0)
-        for k in range(1, 12):
-            assert np.allclose(np.diag(P, -k), np.diag(P, -k)[0])
+        P = np.asarray(P)
+        assert np.all(np.triu(P, 1) == 0)
+        # relative: the position map's entries are ~dt^3/6 = 1.7e-7, below allclose's default
+        # atol; 1e-6 is a few float32 ulps of each entry's own formula
+        for k in range(0, 12):
+            np.testing.assert_allclose(np.diag(P, -k), np.diag(P, -k)[0], rtol=1e-6, atol=0)
 
 
 def test_jerks_from_accelerations_inverts_preview():

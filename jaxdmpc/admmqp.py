@@ -35,7 +35,7 @@ change little between 2 ms steps: it is started from the previous step's constra
 and multipliers (``warm``). ``WBCConfig(solver="admm")``; not the default.
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
-batched Cholesky is the deadlock of ``DESIGN.md``, as for the other solvers
+batched Cholesky is the deadlock of :mod:`jaxdmpc.batching`, as for the other solvers
 (``jaxdmpc.batching``).
 """
 

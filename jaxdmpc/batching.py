@@ -2,7 +2,8 @@
 
 ``jax.jit(jax.vmap(...))`` of code with batched LAPACK calls (Cholesky, triangular solves)
 deadlocks on the 2-core CPU machines with jaxlib 0.10.2 once the batch is large (measured: a
-vmap of 256 DMPC solves hung in 1 of 1 runs; 64 MJX steps in 5 of 6, see shared/DESIGN.md).
+vmap of 256 DMPC solves hung in 1 of 1 runs; 64 MJX steps in 5 of 6; the project's
+design notes of 2026-12).
 Chunks of CPU_CHUNK instances, each chunk ``vmap``-ed and the chunks run by ``lax.map``,
 complete. On accelerators the whole batch is one ``vmap``.
 """

@@ -39,7 +39,7 @@ per second (BENCHMARKS.md). ``WBCConfig(solver="nullspace")``, the default; qpax
 selectable and is the tests' second reference.
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
-batched Cholesky is the deadlock of ``DESIGN.md``, as for qpax (``jaxdmpc.batching``).
+batched Cholesky is the deadlock of :mod:`jaxdmpc.batching`, as for qpax.
 """
 
 from __future__ import annotations

@@ -76,7 +76,7 @@ Convergence is judged here on the KKT residual (:func:`kkt_residual`) for the in
 points, on ADMM's primal and dual residuals (``admm_tol``) for the ADMM.
 The problem is scaled so that its KKT residual is O(1): the cost is divided by ``w_com``, the
 dynamics rows by :math:`Mg`, the torque rows by :math:`\tau_{max}`. On the CPU, batched
-Cholesky is the deadlock of ``DESIGN.md``: the closed loop never ``vmap``-s this QP there
+Cholesky is the deadlock of :mod:`jaxdmpc.batching`: the closed loop never ``vmap``-s this QP there
 (``jaxdmpc.batching``).
 """
 

@@ -1,4 +1,4 @@
-"""Strict JAX settings for every test (STYLE.md point 9).
+"""Strict JAX settings for every test.
 
 * 2 host CPU devices, so that sharding tests see more than one device;
 * rank promotion raises: an accidental broadcast between a (n,) and a (n, 1) is an error;

@@ -1,4 +1,4 @@
-"""Known problem instances shared by the tests (one place, STYLE.md point 8)."""
+"""Known problem instances shared by the tests (one place: every test means the same states)."""
 
 import numpy as np
 

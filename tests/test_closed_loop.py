@@ -403,7 +403,8 @@ def test_qp_matches_quadprog_on_rollout_states(robot, zmp_walk):
 @pytest.mark.timeout(420)
 def test_batch_of_64_on_cpu_completes(robot):
     """64 environments (two floor frictions, two push amplitudes) through the CPU guard of
-    rollout_batch: one after the other, never a batched LAPACK call (DESIGN.md deadlock)."""
+    rollout_batch: one after the other, never a batched LAPACK call (the deadlock of
+    jaxdmpc.batching)."""
     sim = cl.SimConfig()
     sch = cl.make_schedule(STAND, sim, DMPCConfig(), robot, 0.05, (), 1.0)
     n = 64

@@ -21,7 +21,7 @@ from mujoco import mjx
 from jaxdmpc.errors import ConfigError
 from jaxdmpc.sim import icub
 
-ICUB_MASS = 33.06  # kg, DESIGN.md (sum of the URDF link masses)
+ICUB_MASS = 33.06  # kg, the sum of the URDF link masses (icub-models, iCubGazeboV2_5)
 MASS_RTOL = 0.01
 N_STEPS = 200  # 0.4 s at 2 ms
 BATCH = 2  # two μ per call: the one compiled shape

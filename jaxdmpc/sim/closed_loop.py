@@ -586,7 +586,8 @@ def _rollout(
 def rollout_batch(fn, chunk: int | None = None):
     """``fn(*args)`` over a leading batch axis of every argument: one ``vmap`` on
     accelerators, one environment after the other on the CPU (``batching.MJX_CPU_CHUNK``:
-    batched LAPACK there is the deadlock of DESIGN.md). ``chunk`` overrides the choice."""
+    batched LAPACK there is the deadlock of :mod:`jaxdmpc.batching`). ``chunk`` overrides the
+    choice."""
     if chunk is None:
         chunk = batching.default_chunk(cpu_chunk=batching.MJX_CPU_CHUNK)
     mapped = batching.chunked_vmap(lambda args: fn(*args), chunk)

@@ -51,8 +51,8 @@ pose keeps that orientation, so "forward" is world -x.
 Two practical notes for MJX callers. MJX's own code broadcasts implicitly, so under the
 package's strict ``jax_numpy_rank_promotion="raise"`` trace ``mjx.step`` inside
 ``with jax.numpy_rank_promotion("allow"):``. On the CPU, never ``vmap`` ``mjx.step`` over more
-than 16 instances (DESIGN.md: batch 64 deadlocks in the batched Cholesky); chunk larger
-batches with ``lax.map`` over ``vmap``-ed chunks of at most 16.
+than 16 instances (:mod:`jaxdmpc.batching`: batch 64 deadlocks in the batched Cholesky);
+chunk larger batches with ``lax.map`` over ``vmap``-ed chunks of at most 16.
 """
 
 from __future__ import annotations

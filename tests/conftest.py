@@ -2,7 +2,11 @@
 
 * 2 host CPU devices, so that sharding tests see more than one device;
 * rank promotion raises: an accidental broadcast between a (n,) and a (n, 1) is an error;
-* a persistent compilation cache under .jax_cache/ cuts repeated compile time between runs.
+* no persistent compilation cache in the test process: with it, writing the tiny sweep's
+  executable to .jax_cache/ (``LoadedExecutable.serialize``, jaxlib 0.10.2) crashed the
+  whole run (SIGABRT, then SIGSEGV: 2 of 2 fresh-clone CI runs on 2026-12-17, at
+  tests/test_sweep.py's first sweep, after every earlier file's programs; that file alone
+  passed). The CLI subprocesses of the tests still share .jax_cache/ among themselves.
 x64 stays off by default: the library's hot path is float32. Tests that compare against a
 float64 reference (centralized Newton, IPOPT, finite differences) enable it locally with
 ``jax.enable_x64(True)`` and say why.
@@ -16,6 +20,3 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
-_cache = os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache")
-jax.config.update("jax_compilation_cache_dir", _cache)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -33,7 +33,8 @@ class SimConfig:
         those solves are never read; but a falling robot's plan runs to ``dmpc.max_iter``
         each period, and under ``vmap`` the batch's ``while_loop`` waits for it. False (the
         default): from the first planner period that starts fallen the solve does no
-        iteration and the plan is the previous one, shifted (the WBC and the physics run on).
+        iteration and the plan is the warm start's (the last solve's jerks from the new measured
+        state; the WBC and the physics run on).
         Measured on the 16 walks of ``experiments/closed_loop_dmpc_iterations.py`` (11 fell):
         a batched period executes 21.5 DMPC iterations a walk against 41.6.
     """

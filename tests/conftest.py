@@ -20,3 +20,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def pytest_collection_modifyitems(config, items):
+    """tests/test_sweep.py first. In the whole suite's process, XLA's CPU compiler (jaxlib
+    0.10.2) crashed compiling the tiny sweep's program after the other files had run (3 of 3
+    fresh-clone CI runs on 2026-12-17: SIGABRT and SIGSEGV in the persistent cache's
+    serialisation, then SIGSEGV in the compile itself with that cache off); the file alone, in
+    a fresh process, passes. Root cause not isolated."""
+    items.sort(key=lambda item: 0 if item.path.name == "test_sweep.py" else 1)

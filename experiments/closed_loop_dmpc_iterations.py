@@ -35,7 +35,6 @@ import numpy as np
 
 from jaxdmpc import config, many
 from jaxdmpc import sweep as sw_mod
-from jaxdmpc.sim import closed_loop as cl
 
 
 def executed(iters: np.ndarray, period: int, max_iter: int, bounds, capacity) -> dict:
@@ -80,12 +79,7 @@ def main(argv=None):
     sw = sw_mod.loads_sweep(text)
     rows = sw_mod.grid(sw)
     base = sw.base
-    robot = cl.make_robot(base.sim, base.scenario.com_height, base.scenario.mu)
-    duration = base.scenario.resolved_duration(base.walk)
-    n_l = base.zmp_preview.n_preview(base.sim.planner_period)
-    sched = cl.make_schedule(base.walk, base.sim, base.dmpc, robot, duration, (), 1.0, n_l)
-    T = sched.zmp.shape[0]
-    t = np.arange(T) * base.sim.physics_dt
+    robot, sched, t = sw_mod.walk_setup(base)
     cfg, planner = sw_mod._group_config(sw, rows[0])
     fn = sw_mod._make_group_fn(cfg, planner, robot, jax.devices()[:1])
     mu = np.asarray([r["mu"] for r in rows], np.float32)

@@ -606,6 +606,18 @@ def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray, extra
     mgr.wait_until_finished()
 
 
+def walk_setup(base: Config):
+    """(robot, unpushed schedule, physics-step times (T,)) of a sweep's base scenario: what
+    every chunk shares (each row adds its friction and push forces)."""
+    from .sim import closed_loop as cl
+
+    robot = cl.make_robot(base.sim, base.scenario.com_height, base.scenario.mu)
+    duration = base.scenario.resolved_duration(base.walk)
+    n_l = base.zmp_preview.n_preview(base.sim.planner_period)
+    sched = cl.make_schedule(base.walk, base.sim, base.dmpc, robot, duration, (), 1.0, n_l)
+    return robot, sched, np.arange(sched.zmp.shape[0]) * base.sim.physics_dt
+
+
 def run_sweep(
     sw: Sweep,
     out_dir: str,
@@ -623,7 +635,6 @@ def run_sweep(
     ``stop_after_chunks``: stop (as if killed) after that many chunks of this call (tests).
     """
     from . import gait
-    from .sim import closed_loop as cl
 
     os.makedirs(out_dir, exist_ok=True)
     rows = grid(sw)
@@ -661,12 +672,7 @@ def run_sweep(
     chunk = per_device * n_dev
     resumed_from = int(done.sum())
     base = sw.base
-    robot = cl.make_robot(base.sim, base.scenario.com_height, base.scenario.mu)
-    duration = base.scenario.resolved_duration(base.walk)
-    n_l = base.zmp_preview.n_preview(base.sim.planner_period)
-    sched = cl.make_schedule(base.walk, base.sim, base.dmpc, robot, duration, (), 1.0, n_l)
-    T = sched.zmp.shape[0]
-    t = np.arange(T) * base.sim.physics_dt
+    robot, sched, t = walk_setup(base)
     ref = gait.sample(base.walk, t)
     zmp = np.asarray(sched.zmp)
     groups: dict[tuple, list[int]] = {}

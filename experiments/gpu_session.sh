@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_fused sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree, or in snap/ (git archive of HEAD; snap/ must not be git-ignored, or the device
@@ -65,6 +65,13 @@ for step in "$@"; do
                XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout "$limit" \
                $J bench solver --no-ipopt --repeats 3 --methods dense --passes 12 \
                --batch-sizes 524288 --out "$OUT/bench_solver_gpu_cb1.json" ;;
+    solver_fused) # the fused DMPC kernel (jaxdmpc.fused, Pallas/Triton) against the library's
+               # solve on 4096 states, then its throughput beside passes 9,12,15
+               timeout "$limit" python3 experiments/fused_check.py --batch 4096 \
+               --out "$OUT/fused_check_gpu.json"
+               timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
+               --kernels fused xla --passes 9,12,15 --batch-sizes 65536 524288 \
+               --out "$OUT/bench_solver_gpu_fused.json" ;;
     solver_bytes) # XLA's per-part counts of the DMPC iteration as the GPU compiles it
                timeout "$limit" python3 experiments/solver_bytes.py --batch 65536 \
                --out "$OUT/solver_bytes_gpu.json" ;;

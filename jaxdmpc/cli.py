@@ -103,6 +103,7 @@ def _cmd_bench(args) -> int:
             line_searches=args.line_searches,
             pass_sets=[_passes(v) for v in args.passes],
             metric_periods=args.metric_periods,
+            kernels=tuple(args.kernels),
         )
     return 0
 
@@ -244,6 +245,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="solver: the dmpc.metric_period values to compare (iterations between metric "
         "refreshes; default: the config's)",
+    )
+    b.add_argument(
+        "--kernels",
+        nargs="+",
+        default=["xla"],
+        choices=["xla", "fused"],
+        help="solver: xla (vmapped dual_decomposition.solve, or --passes) and/or fused "
+        "(jaxdmpc.fused: one Pallas program per solve on a GPU)",
     )
     b.add_argument(
         "--matmul-precision",

@@ -520,7 +520,6 @@ def solve(
         whose plan is not wanted (the closed loop's fallen robot) does not hold the batch's
         ``while_loop``. None: True.
     """
-    w = p.weights
     dtype = p.c0.dtype
     s0 = init_state(cfg, p) if init is None else init
 
@@ -580,7 +579,19 @@ def solve(
     idx = jnp.arange(cfg.max_iter)
     last = jnp.maximum(k - 1, 0)
     log = jax.tree.map(lambda x: jnp.where(idx < k, x, x[last]), log)
+    return finish(cfg, p, s0, s, done, k, ls_failed, skip, log)
 
+
+@true_float32
+def finish(cfg: DMPCConfig, p: PreviewProblem, s0, s, done, k, ls_failed, skip, log):
+    """The end of :func:`solve` after its iterations (shared with :mod:`jaxdmpc.fused`).
+
+    From the initial state ``s0`` and the final one ``s`` (``done``: converged, ``k``: the
+    iterations, ``ls_failed``, ``skip``: no iteration was wanted): the admissible (U, V), the
+    first-guess fallback where anything is non-finite, the torso stage (11b), the costs and
+    the flags. ``log`` is passed through (None from the fused kernel).
+    """
+    w = p.weights
     U, V = assemble(cfg, p, s)
     U0, V0 = assemble(cfg, p, s0)
     # A non-finite first guess (a NaN measured state, or warm start) falls back to zero jerks

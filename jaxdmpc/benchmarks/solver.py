@@ -31,8 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import dual_decomposition as dd
+from .. import fused
 from .. import objectives as obj
 from ..batching import chunked_vmap, default_chunk
+from ..errors import ConfigError
 from ..linalg import matmul_precision
 from ..many import pad_to_bucket, pass_bounds, solve_many
 from ..problem import DMPCConfig
@@ -172,6 +174,59 @@ def _solve_u_it(c, p):
     return sol.U, sol.iterations, jnp.sum(evals), jnp.max(evals)
 
 
+def _fused_u_it(c, batch):
+    sol = fused.solve_batch(c, batch)
+    return sol.U, sol.iterations
+
+
+def fused_throughput(cfg: DMPCConfig, batch_sizes, repeats: int, ceil: dict, rows, on_row=None):
+    """Rows of :func:`throughput` for :func:`jaxdmpc.fused.solve_batch` (its Pallas kernel on
+    a GPU, the same per-instance code vmapped by XLA elsewhere: ``kernel`` says which).
+
+    Each program stops at its own count, in whole metric blocks: executed iterations per
+    solve are the mean of ``metric_period * ceil(k / metric_period)``. XLA's count covers
+    the first guess and the end of the solve, with the kernel as a custom call (its own
+    traffic, about 2.5 KB of inputs and outputs per solve, is not in it); the fractions of
+    the ceilings are those of that count, so read the solves per second.
+    """
+    on_gpu = jax.default_backend() == "gpu"
+    period = cfg.metric_period
+    for b in batch_sizes:
+        batch = random_pushed_problems(cfg, b, seed=b)
+        f = jax.jit(functools.partial(_fused_u_it, cfg)).lower(batch).compile()
+        cost = roofline.xla_cost(f)
+        _, it = (np.asarray(x) for x in f(batch))
+        t = _median_time(f, batch, repeats=max(3, repeats // 4))
+        iters = float(np.mean(it))
+        fl, by = cost["flops"] / b, cost["bytes"] / b
+        rows.append(
+            {
+                "method": "fused",
+                "kernel": "pallas (Triton)" if on_gpu else "xla (the kernel's code, vmapped)",
+                "line_search": cfg.line_search,
+                "metric_period": period,
+                "passes": [],
+                "executed_iterations_per_solve": float(np.mean(-(-it // period) * period)),
+                "batch": b,
+                "seconds": t,
+                "solves_per_s": b / t,
+                "us_per_solve": 1e6 * t / b,
+                "mean_iterations": iters,
+                "max_iterations": int(np.max(it)),
+                "mean_line_search_evals_per_iteration": float("nan"),
+                "max_line_search_evals_in_one_iteration": -1,
+                "xla_flops_per_solve_loop_body_once": fl,
+                "xla_bytes_per_solve_loop_body_once": by,
+                "est_flops_per_solve": fl,
+                "est_bytes_per_solve": by,
+                **roofline.fractions(fl, by, b / t, ceil),
+            }
+        )
+        if on_row is not None:
+            on_row(rows)
+    return rows
+
+
 def throughput(
     cfg: DMPCConfig,
     batch_sizes,
@@ -182,6 +237,7 @@ def throughput(
     line_searches=("sequential",),
     pass_sets=((),),
     metric_periods=None,
+    kernels=("xla",),
 ) -> list[dict]:
     """Solves per second per batch size, preview method, line search and passes
     (:func:`jaxdmpc.many.solve_many`; ``()`` is one vmapped solve), with XLA's count per
@@ -190,11 +246,22 @@ def throughput(
     ceilings; ``executed_iterations_per_solve`` is what the batch ran (a vmapped loop runs
     every instance as long as the pass's slowest). ``metric_periods`` (default: the
     config's) are the ``dmpc.metric_period`` values to compare; every pass end must be a
-    multiple of each (:func:`jaxdmpc.many.pass_bounds` says which is not)."""
+    multiple of each (:func:`jaxdmpc.many.pass_bounds` says which is not). ``kernels``:
+    ``"xla"`` (those solves) and/or ``"fused"`` (:func:`fused_throughput`, once per metric
+    period, with the sequential line search)."""
+    for k in kernels:
+        if k not in ("xla", "fused"):
+            raise ConfigError("kernels", k, "'xla' or 'fused'")
     periods = tuple(metric_periods or (cfg.metric_period,))
     for mp, passes in itertools.product(periods, pass_sets):
         pass_bounds(dataclasses.replace(cfg, metric_period=mp), passes)  # before any compile
     rows = []
+    if "fused" in kernels:
+        for mp in periods:
+            c = dataclasses.replace(cfg, metric_period=mp, line_search="sequential")
+            fused_throughput(c, batch_sizes, repeats, ceil, rows, on_row)
+    if "xla" not in kernels:
+        return rows
     combos = itertools.product(periods, methods, line_searches, pass_sets)
     for mp, method, ls, passes in combos:
         c = dataclasses.replace(cfg, preview_method=method, line_search=ls, metric_period=mp)
@@ -249,6 +316,7 @@ def main(
     line_searches=("sequential",),
     pass_sets=((),),
     metric_periods=None,
+    kernels=("xla",),
 ) -> dict:
     cfg = DMPCConfig()
     if batch_sizes is None:
@@ -314,8 +382,9 @@ def main(
             json.dump(result, f, indent=2)
 
     rows = throughput(
-        cfg, batch_sizes, methods, repeats, ceil, save, line_searches, pass_sets, metric_periods
-    )
+        cfg, batch_sizes, methods, repeats, ceil, save, line_searches, pass_sets, metric_periods,
+        kernels,
+    )  # fmt: skip
     result["throughput"] = rows
     print(
         "\n| preview | line search | metric period | passes | batch | solves/s | us/solve "

@@ -1,0 +1,792 @@
+r"""The DMPC's iterations fused into one kernel per solve (Pallas; Triton on a GPU).
+
+Why. A vmapped :func:`jaxdmpc.dual_decomposition.solve` on a GPU is bound by memory traffic:
+XLA splits an iteration into about 150 kernels, each writing its intermediate arrays to
+memory for the next, about 700 KB per instance and iteration where the instance's own data
+(its metrics and iterate) are 40 KB (BENCHMARKS.md, "H100, 2026-12-16"). And a vmapped
+``while_loop`` runs every instance until the slowest has converged. Here one program of the
+kernel runs one instance's whole solve, metric refreshes and line searches included, with
+its vectors and matrices in registers: it reads its problem and first guess once, writes its
+final state once, and stops at its own iteration count.
+
+What. The same iterations as :func:`jaxdmpc.dual_decomposition.solve` (Fig. 4, the metrics of
+:mod:`jaxdmpc.preconditioning`, the two-metric step on constraint (2), Armijo backtracking,
+the friction-cone step limit, the stopping test), for ``scheme="admm"`` (the default) and
+``line_search="sequential"``, ``bound_step="two_metric"``, ``preconditioner="gauss_newton"``;
+other settings raise :class:`jaxdmpc.errors.ConfigError` naming the field. The first guess
+(:func:`dual_decomposition.init_state`) and the end of the solve (the admissible solution,
+the torso stage (11b), costs, flags: :func:`dual_decomposition.finish`) are the library's
+own, in XLA. The per-iteration log is not recorded (``log`` is None): it is the diagnostic
+path's, :func:`dual_decomposition.solve`.
+
+How. Triton needs power-of-two array sizes and has neither slices nor a reverse cumsum (the
+transpose of a cumsum), so every horizon lives in a vector of ``P`` = the next power of two
+of N (64 for the paper's 40 steps), zero beyond its length (masks on the loads, stores and
+sums), shifts and cumulative sums are products with 0/1 matrices built from ``iota``, element
+k of a vector is a masked sum, and the SPD inverses are the sweep operator (Goodnight 1979)
+over the pivots of the real size. The same single-instance functions run without Pallas
+(``method="xla"``: padded, vmapped, XLA), which is how the CPU tests compare them with the
+library's solve quickly; ``method="pallas"`` with ``interpret=True`` runs the kernel itself
+on the CPU (slowly), and compiles with Triton on a GPU.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import dual_decomposition as dd
+from . import preconditioning as pc
+from .errors import ConfigError
+from .linalg import GUARD_FACTOR, GUARD_RETRIES, JITTER, true_float32
+from .problem import DMPCConfig, PreviewProblem
+
+N_SCALARS = 32  # packed per-instance scalars (weights, measured state), see _pack
+# slots of the packed scalars
+_OMEGA_B, _OMEGA_S, _OMEGA_U, _OMEGA_V, _MU, _G, _RHO = range(7)
+_OMEGA_Z = 7  # 3 slots
+_C0 = 10  # 6 slots: (pos, vel, acc) x (x, y)
+_Z0 = 16  # 3 slots
+NUM_WARPS = 8  # Triton warps per program (one instance)
+
+
+def pad_size(n: int) -> int:
+    """The power of two (at least 16, Triton's smallest dot) that holds n steps."""
+    return max(16, 1 << (int(n) - 1).bit_length())
+
+
+def check_config(cfg: DMPCConfig) -> None:
+    """Raise ConfigError unless the fused kernel implements ``cfg``'s settings."""
+    need = {
+        "scheme": "admm",
+        "line_search": "sequential",
+        "bound_step": "two_metric",
+        "preconditioner": "gauss_newton",
+    }
+    for field, value in need.items():
+        got = getattr(cfg, field)
+        if got != value:
+            raise ConfigError(
+                f"dmpc.{field}",
+                got,
+                f"{value!r} (the fused kernel's; otherwise dual_decomposition.solve)",
+            )
+
+
+# ----------------------------------------------------------------------------- tiles
+class _Tiles(NamedTuple):
+    """One instance's static context inside a program: sizes, masks and constant maps."""
+
+    P: int
+    n_b: int
+    n_s: int
+    n: int
+    dt: float
+    r: jnp.ndarray  # (P,) int32 iota
+    eye: jnp.ndarray  # (P, P) float
+    tri: jnp.ndarray  # (P, P) lower-triangular ones (cumsum), float
+    up: jnp.ndarray  # (P, P) bool, [i, i + 1]: x_{i+1} at i
+    down: jnp.ndarray  # (P, P) bool, [i, i - 1]: x_{i-1} at i
+    Pp: jnp.ndarray  # (P, P) jerk -> position map (lower triangular Toeplitz)
+    Pv: jnp.ndarray
+    Pa: jnp.ndarray
+
+
+def _tiles(cfg: DMPCConfig, P: int, dtype) -> _Tiles:
+    r = jax.lax.broadcasted_iota(jnp.int32, (P,), 0)
+    i = jax.lax.broadcasted_iota(jnp.int32, (P, P), 0)
+    j = jax.lax.broadcasted_iota(jnp.int32, (P, P), 1)
+    lower = j <= i
+    m = (i - j).astype(dtype)  # steps between jerk j and previewed step i + 1, minus one
+    dt = cfg.dt
+    # A^m B of the constant-jerk integrator (preview.integrator): acc dt, vel dt^2 (m + 1/2),
+    # pos dt^3 (1/6 + m/2 + m^2/2)
+    Pa = jnp.where(lower, dt, 0.0).astype(dtype)
+    Pv = jnp.where(lower, dt * dt * (m + 0.5), 0.0).astype(dtype)
+    Pp = jnp.where(lower, dt**3 * (1.0 / 6.0 + 0.5 * m + 0.5 * m * m), 0.0).astype(dtype)
+    return _Tiles(
+        P, cfg.n_b, cfg.n_s, cfg.n_couple, dt, r,
+        jnp.where(i == j, 1.0, 0.0).astype(dtype), jnp.where(lower, 1.0, 0.0).astype(dtype),
+        j == i + 1, j == i - 1, Pp, Pv, Pa,
+    )  # fmt: skip
+
+
+def _mv(M, x):
+    """M x for x (P,) or (P, k), as a broadcast and a sum (no dot: k may be 2)."""
+    if x.ndim == 1:
+        return jnp.sum(M * x[None, :], axis=1)
+    return jnp.sum(M[:, :, None] * x[None, :, :], axis=1)
+
+
+def _mtv(M, x):
+    """M^T x."""
+    if x.ndim == 1:
+        return jnp.sum(M * x[:, None], axis=0)
+    return jnp.sum(M[:, :, None] * x[:, None, :], axis=0)
+
+
+def _mm(A, B):
+    return jnp.dot(A, B, precision="highest")
+
+
+def _all(x):
+    """jnp.all as a min (Triton has no reduce_and)."""
+    return jnp.min(jnp.where(x, 1.0, 0.0)) > 0
+
+
+def _any(x):
+    return jnp.max(jnp.where(x, 1.0, 0.0)) > 0
+
+
+def _col(x, j):
+    """x[:, j] for a static j, as a masked sum (Triton has no slice)."""
+    c = jax.lax.broadcasted_iota(jnp.int32, x.shape, 1)
+    return jnp.sum(jnp.where(c == j, x, 0.0), axis=1)
+
+
+def _pick(x, k, r):
+    """x[k] for a traced k, as a masked sum."""
+    return jnp.sum(jnp.where(r == k, x, 0.0))
+
+
+def _mask(t: _Tiles, n: int):
+    return t.r < n
+
+
+def _norm(*xs):
+    return jnp.sqrt(sum(jnp.sum(x * x) for x in xs))
+
+
+class _Prev(NamedTuple):
+    pos: jnp.ndarray
+    vel: jnp.ndarray
+    acc: jnp.ndarray
+
+
+def _preview(t: _Tiles, x0, jerks) -> _Prev:
+    """preview.preview from x0 = (pos, vel, acc), each () or (2,), over P steps."""
+    k = (t.r + 1).astype(jerks.dtype) * t.dt  # time of step i + 1
+    if jerks.ndim == 2:
+        k = k[:, None]
+    p0, v0, a0 = x0
+    pos = p0 + k * v0 + 0.5 * k * k * a0 + _mv(t.Pp, jerks)
+    vel = v0 + k * a0 + _mv(t.Pv, jerks)
+    acc = a0 + _mv(t.Pa, jerks)
+    return _Prev(pos, vel, acc)
+
+
+class _Problem(NamedTuple):
+    """One instance's problem in tiles."""
+
+    omega_b: jnp.ndarray
+    omega_s: jnp.ndarray
+    omega_u: jnp.ndarray
+    omega_v: jnp.ndarray
+    mu: jnp.ndarray
+    g: jnp.ndarray
+    Omega_z: tuple
+    c0: tuple  # (pos, vel, acc), each (2,)
+    z0: tuple  # (pos, vel, acc), each ()
+    zmp: jnp.ndarray  # (P, 2)
+    zref: jnp.ndarray  # (P, 4): pos, vel, acc, 0
+
+
+def _unpack(scal, zmp, zref) -> _Problem:
+    idx = jax.lax.broadcasted_iota(jnp.int32, scal.shape, 0)
+
+    def at(i):
+        return jnp.sum(jnp.where(idx == i, scal, 0.0))
+
+    two = jax.lax.broadcasted_iota(jnp.int32, (2,), 0)
+
+    def pair(i):  # no stack of scalars (Triton)
+        return jnp.where(two == 0, at(i), at(i + 1))
+
+    return _Problem(
+        at(_OMEGA_B), at(_OMEGA_S), at(_OMEGA_U), at(_OMEGA_V), at(_MU), at(_G),
+        tuple(at(_OMEGA_Z + j) for j in range(3)),
+        (pair(_C0), pair(_C0 + 2), pair(_C0 + 4)),
+        tuple(at(_Z0 + j) for j in range(3)),
+        zmp, zref,
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- objectives
+def _G_balance(t: _Tiles, q: _Problem, U, T):
+    mb = _mask(t, t.n_b)
+    c = _preview(t, q.c0, U)
+    z = _preview(t, q.z0, T)
+    res = (q.g + z.acc)[:, None] * (q.zmp - c.pos) + z.pos[:, None] * c.acc
+    hb = jnp.sum(jnp.where(mb[:, None], res * res, 0.0))
+    hz = sum(
+        jnp.sum(jnp.where(mb, (q.Omega_z[j] * (x - _col(q.zref, j))) ** 2, 0.0))
+        for j, x in enumerate((z.pos, z.vel, z.acc))
+    )
+    return q.omega_b * hb + q.omega_u * jnp.sum(U * U) + hz
+
+
+def _in_cone(q: _Problem, c_acc, z_acc):
+    s = q.g + z_acc
+    return (s > 0) & (jnp.sum(c_acc * c_acc, axis=-1) < (q.mu * s) ** 2)
+
+
+def _G_slippage(t: _Tiles, q: _Problem, F, V):
+    ms = _mask(t, t.n_s)
+    c = _preview(t, q.c0, F)
+    z = _preview(t, q.z0, V)
+    inside = _in_cone(q, c.acc, z.acc) | ~ms
+    s = jnp.where(inside & ms, q.g + z.acc, 1.0)
+    ca = jnp.where((inside & ms)[:, None], c.acc, 0.0)
+    ratio = jnp.sum(ca * ca, axis=-1) / (q.mu * q.mu * s * s)
+    h = jnp.where(inside, -jnp.log1p(-ratio), jnp.inf)
+    return q.omega_s * jnp.sum(jnp.where(ms, h, 0.0)) + q.omega_v * jnp.sum(V * V)
+
+
+def _consensus(t: _Tiles, U, T, F, V, phi, theta, rho):
+    mc = _mask(t, t.n)
+    dU = jnp.where(mc[:, None], F - U, 0.0)
+    dV = jnp.where(mc, T - V, 0.0)
+    return (
+        jnp.sum(phi * dU) + jnp.sum(theta * dV) + 0.5 * rho * (jnp.sum(dU * dU) + jnp.sum(dV * dV))
+    )
+
+
+# ----------------------------------------------------------------------------- constraint (2)
+def _from_acc(t: _Tiles, a0, acc, m):
+    """jerks_from_accelerations, zero beyond m."""
+    prev = jnp.sum(jnp.where(t.down, acc[None, :], 0.0), axis=1) + jnp.where(t.r == 0, a0, 0.0)
+    return jnp.where(_mask(t, m), (acc - prev) / t.dt, 0.0)
+
+
+def _project(t: _Tiles, a0, V, m, lb):
+    acc = jnp.maximum(a0 + t.dt * _mv(t.tri, V), lb)
+    return _from_acc(t, a0, acc, m)
+
+
+# ----------------------------------------------------------------------------- metrics
+def _sym_inverse(t: _Tiles, M, n, jitter=JITTER):
+    """spd_inverse of the n x n block of M (padding zero), by sweeping its n pivots."""
+    m2 = _mask(t, n)[:, None] & _mask(t, n)[None, :]
+    M = 0.5 * (M + M.T)
+    tr = jnp.sum(jnp.where(m2, M * t.eye, 0.0))
+    M = jnp.where(m2, M + jitter * tr / n * t.eye, t.eye)
+
+    def sweep(k, A):
+        ek = t.r == k
+        col = jnp.sum(jnp.where(ek[None, :], A, 0.0), axis=1)
+        row = jnp.sum(jnp.where(ek[:, None], A, 0.0), axis=0)
+        p = jnp.sum(jnp.where(ek, col, 0.0))
+        p = jnp.where(p > 0, p, jnp.nan)
+        An = A - col[:, None] * row[None, :] / p
+        An = jnp.where(ek[:, None], row[None, :] / p, An)
+        An = jnp.where(ek[None, :], col[:, None] / p, An)
+        return jnp.where(ek[:, None] & ek[None, :], -1.0 / p, An)
+
+    return jnp.where(m2, -jax.lax.fori_loop(0, n, sweep, M), 0.0)
+
+
+def _sym_inverse_guarded(t: _Tiles, M, n):
+    """spd_inverse_guarded: retried with a larger Tikhonov term while not finite and positive."""
+    mk = _mask(t, n)
+    diag_mask = mk[:, None] & mk[None, :] & (t.eye > 0)
+    mean_diag = jnp.sum(jnp.where(diag_mask, M, 0.0)) / n
+
+    def bad(X):
+        finite = _all(jnp.isfinite(X))
+        pos = _all(jnp.where(diag_mask, X, 1.0) > 0)
+        return ~(finite & pos)
+
+    def retry(c):
+        _, k = c
+        k = k + 1
+        j = JITTER * GUARD_FACTOR ** k.astype(M.dtype)
+        return _sym_inverse(t, M + j * mean_diag * jnp.where(diag_mask, 1.0, 0.0), n), k
+
+    X, _ = jax.lax.while_loop(
+        lambda c: bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (_sym_inverse(t, M, n), jnp.int32(0))
+    )
+    return X
+
+
+class _Metrics(NamedTuple):
+    iA: jnp.ndarray
+    AiB: tuple
+    B: tuple
+    iS: jnp.ndarray
+    iP: jnp.ndarray
+    iV: jnp.ndarray
+    Ky_b: jnp.ndarray
+    Ky_s: jnp.ndarray
+
+
+def _height_hessian(t: _Tiles, q: _Problem):
+    m2 = _mask(t, t.n_b)[:, None] & _mask(t, t.n_b)[None, :]
+    maps = [jnp.where(m2, P, 0.0) for P in (t.Pp, t.Pv, t.Pa)]
+    return sum(2 * q.Omega_z[j] ** 2 * _mm(P.T, P) for j, P in enumerate(maps))
+
+
+def _accel_coords(t: _Tiles, K, n):
+    m2 = _mask(t, n)[:, None] & _mask(t, n)[None, :]
+    return jnp.where(m2, (t.dt * t.dt) * _mm(_mm(t.tri, K), t.tri.T), 0.0)
+
+
+def _metrics(t: _Tiles, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
+    """preconditioning.build (scheme "admm") at the iterate (U, T, F, V)."""
+    mb, ms, mc = _mask(t, t.n_b), _mask(t, t.n_s), _mask(t, t.n)
+    mb2, ms2 = mb[:, None] & mb[None, :], ms[:, None] & ms[None, :]
+    Ib = jnp.where(mb2, t.eye, 0.0)
+    Is = jnp.where(ms2, t.eye, 0.0)
+    Ic = jnp.where(mc[:, None] & mc[None, :], t.eye, 0.0)
+    c = _preview(t, q.c0, U)
+    z = _preview(t, q.z0, T)
+    Pp, Pa = jnp.where(mb2, t.Pp, 0.0), jnp.where(mb2, t.Pa, 0.0)
+    J = -(q.g + z.acc)[:, None] * Pp + z.pos[:, None] * Pa
+    A = 2 * q.omega_b * _mm(J.T, J) + 2 * q.omega_u * Ib + rho * Ic
+    C = Hz + rho * Ic
+    Bs = []
+    for ax in range(2):
+        K = (_col(q.zmp, ax) - _col(c.pos, ax))[:, None] * Pa + _col(c.acc, ax)[:, None] * Pp
+        C = C + 2 * q.omega_b * _mm(K.T, K)
+        Bs.append(2 * q.omega_b * _mm(J.T, K))
+    # slippage curvatures (preconditioning.slippage_curvature) on the n_s steps
+    cs = _preview(t, q.c0, F)
+    zs = _preview(t, q.z0, V)
+    s = jnp.where(ms, q.g + zs.acc, 1.0)
+    ca = jnp.where(ms[:, None], cs.acc, 0.0)
+    ratio = jnp.clip(jnp.sum(ca * ca, axis=-1) / (q.mu * q.mu * s * s), 0.0, 0.99)
+    one_m = 1.0 - ratio
+    k_c = 2.0 / (q.mu * q.mu * s * s * one_m) + 4.0 * ratio / (q.mu * q.mu * s * s * one_m**2)
+    qq = ratio * s * s
+    k_z = 6.0 * qq / (s**4 * one_m) + 4.0 * qq * qq / (s**6 * one_m**2)
+    Pas = jnp.where(ms2, t.Pa, 0.0)
+    M_P = _mm(Pas.T, jnp.where(ms, q.omega_s * k_c, 0.0)[:, None] * Pas) + rho * Ic
+    M_V = _mm(Pas.T, jnp.where(ms, q.omega_s * k_z, 0.0)[:, None] * Pas) + 2 * q.omega_v * Is
+    M_V = M_V + rho * Ic
+    iA = _sym_inverse(t, A, t.n_b)
+    AiB = tuple(_mm(iA, Bs[ax]) for ax in range(2))
+    S = C - sum(_mm(Bs[ax].T, AiB[ax]) for ax in range(2))
+    iS = _sym_inverse_guarded(t, S, t.n_b)
+    iP, iV = _sym_inverse(t, M_P, t.n_s), _sym_inverse(t, M_V, t.n_s)
+    return _Metrics(
+        iA, AiB, tuple(Bs), iS, iP, iV, _accel_coords(t, iS, t.n_b), _accel_coords(t, iV, t.n_s)
+    )
+
+
+# ----------------------------------------------------------------------------- directions
+def _sweep_active(t: _Tiles, K, b, active):
+    diag = jnp.sum(K * t.eye, axis=1)
+    floor = pc.PIVOT_FLOOR * jnp.max(diag)
+
+    def body(c):
+        K, b, left, swept = c
+        k = jnp.argmax(jnp.where(left, 1.0, 0.0))
+        ek = t.r == k
+        col = jnp.sum(jnp.where(ek[None, :], K, 0.0), axis=1)
+        row = jnp.sum(jnp.where(ek[:, None], K, 0.0), axis=0)
+        p = jnp.sum(jnp.where(ek, col, 0.0))
+        ok = p > floor
+        p = jnp.where(ok, p, 1.0)
+        bk = jnp.sum(jnp.where(ek, b, 0.0))
+        Kn = K - col[:, None] * row[None, :] / p
+        Kn = jnp.where(ek[:, None], row[None, :] / p, Kn)
+        Kn = jnp.where(ek[None, :], col[:, None] / p, Kn)
+        Kn = jnp.where(ek[:, None] & ek[None, :], -1.0 / p, Kn)
+        bn = jnp.where(ek, bk / p, b - col * bk / p)
+        return (
+            jnp.where(ok, Kn, K), jnp.where(ok, bn, b), left & ~ek, swept | (ek & ok)
+        )  # fmt: skip
+
+    _, b, _, swept = jax.lax.while_loop(
+        lambda c: _any(c[2]), body, (K, b, active, jnp.zeros_like(active))
+    )
+    return b, swept
+
+
+def _two_metric(t: _Tiles, Ky, m, a0, v, gv, dh, dv, lb, couple=None):
+    """preconditioning.two_metric over the first m steps."""
+    y = a0 + t.dt * _mv(t.tri, v)
+    gy = (gv - jnp.sum(jnp.where(t.up, gv[None, :], 0.0), axis=1)) / t.dt
+    active = (y <= lb + pc.EPS_ACTIVE) & (gy > 0) & _mask(t, m)
+    diagK = jnp.sum(Ky * t.eye, axis=1)
+
+    def correct(c):
+        dh, dv, entered = c
+        b, swept = _sweep_active(t, Ky, t.dt * _mv(t.tri, dv), active)
+        dy = jnp.where(swept, jnp.maximum(-diagK * gy, lb - y), b)
+        dy = jnp.where(_mask(t, m), dy, 0.0)
+        dv = _from_acc(t, 0.0, dy, m)
+        if couple is not None:
+            dh = couple(dh, jnp.where(swept, b, 0.0))
+        return dh, dv, ~entered  # False: one pass (a traced value, for Triton's yield)
+
+    dh, dv, _ = jax.lax.while_loop(lambda c: c[2], correct, (dh, dv, _any(active)))
+    return dh, dv
+
+
+def _balance_direction(t: _Tiles, mt: _Metrics, q, T, gU, gT, lb):
+    a = _mv(mt.iA, gU)  # (P, 2)
+    rhs = gT - sum(_mtv(mt.B[ax], _col(a, ax)) for ax in range(2))
+    dT = _mv(mt.iS, rhs)
+    dU = a - jnp.stack([_mv(mt.AiB[ax], dT) for ax in range(2)], axis=-1)
+    dU, dT = -dU, -dT
+
+    def couple(dU, zI):
+        dTh = _mv(mt.iS, t.dt * _mtv(t.tri, zI))
+        return dU + jnp.stack([_mv(mt.AiB[ax], dTh) for ax in range(2)], axis=-1)
+
+    return _two_metric(t, mt.Ky_b, t.n_b, q.z0[2], T, gT, dU, dT, lb, couple)
+
+
+def _slippage_direction(t: _Tiles, mt: _Metrics, q, V, gP, gV, lb):
+    dP, dV = -_mv(mt.iP, gP), -_mv(mt.iV, gV)
+    return _two_metric(t, mt.Ky_s, t.n_s, q.z0[2], V, gV, dP, dV, lb)
+
+
+# ----------------------------------------------------------------------------- one step
+class _Step(NamedTuple):
+    h: jnp.ndarray
+    v: jnp.ndarray
+    stat: jnp.ndarray
+    failed: jnp.ndarray
+    flat: jnp.ndarray
+
+
+def _step(cfg, fun, h, v, direction, project, cap=None) -> _Step:
+    """dual_decomposition._projected_step with the sequential line search."""
+    J0, (gh, gv) = jax.value_and_grad(fun, argnums=(0, 1))(h, v)
+    dh, dv = direction(gh, gv)
+    full_v = project(v + dv)
+    stat = _norm(dh, full_v - v) / jnp.maximum(_norm(h, v), dd.CONSENSUS_FLOOR)
+    predicted = -(jnp.sum(gh * dh) + jnp.sum(gv * dv))
+    tiny = (
+        jnp.isfinite(J0)
+        & (predicted >= 0)
+        & (predicted <= dd.FLAT_ROUNDING * jnp.finfo(h.dtype).eps * jnp.abs(J0))
+    )
+    alpha0 = jnp.asarray(1.0, h.dtype)
+    if cap is not None:
+        alpha0 = jnp.minimum(alpha0, cap(dh, dv))
+
+    def trial(alpha):
+        th = h + alpha * dh
+        tv = project(v + alpha * dv)
+        Jt = fun(th, tv)
+        decrease = jnp.minimum(jnp.sum(gh * (th - h)) + jnp.sum(gv * (tv - v)), 0.0)
+        ok = jnp.isfinite(Jt) & (Jt <= J0 + cfg.ls_sigma * decrease)
+        return th, tv, ok
+
+    def body(c):
+        k, alpha, _ = c
+        alpha = alpha * cfg.ls_beta
+        return k + 1, alpha, trial(alpha)
+
+    _, _, (th, tv, ok) = jax.lax.while_loop(
+        lambda c: (~c[2][2]) & (c[0] < cfg.ls_max), body, (jnp.int32(0), alpha0, trial(alpha0))
+    )
+    th = jnp.where(ok, th, h)
+    tv = jnp.where(ok, tv, v)
+    return _Step(th, tv, stat, ~ok, tiny & ~ok)
+
+
+class _State(NamedTuple):
+    U: jnp.ndarray  # (P, 2)
+    T: jnp.ndarray  # (P,)
+    F: jnp.ndarray  # (P, 2)
+    V: jnp.ndarray  # (P,)
+    phi: jnp.ndarray  # (P, 2)
+    theta: jnp.ndarray  # (P,)
+    rho: jnp.ndarray  # ()
+
+
+def _iterate(cfg: DMPCConfig, t: _Tiles, q: _Problem, mt: _Metrics, s: _State):
+    """dual_decomposition._iterate, scheme "admm"."""
+    mc = _mask(t, t.n)
+    lb = -q.g + cfg.accel_margin
+    a0 = q.z0[2]
+    proj_b = lambda V: _project(t, a0, V, t.n_b, lb)  # noqa: E731
+    proj_s = lambda V: _project(t, a0, V, t.n_s, lb)  # noqa: E731
+
+    def fb(U, T):
+        return _G_balance(t, q, U, T) + _consensus(t, U, T, s.F, s.V, s.phi, s.theta, s.rho)
+
+    dir_b = lambda gU, gT: _balance_direction(t, mt, q, s.T, gU, gT, lb)  # noqa: E731
+    sb = _step(cfg, fb, s.U, s.T, dir_b, proj_b)
+    U, T = sb.h, sb.v
+    a = cfg.admm_relaxation
+    U_c = jnp.where(mc[:, None], a * U + (1 - a) * s.F, U)
+    T_c = jnp.where(mc, a * T + (1 - a) * s.V, T)
+
+    def fs(F, V):
+        return _G_slippage(t, q, F, V) + _consensus(t, U_c, T_c, F, V, s.phi, s.theta, s.rho)
+
+    c_now = _mv(t.Pa, s.F) + q.c0[2]
+    z_now = _mv(t.Pa, s.V) + q.z0[2]
+    ms = _mask(t, t.n_s)
+
+    def cap(dP, dV):
+        dc, dz = _mv(t.Pa, dP), _mv(t.Pa, dV)
+        s_ = q.g + z_now
+        m2 = q.mu * q.mu
+        A = jnp.sum(dc * dc, -1) - m2 * dz * dz
+        B = jnp.sum(c_now * dc, -1) - m2 * s_ * dz
+        C = jnp.sum(c_now * c_now, -1) - m2 * s_ * s_
+        disc = B * B - A * C
+        den = B + jnp.sqrt(jnp.maximum(disc, 0.0))
+        ok = (disc >= 0) & (den > 0) & ms
+        alpha = jnp.where(ok, -C / jnp.where(ok, den, 1.0), jnp.inf)
+        return dd.CONE_STEP_FRACTION * jnp.min(alpha)
+
+    dir_s = lambda gP, gV: _slippage_direction(t, mt, q, s.V, gP, gV, lb)  # noqa: E731
+    ss = _step(cfg, fs, s.F, s.V, dir_s, proj_s, cap)
+    F, V = ss.h, ss.v
+    phi = s.phi + s.rho * jnp.where(mc[:, None], F - U_c, 0.0)
+    theta = s.theta + s.rho * jnp.where(mc, T_c - V, 0.0)
+    rho = s.rho
+    if cfg.admm_adaptive:
+        r_pri = _norm(jnp.where(mc[:, None], F - U, 0.0), jnp.where(mc, T - V, 0.0))
+        r_dual = s.rho * _norm(jnp.where(mc[:, None], F - s.F, 0.0), jnp.where(mc, V - s.V, 0.0))
+        rho = jnp.where(
+            r_pri > dd.ADMM_BALANCE * r_dual,
+            rho * dd.ADMM_FACTOR,
+            jnp.where(r_dual > dd.ADMM_BALANCE * r_pri, rho / dd.ADMM_FACTOR, rho),
+        )
+    new = _State(U, T, F, V, phi, theta, rho)
+    ru = _norm(jnp.where(mc[:, None], F - U, 0.0)) / jnp.maximum(
+        _norm(jnp.where(mc[:, None], U, 0.0)), dd.CONSENSUS_FLOOR
+    )
+    rv = _norm(jnp.where(mc, T - V, 0.0)) / jnp.maximum(
+        _norm(jnp.where(mc, T, 0.0)), dd.CONSENSUS_FLOOR
+    )
+    return new, (ru, rv, sb.stat, ss.stat), sb.failed | ss.failed, (sb.flat, ss.flat)
+
+
+def _solve_tiles(cfg: DMPCConfig, t: _Tiles, q: _Problem, s0: _State, skip):
+    """dual_decomposition.solve's loop on one instance's tiles: (state, done, k, failed)."""
+    Hz = _height_hessian(t, q)
+    period = cfg.metric_period
+    n_blocks = -(-cfg.max_iter // period)
+
+    def body(mt, c):
+        s, done, k, failed, it = c
+        new, (ru, rv, stat_b, stat_s), ls_fail, (flat_b, flat_s) = _iterate(cfg, t, q, mt, s)
+        frozen = done | (it >= cfg.max_iter)
+        change = _norm(new.U - s.U, new.T - s.T, new.F - s.F, new.V - s.V) / jnp.maximum(
+            _norm(new.U, new.T, new.F, new.V), dd.CONSENSUS_FLOOR
+        )
+        new = jax.tree.map(lambda a, b: jnp.where(frozen, a, b), s, new)
+        failed = failed | (ls_fail & ~frozen)
+        conv = (
+            (ru < cfg.tol_consensus)
+            & (rv < cfg.tol_consensus)
+            & ((stat_b < cfg.tol_stationarity) | flat_b)
+            & ((stat_s < cfg.tol_stationarity) | flat_s)
+            & ((change < cfg.tol_stationarity) | (flat_b & flat_s))
+        )
+        k = jnp.where(frozen, k, k + 1)
+        return new, done | (conv & ~frozen), k, failed, it + 1
+
+    def block(c):
+        inner, b = c
+        s = inner[0]
+        mt = _metrics(t, q, Hz, s.U, s.T, s.F, s.V, s.rho)
+        inner = jax.lax.fori_loop(0, period, lambda _, x: body(mt, x), inner)
+        return inner, b + 1
+
+    carry0 = (s0, skip, jnp.int32(0), jnp.asarray(False), jnp.int32(0))
+    (s, done, k, failed, _), _ = jax.lax.while_loop(
+        lambda c: (~c[0][1]) & (c[1] < n_blocks), block, (carry0, jnp.int32(0))
+    )
+    return s, done, k, failed
+
+
+# ----------------------------------------------------------------------------- I/O
+def _pack(p: PreviewProblem, rho) -> jnp.ndarray:
+    """One instance's scalars as a (N_SCALARS,) vector (the slots above)."""
+    w = p.weights
+    head = jnp.stack([w.omega_b, w.omega_s, w.omega_u, w.omega_v, w.mu, w.gravity, rho])
+    vals = jnp.concatenate([head, w.Omega_z, p.c0.reshape(-1), p.z0])
+    return jnp.concatenate([vals, jnp.zeros(N_SCALARS - vals.shape[0], vals.dtype)])
+
+
+def _inputs(cfg: DMPCConfig, batch: PreviewProblem, s0: dd.DMPCState):
+    scal = jax.vmap(_pack)(batch, s0.rho)
+    return (
+        scal, batch.zmp_ref, batch.z_ref, s0.U, s0.Theta, s0.Phi, s0.V, s0.phi, s0.theta
+    )  # fmt: skip
+
+
+def _widths(cfg: DMPCConfig):
+    """(rows, columns, block columns) of zmp, zref, U, T, F, V, phi, theta (after scal)."""
+    N, nb, ns, n = cfg.n_preview, cfg.n_b, cfg.n_s, cfg.n_couple
+    return [
+        (N, 2, 2),
+        (N, 3, 4),
+        (nb, 2, 2),
+        (nb, 0, 0),
+        (ns, 2, 2),
+        (ns, 0, 0),
+        (n, 2, 2),
+        (n, 0, 0),
+    ]
+
+
+def _instance(cfg: DMPCConfig, P: int, scal, zmp, zref, U, T, F, V, phi, theta, skip):
+    """The whole solve of one instance on padded tiles; returns the padded state and info."""
+    dtype = scal.dtype
+    t = _tiles(cfg, P, dtype)
+    q = _unpack(scal, zmp, zref)
+    idx = jax.lax.broadcasted_iota(jnp.int32, scal.shape, 0)
+    rho = jnp.sum(jnp.where(idx == _RHO, scal, 0.0))
+    s0 = _State(U, T, F, V, phi, theta, rho)
+    s, done, k, failed = _solve_tiles(cfg, t, q, s0, skip)
+    info = (
+        jnp.where(idx == 0, k.astype(dtype), jnp.where(idx == 1, done.astype(dtype), 0.0))
+        + jnp.where(idx == 2, failed.astype(dtype), 0.0)
+        + jnp.where(idx == 3, s.rho, 0.0)
+    )
+    return (s.U, s.T, s.F, s.V, s.phi, s.theta), info
+
+
+def _pad_to(x, P, cols):
+    pad = [(0, P - x.shape[1])] + ([(0, cols - x.shape[2])] if x.ndim == 3 else [])
+    return jnp.pad(x, [(0, 0)] + pad)
+
+
+def _run_xla(cfg: DMPCConfig, P: int, ins, skip):
+    scal, rest = ins[0], ins[1:]
+    padded = [_pad_to(x, P, w[2]) for x, w in zip(rest, _widths(cfg), strict=True)]
+    outs, info = jax.vmap(functools.partial(_instance, cfg, P))(scal, *padded, skip)
+    return outs, info
+
+
+def _run_pallas(cfg: DMPCConfig, P: int, ins, skip, interpret: bool):
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    B = ins[0].shape[0]
+    dtype = ins[0].dtype
+    widths = _widths(cfg)
+    scal = jnp.concatenate(
+        [ins[0][:, : N_SCALARS - 1], skip.astype(dtype)[:, None]], axis=1
+    )  # the last slot carries skip
+    arrays = (scal,) + tuple(ins[1:])
+
+    def spec(cols):
+        if cols:
+            return pl.BlockSpec((1, P, cols), lambda i: (i, 0, 0))
+        return pl.BlockSpec((1, P), lambda i: (i, 0))
+
+    in_specs = [pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0))] + [spec(w[2]) for w in widths]
+    out_w = widths[2:]
+    out_specs = [spec(w[2]) for w in out_w] + [pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0))]
+    out_shape = [
+        jax.ShapeDtypeStruct((B, rows) + ((c,) if c else ()), dtype) for rows, c, _ in out_w
+    ] + [jax.ShapeDtypeStruct((B, N_SCALARS), dtype)]
+
+    def masks(rows, cols, bcols):
+        r = jax.lax.broadcasted_iota(jnp.int32, (1, P) + ((bcols,) if bcols else ()), 1)
+        m = r < rows
+        if bcols:
+            c = jax.lax.broadcasted_iota(jnp.int32, (1, P, bcols), 2)
+            m = m & (c < cols)
+        return m
+
+    def kernel(*refs):
+        in_refs, out_refs = refs[: len(arrays)], refs[len(arrays) :]
+        sc = in_refs[0][0]
+        ix = jax.lax.broadcasted_iota(jnp.int32, sc.shape, 0)
+        skip_i = jnp.sum(jnp.where(ix == N_SCALARS - 1, sc, 0.0)) > 0
+        tiles = [
+            plt.load(ref, mask=masks(*w), other=0.0)[0]
+            for ref, w in zip(in_refs[1:], widths, strict=True)
+        ]
+        outs, info = _instance(cfg, P, sc, *tiles, skip_i)
+        for ref, val, w in zip(out_refs[:-1], outs, out_w, strict=True):
+            plt.store(ref, val[None], mask=masks(*w))
+        out_refs[-1][0] = info
+
+    res = pl.pallas_call(
+        kernel,
+        grid=(B,),
+        in_specs=in_specs,
+        out_specs=out_specs,
+        out_shape=out_shape,
+        interpret=interpret,
+        compiler_params=plt.CompilerParams(num_warps=NUM_WARPS),
+    )(*arrays)
+    return res[:-1], res[-1]
+
+
+@true_float32
+def solve_batch(
+    cfg: DMPCConfig,
+    batch: PreviewProblem,
+    init: dd.DMPCState | None = None,
+    active=None,
+    *,
+    method: str = "auto",
+    interpret: bool | None = None,
+) -> dd.DMPCSolution:
+    """dual_decomposition.solve of a stacked batch, its iterations in the fused kernel.
+
+    Args:
+      cfg: a :class:`DMPCConfig` the kernel implements (:func:`check_config`).
+      batch: stacked :class:`PreviewProblem` (leading axis B).
+      init: optional stacked :class:`DMPCState` (warm starts); default the first guess.
+      active: optional (B,) booleans; False runs no iteration (as in ``solve``).
+      method: ``"pallas"`` (the kernel), ``"xla"`` (the same per-instance code vmapped by
+        XLA, no kernel) or ``"auto"`` (pallas on a GPU, xla elsewhere).
+      interpret: run the Pallas kernel in interpret mode (default: off a GPU only).
+
+    Returns:
+      a stacked :class:`DMPCSolution` with ``log`` None.
+    """
+    check_config(cfg)
+    if method not in ("auto", "pallas", "xla"):
+        raise ConfigError("method", method, "'auto', 'pallas' or 'xla'")
+    on_gpu = jax.default_backend() == "gpu"
+    if method == "auto":
+        method = "pallas" if on_gpu else "xla"
+    if interpret is None:
+        interpret = not on_gpu
+    P = pad_size(cfg.n_preview)
+    s0 = jax.vmap(lambda p: dd.init_state(cfg, p))(batch) if init is None else init
+    B = batch.c0.shape[0]
+    skip = jnp.zeros((B,), bool) if active is None else ~jnp.asarray(active, bool)
+    ins = _inputs(cfg, batch, s0)
+    if method == "xla":
+        outs, info = _run_xla(cfg, P, ins, skip)
+    else:
+        outs, info = _run_pallas(cfg, P, ins, skip, interpret)
+    nb, ns, n = cfg.n_b, cfg.n_s, cfg.n_couple
+    U, T, F, V, phi, theta = outs
+    if method == "xla":
+        U, T, F, V, phi, theta = (
+            U[:, :nb],
+            T[:, :nb],
+            F[:, :ns],
+            V[:, :ns],
+            phi[:, :n],
+            theta[:, :n],
+        )
+    s = dd.DMPCState(U, T, F, V, phi, theta, info[:, 3])
+    k = info[:, 0].astype(jnp.int32)
+    done, failed = info[:, 1] > 0, info[:, 2] > 0
+    return jax.vmap(lambda p, a, b, d, kk, f, sk: dd.finish(cfg, p, a, b, d, kk, f, sk, None))(
+        batch, s0, s, done, k, failed, skip
+    )
+
+
+def kernel_supported(cfg: DMPCConfig) -> bool:
+    """Whether :func:`solve_batch` implements ``cfg`` (no error)."""
+    try:
+        check_config(cfg)
+    except ConfigError:
+        return False
+    return True
+
+
+__all__ = ["solve_batch", "check_config", "kernel_supported", "pad_size"]

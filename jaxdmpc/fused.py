@@ -169,9 +169,10 @@ class _Prev(NamedTuple):
 def _preview(t: _Tiles, x0, jerks) -> _Prev:
     """preview.preview from x0 = (pos, vel, acc), each () or (2,), over P steps."""
     k = (t.r + 1).astype(jerks.dtype) * t.dt  # time of step i + 1
-    if jerks.ndim == 2:
-        k = k[:, None]
     p0, v0, a0 = x0
+    if jerks.ndim == 2:  # explicit ranks (the package traces with rank promotion "raise")
+        k = k[:, None]
+        p0, v0, a0 = p0[None, :], v0[None, :], a0[None, :]
     pos = p0 + k * v0 + 0.5 * k * k * a0 + _mv(t.Pp, jerks)
     vel = v0 + k * a0 + _mv(t.Pv, jerks)
     acc = a0 + _mv(t.Pa, jerks)
@@ -522,7 +523,7 @@ def _iterate(cfg: DMPCConfig, t: _Tiles, q: _Problem, mt: _Metrics, s: _State):
     def fs(F, V):
         return _G_slippage(t, q, F, V) + _consensus(t, U_c, T_c, F, V, s.phi, s.theta, s.rho)
 
-    c_now = _mv(t.Pa, s.F) + q.c0[2]
+    c_now = _mv(t.Pa, s.F) + q.c0[2][None, :]
     z_now = _mv(t.Pa, s.V) + q.z0[2]
     ms = _mask(t, t.n_s)
 

@@ -1,0 +1,152 @@
+"""The fused DMPC kernel (jaxdmpc.fused) against the library's solve and the centralized optimum.
+
+The kernel's per-instance code runs here two ways: vmapped by XLA (``method="xla"``, quick) and
+as the Pallas kernel itself in interpret mode (slow: two instances). Its Triton lowering for a
+GPU is checked without a GPU (``lowering_platforms=("cuda",)``); its compile and speed need
+the GPU (``experiments/gpu_session.sh solver_fused``).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from known_problems import PUSHES, walking_problem
+
+import jaxdmpc as jd
+from jaxdmpc import centralized, fused
+from jaxdmpc import dual_decomposition as dd
+from jaxdmpc.benchmarks.states import random_pushed_problems
+from jaxdmpc.errors import ConfigError
+
+# ||U - U*|| / ||U*||, ||V - V*|| / ||V*|| against the float64 optimum: test_dmpc.py's bound
+# for the library's float32 solve (the first guess alone is 3.2e-3 to 1.0 off)
+TRAJECTORY_RTOL = 1e-3
+# against the library's own float32 solve: both stop at the same tolerances (consensus 1e-3,
+# stationarity 5e-4), from iterates that differ by float32 rounding (sums in another order)
+SOLVE_RTOL = 1e-3
+# ... which can move a stopping test by an iteration, or a metric block at most
+ITERATION_SLACK = 3
+COST_RTOL = 1e-4  # (11a) at the two solutions: flat near the optimum
+
+
+def _stack(ps):
+    return jax.tree.map(lambda *x: jnp.stack(x), *ps)
+
+
+def _rel_rows(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    axes = tuple(range(1, a.ndim))
+    return np.sqrt(np.sum((a - b) ** 2, axis=axes) / np.sum(b**2, axis=axes))
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return jd.DMPCConfig()
+
+
+@pytest.fixture(scope="module")
+def pushed(cfg):
+    names = list(PUSHES)
+    return names, _stack([walking_problem(cfg, PUSHES[n]) for n in names])
+
+
+@pytest.fixture(scope="module")
+def fused_xla(cfg):
+    return jax.jit(lambda b, a=None: fused.solve_batch(cfg, b, active=a, method="xla"))
+
+
+def test_fused_reaches_the_centralized_optimum(cfg, pushed, fused_xla):
+    names, batch = pushed
+    sol = fused_xla(batch)
+    assert sol.log is None
+    with jax.enable_x64(True):
+        for i, name in enumerate(names):
+            p64 = walking_problem(cfg, PUSHES[name], jnp.float64)
+            ref = centralized.solve_jit(cfg, p64, "11a", 200)
+            assert bool(ref.converged), name
+            U_ref, V_ref = np.asarray(ref.U), np.asarray(ref.V)
+            rel_u = _rel_rows(sol.U[i][None], U_ref[None])[0]
+            rel_v = _rel_rows(sol.V[i][None], V_ref[None])[0]
+            assert rel_u <= TRAJECTORY_RTOL and rel_v <= TRAJECTORY_RTOL, (name, rel_u, rel_v)
+    assert np.all(np.asarray(sol.flags.converged)), names
+    assert not np.any(np.asarray(sol.flags.nonfinite))
+
+
+def test_fused_matches_the_library_solve(cfg, fused_xla):
+    batch = random_pushed_problems(cfg, 12, seed=11)
+    ref = jax.jit(jax.vmap(lambda p: dd.solve(cfg, p)))(batch)
+    got = fused_xla(batch)
+    it_r, it_g = np.asarray(ref.iterations), np.asarray(got.iterations)
+    assert np.max(np.abs(it_r - it_g)) <= ITERATION_SLACK, (it_r, it_g)
+    assert np.mean(it_r == it_g) >= 0.5, (it_r, it_g)
+    for f in ("U", "V", "W"):
+        rel = _rel_rows(getattr(got, f), getattr(ref, f))
+        assert np.max(rel) <= SOLVE_RTOL, (f, rel)
+    # the iterations did something: the first guess is far from the solution
+    s0 = jax.vmap(lambda p: dd.init_state(cfg, p))(batch)
+    U0 = jax.vmap(lambda p, s: dd.assemble(cfg, p, s)[0])(batch, s0)
+    assert np.min(_rel_rows(U0, ref.U)) > 10 * SOLVE_RTOL
+    cost_rel = np.abs(np.asarray(got.cost) / np.asarray(ref.cost) - 1)
+    assert np.max(cost_rel) <= COST_RTOL, cost_rel
+    np.testing.assert_array_equal(np.asarray(got.flags.converged), np.asarray(ref.flags.converged))
+
+
+def test_pallas_kernel_in_interpret_mode_matches(cfg, fused_xla):
+    """The kernel itself (masked loads and stores, one program an instance), on the CPU."""
+    batch = random_pushed_problems(cfg, 2, seed=5)
+    got = jax.jit(lambda b: fused.solve_batch(cfg, b, method="pallas", interpret=True))(batch)
+    ref = fused_xla(batch)
+    assert np.max(np.abs(np.asarray(got.iterations) - np.asarray(ref.iterations))) <= 1
+    for f in ("U", "V", "W"):
+        assert np.max(_rel_rows(getattr(got, f), getattr(ref, f))) <= SOLVE_RTOL, f
+    for f in ("phi", "theta"):  # the multipliers come back through the kernel's stores too
+        assert np.max(_rel_rows(getattr(got.state, f), getattr(ref.state, f))) <= 1e-2, f
+
+
+def test_kernel_lowers_to_triton_without_a_gpu(cfg):
+    """Every operation of the kernel has a Triton lowering (no slice, no reverse cumsum, no
+    reduce_and, power-of-two shapes): what fails here would fail on the GPU."""
+    batch = random_pushed_problems(cfg, 2, seed=5)
+    fn = jax.jit(lambda b: fused.solve_batch(cfg, b, method="pallas", interpret=False))
+    text = fn.trace(batch).lower(lowering_platforms=("cuda",)).as_text()
+    assert "__gpu$xla.gpu.triton" in text
+
+
+def test_inactive_instance_and_warm_start(cfg, fused_xla):
+    batch = random_pushed_problems(cfg, 2, seed=9)
+    got = fused_xla(batch, jnp.asarray([True, False]))
+    its = np.asarray(got.iterations)
+    assert its[0] > 0 and its[1] == 0
+    # vmapped, as the first guess is computed here (unbatched it takes LAPACK's Cholesky)
+    off = jax.jit(jax.vmap(lambda p, a: dd.solve(cfg, p, active=a)))(
+        batch, jnp.asarray([True, False])
+    )
+    np.testing.assert_allclose(np.asarray(got.U[1]), np.asarray(off.U[1]), rtol=1e-5, atol=1e-6)
+    assert not bool(got.flags.converged[1])
+    # warm start from the solution: (nearly) nothing left to do
+    warm = jax.jit(lambda b, s: fused.solve_batch(cfg, b, init=s, method="xla"))(batch, got.state)
+    assert int(warm.iterations[0]) <= its[0]
+
+
+def test_nonfinite_problem_is_flagged_not_propagated(cfg, fused_xla):
+    batch = random_pushed_problems(cfg, 2, seed=9)
+    batch = batch._replace(c0=batch.c0.at[1, 1, 0].set(jnp.nan))
+    sol = fused_xla(batch)
+    assert bool(sol.flags.nonfinite[1]) and not bool(sol.flags.nonfinite[0])
+    assert np.all(np.isfinite(np.asarray(sol.U))) and np.all(np.isfinite(np.asarray(sol.V)))
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("scheme", "dual"), ("line_search", "parallel"), ("bound_step", "project"),
+     ("preconditioner", "none")],
+)  # fmt: skip
+def test_unsupported_settings_name_the_field(cfg, field, value):
+    bad = dataclasses.replace(cfg, **{field: value})
+    with pytest.raises(ConfigError, match=f"dmpc.{field}"):
+        fused.solve_batch(bad, random_pushed_problems(cfg, 1))
+    assert not fused.kernel_supported(bad) and fused.kernel_supported(cfg)
+    with pytest.raises(ConfigError, match="method"):
+        fused.solve_batch(cfg, random_pushed_problems(cfg, 1), method="cuda")

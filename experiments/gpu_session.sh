@@ -70,7 +70,7 @@ for step in "$@"; do
                timeout "$limit" python3 experiments/fused_check.py --batch 4096 \
                --out "$OUT/fused_check_gpu.json"
                timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
-               --kernels fused xla --passes 9,12,15 --batch-sizes 65536 524288 \
+               --kernels fused fused:tf32x3 xla --passes 9,12,15 --batch-sizes 65536 524288 \
                --out "$OUT/bench_solver_gpu_fused.json" ;;
     solver_bytes) # XLA's per-part counts of the DMPC iteration as the GPU compiles it
                timeout "$limit" python3 experiments/solver_bytes.py --batch 65536 \

@@ -250,9 +250,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--kernels",
         nargs="+",
         default=["xla"],
-        choices=["xla", "fused"],
+        choices=["xla", "fused", "fused:tf32x3"],
         help="solver: xla (vmapped dual_decomposition.solve, or --passes) and/or fused "
-        "(jaxdmpc.fused: one Pallas program per solve on a GPU)",
+        "(jaxdmpc.fused: one Pallas program per solve on a GPU; fused:tf32x3 with its "
+        "matrix products in three TF32 passes)",
     )
     b.add_argument(
         "--matmul-precision",

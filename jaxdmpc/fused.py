@@ -77,14 +77,10 @@ def check_config(cfg: DMPCConfig) -> None:
 
 
 # ----------------------------------------------------------------------------- tiles
-class _Tiles(NamedTuple):
-    """One instance's static context inside a program: sizes, masks and constant maps."""
+class _Grid(NamedTuple):
+    """Constant tiles of one padded size P: iota, masks and the jerk -> state maps."""
 
     P: int
-    n_b: int
-    n_s: int
-    n: int
-    dt: float
     r: jnp.ndarray  # (P,) int32 iota
     eye: jnp.ndarray  # (P, P) float
     tri: jnp.ndarray  # (P, P) lower-triangular ones (cumsum), float
@@ -95,22 +91,42 @@ class _Tiles(NamedTuple):
     Pa: jnp.ndarray
 
 
-def _tiles(cfg: DMPCConfig, P: int, dtype) -> _Tiles:
+def _grid(P: int, dt: float, dtype) -> _Grid:
     r = jax.lax.broadcasted_iota(jnp.int32, (P,), 0)
     i = jax.lax.broadcasted_iota(jnp.int32, (P, P), 0)
     j = jax.lax.broadcasted_iota(jnp.int32, (P, P), 1)
     lower = j <= i
     m = (i - j).astype(dtype)  # steps between jerk j and previewed step i + 1, minus one
-    dt = cfg.dt
     # A^m B of the constant-jerk integrator (preview.integrator): acc dt, vel dt^2 (m + 1/2),
     # pos dt^3 (1/6 + m/2 + m^2/2)
     Pa = jnp.where(lower, dt, 0.0).astype(dtype)
     Pv = jnp.where(lower, dt * dt * (m + 0.5), 0.0).astype(dtype)
     Pp = jnp.where(lower, dt**3 * (1.0 / 6.0 + 0.5 * m + 0.5 * m * m), 0.0).astype(dtype)
-    return _Tiles(
-        P, cfg.n_b, cfg.n_s, cfg.n_couple, dt, r,
-        jnp.where(i == j, 1.0, 0.0).astype(dtype), jnp.where(lower, 1.0, 0.0).astype(dtype),
+    return _Grid(
+        P, r, jnp.where(i == j, 1.0, 0.0).astype(dtype), jnp.where(lower, 1.0, 0.0).astype(dtype),
         j == i + 1, j == i - 1, Pp, Pv, Pa,
+    )  # fmt: skip
+
+
+class _Ctx(NamedTuple):
+    """One instance's static context: the balance grid (n_b steps), the slippage grid (n_s),
+    the coupled size, and the matrix-product precision."""
+
+    gb: _Grid
+    gs: _Grid
+    PC: int
+    n_b: int
+    n_s: int
+    n: int
+    dt: float
+    dot: object
+
+
+def _ctx(cfg: DMPCConfig, dtype, dot) -> _Ctx:
+    PB, PS = pad_size(cfg.n_b), pad_size(cfg.n_s)
+    return _Ctx(
+        _grid(PB, cfg.dt, dtype), _grid(PS, cfg.dt, dtype), min(PB, PS),
+        cfg.n_b, cfg.n_s, cfg.n_couple, cfg.dt, dot,
     )  # fmt: skip
 
 
@@ -128,8 +144,8 @@ def _mtv(M, x):
     return jnp.sum(M[:, :, None] * x[:, None, :], axis=0)
 
 
-def _mm(A, B):
-    return jnp.dot(A, B, precision="highest")
+def _mm(ctx: _Ctx, A, B):
+    return jnp.dot(A, B, precision=ctx.dot)
 
 
 def _all(x):
@@ -147,13 +163,26 @@ def _col(x, j):
     return jnp.sum(jnp.where(c == j, x, 0.0), axis=1)
 
 
-def _pick(x, k, r):
-    """x[k] for a traced k, as a masked sum."""
-    return jnp.sum(jnp.where(r == k, x, 0.0))
+def _restrict(x, PC: int):
+    """The first PC entries of x, shape (P,) or (P, 2) (a masked sum: no slice)."""
+    P = x.shape[0]
+    if P == PC:
+        return x
+    sel = jax.lax.broadcasted_iota(jnp.int32, (PC, P), 0) == jax.lax.broadcasted_iota(
+        jnp.int32, (PC, P), 1
+    )
+    if x.ndim == 1:
+        return jnp.sum(jnp.where(sel, x[None, :], 0.0), axis=1)
+    return jnp.sum(jnp.where(sel[:, :, None], x[None, :, :], 0.0), axis=1)
 
 
-def _mask(t: _Tiles, n: int):
-    return t.r < n
+def _mask(g: _Grid, n: int):
+    return g.r < n
+
+
+def _mask2(g: _Grid, n: int):
+    m = g.r < n
+    return m[:, None] & m[None, :]
 
 
 def _norm(*xs):
@@ -166,16 +195,16 @@ class _Prev(NamedTuple):
     acc: jnp.ndarray
 
 
-def _preview(t: _Tiles, x0, jerks) -> _Prev:
-    """preview.preview from x0 = (pos, vel, acc), each () or (2,), over P steps."""
-    k = (t.r + 1).astype(jerks.dtype) * t.dt  # time of step i + 1
+def _preview(ctx: _Ctx, g: _Grid, x0, jerks) -> _Prev:
+    """preview.preview from x0 = (pos, vel, acc), each () or (2,), over g.P steps."""
+    k = (g.r + 1).astype(jerks.dtype) * ctx.dt  # time of step i + 1
     p0, v0, a0 = x0
     if jerks.ndim == 2:  # explicit ranks (the package traces with rank promotion "raise")
         k = k[:, None]
         p0, v0, a0 = p0[None, :], v0[None, :], a0[None, :]
-    pos = p0 + k * v0 + 0.5 * k * k * a0 + _mv(t.Pp, jerks)
-    vel = v0 + k * a0 + _mv(t.Pv, jerks)
-    acc = a0 + _mv(t.Pa, jerks)
+    pos = p0 + k * v0 + 0.5 * k * k * a0 + _mv(g.Pp, jerks)
+    vel = v0 + k * a0 + _mv(g.Pv, jerks)
+    acc = a0 + _mv(g.Pa, jerks)
     return _Prev(pos, vel, acc)
 
 
@@ -191,8 +220,8 @@ class _Problem(NamedTuple):
     Omega_z: tuple
     c0: tuple  # (pos, vel, acc), each (2,)
     z0: tuple  # (pos, vel, acc), each ()
-    zmp: jnp.ndarray  # (P, 2)
-    zref: jnp.ndarray  # (P, 4): pos, vel, acc, 0
+    zmp: jnp.ndarray  # (PB, 2)
+    zref: jnp.ndarray  # (PB, 4): pos, vel, acc, 0
 
 
 def _unpack(scal, zmp, zref) -> _Problem:
@@ -216,10 +245,11 @@ def _unpack(scal, zmp, zref) -> _Problem:
 
 
 # ----------------------------------------------------------------------------- objectives
-def _G_balance(t: _Tiles, q: _Problem, U, T):
-    mb = _mask(t, t.n_b)
-    c = _preview(t, q.c0, U)
-    z = _preview(t, q.z0, T)
+def _G_balance(ctx: _Ctx, q: _Problem, U, T):
+    g = ctx.gb
+    mb = _mask(g, ctx.n_b)
+    c = _preview(ctx, g, q.c0, U)
+    z = _preview(ctx, g, q.z0, T)
     res = (q.g + z.acc)[:, None] * (q.zmp - c.pos) + z.pos[:, None] * c.acc
     hb = jnp.sum(jnp.where(mb[:, None], res * res, 0.0))
     hz = sum(
@@ -229,54 +259,51 @@ def _G_balance(t: _Tiles, q: _Problem, U, T):
     return q.omega_b * hb + q.omega_u * jnp.sum(U * U) + hz
 
 
-def _in_cone(q: _Problem, c_acc, z_acc):
-    s = q.g + z_acc
-    return (s > 0) & (jnp.sum(c_acc * c_acc, axis=-1) < (q.mu * s) ** 2)
-
-
-def _G_slippage(t: _Tiles, q: _Problem, F, V):
-    ms = _mask(t, t.n_s)
-    c = _preview(t, q.c0, F)
-    z = _preview(t, q.z0, V)
-    inside = _in_cone(q, c.acc, z.acc) | ~ms
-    s = jnp.where(inside & ms, q.g + z.acc, 1.0)
+def _G_slippage(ctx: _Ctx, q: _Problem, F, V):
+    g = ctx.gs
+    ms = _mask(g, ctx.n_s)
+    c = _preview(ctx, g, q.c0, F)
+    z = _preview(ctx, g, q.z0, V)
+    s = q.g + z.acc
+    inside = ((s > 0) & (jnp.sum(c.acc * c.acc, axis=-1) < (q.mu * s) ** 2)) | ~ms
+    s = jnp.where(inside & ms, s, 1.0)
     ca = jnp.where((inside & ms)[:, None], c.acc, 0.0)
     ratio = jnp.sum(ca * ca, axis=-1) / (q.mu * q.mu * s * s)
     h = jnp.where(inside, -jnp.log1p(-ratio), jnp.inf)
     return q.omega_s * jnp.sum(jnp.where(ms, h, 0.0)) + q.omega_v * jnp.sum(V * V)
 
 
-def _consensus(t: _Tiles, U, T, F, V, phi, theta, rho):
-    mc = _mask(t, t.n)
-    dU = jnp.where(mc[:, None], F - U, 0.0)
-    dV = jnp.where(mc, T - V, 0.0)
-    return (
-        jnp.sum(phi * dU) + jnp.sum(theta * dV) + 0.5 * rho * (jnp.sum(dU * dU) + jnp.sum(dV * dV))
-    )
+def _consensus(ctx: _Ctx, Uc, Tc, Fc, Vc, phi, theta, rho):
+    """The coupling terms of (12) with the ADMM penalty, on the coupled steps (size PC)."""
+    mc = jax.lax.broadcasted_iota(jnp.int32, (ctx.PC,), 0) < ctx.n
+    dU = jnp.where(mc[:, None], Fc - Uc, 0.0)
+    dV = jnp.where(mc, Tc - Vc, 0.0)
+    quad = jnp.sum(dU * dU) + jnp.sum(dV * dV)
+    return jnp.sum(phi * dU) + jnp.sum(theta * dV) + 0.5 * rho * quad
 
 
 # ----------------------------------------------------------------------------- constraint (2)
-def _from_acc(t: _Tiles, a0, acc, m):
+def _from_acc(ctx: _Ctx, g: _Grid, a0, acc, m):
     """jerks_from_accelerations, zero beyond m."""
-    prev = jnp.sum(jnp.where(t.down, acc[None, :], 0.0), axis=1) + jnp.where(t.r == 0, a0, 0.0)
-    return jnp.where(_mask(t, m), (acc - prev) / t.dt, 0.0)
+    prev = jnp.sum(jnp.where(g.down, acc[None, :], 0.0), axis=1) + jnp.where(g.r == 0, a0, 0.0)
+    return jnp.where(_mask(g, m), (acc - prev) / ctx.dt, 0.0)
 
 
-def _project(t: _Tiles, a0, V, m, lb):
-    acc = jnp.maximum(a0 + t.dt * _mv(t.tri, V), lb)
-    return _from_acc(t, a0, acc, m)
+def _project(ctx: _Ctx, g: _Grid, a0, V, m, lb):
+    acc = jnp.maximum(a0 + ctx.dt * _mv(g.tri, V), lb)
+    return _from_acc(ctx, g, a0, acc, m)
 
 
 # ----------------------------------------------------------------------------- metrics
-def _sym_inverse(t: _Tiles, M, n, jitter=JITTER):
+def _sym_inverse(g: _Grid, M, n, jitter=JITTER):
     """spd_inverse of the n x n block of M (padding zero), by sweeping its n pivots."""
-    m2 = _mask(t, n)[:, None] & _mask(t, n)[None, :]
+    m2 = _mask2(g, n)
     M = 0.5 * (M + M.T)
-    tr = jnp.sum(jnp.where(m2, M * t.eye, 0.0))
-    M = jnp.where(m2, M + jitter * tr / n * t.eye, t.eye)
+    tr = jnp.sum(jnp.where(m2, M * g.eye, 0.0))
+    M = jnp.where(m2, M + jitter * tr / n * g.eye, g.eye)
 
     def sweep(k, A):
-        ek = t.r == k
+        ek = g.r == k
         col = jnp.sum(jnp.where(ek[None, :], A, 0.0), axis=1)
         row = jnp.sum(jnp.where(ek[:, None], A, 0.0), axis=0)
         p = jnp.sum(jnp.where(ek, col, 0.0))
@@ -289,10 +316,9 @@ def _sym_inverse(t: _Tiles, M, n, jitter=JITTER):
     return jnp.where(m2, -jax.lax.fori_loop(0, n, sweep, M), 0.0)
 
 
-def _sym_inverse_guarded(t: _Tiles, M, n):
+def _sym_inverse_guarded(g: _Grid, M, n):
     """spd_inverse_guarded: retried with a larger Tikhonov term while not finite and positive."""
-    mk = _mask(t, n)
-    diag_mask = mk[:, None] & mk[None, :] & (t.eye > 0)
+    diag_mask = _mask2(g, n) & (g.eye > 0)
     mean_diag = jnp.sum(jnp.where(diag_mask, M, 0.0)) / n
 
     def bad(X):
@@ -304,57 +330,58 @@ def _sym_inverse_guarded(t: _Tiles, M, n):
         _, k = c
         k = k + 1
         j = JITTER * GUARD_FACTOR ** k.astype(M.dtype)
-        return _sym_inverse(t, M + j * mean_diag * jnp.where(diag_mask, 1.0, 0.0), n), k
+        return _sym_inverse(g, M + j * mean_diag * jnp.where(diag_mask, 1.0, 0.0), n), k
 
     X, _ = jax.lax.while_loop(
-        lambda c: bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (_sym_inverse(t, M, n), jnp.int32(0))
+        lambda c: bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (_sym_inverse(g, M, n), jnp.int32(0))
     )
     return X
 
 
 class _Metrics(NamedTuple):
-    iA: jnp.ndarray
+    iA: jnp.ndarray  # balance grid
     AiB: tuple
     B: tuple
     iS: jnp.ndarray
-    iP: jnp.ndarray
-    iV: jnp.ndarray
     Ky_b: jnp.ndarray
+    iP: jnp.ndarray  # slippage grid
+    iV: jnp.ndarray
     Ky_s: jnp.ndarray
 
 
-def _height_hessian(t: _Tiles, q: _Problem):
-    m2 = _mask(t, t.n_b)[:, None] & _mask(t, t.n_b)[None, :]
-    maps = [jnp.where(m2, P, 0.0) for P in (t.Pp, t.Pv, t.Pa)]
-    return sum(2 * q.Omega_z[j] ** 2 * _mm(P.T, P) for j, P in enumerate(maps))
+def _height_hessian(ctx: _Ctx, q: _Problem):
+    g = ctx.gb
+    m2 = _mask2(g, ctx.n_b)
+    maps = [jnp.where(m2, P, 0.0) for P in (g.Pp, g.Pv, g.Pa)]
+    return sum(2 * q.Omega_z[j] ** 2 * _mm(ctx, P.T, P) for j, P in enumerate(maps))
 
 
-def _accel_coords(t: _Tiles, K, n):
-    m2 = _mask(t, n)[:, None] & _mask(t, n)[None, :]
-    return jnp.where(m2, (t.dt * t.dt) * _mm(_mm(t.tri, K), t.tri.T), 0.0)
+def _accel_coords(ctx: _Ctx, g: _Grid, K, n):
+    return jnp.where(_mask2(g, n), (ctx.dt * ctx.dt) * _mm(ctx, _mm(ctx, g.tri, K), g.tri.T), 0.0)
 
 
-def _metrics(t: _Tiles, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
+def _metrics(ctx: _Ctx, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
     """preconditioning.build (scheme "admm") at the iterate (U, T, F, V)."""
-    mb, ms, mc = _mask(t, t.n_b), _mask(t, t.n_s), _mask(t, t.n)
-    mb2, ms2 = mb[:, None] & mb[None, :], ms[:, None] & ms[None, :]
-    Ib = jnp.where(mb2, t.eye, 0.0)
-    Is = jnp.where(ms2, t.eye, 0.0)
-    Ic = jnp.where(mc[:, None] & mc[None, :], t.eye, 0.0)
-    c = _preview(t, q.c0, U)
-    z = _preview(t, q.z0, T)
-    Pp, Pa = jnp.where(mb2, t.Pp, 0.0), jnp.where(mb2, t.Pa, 0.0)
+    gb, gs = ctx.gb, ctx.gs
+    mb2, ms2 = _mask2(gb, ctx.n_b), _mask2(gs, ctx.n_s)
+    ms = _mask(gs, ctx.n_s)
+    Ic_b = jnp.where(_mask2(gb, ctx.n), gb.eye, 0.0)
+    Ic_s = jnp.where(_mask2(gs, ctx.n), gs.eye, 0.0)
+    c = _preview(ctx, gb, q.c0, U)
+    z = _preview(ctx, gb, q.z0, T)
+    Pp, Pa = jnp.where(mb2, gb.Pp, 0.0), jnp.where(mb2, gb.Pa, 0.0)
     J = -(q.g + z.acc)[:, None] * Pp + z.pos[:, None] * Pa
-    A = 2 * q.omega_b * _mm(J.T, J) + 2 * q.omega_u * Ib + rho * Ic
-    C = Hz + rho * Ic
+    A = 2 * q.omega_b * _mm(ctx, J.T, J) + 2 * q.omega_u * jnp.where(mb2, gb.eye, 0.0)
+    A = A + rho * Ic_b
+    C = Hz + rho * Ic_b
     Bs = []
     for ax in range(2):
         K = (_col(q.zmp, ax) - _col(c.pos, ax))[:, None] * Pa + _col(c.acc, ax)[:, None] * Pp
-        C = C + 2 * q.omega_b * _mm(K.T, K)
-        Bs.append(2 * q.omega_b * _mm(J.T, K))
+        C = C + 2 * q.omega_b * _mm(ctx, K.T, K)
+        Bs.append(2 * q.omega_b * _mm(ctx, J.T, K))
     # slippage curvatures (preconditioning.slippage_curvature) on the n_s steps
-    cs = _preview(t, q.c0, F)
-    zs = _preview(t, q.z0, V)
+    cs = _preview(ctx, gs, q.c0, F)
+    zs = _preview(ctx, gs, q.z0, V)
     s = jnp.where(ms, q.g + zs.acc, 1.0)
     ca = jnp.where(ms[:, None], cs.acc, 0.0)
     ratio = jnp.clip(jnp.sum(ca * ca, axis=-1) / (q.mu * q.mu * s * s), 0.0, 0.99)
@@ -362,29 +389,30 @@ def _metrics(t: _Tiles, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
     k_c = 2.0 / (q.mu * q.mu * s * s * one_m) + 4.0 * ratio / (q.mu * q.mu * s * s * one_m**2)
     qq = ratio * s * s
     k_z = 6.0 * qq / (s**4 * one_m) + 4.0 * qq * qq / (s**6 * one_m**2)
-    Pas = jnp.where(ms2, t.Pa, 0.0)
-    M_P = _mm(Pas.T, jnp.where(ms, q.omega_s * k_c, 0.0)[:, None] * Pas) + rho * Ic
-    M_V = _mm(Pas.T, jnp.where(ms, q.omega_s * k_z, 0.0)[:, None] * Pas) + 2 * q.omega_v * Is
-    M_V = M_V + rho * Ic
-    iA = _sym_inverse(t, A, t.n_b)
-    AiB = tuple(_mm(iA, Bs[ax]) for ax in range(2))
-    S = C - sum(_mm(Bs[ax].T, AiB[ax]) for ax in range(2))
-    iS = _sym_inverse_guarded(t, S, t.n_b)
-    iP, iV = _sym_inverse(t, M_P, t.n_s), _sym_inverse(t, M_V, t.n_s)
+    Pas = jnp.where(ms2, gs.Pa, 0.0)
+    M_P = _mm(ctx, Pas.T, jnp.where(ms, q.omega_s * k_c, 0.0)[:, None] * Pas) + rho * Ic_s
+    M_V = _mm(ctx, Pas.T, jnp.where(ms, q.omega_s * k_z, 0.0)[:, None] * Pas)
+    M_V = M_V + 2 * q.omega_v * jnp.where(ms2, gs.eye, 0.0) + rho * Ic_s
+    iA = _sym_inverse(gb, A, ctx.n_b)
+    AiB = tuple(_mm(ctx, iA, Bs[ax]) for ax in range(2))
+    S = C - sum(_mm(ctx, Bs[ax].T, AiB[ax]) for ax in range(2))
+    iS = _sym_inverse_guarded(gb, S, ctx.n_b)
+    iP, iV = _sym_inverse(gs, M_P, ctx.n_s), _sym_inverse(gs, M_V, ctx.n_s)
     return _Metrics(
-        iA, AiB, tuple(Bs), iS, iP, iV, _accel_coords(t, iS, t.n_b), _accel_coords(t, iV, t.n_s)
-    )
+        iA, AiB, tuple(Bs), iS, _accel_coords(ctx, gb, iS, ctx.n_b),
+        iP, iV, _accel_coords(ctx, gs, iV, ctx.n_s),
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- directions
-def _sweep_active(t: _Tiles, K, b, active):
-    diag = jnp.sum(K * t.eye, axis=1)
+def _sweep_active(g: _Grid, K, b, active):
+    diag = jnp.sum(K * g.eye, axis=1)
     floor = pc.PIVOT_FLOOR * jnp.max(diag)
 
     def body(c):
         K, b, left, swept = c
         k = jnp.argmax(jnp.where(left, 1.0, 0.0))
-        ek = t.r == k
+        ek = g.r == k
         col = jnp.sum(jnp.where(ek[None, :], K, 0.0), axis=1)
         row = jnp.sum(jnp.where(ek[:, None], K, 0.0), axis=0)
         p = jnp.sum(jnp.where(ek, col, 0.0))
@@ -406,19 +434,19 @@ def _sweep_active(t: _Tiles, K, b, active):
     return b, swept
 
 
-def _two_metric(t: _Tiles, Ky, m, a0, v, gv, dh, dv, lb, couple=None):
-    """preconditioning.two_metric over the first m steps."""
-    y = a0 + t.dt * _mv(t.tri, v)
-    gy = (gv - jnp.sum(jnp.where(t.up, gv[None, :], 0.0), axis=1)) / t.dt
-    active = (y <= lb + pc.EPS_ACTIVE) & (gy > 0) & _mask(t, m)
-    diagK = jnp.sum(Ky * t.eye, axis=1)
+def _two_metric(ctx: _Ctx, g: _Grid, Ky, m, a0, v, gv, dh, dv, lb, couple=None):
+    """preconditioning.two_metric over the first m steps of grid g."""
+    y = a0 + ctx.dt * _mv(g.tri, v)
+    gy = (gv - jnp.sum(jnp.where(g.up, gv[None, :], 0.0), axis=1)) / ctx.dt
+    active = (y <= lb + pc.EPS_ACTIVE) & (gy > 0) & _mask(g, m)
+    diagK = jnp.sum(Ky * g.eye, axis=1)
 
     def correct(c):
         dh, dv, entered = c
-        b, swept = _sweep_active(t, Ky, t.dt * _mv(t.tri, dv), active)
+        b, swept = _sweep_active(g, Ky, ctx.dt * _mv(g.tri, dv), active)
         dy = jnp.where(swept, jnp.maximum(-diagK * gy, lb - y), b)
-        dy = jnp.where(_mask(t, m), dy, 0.0)
-        dv = _from_acc(t, 0.0, dy, m)
+        dy = jnp.where(_mask(g, m), dy, 0.0)
+        dv = _from_acc(ctx, g, 0.0, dy, m)
         if couple is not None:
             dh = couple(dh, jnp.where(swept, b, 0.0))
         return dh, dv, ~entered  # False: one pass (a traced value, for Triton's yield)
@@ -427,23 +455,24 @@ def _two_metric(t: _Tiles, Ky, m, a0, v, gv, dh, dv, lb, couple=None):
     return dh, dv
 
 
-def _balance_direction(t: _Tiles, mt: _Metrics, q, T, gU, gT, lb):
-    a = _mv(mt.iA, gU)  # (P, 2)
+def _balance_direction(ctx: _Ctx, mt: _Metrics, q, T, gU, gT, lb):
+    g = ctx.gb
+    a = _mv(mt.iA, gU)  # (PB, 2)
     rhs = gT - sum(_mtv(mt.B[ax], _col(a, ax)) for ax in range(2))
     dT = _mv(mt.iS, rhs)
     dU = a - jnp.stack([_mv(mt.AiB[ax], dT) for ax in range(2)], axis=-1)
     dU, dT = -dU, -dT
 
     def couple(dU, zI):
-        dTh = _mv(mt.iS, t.dt * _mtv(t.tri, zI))
+        dTh = _mv(mt.iS, ctx.dt * _mtv(g.tri, zI))
         return dU + jnp.stack([_mv(mt.AiB[ax], dTh) for ax in range(2)], axis=-1)
 
-    return _two_metric(t, mt.Ky_b, t.n_b, q.z0[2], T, gT, dU, dT, lb, couple)
+    return _two_metric(ctx, g, mt.Ky_b, ctx.n_b, q.z0[2], T, gT, dU, dT, lb, couple)
 
 
-def _slippage_direction(t: _Tiles, mt: _Metrics, q, V, gP, gV, lb):
+def _slippage_direction(ctx: _Ctx, mt: _Metrics, q, V, gP, gV, lb):
     dP, dV = -_mv(mt.iP, gP), -_mv(mt.iV, gV)
-    return _two_metric(t, mt.Ky_s, t.n_s, q.z0[2], V, gV, dP, dV, lb)
+    return _two_metric(ctx, ctx.gs, mt.Ky_s, ctx.n_s, q.z0[2], V, gV, dP, dV, lb)
 
 
 # ----------------------------------------------------------------------------- one step
@@ -493,42 +522,49 @@ def _step(cfg, fun, h, v, direction, project, cap=None) -> _Step:
 
 
 class _State(NamedTuple):
-    U: jnp.ndarray  # (P, 2)
-    T: jnp.ndarray  # (P,)
-    F: jnp.ndarray  # (P, 2)
-    V: jnp.ndarray  # (P,)
-    phi: jnp.ndarray  # (P, 2)
-    theta: jnp.ndarray  # (P,)
+    U: jnp.ndarray  # (PB, 2)
+    T: jnp.ndarray  # (PB,)
+    F: jnp.ndarray  # (PS, 2)
+    V: jnp.ndarray  # (PS,)
+    phi: jnp.ndarray  # (PC, 2)
+    theta: jnp.ndarray  # (PC,)
     rho: jnp.ndarray  # ()
 
 
-def _iterate(cfg: DMPCConfig, t: _Tiles, q: _Problem, mt: _Metrics, s: _State):
+def _iterate(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, mt: _Metrics, s: _State):
     """dual_decomposition._iterate, scheme "admm"."""
-    mc = _mask(t, t.n)
+    gb, gs, PC = ctx.gb, ctx.gs, ctx.PC
+    mc = jax.lax.broadcasted_iota(jnp.int32, (PC,), 0) < ctx.n
     lb = -q.g + cfg.accel_margin
     a0 = q.z0[2]
-    proj_b = lambda V: _project(t, a0, V, t.n_b, lb)  # noqa: E731
-    proj_s = lambda V: _project(t, a0, V, t.n_s, lb)  # noqa: E731
+    proj_b = lambda V: _project(ctx, gb, a0, V, ctx.n_b, lb)  # noqa: E731
+    proj_s = lambda V: _project(ctx, gs, a0, V, ctx.n_s, lb)  # noqa: E731
+    Fc0, Vc0 = _restrict(s.F, PC), _restrict(s.V, PC)
 
     def fb(U, T):
-        return _G_balance(t, q, U, T) + _consensus(t, U, T, s.F, s.V, s.phi, s.theta, s.rho)
+        cons = _consensus(ctx, _restrict(U, PC), _restrict(T, PC), Fc0, Vc0, s.phi, s.theta, s.rho)
+        return _G_balance(ctx, q, U, T) + cons
 
-    dir_b = lambda gU, gT: _balance_direction(t, mt, q, s.T, gU, gT, lb)  # noqa: E731
+    dir_b = lambda gU, gT: _balance_direction(ctx, mt, q, s.T, gU, gT, lb)  # noqa: E731
     sb = _step(cfg, fb, s.U, s.T, dir_b, proj_b)
     U, T = sb.h, sb.v
-    a = cfg.admm_relaxation
-    U_c = jnp.where(mc[:, None], a * U + (1 - a) * s.F, U)
-    T_c = jnp.where(mc, a * T + (1 - a) * s.V, T)
+    Uc, Tc = _restrict(U, PC), _restrict(T, PC)
+    a = cfg.admm_relaxation  # over-relaxed copies, as the slippage block sees them
+    Uc_r = a * Uc + (1 - a) * Fc0
+    Tc_r = a * Tc + (1 - a) * Vc0
 
     def fs(F, V):
-        return _G_slippage(t, q, F, V) + _consensus(t, U_c, T_c, F, V, s.phi, s.theta, s.rho)
+        cons = _consensus(
+            ctx, Uc_r, Tc_r, _restrict(F, PC), _restrict(V, PC), s.phi, s.theta, s.rho
+        )
+        return _G_slippage(ctx, q, F, V) + cons
 
-    c_now = _mv(t.Pa, s.F) + q.c0[2][None, :]
-    z_now = _mv(t.Pa, s.V) + q.z0[2]
-    ms = _mask(t, t.n_s)
+    c_now = _mv(gs.Pa, s.F) + q.c0[2][None, :]
+    z_now = _mv(gs.Pa, s.V) + q.z0[2]
+    ms = _mask(gs, ctx.n_s)
 
-    def cap(dP, dV):
-        dc, dz = _mv(t.Pa, dP), _mv(t.Pa, dV)
+    def cap(dP, dV):  # objectives.cone_step_limit along the scaled direction
+        dc, dz = _mv(gs.Pa, dP), _mv(gs.Pa, dV)
         s_ = q.g + z_now
         m2 = q.mu * q.mu
         A = jnp.sum(dc * dc, -1) - m2 * dz * dz
@@ -540,39 +576,38 @@ def _iterate(cfg: DMPCConfig, t: _Tiles, q: _Problem, mt: _Metrics, s: _State):
         alpha = jnp.where(ok, -C / jnp.where(ok, den, 1.0), jnp.inf)
         return dd.CONE_STEP_FRACTION * jnp.min(alpha)
 
-    dir_s = lambda gP, gV: _slippage_direction(t, mt, q, s.V, gP, gV, lb)  # noqa: E731
+    dir_s = lambda gP, gV: _slippage_direction(ctx, mt, q, s.V, gP, gV, lb)  # noqa: E731
     ss = _step(cfg, fs, s.F, s.V, dir_s, proj_s, cap)
     F, V = ss.h, ss.v
-    phi = s.phi + s.rho * jnp.where(mc[:, None], F - U_c, 0.0)
-    theta = s.theta + s.rho * jnp.where(mc, T_c - V, 0.0)
+    Fc, Vc = _restrict(F, PC), _restrict(V, PC)
+    phi = s.phi + s.rho * jnp.where(mc[:, None], Fc - Uc_r, 0.0)
+    theta = s.theta + s.rho * jnp.where(mc, Tc_r - Vc, 0.0)
     rho = s.rho
+    dFU = jnp.where(mc[:, None], Fc - Uc, 0.0)
+    dTV = jnp.where(mc, Tc - Vc, 0.0)
     if cfg.admm_adaptive:
-        r_pri = _norm(jnp.where(mc[:, None], F - U, 0.0), jnp.where(mc, T - V, 0.0))
-        r_dual = s.rho * _norm(jnp.where(mc[:, None], F - s.F, 0.0), jnp.where(mc, V - s.V, 0.0))
+        r_pri = _norm(dFU, dTV)
+        r_dual = s.rho * _norm(jnp.where(mc[:, None], Fc - Fc0, 0.0), jnp.where(mc, Vc - Vc0, 0.0))
         rho = jnp.where(
             r_pri > dd.ADMM_BALANCE * r_dual,
             rho * dd.ADMM_FACTOR,
             jnp.where(r_dual > dd.ADMM_BALANCE * r_pri, rho / dd.ADMM_FACTOR, rho),
         )
     new = _State(U, T, F, V, phi, theta, rho)
-    ru = _norm(jnp.where(mc[:, None], F - U, 0.0)) / jnp.maximum(
-        _norm(jnp.where(mc[:, None], U, 0.0)), dd.CONSENSUS_FLOOR
-    )
-    rv = _norm(jnp.where(mc, T - V, 0.0)) / jnp.maximum(
-        _norm(jnp.where(mc, T, 0.0)), dd.CONSENSUS_FLOOR
-    )
+    ru = _norm(dFU) / jnp.maximum(_norm(jnp.where(mc[:, None], Uc, 0.0)), dd.CONSENSUS_FLOOR)
+    rv = _norm(dTV) / jnp.maximum(_norm(jnp.where(mc, Tc, 0.0)), dd.CONSENSUS_FLOOR)
     return new, (ru, rv, sb.stat, ss.stat), sb.failed | ss.failed, (sb.flat, ss.flat)
 
 
-def _solve_tiles(cfg: DMPCConfig, t: _Tiles, q: _Problem, s0: _State, skip):
+def _solve_tiles(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, s0: _State, skip):
     """dual_decomposition.solve's loop on one instance's tiles: (state, done, k, failed)."""
-    Hz = _height_hessian(t, q)
+    Hz = _height_hessian(ctx, q)
     period = cfg.metric_period
     n_blocks = -(-cfg.max_iter // period)
 
     def body(mt, c):
         s, done, k, failed, it = c
-        new, (ru, rv, stat_b, stat_s), ls_fail, (flat_b, flat_s) = _iterate(cfg, t, q, mt, s)
+        new, (ru, rv, stat_b, stat_s), ls_fail, (flat_b, flat_s) = _iterate(cfg, ctx, q, mt, s)
         frozen = done | (it >= cfg.max_iter)
         change = _norm(new.U - s.U, new.T - s.T, new.F - s.F, new.V - s.V) / jnp.maximum(
             _norm(new.U, new.T, new.F, new.V), dd.CONSENSUS_FLOOR
@@ -592,7 +627,7 @@ def _solve_tiles(cfg: DMPCConfig, t: _Tiles, q: _Problem, s0: _State, skip):
     def block(c):
         inner, b = c
         s = inner[0]
-        mt = _metrics(t, q, Hz, s.U, s.T, s.F, s.V, s.rho)
+        mt = _metrics(ctx, q, Hz, s.U, s.T, s.F, s.V, s.rho)
         inner = jax.lax.fori_loop(0, period, lambda _, x: body(mt, x), inner)
         return inner, b + 1
 
@@ -619,30 +654,26 @@ def _inputs(cfg: DMPCConfig, batch: PreviewProblem, s0: dd.DMPCState):
     )  # fmt: skip
 
 
-def _widths(cfg: DMPCConfig):
-    """(rows, columns, block columns) of zmp, zref, U, T, F, V, phi, theta (after scal)."""
+def _layout(cfg: DMPCConfig):
+    """(rows, columns, padded rows, padded columns) of zmp, zref, U, T, F, V, phi, theta."""
     N, nb, ns, n = cfg.n_preview, cfg.n_b, cfg.n_s, cfg.n_couple
+    PB, PS = pad_size(nb), pad_size(ns)
+    PC = min(PB, PS)
     return [
-        (N, 2, 2),
-        (N, 3, 4),
-        (nb, 2, 2),
-        (nb, 0, 0),
-        (ns, 2, 2),
-        (ns, 0, 0),
-        (n, 2, 2),
-        (n, 0, 0),
-    ]
+        (min(N, PB), 2, PB, 2), (min(N, PB), 3, PB, 4), (nb, 2, PB, 2), (nb, 0, PB, 0),
+        (ns, 2, PS, 2), (ns, 0, PS, 0), (n, 2, PC, 2), (n, 0, PC, 0),
+    ]  # fmt: skip
 
 
-def _instance(cfg: DMPCConfig, P: int, scal, zmp, zref, U, T, F, V, phi, theta, skip):
+def _instance(cfg: DMPCConfig, dot, scal, zmp, zref, U, T, F, V, phi, theta, skip):
     """The whole solve of one instance on padded tiles; returns the padded state and info."""
     dtype = scal.dtype
-    t = _tiles(cfg, P, dtype)
+    ctx = _ctx(cfg, dtype, dot)
     q = _unpack(scal, zmp, zref)
     idx = jax.lax.broadcasted_iota(jnp.int32, scal.shape, 0)
     rho = jnp.sum(jnp.where(idx == _RHO, scal, 0.0))
     s0 = _State(U, T, F, V, phi, theta, rho)
-    s, done, k, failed = _solve_tiles(cfg, t, q, s0, skip)
+    s, done, k, failed = _solve_tiles(cfg, ctx, q, s0, skip)
     info = (
         jnp.where(idx == 0, k.astype(dtype), jnp.where(idx == 1, done.astype(dtype), 0.0))
         + jnp.where(idx == 2, failed.astype(dtype), 0.0)
@@ -651,43 +682,48 @@ def _instance(cfg: DMPCConfig, P: int, scal, zmp, zref, U, T, F, V, phi, theta, 
     return (s.U, s.T, s.F, s.V, s.phi, s.theta), info
 
 
-def _pad_to(x, P, cols):
-    pad = [(0, P - x.shape[1])] + ([(0, cols - x.shape[2])] if x.ndim == 3 else [])
+def _pad_to(x, rows, P, bcols):
+    x = x[:, :rows]
+    pad = [(0, P - rows)] + ([(0, bcols - x.shape[2])] if x.ndim == 3 else [])
     return jnp.pad(x, [(0, 0)] + pad)
 
 
-def _run_xla(cfg: DMPCConfig, P: int, ins, skip):
+def _run_xla(cfg: DMPCConfig, dot, ins, skip):
     scal, rest = ins[0], ins[1:]
-    padded = [_pad_to(x, P, w[2]) for x, w in zip(rest, _widths(cfg), strict=True)]
-    outs, info = jax.vmap(functools.partial(_instance, cfg, P))(scal, *padded, skip)
-    return outs, info
+    padded = [
+        _pad_to(x, rows, P, bc) for x, (rows, _, P, bc) in zip(rest, _layout(cfg), strict=True)
+    ]
+    outs, info = jax.vmap(functools.partial(_instance, cfg, dot))(scal, *padded, skip)
+    lay = _layout(cfg)[2:]
+    return tuple(o[:, :rows] for o, (rows, *_) in zip(outs, lay, strict=True)), info
 
 
-def _run_pallas(cfg: DMPCConfig, P: int, ins, skip, interpret: bool):
+def _run_pallas(cfg: DMPCConfig, dot, ins, skip, interpret: bool):
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
     B = ins[0].shape[0]
     dtype = ins[0].dtype
-    widths = _widths(cfg)
+    lay = _layout(cfg)
     scal = jnp.concatenate(
         [ins[0][:, : N_SCALARS - 1], skip.astype(dtype)[:, None]], axis=1
     )  # the last slot carries skip
     arrays = (scal,) + tuple(ins[1:])
 
-    def spec(cols):
-        if cols:
-            return pl.BlockSpec((1, P, cols), lambda i: (i, 0, 0))
+    def spec(P, bcols):
+        if bcols:
+            return pl.BlockSpec((1, P, bcols), lambda i: (i, 0, 0))
         return pl.BlockSpec((1, P), lambda i: (i, 0))
 
-    in_specs = [pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0))] + [spec(w[2]) for w in widths]
-    out_w = widths[2:]
-    out_specs = [spec(w[2]) for w in out_w] + [pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0))]
+    in_specs = [pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0))] + [spec(P, bc) for *_, P, bc in lay]
+    out_lay = lay[2:]
+    out_specs = [spec(P, bc) for *_, P, bc in out_lay]
+    out_specs.append(pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0)))
     out_shape = [
-        jax.ShapeDtypeStruct((B, rows) + ((c,) if c else ()), dtype) for rows, c, _ in out_w
+        jax.ShapeDtypeStruct((B, rows) + ((c,) if c else ()), dtype) for rows, c, _, _ in out_lay
     ] + [jax.ShapeDtypeStruct((B, N_SCALARS), dtype)]
 
-    def masks(rows, cols, bcols):
+    def masks(rows, cols, P, bcols):
         r = jax.lax.broadcasted_iota(jnp.int32, (1, P) + ((bcols,) if bcols else ()), 1)
         m = r < rows
         if bcols:
@@ -702,10 +738,10 @@ def _run_pallas(cfg: DMPCConfig, P: int, ins, skip, interpret: bool):
         skip_i = jnp.sum(jnp.where(ix == N_SCALARS - 1, sc, 0.0)) > 0
         tiles = [
             plt.load(ref, mask=masks(*w), other=0.0)[0]
-            for ref, w in zip(in_refs[1:], widths, strict=True)
+            for ref, w in zip(in_refs[1:], lay, strict=True)
         ]
-        outs, info = _instance(cfg, P, sc, *tiles, skip_i)
-        for ref, val, w in zip(out_refs[:-1], outs, out_w, strict=True):
+        outs, info = _instance(cfg, dot, sc, *tiles, skip_i)
+        for ref, val, w in zip(out_refs[:-1], outs, out_lay, strict=True):
             plt.store(ref, val[None], mask=masks(*w))
         out_refs[-1][0] = info
 
@@ -721,6 +757,15 @@ def _run_pallas(cfg: DMPCConfig, P: int, ins, skip, interpret: bool):
     return res[:-1], res[-1]
 
 
+# The kernel's matrix products (metric refreshes): true float32 ("highest", Triton's IEEE
+# inputs, on the CUDA cores), or three TF32 passes on the tensor cores (about float32's
+# accuracy; Triton's "tf32x3").
+DOT_PRECISIONS = {
+    "highest": "highest",
+    "tf32x3": jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3,
+}
+
+
 @true_float32
 def solve_batch(
     cfg: DMPCConfig,
@@ -730,6 +775,7 @@ def solve_batch(
     *,
     method: str = "auto",
     interpret: bool | None = None,
+    dot: str = "highest",
 ) -> dd.DMPCSolution:
     """dual_decomposition.solve of a stacked batch, its iterations in the fused kernel.
 
@@ -741,6 +787,8 @@ def solve_batch(
       method: ``"pallas"`` (the kernel), ``"xla"`` (the same per-instance code vmapped by
         XLA, no kernel) or ``"auto"`` (pallas on a GPU, xla elsewhere).
       interpret: run the Pallas kernel in interpret mode (default: off a GPU only).
+      dot: the precision of the kernel's matrix products, a key of ``DOT_PRECISIONS``
+        ("tf32x3" lowers for a GPU only).
 
     Returns:
       a stacked :class:`DMPCSolution` with ``log`` None.
@@ -748,32 +796,23 @@ def solve_batch(
     check_config(cfg)
     if method not in ("auto", "pallas", "xla"):
         raise ConfigError("method", method, "'auto', 'pallas' or 'xla'")
+    if dot not in DOT_PRECISIONS:
+        raise ConfigError("dot", dot, f"one of {sorted(DOT_PRECISIONS)}")
     on_gpu = jax.default_backend() == "gpu"
     if method == "auto":
         method = "pallas" if on_gpu else "xla"
     if interpret is None:
         interpret = not on_gpu
-    P = pad_size(cfg.n_preview)
     s0 = jax.vmap(lambda p: dd.init_state(cfg, p))(batch) if init is None else init
     B = batch.c0.shape[0]
     skip = jnp.zeros((B,), bool) if active is None else ~jnp.asarray(active, bool)
     ins = _inputs(cfg, batch, s0)
+    prec = DOT_PRECISIONS[dot]
     if method == "xla":
-        outs, info = _run_xla(cfg, P, ins, skip)
+        outs, info = _run_xla(cfg, prec, ins, skip)
     else:
-        outs, info = _run_pallas(cfg, P, ins, skip, interpret)
-    nb, ns, n = cfg.n_b, cfg.n_s, cfg.n_couple
-    U, T, F, V, phi, theta = outs
-    if method == "xla":
-        U, T, F, V, phi, theta = (
-            U[:, :nb],
-            T[:, :nb],
-            F[:, :ns],
-            V[:, :ns],
-            phi[:, :n],
-            theta[:, :n],
-        )
-    s = dd.DMPCState(U, T, F, V, phi, theta, info[:, 3])
+        outs, info = _run_pallas(cfg, prec, ins, skip, interpret)
+    s = dd.DMPCState(*outs, info[:, 3])
     k = info[:, 0].astype(jnp.int32)
     done, failed = info[:, 1] > 0, info[:, 2] > 0
     return jax.vmap(lambda p, a, b, d, kk, f, sk: dd.finish(cfg, p, a, b, d, kk, f, sk, None))(

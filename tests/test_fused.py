@@ -109,9 +109,17 @@ def test_kernel_lowers_to_triton_without_a_gpu(cfg):
     """Every operation of the kernel has a Triton lowering (no slice, no reverse cumsum, no
     reduce_and, power-of-two shapes): what fails here would fail on the GPU."""
     batch = random_pushed_problems(cfg, 2, seed=5)
-    fn = jax.jit(lambda b: fused.solve_batch(cfg, b, method="pallas", interpret=False))
-    text = fn.trace(batch).lower(lowering_platforms=("cuda",)).as_text()
-    assert "__gpu$xla.gpu.triton" in text
+    for dot in fused.DOT_PRECISIONS:
+        fn = jax.jit(
+            lambda b, d=dot: fused.solve_batch(cfg, b, method="pallas", interpret=False, dot=d)
+        )
+        try:
+            text = fn.trace(batch).lower(lowering_platforms=("cuda",)).as_text()
+        except RuntimeError as e:  # jax >= 0.11 lowers for a GPU only with one, or a mesh
+            if "No supported GPU devices" in str(e):
+                pytest.skip(f"jax {jax.__version__} needs a GPU to lower for one")
+            raise
+        assert "__gpu$xla.gpu.triton" in text, dot
 
 
 def test_inactive_instance_and_warm_start(cfg, fused_xla):

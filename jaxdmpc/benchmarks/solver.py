@@ -174,12 +174,14 @@ def _solve_u_it(c, p):
     return sol.U, sol.iterations, jnp.sum(evals), jnp.max(evals)
 
 
-def _fused_u_it(c, batch):
-    sol = fused.solve_batch(c, batch)
+def _fused_u_it(c, batch, dot="highest"):
+    sol = fused.solve_batch(c, batch, dot=dot)
     return sol.U, sol.iterations
 
 
-def fused_throughput(cfg: DMPCConfig, batch_sizes, repeats: int, ceil: dict, rows, on_row=None):
+def fused_throughput(
+    cfg: DMPCConfig, batch_sizes, repeats: int, ceil: dict, rows, on_row=None, dot="highest"
+):
     """Rows of :func:`throughput` for :func:`jaxdmpc.fused.solve_batch` (its Pallas kernel on
     a GPU, the same per-instance code vmapped by XLA elsewhere: ``kernel`` says which).
 
@@ -187,13 +189,14 @@ def fused_throughput(cfg: DMPCConfig, batch_sizes, repeats: int, ceil: dict, row
     solve are the mean of ``metric_period * ceil(k / metric_period)``. XLA's count covers
     the first guess and the end of the solve, with the kernel as a custom call (its own
     traffic, about 2.5 KB of inputs and outputs per solve, is not in it); the fractions of
-    the ceilings are those of that count, so read the solves per second.
+    the ceilings are those of that count, so read the solves per second. ``dot``: the
+    kernel's matrix-product precision (:data:`jaxdmpc.fused.DOT_PRECISIONS`).
     """
     on_gpu = jax.default_backend() == "gpu"
     period = cfg.metric_period
     for b in batch_sizes:
         batch = random_pushed_problems(cfg, b, seed=b)
-        f = jax.jit(functools.partial(_fused_u_it, cfg)).lower(batch).compile()
+        f = jax.jit(functools.partial(_fused_u_it, cfg, dot=dot)).lower(batch).compile()
         cost = roofline.xla_cost(f)
         _, it = (np.asarray(x) for x in f(batch))
         t = _median_time(f, batch, repeats=max(3, repeats // 4))
@@ -201,7 +204,7 @@ def fused_throughput(cfg: DMPCConfig, batch_sizes, repeats: int, ceil: dict, row
         fl, by = cost["flops"] / b, cost["bytes"] / b
         rows.append(
             {
-                "method": "fused",
+                "method": "fused" if dot == "highest" else f"fused:{dot}",
                 "kernel": "pallas (Triton)" if on_gpu else "xla (the kernel's code, vmapped)",
                 "line_search": cfg.line_search,
                 "metric_period": period,
@@ -248,18 +251,24 @@ def throughput(
     config's) are the ``dmpc.metric_period`` values to compare; every pass end must be a
     multiple of each (:func:`jaxdmpc.many.pass_bounds` says which is not). ``kernels``:
     ``"xla"`` (those solves) and/or ``"fused"`` (:func:`fused_throughput`, once per metric
-    period, with the sequential line search)."""
+    period, with the sequential line search; ``"fused:tf32x3"`` with that product precision)."""
+    allowed = ["xla"] + [
+        "fused" + ("" if d == "highest" else f":{d}") for d in fused.DOT_PRECISIONS
+    ]
     for k in kernels:
-        if k not in ("xla", "fused"):
-            raise ConfigError("kernels", k, "'xla' or 'fused'")
+        if k not in allowed:
+            raise ConfigError("kernels", k, f"one of {allowed}")
     periods = tuple(metric_periods or (cfg.metric_period,))
     for mp, passes in itertools.product(periods, pass_sets):
         pass_bounds(dataclasses.replace(cfg, metric_period=mp), passes)  # before any compile
     rows = []
-    if "fused" in kernels:
+    for kern in kernels:
+        if not kern.startswith("fused"):
+            continue
+        dot = kern.partition(":")[2] or "highest"
         for mp in periods:
             c = dataclasses.replace(cfg, metric_period=mp, line_search="sequential")
-            fused_throughput(c, batch_sizes, repeats, ceil, rows, on_row)
+            fused_throughput(c, batch_sizes, repeats, ceil, rows, on_row, dot)
     if "xla" not in kernels:
         return rows
     combos = itertools.product(periods, methods, line_searches, pass_sets)

@@ -820,6 +820,61 @@ def solve_batch(
     )
 
 
+def solve(
+    cfg: DMPCConfig,
+    p: PreviewProblem,
+    init: dd.DMPCState | None = None,
+    active=None,
+    *,
+    method: str = "auto",
+    interpret: bool | None = None,
+    dot: str = "highest",
+) -> dd.DMPCSolution:
+    """One instance: the drop-in for :func:`jaxdmpc.dual_decomposition.solve` (``log`` None).
+
+    ``jax.vmap`` of it is :func:`solve_batch` of the batch (a custom vmap rule): one
+    program per instance on a grid of the batch's size. (Pallas' own batching rule would
+    put a vmapped batch on the kernel's second grid axis, which CUDA caps at 65535.)
+    Arguments as in :func:`solve_batch`, unbatched. Not differentiable.
+    """
+    check_config(cfg)
+    f = _solve_one(cfg, method, interpret, dot)
+    return f(p, init, active)
+
+
+@functools.cache
+def _solve_one(cfg: DMPCConfig, method, interpret, dot):
+    kw = dict(method=method, interpret=interpret, dot=dot)
+
+    def lead(x):
+        return jnp.asarray(x)[None]
+
+    @jax.custom_batching.custom_vmap
+    def one(p, init, active):
+        act = None if active is None else lead(jnp.asarray(active, bool))
+        init1 = None if init is None else jax.tree.map(lead, init)
+        sol = solve_batch(cfg, jax.tree.map(lead, p), init1, act, **kw)
+        return jax.tree.map(lambda x: x[0], sol)
+
+    @one.def_vmap
+    def _rule(axis_size, in_batched, p, init, active):
+        def bcast(tree, batched):
+            return jax.tree.map(
+                lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+                tree,
+                batched,
+            )
+
+        pb, ib, ab = in_batched
+        p = bcast(p, pb)
+        init = None if init is None else bcast(init, ib)
+        active = None if active is None else bcast(jnp.asarray(active, bool), ab)
+        sol = solve_batch(cfg, p, init, active, **kw)
+        return sol, jax.tree.map(lambda _: True, sol)
+
+    return one
+
+
 def kernel_supported(cfg: DMPCConfig) -> bool:
     """Whether :func:`solve_batch` implements ``cfg`` (no error)."""
     try:
@@ -829,4 +884,4 @@ def kernel_supported(cfg: DMPCConfig) -> bool:
     return True
 
 
-__all__ = ["solve_batch", "check_config", "kernel_supported", "pad_size"]
+__all__ = ["solve", "solve_batch", "check_config", "kernel_supported", "pad_size", "DOT_PRECISIONS"]

@@ -105,6 +105,19 @@ def test_pallas_kernel_in_interpret_mode_matches(cfg, fused_xla):
         assert np.max(_rel_rows(getattr(got.state, f), getattr(ref.state, f))) <= 1e-2, f
 
 
+def test_per_instance_solve_under_vmap_is_the_batch_solve(cfg, fused_xla):
+    """fused.solve, vmapped (the kernel's grid takes the batch), equals solve_batch."""
+    batch = random_pushed_problems(cfg, 3, seed=4)
+    ref = fused_xla(batch)
+    for method in ("xla", "pallas"):
+        got = jax.jit(jax.vmap(lambda p, m=method: fused.solve(cfg, p, method=m)))(batch)
+        np.testing.assert_array_equal(np.asarray(got.iterations), np.asarray(ref.iterations))
+        assert np.max(_rel_rows(got.U, ref.U)) <= SOLVE_RTOL, method
+    one = jax.jit(lambda p: fused.solve(cfg, p, method="xla"))(jax.tree.map(lambda x: x[0], batch))
+    assert int(one.iterations) == int(ref.iterations[0])
+    assert _rel_rows(one.U[None], ref.U[:1])[0] <= SOLVE_RTOL
+
+
 def test_kernel_lowers_to_triton_without_a_gpu(cfg):
     """Every operation of the kernel has a Triton lowering (no slice, no reverse cumsum, no
     reduce_and, power-of-two shapes): what fails here would fail on the GPU."""
@@ -120,6 +133,13 @@ def test_kernel_lowers_to_triton_without_a_gpu(cfg):
                 pytest.skip(f"jax {jax.__version__} needs a GPU to lower for one")
             raise
         assert "__gpu$xla.gpu.triton" in text, dot
+    # vmap of the per-instance solve: the batch on the grid's first axis (CUDA caps the
+    # second at 65535 programs)
+    vm = jax.jit(jax.vmap(lambda p: fused.solve(cfg, p, method="pallas", interpret=False)))
+    assert (
+        "grid_x = 2 : i32, grid_y = 1"
+        in vm.trace(batch).lower(lowering_platforms=("cuda",)).as_text()
+    )
 
 
 def test_inactive_instance_and_warm_start(cfg, fused_xla):

@@ -343,10 +343,8 @@ class _Metrics(NamedTuple):
     AiB: tuple
     B: tuple
     iS: jnp.ndarray
-    Ky_b: jnp.ndarray
     iP: jnp.ndarray  # slippage grid
     iV: jnp.ndarray
-    Ky_s: jnp.ndarray
 
 
 def _height_hessian(ctx: _Ctx, q: _Problem):
@@ -398,10 +396,7 @@ def _metrics(ctx: _Ctx, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
     S = C - sum(_mm(ctx, Bs[ax].T, AiB[ax]) for ax in range(2))
     iS = _sym_inverse_guarded(gb, S, ctx.n_b)
     iP, iV = _sym_inverse(gs, M_P, ctx.n_s), _sym_inverse(gs, M_V, ctx.n_s)
-    return _Metrics(
-        iA, AiB, tuple(Bs), iS, _accel_coords(ctx, gb, iS, ctx.n_b),
-        iP, iV, _accel_coords(ctx, gs, iV, ctx.n_s),
-    )  # fmt: skip
+    return _Metrics(iA, AiB, tuple(Bs), iS, iP, iV)
 
 
 # ----------------------------------------------------------------------------- directions
@@ -434,15 +429,18 @@ def _sweep_active(g: _Grid, K, b, active):
     return b, swept
 
 
-def _two_metric(ctx: _Ctx, g: _Grid, Ky, m, a0, v, gv, dh, dv, lb, couple=None):
-    """preconditioning.two_metric over the first m steps of grid g."""
+def _two_metric(ctx: _Ctx, g: _Grid, K, m, a0, v, gv, dh, dv, lb, couple=None):
+    """preconditioning.two_metric over the first m steps of grid g; K the inverse metric
+    of v in jerks (iS, iV), carried to acceleration coordinates (Ky_b, Ky_s) only where
+    some acceleration is bound-active (two products a program seldom needs)."""
     y = a0 + ctx.dt * _mv(g.tri, v)
     gy = (gv - jnp.sum(jnp.where(g.up, gv[None, :], 0.0), axis=1)) / ctx.dt
     active = (y <= lb + pc.EPS_ACTIVE) & (gy > 0) & _mask(g, m)
-    diagK = jnp.sum(Ky * g.eye, axis=1)
 
     def correct(c):
         dh, dv, entered = c
+        Ky = _accel_coords(ctx, g, K, m)
+        diagK = jnp.sum(Ky * g.eye, axis=1)
         b, swept = _sweep_active(g, Ky, ctx.dt * _mv(g.tri, dv), active)
         dy = jnp.where(swept, jnp.maximum(-diagK * gy, lb - y), b)
         dy = jnp.where(_mask(g, m), dy, 0.0)
@@ -467,12 +465,12 @@ def _balance_direction(ctx: _Ctx, mt: _Metrics, q, T, gU, gT, lb):
         dTh = _mv(mt.iS, ctx.dt * _mtv(g.tri, zI))
         return dU + jnp.stack([_mv(mt.AiB[ax], dTh) for ax in range(2)], axis=-1)
 
-    return _two_metric(ctx, g, mt.Ky_b, ctx.n_b, q.z0[2], T, gT, dU, dT, lb, couple)
+    return _two_metric(ctx, g, mt.iS, ctx.n_b, q.z0[2], T, gT, dU, dT, lb, couple)
 
 
 def _slippage_direction(ctx: _Ctx, mt: _Metrics, q, V, gP, gV, lb):
     dP, dV = -_mv(mt.iP, gP), -_mv(mt.iV, gV)
-    return _two_metric(ctx, ctx.gs, mt.Ky_s, ctx.n_s, q.z0[2], V, gV, dP, dV, lb)
+    return _two_metric(ctx, ctx.gs, mt.iV, ctx.n_s, q.z0[2], V, gV, dP, dV, lb)
 
 
 # ----------------------------------------------------------------------------- one step

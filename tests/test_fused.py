@@ -17,7 +17,7 @@ from known_problems import PUSHES, walking_problem
 import jaxdmpc as jd
 from jaxdmpc import centralized, fused
 from jaxdmpc import dual_decomposition as dd
-from jaxdmpc.benchmarks.states import random_pushed_problems
+from jaxdmpc.benchmarks.states import bound_active_problems, random_pushed_problems
 from jaxdmpc.errors import ConfigError
 
 # ||U - U*|| / ||U*||, ||V - V*|| / ||V*|| against the float64 optimum: test_dmpc.py's bound
@@ -29,6 +29,9 @@ SOLVE_RTOL = 1e-3
 # ... which can move a stopping test by an iteration, or a metric block at most
 ITERATION_SLACK = 3
 COST_RTOL = 1e-4  # (11a) at the two solutions: flat near the optimum
+# float64: the same operations in other orders; measured 1.8e-13 after 50 iterations on the
+# bound-active states, whose S^-1 (condition ~1e9) amplifies rounding the most
+FLOAT64_RTOL = 1e-9
 
 
 def _stack(ps):
@@ -91,6 +94,26 @@ def test_fused_matches_the_library_solve(cfg, fused_xla):
     cost_rel = np.abs(np.asarray(got.cost) / np.asarray(ref.cost) - 1)
     assert np.max(cost_rel) <= COST_RTOL, cost_rel
     np.testing.assert_array_equal(np.asarray(got.flags.converged), np.asarray(ref.flags.converged))
+
+
+def test_fused_is_the_library_solve_in_float64(cfg):
+    """The same iterations: in float64 the kernel's code and the library's solve agree to
+    rounding after 50 iterations, on the states where constraint (2) binds (two-metric
+    steps, guarded inverses) and on pushed ones. (In float32 the bound-active ``dropping``
+    state differs: its Schur complement S has a condition number of about 1e9, so the two
+    codes' S^-1 differ by 75 % from their summation orders alone (float64: 1.5e-9), and
+    neither converges within max_iter.)"""
+    with jax.enable_x64(True):
+        f64 = jnp.float64
+        pushed = random_pushed_problems(cfg, 2, seed=2, dtype=f64)
+        states = list(bound_active_problems(cfg, f64).values())
+        batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), _stack(states), pushed)
+        ref = jax.jit(jax.vmap(lambda p: dd.solve(cfg, p)))(batch)
+        got = jax.jit(lambda b: fused.solve_batch(cfg, b, method="xla"))(batch)
+        assert got.U.dtype == jnp.float64
+        np.testing.assert_array_equal(np.asarray(got.iterations), np.asarray(ref.iterations))
+        for f in ("U", "V", "W"):
+            assert np.max(_rel_rows(getattr(got, f), getattr(ref, f))) <= FLOAT64_RTOL, f
 
 
 def test_pallas_kernel_in_interpret_mode_matches(cfg, fused_xla):

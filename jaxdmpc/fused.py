@@ -40,6 +40,7 @@ import jax.numpy as jnp
 
 from . import dual_decomposition as dd
 from . import preconditioning as pc
+from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
 from .linalg import GUARD_FACTOR, GUARD_RETRIES, JITTER, true_float32
 from .problem import DMPCConfig, PreviewProblem
@@ -691,7 +692,12 @@ def _run_xla(cfg: DMPCConfig, dot, ins, skip):
     padded = [
         _pad_to(x, rows, P, bc) for x, (rows, _, P, bc) in zip(rest, _layout(cfg), strict=True)
     ]
-    outs, info = jax.vmap(functools.partial(_instance, cfg, dot))(scal, *padded, skip)
+    # On the CPU in chunks of at most CPU_CHUNK: XLA:CPU (jaxlib 0.10.2) miscomputes this
+    # code's vmap from 64 instances on (a reduction feeding a product feeding a dot: 3-4 %
+    # off, deterministic; experiments/xla_cpu_vmap_bug.py), and chunks also keep the
+    # batched-LAPACK guard of jaxdmpc.batching
+    inst = chunked_vmap(lambda a: _instance(cfg, dot, *a), default_chunk())
+    outs, info = inst((scal, *padded, skip))
     lay = _layout(cfg)[2:]
     return tuple(o[:, :rows] for o, (rows, *_) in zip(outs, lay, strict=True)), info
 
@@ -801,7 +807,8 @@ def solve_batch(
         method = "pallas" if on_gpu else "xla"
     if interpret is None:
         interpret = not on_gpu
-    s0 = jax.vmap(lambda p: dd.init_state(cfg, p))(batch) if init is None else init
+    chunk = default_chunk()
+    s0 = chunked_vmap(lambda p: dd.init_state(cfg, p), chunk)(batch) if init is None else init
     B = batch.c0.shape[0]
     skip = jnp.zeros((B,), bool) if active is None else ~jnp.asarray(active, bool)
     ins = _inputs(cfg, batch, s0)
@@ -813,8 +820,8 @@ def solve_batch(
     s = dd.DMPCState(*outs, info[:, 3])
     k = info[:, 0].astype(jnp.int32)
     done, failed = info[:, 1] > 0, info[:, 2] > 0
-    return jax.vmap(lambda p, a, b, d, kk, f, sk: dd.finish(cfg, p, a, b, d, kk, f, sk, None))(
-        batch, s0, s, done, k, failed, skip
+    return chunked_vmap(lambda a: dd.finish(cfg, *a, None), chunk)(
+        (batch, s0, s, done, k, failed, skip)
     )
 
 

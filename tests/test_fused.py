@@ -17,6 +17,7 @@ from known_problems import PUSHES, walking_problem
 import jaxdmpc as jd
 from jaxdmpc import centralized, fused
 from jaxdmpc import dual_decomposition as dd
+from jaxdmpc.batching import CPU_CHUNK, chunked_vmap
 from jaxdmpc.benchmarks.states import bound_active_problems, random_pushed_problems
 from jaxdmpc.errors import ConfigError
 
@@ -28,6 +29,9 @@ TRAJECTORY_RTOL = 1e-3
 SOLVE_RTOL = 1e-3
 # ... which can move a stopping test by an iteration, or a metric block at most
 ITERATION_SLACK = 3
+# mean iterations over a batch: the library's solve moves by 0.13 between a vmap of 256
+# and chunks of 16 (rounding alone); the miscomputed vmap of the kernel's code had +3.3
+MEAN_ITERATION_SLACK = 0.5
 COST_RTOL = 1e-4  # (11a) at the two solutions: flat near the optimum
 # float64: the same operations in other orders; measured 1.8e-13 after 50 iterations on the
 # bound-active states, whose S^-1 (condition ~1e9) amplifies rounding the most
@@ -78,12 +82,15 @@ def test_fused_reaches_the_centralized_optimum(cfg, pushed, fused_xla):
 
 
 def test_fused_matches_the_library_solve(cfg, fused_xla):
-    batch = random_pushed_problems(cfg, 12, seed=11)
-    ref = jax.jit(jax.vmap(lambda p: dd.solve(cfg, p)))(batch)
+    """72 states: above the 64 from which XLA:CPU (jaxlib 0.10.2) miscomputes a plain vmap
+    of the kernel's code (experiments/xla_cpu_vmap_bug.py), which the CPU path chunks."""
+    batch = random_pushed_problems(cfg, 72, seed=11)
+    ref = jax.jit(chunked_vmap(lambda p: dd.solve(cfg, p), CPU_CHUNK))(batch)
     got = fused_xla(batch)
     it_r, it_g = np.asarray(ref.iterations), np.asarray(got.iterations)
     assert np.max(np.abs(it_r - it_g)) <= ITERATION_SLACK, (it_r, it_g)
     assert np.mean(it_r == it_g) >= 0.5, (it_r, it_g)
+    assert abs(np.mean(it_r) - np.mean(it_g)) <= MEAN_ITERATION_SLACK, (it_r.mean(), it_g.mean())
     for f in ("U", "V", "W"):
         rel = _rel_rows(getattr(got, f), getattr(ref, f))
         assert np.max(rel) <= SOLVE_RTOL, (f, rel)

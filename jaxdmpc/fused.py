@@ -20,14 +20,18 @@ own, in XLA. The per-iteration log is not recorded (``log`` is None): it is the 
 path's, :func:`dual_decomposition.solve`.
 
 How. Triton needs power-of-two array sizes and has neither slices nor a reverse cumsum (the
-transpose of a cumsum), so every horizon lives in a vector of ``P`` = the next power of two
-of N (64 for the paper's 40 steps), zero beyond its length (masks on the loads, stores and
-sums), shifts and cumulative sums are products with 0/1 matrices built from ``iota``, element
-k of a vector is a masked sum, and the SPD inverses are the sweep operator (Goodnight 1979)
-over the pivots of the real size. The same single-instance functions run without Pallas
-(``method="xla"``: padded, vmapped, XLA), which is how the CPU tests compare them with the
-library's solve quickly; ``method="pallas"`` with ``interpret=True`` runs the kernel itself
-on the CPU (slowly), and compiles with Triton on a GPU.
+transpose of a cumsum), nor ``reduce_and`` or a stack of scalars. So each subproblem lives
+in tiles of the next power of two of its horizon (:func:`pad_size`: 64 for n_b = 40, 16 for
+n_s = 10; the multipliers in the smaller), zero beyond its length (masks on the loads, stores
+and sums); shifts and cumulative sums are products with 0/1 matrices built from ``iota``;
+element k of a vector, a column, or the first steps of a longer tile are masked sums; the SPD
+inverses are the sweep operator (Goodnight 1979) over the pivots of the real size. The same
+single-instance functions run without Pallas (``method="xla"``: padded and vmapped by XLA,
+on the CPU in chunks of :data:`jaxdmpc.batching.CPU_CHUNK`, see ``_run_xla``), which is how
+the CPU tests compare them with the library's solve quickly; ``method="pallas"`` with
+``interpret=True`` runs the kernel itself on the CPU (slowly), and compiles with Triton on
+a GPU. A non-finite problem or iterate comes back as the library's solve returns it: the
+first guess or zeros, flagged ``nonfinite``.
 """
 
 from __future__ import annotations

@@ -208,3 +208,5 @@ def test_unsupported_settings_name_the_field(cfg, field, value):
     assert not fused.kernel_supported(bad) and fused.kernel_supported(cfg)
     with pytest.raises(ConfigError, match="method"):
         fused.solve_batch(cfg, random_pushed_problems(cfg, 1), method="cuda")
+    with pytest.raises(ConfigError, match="dot"):
+        fused.solve_batch(cfg, random_pushed_problems(cfg, 1), dot="bf16")

@@ -479,49 +479,15 @@ def _slippage_direction(ctx: _Ctx, mt: _Metrics, q, V, gP, gV, lb):
 
 
 # ----------------------------------------------------------------------------- one step
-class _Step(NamedTuple):
-    h: jnp.ndarray
-    v: jnp.ndarray
-    stat: jnp.ndarray
-    failed: jnp.ndarray
-    flat: jnp.ndarray
+def _step(cfg, fun, h, v, direction, project, cap=None):
+    """dual_decomposition._projected_step itself (its operations lower to Triton), on a
+    cost without an auxiliary value."""
 
+    def fun_aux(a, b):
+        J = fun(a, b)
+        return J, J
 
-def _step(cfg, fun, h, v, direction, project, cap=None) -> _Step:
-    """dual_decomposition._projected_step with the sequential line search."""
-    J0, (gh, gv) = jax.value_and_grad(fun, argnums=(0, 1))(h, v)
-    dh, dv = direction(gh, gv)
-    full_v = project(v + dv)
-    stat = _norm(dh, full_v - v) / jnp.maximum(_norm(h, v), dd.CONSENSUS_FLOOR)
-    predicted = -(jnp.sum(gh * dh) + jnp.sum(gv * dv))
-    tiny = (
-        jnp.isfinite(J0)
-        & (predicted >= 0)
-        & (predicted <= dd.FLAT_ROUNDING * jnp.finfo(h.dtype).eps * jnp.abs(J0))
-    )
-    alpha0 = jnp.asarray(1.0, h.dtype)
-    if cap is not None:
-        alpha0 = jnp.minimum(alpha0, cap(dh, dv))
-
-    def trial(alpha):
-        th = h + alpha * dh
-        tv = project(v + alpha * dv)
-        Jt = fun(th, tv)
-        decrease = jnp.minimum(jnp.sum(gh * (th - h)) + jnp.sum(gv * (tv - v)), 0.0)
-        ok = jnp.isfinite(Jt) & (Jt <= J0 + cfg.ls_sigma * decrease)
-        return th, tv, ok
-
-    def body(c):
-        k, alpha, _ = c
-        alpha = alpha * cfg.ls_beta
-        return k + 1, alpha, trial(alpha)
-
-    _, _, (th, tv, ok) = jax.lax.while_loop(
-        lambda c: (~c[2][2]) & (c[0] < cfg.ls_max), body, (jnp.int32(0), alpha0, trial(alpha0))
-    )
-    th = jnp.where(ok, th, h)
-    tv = jnp.where(ok, tv, v)
-    return _Step(th, tv, stat, ~ok, tiny & ~ok)
+    return dd._projected_step(fun_aux, (h, v), direction, project, cfg, cap)
 
 
 class _State(NamedTuple):
@@ -550,7 +516,7 @@ def _iterate(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, mt: _Metrics, s: _State):
 
     dir_b = lambda gU, gT: _balance_direction(ctx, mt, q, s.T, gU, gT, lb)  # noqa: E731
     sb = _step(cfg, fb, s.U, s.T, dir_b, proj_b)
-    U, T = sb.h, sb.v
+    U, T = sb.x
     Uc, Tc = _restrict(U, PC), _restrict(T, PC)
     a = cfg.admm_relaxation  # over-relaxed copies, as the slippage block sees them
     Uc_r = a * Uc + (1 - a) * Fc0
@@ -581,7 +547,7 @@ def _iterate(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, mt: _Metrics, s: _State):
 
     dir_s = lambda gP, gV: _slippage_direction(ctx, mt, q, s.V, gP, gV, lb)  # noqa: E731
     ss = _step(cfg, fs, s.F, s.V, dir_s, proj_s, cap)
-    F, V = ss.h, ss.v
+    F, V = ss.x
     Fc, Vc = _restrict(F, PC), _restrict(V, PC)
     phi = s.phi + s.rho * jnp.where(mc[:, None], Fc - Uc_r, 0.0)
     theta = s.theta + s.rho * jnp.where(mc, Tc_r - Vc, 0.0)

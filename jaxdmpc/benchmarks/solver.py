@@ -179,6 +179,19 @@ def _fused_u_it(c, batch, dot="highest"):
     return sol.U, sol.iterations
 
 
+def _timing_fields(b: int, t: float, it) -> dict:
+    """The timing keys every throughput row has: batch ``b`` solved in ``t`` seconds, ``it``
+    the instances' iteration counts."""
+    return {
+        "batch": b,
+        "seconds": t,
+        "solves_per_s": b / t,
+        "us_per_solve": 1e6 * t / b,
+        "mean_iterations": float(np.mean(it)),
+        "max_iterations": int(np.max(it)),
+    }
+
+
 def fused_throughput(
     cfg: DMPCConfig, batch_sizes, repeats: int, ceil: dict, rows, on_row=None, dot="highest"
 ):
@@ -200,7 +213,6 @@ def fused_throughput(
         cost = roofline.xla_cost(f)
         _, it = (np.asarray(x) for x in f(batch))
         t = _median_time(f, batch, repeats=max(3, repeats // 4))
-        iters = float(np.mean(it))
         fl, by = cost["flops"] / b, cost["bytes"] / b
         rows.append(
             {
@@ -210,12 +222,7 @@ def fused_throughput(
                 "metric_period": period,
                 "passes": [],
                 "executed_iterations_per_solve": float(np.mean(-(-it // period) * period)),
-                "batch": b,
-                "seconds": t,
-                "solves_per_s": b / t,
-                "us_per_solve": 1e6 * t / b,
-                "mean_iterations": iters,
-                "max_iterations": int(np.max(it)),
+                **_timing_fields(b, t, it),
                 "mean_line_search_evals_per_iteration": float("nan"),
                 "max_line_search_evals_in_one_iteration": -1,
                 "xla_flops_per_solve_loop_body_once": fl,
@@ -296,12 +303,7 @@ def throughput(
                     "executed_iterations_per_solve": executed_iterations(
                         c, it, passes, default_chunk()
                     ),
-                    "batch": b,
-                    "seconds": t,
-                    "solves_per_s": b / t,
-                    "us_per_solve": 1e6 * t / b,
-                    "mean_iterations": iters,
-                    "max_iterations": int(np.max(it)),
+                    **_timing_fields(b, t, it),
                     "mean_line_search_evals_per_iteration": float(np.sum(ev) / max(np.sum(it), 1)),
                     "max_line_search_evals_in_one_iteration": int(np.max(ev_max)),
                     "xla_flops_per_solve_loop_body_once": cost["flops"] / b,

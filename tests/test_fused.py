@@ -148,28 +148,33 @@ def test_per_instance_solve_under_vmap_is_the_batch_solve(cfg, fused_xla):
     assert _rel_rows(one.U[None], ref.U[:1])[0] <= SOLVE_RTOL
 
 
+def _lower_for_h100(fn, *args) -> str:
+    """``fn``'s StableHLO for CUDA, lowered here without a GPU: under an abstract H100 (jax >=
+    0.11's Pallas reads the target's compute capability from the device, or from an abstract
+    mesh's device; 0.10 lowers without either)."""
+    from jax.sharding import AbstractDevice, AbstractMesh, use_abstract_mesh
+
+    h100 = AbstractMesh(
+        (), (), abstract_device=AbstractDevice("NVIDIA H100 80GB HBM3", None, "cuda")
+    )
+    with use_abstract_mesh(h100):
+        return fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+
+
 def test_kernel_lowers_to_triton_without_a_gpu(cfg):
     """Every operation of the kernel has a Triton lowering (no slice, no reverse cumsum, no
-    reduce_and, power-of-two shapes): what fails here would fail on the GPU."""
+    reduce_and, power-of-two shapes): what fails here would fail on the GPU. Checked on jax
+    0.10.2 (CI) and 0.11.2 (the GPU machine's)."""
     batch = random_pushed_problems(cfg, 2, seed=5)
     for dot in fused.DOT_PRECISIONS:
         fn = jax.jit(
             lambda b, d=dot: fused.solve_batch(cfg, b, method="pallas", interpret=False, dot=d)
         )
-        try:
-            text = fn.trace(batch).lower(lowering_platforms=("cuda",)).as_text()
-        except RuntimeError as e:  # jax >= 0.11 lowers for a GPU only with one, or a mesh
-            if "No supported GPU devices" in str(e):
-                pytest.skip(f"jax {jax.__version__} needs a GPU to lower for one")
-            raise
-        assert "__gpu$xla.gpu.triton" in text, dot
+        assert "__gpu$xla.gpu.triton" in _lower_for_h100(fn, batch), dot
     # vmap of the per-instance solve: the batch on the grid's first axis (CUDA caps the
     # second at 65535 programs)
     vm = jax.jit(jax.vmap(lambda p: fused.solve(cfg, p, method="pallas", interpret=False)))
-    assert (
-        "grid_x = 2 : i32, grid_y = 1"
-        in vm.trace(batch).lower(lowering_platforms=("cuda",)).as_text()
-    )
+    assert "grid_x = 2 : i32, grid_y = 1" in _lower_for_h100(vm, batch)
 
 
 def test_inactive_instance_and_warm_start(cfg, fused_xla):

@@ -20,6 +20,8 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax, mujoco, sys; print('python', sys.version.split()[0], 'jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
 J="python3 -m jaxdmpc.cli"
+# seconds left of this step's limit (at least 1: timeout 0 would mean none)
+left() { local r=$((limit - $(date +%s) + t0)); echo $((r > 1 ? r : 1)); }
 for step in "$@"; do
   name=${step%%:*}; limit=${step#*:}; [ "$limit" = "$step" ] && limit=300
   echo "=== $name (limit ${limit}s) $(date +%T)"
@@ -67,11 +69,12 @@ for step in "$@"; do
                --batch-sizes 524288 --out "$OUT/bench_solver_gpu_cb1.json" ;;
     solver_fused) # the fused DMPC kernel (jaxdmpc.fused, Pallas/Triton) against the library's
                # solve on 4096 states, then its throughput beside passes 9,12,15
+               # (one limit for both: the second gets what the first left)
                timeout "$limit" python3 experiments/fused_check.py --batch 4096 \
                --out "$OUT/fused_check_gpu.json"
-               timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
-               --kernels fused fused:tf32x3 xla --passes 9,12,15 --batch-sizes 65536 524288 \
-               --out "$OUT/bench_solver_gpu_fused.json" ;;
+               timeout "$(left)" $J bench solver --no-ipopt --repeats 4 \
+               --methods dense --kernels fused fused:tf32x3 xla --passes 9,12,15 \
+               --batch-sizes 65536 524288 --out "$OUT/bench_solver_gpu_fused.json" ;;
     solver_bytes) # XLA's per-part counts of the DMPC iteration as the GPU compiles it
                timeout "$limit" python3 experiments/solver_bytes.py --batch 65536 \
                --out "$OUT/solver_bytes_gpu.json" ;;

@@ -250,10 +250,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--kernels",
         nargs="+",
         default=["xla"],
-        choices=["xla", "fused", "fused:tf32x3"],
-        help="solver: xla (vmapped dual_decomposition.solve, or --passes) and/or fused "
-        "(jaxdmpc.fused: one Pallas program per solve on a GPU; fused:tf32x3 with its "
-        "matrix products in three TF32 passes)",
+        metavar="KERNEL",
+        help="solver: xla (vmapped dual_decomposition.solve, or --passes) and/or "
+        "fused[:DOT][:WARPS] (jaxdmpc.fused: one Pallas program per solve on a GPU; DOT "
+        "highest (default) or tf32x3, its matrix products in three TF32 passes; WARPS the "
+        "Triton warps per program, default 8), e.g. fused fused:tf32x3 fused:highest:4",
     )
     b.add_argument(
         "--matmul-precision",

@@ -55,7 +55,8 @@ _OMEGA_B, _OMEGA_S, _OMEGA_U, _OMEGA_V, _MU, _G, _RHO = range(7)
 _OMEGA_Z = 7  # 3 slots
 _C0 = 10  # 6 slots: (pos, vel, acc) x (x, y)
 _Z0 = 16  # 3 slots
-NUM_WARPS = 8  # Triton warps per program (one instance)
+NUM_WARPS = 8  # Triton warps per program (one instance), by default
+WARP_COUNTS = (1, 2, 4, 8, 16, 32)  # what num_warps may be (Triton: a power of two)
 
 
 def pad_size(n: int) -> int:
@@ -672,7 +673,7 @@ def _run_xla(cfg: DMPCConfig, dot, ins, skip):
     return tuple(o[:, :rows] for o, (rows, *_) in zip(outs, lay, strict=True)), info
 
 
-def _run_pallas(cfg: DMPCConfig, dot, ins, skip, interpret: bool):
+def _run_pallas(cfg: DMPCConfig, dot, ins, skip, interpret: bool, num_warps: int):
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
@@ -726,7 +727,7 @@ def _run_pallas(cfg: DMPCConfig, dot, ins, skip, interpret: bool):
         out_specs=out_specs,
         out_shape=out_shape,
         interpret=interpret,
-        compiler_params=plt.CompilerParams(num_warps=NUM_WARPS),
+        compiler_params=plt.CompilerParams(num_warps=num_warps),
     )(*arrays)
     return res[:-1], res[-1]
 
@@ -750,6 +751,7 @@ def solve_batch(
     method: str = "auto",
     interpret: bool | None = None,
     dot: str = "highest",
+    num_warps: int = NUM_WARPS,
 ) -> dd.DMPCSolution:
     """dual_decomposition.solve of a stacked batch, its iterations in the fused kernel.
 
@@ -763,6 +765,7 @@ def solve_batch(
       interpret: run the Pallas kernel in interpret mode (default: off a GPU only).
       dot: the precision of the kernel's matrix products, a key of ``DOT_PRECISIONS``
         ("tf32x3" lowers for a GPU only).
+      num_warps: Triton warps per program (one instance), a power of two from 1 to 32.
 
     Returns:
       a stacked :class:`DMPCSolution` with ``log`` None.
@@ -772,6 +775,8 @@ def solve_batch(
         raise ConfigError("method", method, "'auto', 'pallas' or 'xla'")
     if dot not in DOT_PRECISIONS:
         raise ConfigError("dot", dot, f"one of {sorted(DOT_PRECISIONS)}")
+    if num_warps not in WARP_COUNTS:
+        raise ConfigError("num_warps", num_warps, f"one of {list(WARP_COUNTS)}")
     on_gpu = jax.default_backend() == "gpu"
     if method == "auto":
         method = "pallas" if on_gpu else "xla"
@@ -786,7 +791,7 @@ def solve_batch(
     if method == "xla":
         outs, info = _run_xla(cfg, prec, ins, skip)
     else:
-        outs, info = _run_pallas(cfg, prec, ins, skip, interpret)
+        outs, info = _run_pallas(cfg, prec, ins, skip, interpret, num_warps)
     s = dd.DMPCState(*outs, info[:, 3])
     k = info[:, 0].astype(jnp.int32)
     done, failed = info[:, 1] > 0, info[:, 2] > 0
@@ -804,6 +809,7 @@ def solve(
     method: str = "auto",
     interpret: bool | None = None,
     dot: str = "highest",
+    num_warps: int = NUM_WARPS,
 ) -> dd.DMPCSolution:
     """One instance: the drop-in for :func:`jaxdmpc.dual_decomposition.solve` (``log`` None).
 
@@ -813,13 +819,13 @@ def solve(
     Arguments as in :func:`solve_batch`, unbatched. Not differentiable.
     """
     check_config(cfg)
-    f = _solve_one(cfg, method, interpret, dot)
+    f = _solve_one(cfg, method, interpret, dot, num_warps)
     return f(p, init, active)
 
 
 @functools.cache
-def _solve_one(cfg: DMPCConfig, method, interpret, dot):
-    kw = dict(method=method, interpret=interpret, dot=dot)
+def _solve_one(cfg: DMPCConfig, method, interpret, dot, num_warps):
+    kw = dict(method=method, interpret=interpret, dot=dot, num_warps=num_warps)
 
     def lead(x):
         return jnp.asarray(x)[None]
@@ -859,4 +865,12 @@ def kernel_supported(cfg: DMPCConfig) -> bool:
     return True
 
 
-__all__ = ["solve", "solve_batch", "check_config", "kernel_supported", "pad_size", "DOT_PRECISIONS"]
+__all__ = [
+    "solve",
+    "solve_batch",
+    "check_config",
+    "kernel_supported",
+    "pad_size",
+    "DOT_PRECISIONS",
+    "WARP_COUNTS",
+]

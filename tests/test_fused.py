@@ -7,6 +7,7 @@ the GPU (``experiments/gpu_session.sh solver_fused``).
 """
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -215,3 +216,20 @@ def test_unsupported_settings_name_the_field(cfg, field, value):
         fused.solve_batch(cfg, random_pushed_problems(cfg, 1), method="cuda")
     with pytest.raises(ConfigError, match="dot"):
         fused.solve_batch(cfg, random_pushed_problems(cfg, 1), dot="bf16")
+    with pytest.raises(ConfigError, match="num_warps = 3"):
+        fused.solve_batch(cfg, random_pushed_problems(cfg, 1), num_warps=3)
+
+
+def test_bench_kernel_names():
+    """``jaxdmpc bench solver --kernels``: fused[:DOT][:WARPS], and the rows' names back."""
+    from jaxdmpc.benchmarks.solver import fused_kernel_name, parse_fused_kernel
+
+    for spec, want in [("fused", ("highest", fused.NUM_WARPS)), ("fused:tf32x3", ("tf32x3", 8)),
+                       ("fused:highest:4", ("highest", 4)), ("fused:16", ("highest", 16)),
+                       ("fused:tf32x3:2", ("tf32x3", 2))]:  # fmt: skip
+        assert parse_fused_kernel(spec) == want
+        assert parse_fused_kernel(fused_kernel_name(*want)) == want
+    assert fused_kernel_name("highest", fused.NUM_WARPS) == "fused"
+    for bad in ["fused:3", "fused:bf16", "fused:4:tf32x3", "pallas", "fused:highest:4:1"]:
+        with pytest.raises(ConfigError, match=re.escape(f"kernels = '{bad}'")):
+            parse_fused_kernel(bad)

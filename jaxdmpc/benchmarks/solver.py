@@ -174,9 +174,43 @@ def _solve_u_it(c, p):
     return sol.U, sol.iterations, jnp.sum(evals), jnp.max(evals)
 
 
-def _fused_u_it(c, batch, dot="highest"):
-    sol = fused.solve_batch(c, batch, dot=dot)
+def _fused_u_it(c, batch, dot="highest", num_warps=fused.NUM_WARPS):
+    sol = fused.solve_batch(c, batch, dot=dot, num_warps=num_warps)
     return sol.U, sol.iterations
+
+
+def parse_fused_kernel(spec: str) -> tuple[str, int]:
+    """``"fused[:DOT][:WARPS]"`` (e.g. ``fused``, ``fused:tf32x3``, ``fused:highest:4``) ->
+    (product precision, Triton warps per program); anything else is a ConfigError."""
+    allowed = (
+        f"'xla' or 'fused[:DOT][:WARPS]', DOT one of {sorted(fused.DOT_PRECISIONS)}, "
+        f"WARPS one of {list(fused.WARP_COUNTS)}"
+    )
+    head, *rest = spec.split(":")
+    dot, warps = "highest", fused.NUM_WARPS
+    if rest and rest[0] in fused.DOT_PRECISIONS:
+        dot, rest = rest[0], rest[1:]
+    if rest and rest[0].isdigit() and int(rest[0]) in fused.WARP_COUNTS:
+        warps, rest = int(rest[0]), rest[1:]
+    if head != "fused" or rest:
+        raise ConfigError("kernels", spec, allowed)
+    return dot, warps
+
+
+def check_kernels(kernels) -> None:
+    """Every ``--kernels`` entry is ``xla`` or a fused kernel's name (ConfigError otherwise)."""
+    for k in kernels:
+        if k != "xla":
+            parse_fused_kernel(k)
+
+
+def fused_kernel_name(dot: str, num_warps: int) -> str:
+    """The inverse of :func:`parse_fused_kernel` (defaults left out)."""
+    return ":".join(
+        ["fused"]
+        + ([dot] if dot != "highest" else [])
+        + ([str(num_warps)] if num_warps != fused.NUM_WARPS else [])
+    )
 
 
 def _timing_fields(b: int, t: float, it) -> dict:
@@ -193,7 +227,14 @@ def _timing_fields(b: int, t: float, it) -> dict:
 
 
 def fused_throughput(
-    cfg: DMPCConfig, batch_sizes, repeats: int, ceil: dict, rows, on_row=None, dot="highest"
+    cfg: DMPCConfig,
+    batch_sizes,
+    repeats: int,
+    ceil: dict,
+    rows,
+    on_row=None,
+    dot="highest",
+    num_warps=fused.NUM_WARPS,
 ):
     """Rows of :func:`throughput` for :func:`jaxdmpc.fused.solve_batch` (its Pallas kernel on
     a GPU, the same per-instance code vmapped by XLA elsewhere: ``kernel`` says which).
@@ -203,20 +244,26 @@ def fused_throughput(
     the first guess and the end of the solve, with the kernel as a custom call (its own
     traffic, about 2.5 KB of inputs and outputs per solve, is not in it); the fractions of
     the ceilings are those of that count, so read the solves per second. ``dot``: the
-    kernel's matrix-product precision (:data:`jaxdmpc.fused.DOT_PRECISIONS`).
+    kernel's matrix-product precision (:data:`jaxdmpc.fused.DOT_PRECISIONS`); ``num_warps``
+    its Triton warps per program.
     """
     on_gpu = jax.default_backend() == "gpu"
     period = cfg.metric_period
     for b in batch_sizes:
         batch = random_pushed_problems(cfg, b, seed=b)
-        f = jax.jit(functools.partial(_fused_u_it, cfg, dot=dot)).lower(batch).compile()
+        f = (
+            jax.jit(functools.partial(_fused_u_it, cfg, dot=dot, num_warps=num_warps))
+            .lower(batch)
+            .compile()
+        )
         cost = roofline.xla_cost(f)
         _, it = (np.asarray(x) for x in f(batch))
         t = _median_time(f, batch, repeats=max(3, repeats // 4))
         fl, by = cost["flops"] / b, cost["bytes"] / b
         rows.append(
             {
-                "method": "fused" if dot == "highest" else f"fused:{dot}",
+                "method": fused_kernel_name(dot, num_warps),
+                "num_warps": num_warps,
                 "kernel": "pallas (Triton)" if on_gpu else "xla (the kernel's code, vmapped)",
                 "line_search": cfg.line_search,
                 "metric_period": period,
@@ -258,13 +305,10 @@ def throughput(
     config's) are the ``dmpc.metric_period`` values to compare; every pass end must be a
     multiple of each (:func:`jaxdmpc.many.pass_bounds` says which is not). ``kernels``:
     ``"xla"`` (those solves) and/or ``"fused"`` (:func:`fused_throughput`, once per metric
-    period, with the sequential line search; ``"fused:tf32x3"`` with that product precision)."""
-    allowed = ["xla"] + [
-        "fused" + ("" if d == "highest" else f":{d}") for d in fused.DOT_PRECISIONS
-    ]
-    for k in kernels:
-        if k not in allowed:
-            raise ConfigError("kernels", k, f"one of {allowed}")
+    period, with the sequential line search; ``"fused:tf32x3"`` with that product
+    precision, ``"fused:highest:4"`` with 4 Triton warps a program:
+    :func:`parse_fused_kernel`)."""
+    check_kernels(kernels)
     periods = tuple(metric_periods or (cfg.metric_period,))
     for mp, passes in itertools.product(periods, pass_sets):
         pass_bounds(dataclasses.replace(cfg, metric_period=mp), passes)  # before any compile
@@ -272,10 +316,10 @@ def throughput(
     for kern in kernels:
         if not kern.startswith("fused"):
             continue
-        dot = kern.partition(":")[2] or "highest"
+        dot, warps = parse_fused_kernel(kern)
         for mp in periods:
             c = dataclasses.replace(cfg, metric_period=mp, line_search="sequential")
-            fused_throughput(c, batch_sizes, repeats, ceil, rows, on_row, dot)
+            fused_throughput(c, batch_sizes, repeats, ceil, rows, on_row, dot, warps)
     if "xla" not in kernels:
         return rows
     combos = itertools.product(periods, methods, line_searches, pass_sets)
@@ -330,6 +374,7 @@ def main(
     kernels=("xla",),
 ) -> dict:
     cfg = DMPCConfig()
+    check_kernels(kernels)  # before the ceilings' measurement
     if batch_sizes is None:
         gpu = jax.default_backend() != "cpu"
         batch_sizes = [1024, 8192, 65536, 262144] if gpu else [1, 16, 64, 256, 1024]

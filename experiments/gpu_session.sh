@@ -72,8 +72,10 @@ for step in "$@"; do
                # (one limit for both: the second gets what the first left)
                timeout "$limit" python3 experiments/fused_check.py --batch 4096 \
                --out "$OUT/fused_check_gpu.json"
+               # (the kernels in this order: the same run's reference first, then the fused
+               # kernel's variants, warps per program last)
                timeout "$(left)" $J bench solver --no-ipopt --repeats 4 \
-               --methods dense --kernels fused fused:tf32x3 xla --passes 9,12,15 \
+               --methods dense --kernels xla fused fused:tf32x3 fused:4 fused:16 --passes 9,12,15 \
                --batch-sizes 65536 524288 --out "$OUT/bench_solver_gpu_fused.json" ;;
     solver_bytes) # XLA's per-part counts of the DMPC iteration as the GPU compiles it
                timeout "$limit" python3 experiments/solver_bytes.py --batch 65536 \

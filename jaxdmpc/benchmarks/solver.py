@@ -313,16 +313,21 @@ def throughput(
     for mp, passes in itertools.product(periods, pass_sets):
         pass_bounds(dataclasses.replace(cfg, metric_period=mp), passes)  # before any compile
     rows = []
-    for kern in kernels:
-        if not kern.startswith("fused"):
+    for kern in kernels:  # in the order given: what is cut off by a time limit comes last
+        if kern == "xla":
+            combos = itertools.product(periods, methods, line_searches, pass_sets)
+            _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row)
             continue
         dot, warps = parse_fused_kernel(kern)
         for mp in periods:
             c = dataclasses.replace(cfg, metric_period=mp, line_search="sequential")
             fused_throughput(c, batch_sizes, repeats, ceil, rows, on_row, dot, warps)
-    if "xla" not in kernels:
-        return rows
-    combos = itertools.product(periods, methods, line_searches, pass_sets)
+    return rows
+
+
+def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
+    """:func:`throughput`'s rows of the vmapped solves, one per (metric period, preview
+    method, line search, passes) of ``combos`` and batch size."""
     for mp, method, ls, passes in combos:
         c = dataclasses.replace(cfg, preview_method=method, line_search=ls, metric_period=mp)
         fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), default_chunk())

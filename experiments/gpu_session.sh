@@ -46,9 +46,10 @@ for step in "$@"; do
                --wbc-solvers nullspace admm admm:30 --repeats 2 --out "$OUT/bench_rollout_gpu_admm.json" ;;
     rollout_admm40) # the shortest measurement of the closed-loop target: admm:40 (the default
                # admm since 2026-12-17: null space, 40 iterations) against one plain-physics
-               # run (one closed-loop compile)
+               # run, the DMPC by the library's solve, then by the fused kernel (dmpc.kernel)
                timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
-               --wbc-solvers admm:40 --repeats 2 --out "$OUT/bench_rollout_gpu_admm40.json" ;;
+               --wbc-solvers admm:40 --dmpc-kernels xla fused --repeats 2 \
+               --out "$OUT/bench_rollout_gpu_admm40.json" ;;
     rollout_ip) # the interior point at 12 (the default) and 8 iterations, one plain-physics run
                timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
                --wbc-solvers nullspace nullspace:8 --repeats 2 --out "$OUT/bench_rollout_gpu_ip8.json" ;;
@@ -76,7 +77,7 @@ for step in "$@"; do
                # kernel's variants, warps per program last)
                timeout "$(left)" $J bench solver --no-ipopt --repeats 4 \
                --methods dense --kernels xla fused fused:tf32x3 fused:4 fused:16 --passes 9,12,15 \
-               --batch-sizes 65536 524288 --out "$OUT/bench_solver_gpu_fused.json" ;;
+               --batch-sizes 524288 --out "$OUT/bench_solver_gpu_fused.json" ;;
     solver_bytes) # XLA's per-part counts of the DMPC iteration as the GPU compiles it
                timeout "$limit" python3 experiments/solver_bytes.py --batch 65536 \
                --out "$OUT/solver_bytes_gpu.json" ;;

@@ -89,6 +89,7 @@ def _cmd_bench(args) -> int:
             out=args.out or "bench_rollout.json",
             wbc_solvers=tuple(args.wbc_solvers),
             physics_impls=tuple(args.physics_impls),
+            dmpc_kernels=tuple(args.dmpc_kernels),
         )
         return 0
     from .benchmarks import solver
@@ -213,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--physics-impls", nargs="+", default=["jax"], metavar="IMPL",
                    help="rollout: MJX implementations of plain physics (jax, the closed "
                    "loop's and the ratio's; warp: MuJoCo Warp, needs jaxdmpc[warp])")  # fmt: skip
+    b.add_argument("--dmpc-kernels", nargs="+", default=["xla"], metavar="KERNEL",
+                   help="rollout: dmpc.kernel values of the DMPC closed loop to time (xla: "
+                   "dual_decomposition.solve; fused: jaxdmpc.fused)")  # fmt: skip
     b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
     b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     b.add_argument(

@@ -47,7 +47,7 @@ from . import preconditioning as pc
 from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
 from .linalg import GUARD_FACTOR, GUARD_RETRIES, JITTER, true_float32
-from .problem import DMPCConfig, PreviewProblem
+from .problem import FUSED_KERNEL_SETTINGS, DMPCConfig, PreviewProblem
 
 N_SCALARS = 32  # packed per-instance scalars (weights, measured state), see _pack
 # slots of the packed scalars
@@ -66,13 +66,7 @@ def pad_size(n: int) -> int:
 
 def check_config(cfg: DMPCConfig) -> None:
     """Raise ConfigError unless the fused kernel implements ``cfg``'s settings."""
-    need = {
-        "scheme": "admm",
-        "line_search": "sequential",
-        "bound_step": "two_metric",
-        "preconditioner": "gauss_newton",
-    }
-    for field, value in need.items():
+    for field, value in FUSED_KERNEL_SETTINGS.items():
         got = getattr(cfg, field)
         if got != value:
             raise ConfigError(
@@ -856,6 +850,17 @@ def _solve_one(cfg: DMPCConfig, method, interpret, dot, num_warps):
     return one
 
 
+def solve_by_kernel(
+    cfg: DMPCConfig, p: PreviewProblem, init: dd.DMPCState | None = None, active=None
+) -> dd.DMPCSolution:
+    """One instance's solve by the code ``cfg.kernel`` names: :func:`solve` (``"fused"``)
+    or :func:`jaxdmpc.dual_decomposition.solve` (``"xla"``). What the simulations call;
+    vmap it like either."""
+    if cfg.kernel == "fused":
+        return solve(cfg, p, init, active)
+    return dd.solve(cfg, p, init, active)
+
+
 def kernel_supported(cfg: DMPCConfig) -> bool:
     """Whether :func:`solve_batch` implements ``cfg`` (no error)."""
     try:
@@ -873,4 +878,5 @@ __all__ = [
     "pad_size",
     "DOT_PRECISIONS",
     "WARP_COUNTS",
+    "solve_by_kernel",
 ]

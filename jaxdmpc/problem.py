@@ -30,6 +30,16 @@ Preconditioner = Literal["gauss_newton", "none"]
 GRAVITY = 9.81
 
 
+# The settings the fused kernel (jaxdmpc.fused) implements; any other value of these fields
+# needs dmpc.kernel = "xla".
+FUSED_KERNEL_SETTINGS = {
+    "scheme": "admm",
+    "line_search": "sequential",
+    "bound_step": "two_metric",
+    "preconditioner": "gauss_newton",
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class DMPCConfig:
     """Static settings of the DMPC (compiled into the program).
@@ -68,6 +78,12 @@ class DMPCConfig:
         points) or ``"project"`` (the metric's step clipped by the projector, Fig. 4 as
         written: where (2) binds its fixed points are not optimal). The first guess's height
         QP and the stop at the dtype's precision are the same in both.
+      kernel: the code that runs the solve where a simulation or sweep calls it: ``"xla"``
+        (:func:`jaxdmpc.dual_decomposition.solve`, vmapped by XLA) or ``"fused"``
+        (:func:`jaxdmpc.fused.solve`: on a GPU one Pallas program per instance runs the
+        whole solve; elsewhere the same code vmapped by XLA, slower). The two give the same
+        solution to float32 rounding (``tests/test_fused.py``); ``"fused"`` implements the
+        settings of :data:`FUSED_KERNEL_SETTINGS` only and keeps no iteration log.
     """
 
     dt: float = 0.025
@@ -91,6 +107,7 @@ class DMPCConfig:
     admm_adaptive: bool = False
     admm_relaxation: float = 1.5
     bound_step: Literal["two_metric", "project"] = "two_metric"
+    kernel: Literal["xla", "fused"] = "xla"
 
     def __post_init__(self):
         _check(self.dt > 0 and math.isfinite(self.dt), "dmpc.dt", self.dt, "a finite period > 0 s")
@@ -143,6 +160,11 @@ class DMPCConfig:
             self.bound_step,
             "'two_metric' or 'project'",
         )
+        _check(self.kernel in ("xla", "fused"), "dmpc.kernel", self.kernel, "'xla' or 'fused'")
+        if self.kernel == "fused":
+            for name, value in FUSED_KERNEL_SETTINGS.items():
+                got = getattr(self, name)
+                _check(got == value, f"dmpc.{name}", got, f"{value!r} (dmpc.kernel = 'fused')")
         _check(0 < self.ls_beta < 1, "dmpc.ls_beta", self.ls_beta, "a factor in (0, 1)")
         _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")
         for name in ("tol_consensus", "tol_stationarity"):

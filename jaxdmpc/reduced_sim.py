@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dual_decomposition as dd
+from . import fused
 from .baselines import linear_mpc, zmp_preview
 from .config import PLANNERS
 from .gait import preview_window
@@ -171,7 +172,7 @@ def rollout(
         if planner == "dmpc":
             p = PreviewProblem(c_m, z_m, plant.a, ref, zr, a_ref, w)
             init = dd.warm_start(cfg, p, ctrl, 1)
-            sol = dd.solve(cfg, p, init)
+            sol = fused.solve_by_kernel(cfg, p, init)
             u, v, wj = sol.U[0], sol.V[0], sol.W[0]
             ctrl = sol.state
             iters = sol.iterations

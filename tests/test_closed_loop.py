@@ -50,6 +50,10 @@ FORCE_TOL = 3e-2
 # CoM of the ADMM QP's two-step walk against the interior point's, m: both solve the same
 # QPs to ~1e-4 of quadprog's accelerations; measured 1.4e-5 (2026-12-17), margin 14
 ADMM_WALK_TOL = 2e-4
+# CoM of the DMPC walk with dmpc.kernel = "fused" against "xla", m: the two solves agree to
+# 1e-3 relative (tests/test_fused.py) and the closed loop damps the difference; measured
+# 3.5e-6 m, mean DMPC iterations 6.76 against 6.80 (2026-12-18, 2-core CPU), margin 28
+FUSED_WALK_TOL = 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +72,7 @@ WALK = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.4,
 
 
 @functools.cache
-def _rollout_fn(robot, planner, wbc_solver="nullspace", plan_after_fall=False):
+def _rollout_fn(robot, planner, wbc_solver="nullspace", plan_after_fall=False, kernel="xla"):
     sim = cl.SimConfig(plan_after_fall=plan_after_fall)
     gains = zmp_preview.design(sim.planner_period, Z_C, 100, 1.0, 1e-6)
     return jax.jit(
@@ -77,7 +81,7 @@ def _rollout_fn(robot, planner, wbc_solver="nullspace", plan_after_fall=False):
             robot,
             sim,
             wbc.WBCConfig(solver=wbc_solver),
-            DMPCConfig(),
+            DMPCConfig(kernel=kernel),
             w,
             s,
             Z_C,
@@ -87,9 +91,12 @@ def _rollout_fn(robot, planner, wbc_solver="nullspace", plan_after_fall=False):
     )
 
 
-def _run(robot, planner, schedule, weights=None, wbc_solver="nullspace", plan_after_fall=False):
+def _run(
+    robot, planner, schedule, weights=None, wbc_solver="nullspace", plan_after_fall=False,
+    kernel="xla",
+):  # fmt: skip
     w = default_weights(jnp.float32) if weights is None else weights
-    fn = _rollout_fn(robot, planner, wbc_solver, plan_after_fall)
+    fn = _rollout_fn(robot, planner, wbc_solver, plan_after_fall, kernel)
     roll = jax.tree.map(np.asarray, fn(w, schedule))
     ref = gait.sample(STAND, np.arange(schedule.zmp.shape[0]) * 0.002)
     m = closed_loop_metrics(roll, np.asarray(schedule.zmp), ref, 0.002, [], 0.5, Z_C)
@@ -284,6 +291,21 @@ def test_walks_two_steps_with_the_warm_started_admm_qp(robot, zmp_walk):
     assert np.all(np.asarray(roll.steps.wbc_iterations) == wbc.WBCConfig().admm_iter)
     assert roll.steps.com[-1, 0, 0] > 0.6 * WALK.step_length
     assert m["foot_slip_left"] < 0.015 and m["foot_slip_right"] < 0.015
+
+
+def test_walks_two_steps_with_the_fused_dmpc_kernel(robot):
+    """``dmpc.kernel = "fused"`` (jaxdmpc.fused, here its code vmapped by XLA): the same walk
+    as the library's solve, to the closed loop's float32 rounding."""
+    sch = _schedule(robot, WALK)
+    ref, _ = _run(robot, "dmpc", sch)
+    roll, m = _run(robot, "dmpc", sch, kernel="fused")
+    assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
+    err = np.max(np.abs(roll.steps.com[:, 0] - ref.steps.com[:, 0]))
+    print(f"max |CoM fused - CoM xla| = {err:.2e} m")
+    assert err < FUSED_WALK_TOL
+    its, its_ref = np.asarray(roll.plans.iterations), np.asarray(ref.plans.iterations)
+    print(f"DMPC iterations: fused mean {its.mean():.2f}, xla {its_ref.mean():.2f}")
+    assert abs(its.mean() - its_ref.mean()) < 0.5
 
 
 def test_nan_in_the_controller_is_caught(robot):

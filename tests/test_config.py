@@ -242,6 +242,9 @@ _PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
         (["scenario.pushes=[{t=100, duration=0.1, force=[0, 1, 0]}]"], "scenario.pushes[0].t"),
         (["scenario.duration=2.5"], "scenario.pushes[1].t"),  # the default's second, at 3 s
         (['sim.robot="iCubNowhere"'], "sim.robot"),
+        (["dmpc.kernel=cuda"], "dmpc.kernel"),
+        (["dmpc.kernel=fused", "dmpc.scheme=dual"], "dmpc.scheme"),  # not in the fused kernel
+        (["dmpc.kernel=fused", "dmpc.line_search=parallel"], "dmpc.line_search"),
     ],
 )
 def test_out_of_range(overrides, field):

@@ -20,6 +20,7 @@ FLOPs and bytes accessed per environment-step.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import platform
@@ -47,6 +48,7 @@ def run(
     out: str | None = None,
     wbc_solvers=("nullspace",),
     physics_impls=("jax",),
+    dmpc_kernels=("xla",),
 ) -> dict:
     """Run the benchmark; return (and write to ``out``) the table as a dict.
 
@@ -58,11 +60,17 @@ def run(
     ``physics_impls``: MJX implementations of the plain-physics rows. ``"jax"`` (always run:
     the closed loop's own implementation, the reference of its ratio) and ``"warp"`` (MuJoCo
     Warp through MJX, :mod:`jaxdmpc.sim.warp_physics`): the same model, start, controls and
-    steps, timed in the same process; its final ``qpos`` is compared with the JAX one's."""
+    steps, timed in the same process; its final ``qpos`` is compared with the JAX one's.
+
+    ``dmpc_kernels``: the ``dmpc.kernel`` values (``"xla"``, ``"fused"``) of the DMPC
+    planner's closed-loop rows, one row each per solver and batch size."""
     # a bad name is a ConfigError (on wbc_solvers, wbc.solver or wbc.admm_iter) before any work
     wcfgs = {name: _wbc_config(name) for name in wbc_solvers}
     impls = _physics_impls(physics_impls)
     sim = cl.SimConfig()
+    dms = {k: DMPCConfig(kernel=k) for k in dmpc_kernels}  # a bad name: ConfigError here
+    if planner != "dmpc" and list(dms) != ["xla"]:
+        raise ConfigError("dmpc_kernels", list(dms), "['xla'] unless the planner is dmpc")
     dm = DMPCConfig()
     z_c = 0.53
     robot = cl.make_robot(sim, z_c)
@@ -72,9 +80,9 @@ def run(
     w = default_weights(jnp.float32)
     gains = zmp_preview.design(sim.planner_period, z_c, 100, 1.0, 1e-6)
 
-    def closed_with(wcfg):
+    def closed_with(wcfg, dmk):
         def closed(s):
-            r = cl.rollout(planner, robot, sim, wcfg, dm, w, s, z_c, zmp_gains=gains)
+            r = cl.rollout(planner, robot, sim, wcfg, dmk, w, s, z_c, zmp_gains=gains)
             return r.steps.com[-1], r.steps.fallen[-1]
 
         return closed
@@ -140,13 +148,14 @@ def run(
         step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()
         step_cost = roofline.xla_cost(step_c)
         fl_step, by_step = step_cost["flops"] / B, step_cost["bytes"] / B
-        for solver, wcfg in wcfgs.items():
-            fn = cl.rollout_batch(closed_with(wcfg))
+        for (solver, wcfg), (kern, dmk) in itertools.product(wcfgs.items(), dms.items()):
+            fn = cl.rollout_batch(closed_with(wcfg, dmk))
             t_cl, c_cl, cost_cl = roofline.compile_and_time(fn, (batch,), repeats)
             cl_rate = B * T / t_cl
             row = {
                 "batch": B,
                 "wbc_solver": solver,
+                "dmpc_kernel": kern,
                 "steps": T,
                 "closed_loop_steps_per_s": cl_rate,
                 "physics_steps_per_s": ph_rate,
@@ -179,7 +188,7 @@ def run(
             rows.append(row)
             _write(result, out)  # after every row: a run cut short keeps what it measured
             print(
-                f"B={B:6d}  {solver:9s}  closed loop {cl_rate:10.1f} steps/s   "
+                f"B={B:6d}  {solver:9s} {kern:5s}  closed loop {cl_rate:10.1f} steps/s   "
                 f"physics {ph_rate:10.1f} steps/s   ratio "
                 f"{row['ratio_closed_over_physics']:.3f}   (compile {c_cl:.0f} s / {c_ph:.0f} s)"
                 f"   physics: {row['physics']['fraction_of_f32_rate']:.2%} of f32 rate, "

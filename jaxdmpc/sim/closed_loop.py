@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from .. import batching, gait, wbc
+from .. import batching, fused, gait, wbc
 from .. import dual_decomposition as dd
 from ..baselines import linear_mpc, zmp_preview
 from ..errors import ConfigError
@@ -452,7 +452,8 @@ def _rollout(
             # outside every metric's span, and under vmap its max_iter solves would hold the
             # batch (SimConfig.plan_after_fall).
             active = None if sim.plan_after_fall else ~(status[0] | status[1])
-            sol = dd.solve(dmpc_cfg, p, dd.warm_start(dmpc_cfg, p, ctrl, 0), active)
+            init = dd.warm_start(dmpc_cfg, p, ctrl, 0)
+            sol = fused.solve_by_kernel(dmpc_cfg, p, init, active)
             seg = _Segment(c, sol.U[0], z, sol.V[0], a, sol.W[0])
             ok = _finite_tree((sol.U[0], sol.V[0], sol.W[0])) & ~sol.flags.nonfinite
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), sol.state, ctrl)

@@ -32,6 +32,11 @@ the CPU tests compare them with the library's solve quickly; ``method="pallas"``
 ``interpret=True`` runs the kernel itself on the CPU (slowly), and compiles with Triton on
 a GPU. A non-finite problem or iterate comes back as the library's solve returns it: the
 first guess or zeros, flagged ``nonfinite``.
+
+Backends. jax 0.11 deprecates Pallas' Triton backend (a ``DeprecationWarning`` at lowering)
+in favour of Mosaic GPU; on the jax versions this library pins (0.10.2 here, 0.11.2 on the
+GPU machine) it lowers and compiles. ``tests/test_fused.py`` lowers the kernel for an
+abstract H100 on every run, so a jax that drops it fails a test, not a sweep.
 """
 
 from __future__ import annotations

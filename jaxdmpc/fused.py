@@ -34,7 +34,7 @@ a GPU. A non-finite problem or iterate comes back as the library's solve returns
 first guess or zeros, flagged ``nonfinite``.
 
 Backends. jax 0.11 deprecates Pallas' Triton backend (a ``DeprecationWarning`` at lowering)
-in favour of Mosaic GPU; on the jax versions this library pins (0.10.2 here, 0.11.2 on the
+in favour of Mosaic GPU; on the jax versions this library runs on (0.10.2 in CI, 0.11.2 on the
 GPU machine) it lowers for CUDA (checked on both). ``tests/test_fused.py`` lowers it for an
 abstract H100 on every run, so a jax that drops it fails a test, not a sweep.
 """

@@ -781,6 +781,8 @@ def solve_batch(
         method = "pallas" if on_gpu else "xla"
     if interpret is None:
         interpret = not on_gpu
+    if dot != "highest" and (method == "xla" or interpret) and not on_gpu:
+        raise ConfigError("dot", dot, "'highest' off a GPU (three TF32 passes need one)")
     chunk = default_chunk()
     s0 = chunked_vmap(lambda p: dd.init_state(cfg, p), chunk)(batch) if init is None else init
     B = batch.c0.shape[0]

@@ -216,6 +216,9 @@ def test_unsupported_settings_name_the_field(cfg, field, value):
         fused.solve_batch(cfg, random_pushed_problems(cfg, 1), method="cuda")
     with pytest.raises(ConfigError, match="dot"):
         fused.solve_batch(cfg, random_pushed_problems(cfg, 1), dot="bf16")
+    if jax.default_backend() != "gpu":
+        with pytest.raises(ConfigError, match="'highest' off a GPU"):
+            fused.solve_batch(cfg, random_pushed_problems(cfg, 1), dot="tf32x3")
     with pytest.raises(ConfigError, match="num_warps = 3"):
         fused.solve_batch(cfg, random_pushed_problems(cfg, 1), num_warps=3)
 

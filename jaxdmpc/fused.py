@@ -41,6 +41,7 @@ abstract H100 on every run, so a jax that drops it fails a test, not a sweep.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -52,7 +53,7 @@ from . import preconditioning as pc
 from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
 from .linalg import GUARD_FACTOR, GUARD_RETRIES, JITTER, true_float32
-from .problem import FUSED_KERNEL_SETTINGS, DMPCConfig, PreviewProblem
+from .problem import DMPCConfig, PreviewProblem
 
 N_SCALARS = 32  # packed per-instance scalars (weights, measured state), see _pack
 # slots of the packed scalars
@@ -70,15 +71,10 @@ def pad_size(n: int) -> int:
 
 
 def check_config(cfg: DMPCConfig) -> None:
-    """Raise ConfigError unless the fused kernel implements ``cfg``'s settings."""
-    for field, value in FUSED_KERNEL_SETTINGS.items():
-        got = getattr(cfg, field)
-        if got != value:
-            raise ConfigError(
-                f"dmpc.{field}",
-                got,
-                f"{value!r} (the fused kernel's; otherwise dual_decomposition.solve)",
-            )
+    """Raise ConfigError unless the fused kernel implements ``cfg``'s settings: the check
+    :class:`DMPCConfig` makes of ``kernel="fused"`` (:data:`FUSED_KERNEL_SETTINGS`), whatever
+    ``cfg.kernel`` says."""
+    dataclasses.replace(cfg, kernel="fused")
 
 
 # ----------------------------------------------------------------------------- tiles

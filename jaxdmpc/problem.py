@@ -164,7 +164,8 @@ class DMPCConfig:
         if self.kernel == "fused":
             for name, value in FUSED_KERNEL_SETTINGS.items():
                 got = getattr(self, name)
-                _check(got == value, f"dmpc.{name}", got, f"{value!r} (dmpc.kernel = 'fused')")
+                why = f"{value!r} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
+                _check(got == value, f"dmpc.{name}", got, why)
         _check(0 < self.ls_beta < 1, "dmpc.ls_beta", self.ls_beta, "a factor in (0, 1)")
         _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")
         for name in ("tol_consensus", "tol_stationarity"):

@@ -318,7 +318,9 @@ def _sym_inverse(g: _Grid, M, n, jitter=JITTER):
 
 
 def _sym_inverse_guarded(g: _Grid, M, n):
-    """spd_inverse_guarded: retried with a larger Tikhonov term while not finite and positive."""
+    """spd_inverse_guarded: retried with a larger Tikhonov term while not finite and positive.
+    One sweep in the loop's body serves the first try (k = 0, M itself) and the retries, so
+    the kernel holds one inverse's state, not two."""
     diag_mask = _mask2(g, n) & (g.eye > 0)
     mean_diag = jnp.sum(jnp.where(diag_mask, M, 0.0)) / n
 
@@ -327,14 +329,16 @@ def _sym_inverse_guarded(g: _Grid, M, n):
         pos = _all(jnp.where(diag_mask, X, 1.0) > 0)
         return ~(finite & pos)
 
-    def retry(c):
+    def attempt(c):
         _, k = c
-        k = k + 1
         j = JITTER * GUARD_FACTOR ** k.astype(M.dtype)
-        return _sym_inverse(g, M + j * mean_diag * jnp.where(diag_mask, 1.0, 0.0), n), k
+        Mk = jnp.where(k > 0, M + j * mean_diag * jnp.where(diag_mask, 1.0, 0.0), M)
+        return _sym_inverse(g, Mk, n), k + 1
 
     X, _ = jax.lax.while_loop(
-        lambda c: bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (_sym_inverse(g, M, n), jnp.int32(0))
+        lambda c: (c[1] == 0) | (bad(c[0]) & (c[1] <= GUARD_RETRIES)),
+        attempt,
+        (jnp.zeros_like(M), jnp.int32(0)),
     )
     return X
 

@@ -124,6 +124,40 @@ def test_fused_is_the_library_solve_in_float64(cfg):
             assert np.max(_rel_rows(getattr(got, f), getattr(ref, f))) <= FLOAT64_RTOL, f
 
 
+@pytest.mark.parametrize(
+    "lam_min, path",
+    [(1.0, "first"), (-5e-6, "retry"), (-1.0, "never")],  # SPD; indefinite a little; by far
+)
+def test_guarded_inverse_is_the_library_guard(cfg, lam_min, path):
+    """fused._sym_inverse_guarded on a padded tile is linalg.spd_inverse_guarded on the
+    n_b x n_b block, in float64: a first try that succeeds, one that needs two larger
+    Tikhonov terms (an eigenvalue of -5e-6 of the mean diagonal: the 1e-7 and 1e-6 retries
+    fail, 1e-5 holds), and a matrix no retry makes positive definite (both non-finite)."""
+    from jaxdmpc import linalg
+
+    n, P = cfg.n_b, fused.pad_size(cfg.n_b)
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    lam = np.linspace(1.0, 3.0, n)
+    lam[0] = lam_min * lam.mean()
+    M = (Q * lam) @ Q.T
+    with jax.enable_x64(True):
+        M64 = jnp.asarray(M, jnp.float64)
+        ref = np.asarray(linalg.spd_inverse_guarded(M64))
+        first_ok = bool(np.all(np.isfinite(np.asarray(linalg.spd_inverse(M64)))))
+        tile = jnp.zeros((P, P), jnp.float64).at[:n, :n].set(M64)
+        g = fused._grid(P, cfg.dt, jnp.float64)
+        got = np.asarray(jax.jit(lambda t: fused._sym_inverse_guarded(g, t, n))(tile))
+    assert not np.any(got[n:, :]) and not np.any(got[:, n:]), "padding stays zero"
+    if path == "never":
+        assert not first_ok
+        assert not np.all(np.isfinite(ref)) and not np.all(np.isfinite(got[:n, :n]))
+        return
+    assert first_ok == (path == "first"), "the case takes the path it names"
+    rel = np.linalg.norm(got[:n, :n] - ref) / np.linalg.norm(ref)
+    assert rel <= FLOAT64_RTOL, rel
+
+
 def test_pallas_kernel_in_interpret_mode_matches(cfg, fused_xla):
     """The kernel itself (masked loads and stores, one program an instance), on the CPU."""
     batch = random_pushed_problems(cfg, 2, seed=5)

@@ -105,9 +105,11 @@ for step in "$@"; do
                --methods dense --kernels xla fused fused:tf32x3 fused:4 fused:16 --passes 9,12,15 \
                --batch-sizes 524288 --out "$OUT/bench_solver_gpu_fused.json" ;;
     solver_fq) # solver_fused's shortest form, for a call with little time left: the XLA
-               # reference and the fused kernel (8 warps, true float32), 2 timed calls each
+               # reference, then the fused kernel at 8 warps with three-TF32-pass products
+               # (its refresh does not spill from its products: experiments/aot_pieces.py),
+               # then with true float32 ones; 2 timed calls each
                timeout "$limit" $J bench solver --no-ipopt --repeats 2 --methods dense \
-               --kernels xla fused --passes 9,12,15 --batch-sizes 524288 \
+               --kernels xla fused:tf32x3 fused --passes 9,12,15 --batch-sizes 524288 \
                --out "$OUT/bench_solver_gpu_fq.json" ;;
     solver_bytes) # XLA's per-part counts of the DMPC iteration as the GPU compiles it
                timeout "$limit" python3 experiments/solver_bytes.py --batch 65536 \

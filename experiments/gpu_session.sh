@@ -102,7 +102,8 @@ for step in "$@"; do
                # (the kernels in this order: the same run's reference first, then the fused
                # kernel's variants, warps per program last)
                timeout "$(left)" $J bench solver --no-ipopt --repeats 4 \
-               --methods dense --kernels xla fused fused:tf32x3 fused:4 fused:16 --passes 9,12,15 \
+               --methods dense --kernels xla fused fused:tf32x3 fused:tf32x3:4 fused:4 fused:16 \
+               --passes 9,12,15 \
                --batch-sizes 524288 --out "$OUT/bench_solver_gpu_fused.json" ;;
     solver_fq) # solver_fused's shortest form, for a call with little time left: the XLA
                # reference, then the fused kernel at 8 warps with three-TF32-pass products

@@ -43,6 +43,8 @@ PIECES = {
     "balance_step": "one projected step of the balance block with its line search",
     "iterate": "fused._iterate: one dual iteration (both blocks, multipliers)",
     "iterate_loop": "three fused._iterate in a fori_loop (as between two refreshes)",
+    "iterate_loop_reloaded": "iterate_loop with the metric blocks loaded from memory in the "
+    "loop's body (as from a scratch buffer), not held through it",
 }
 MATRIX_OUT = ("dot", "dot3", "sym_inverse", "sym_inverse_guarded", "height_hessian", "metrics")
 
@@ -71,12 +73,17 @@ def _compile_one(piece: str, dot: str, warps: int, batch: int) -> None:
     names = list(shapes)
     outs = [f"M{i}" for i in range(6)] + ["m0", "m1"] if piece in MATRIX_OUT else list("UTFV")
 
-    def body(t):
+    def metrics_of(t):
+        return F._Metrics(
+            t["M0"], (t["M1"], t["M2"]), (t["M3"], t["M4"]), t["M5"], t["m0"], t["m1"]
+        )
+
+    def body(t, refs):
         ctx = F._ctx(cfg, f32, F.DOT_PRECISIONS[dot])
         q = F._unpack(t["scal"], t["zmp"], t["zref"])
         rho = jnp.float32(1.0)
         s = F._State(t["U"], t["T"], t["F"], t["V"], t["phi"], t["theta"], rho)
-        mt = F._Metrics(t["M0"], (t["M1"], t["M2"]), (t["M3"], t["M4"]), t["M5"], t["m0"], t["m1"])
+        mt = metrics_of(t)
         lb = -q.g + cfg.accel_margin
         res = dict(t)
         if piece == "dot":
@@ -112,13 +119,23 @@ def _compile_one(piece: str, dot: str, warps: int, batch: int) -> None:
         elif piece == "iterate_loop":
             n = jax.lax.fori_loop(0, 3, lambda _, x: F._iterate(cfg, ctx, q, mt, x)[0], s)
             res.update(U=n.U, T=n.T, F=n.F, V=n.V)
+        elif piece == "iterate_loop_reloaded":
+
+            def it(_, x):
+                m = metrics_of({n: refs[n][0] for n in ("M0", "M1", "M2", "M3", "M4", "M5")}
+                               | {"m0": refs["m0"][0], "m1": refs["m1"][0]})  # fmt: skip
+                return F._iterate(cfg, ctx, q, m, x)[0]
+
+            n = jax.lax.fori_loop(0, 3, it, s)
+            res.update(U=n.U, T=n.T, F=n.F, V=n.V)
         return res
 
     def spec(shape):
         return pl.BlockSpec((1,) + shape, lambda i: (i,) + (0,) * len(shape))
 
     def kernel(*refs):
-        res = body({n: refs[k][0] for k, n in enumerate(names)})
+        by_name = dict(zip(names, refs[: len(names)], strict=True))
+        res = body({n: r[0] for n, r in by_name.items()}, by_name)
         for k, n in enumerate(outs):
             refs[len(names) + k][0] = res[n].astype(f32)
 

@@ -35,7 +35,8 @@ PIECES = {
     "dot3": "two chained 64 x 64 x 64 products",
     "sym_inverse": "fused._sym_inverse of a 64 x 64 tile (40 pivots)",
     "sym_inverse_guarded": "fused._sym_inverse_guarded of a 64 x 64 tile",
-    "height_hessian": "fused._height_hessian (three products)",
+    "height_hessian": "fused._height_hessian from fused._height_grams in the kernel (three "
+    "products; solve_batch forms the Gram tiles outside it since 2026-12-18)",
     "metrics": "fused._metrics: the metric refresh, every metric_period iterations",
     "balance_cost": "fused._G_balance (the balance objective)",
     "balance_grad": "the balance objective's gradient (jax.grad through the tiles)",
@@ -95,7 +96,7 @@ def _compile_one(piece: str, dot: str, warps: int, batch: int) -> None:
         elif piece == "sym_inverse_guarded":
             res["M0"] = F._sym_inverse_guarded(ctx.gb, t["M0"], cfg.n_b)
         elif piece == "height_hessian":
-            res["M0"] = F._height_hessian(ctx, q)
+            res["M0"] = F._height_hessian(q, F._height_grams(ctx))
         elif piece == "metrics":
             m = F._metrics(ctx, q, t["M5"], s.U, s.T, s.F, s.V, rho)
             res.update(M0=m.iA, M1=m.AiB[0], M2=m.AiB[1], M3=m.B[0], M4=m.B[1], M5=m.iS)

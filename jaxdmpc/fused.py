@@ -352,11 +352,21 @@ class _Metrics(NamedTuple):
     iV: jnp.ndarray
 
 
-def _height_hessian(ctx: _Ctx, q: _Problem):
+def _height_grams(ctx: _Ctx):
+    """Three (PB, PB) tiles: P^T P of the jerk -> position, velocity and acceleration maps
+    on the n_b steps. They depend on the config alone, so :func:`solve_batch` forms them once
+    per batch, outside the kernel (every program reads the same three tiles), and no program
+    spends its registers on the three products (BENCHMARKS.md, "The fused kernel", fourth
+    session)."""
     g = ctx.gb
     m2 = _mask2(g, ctx.n_b)
     maps = [jnp.where(m2, P, 0.0) for P in (g.Pp, g.Pv, g.Pa)]
-    return sum(2 * q.Omega_z[j] ** 2 * _mm(ctx, P.T, P) for j, P in enumerate(maps))
+    return tuple(_mm(ctx, P.T, P) for P in maps)  # no stack: Triton wants sizes 2^k
+
+
+def _height_hessian(q: _Problem, grams):
+    """The height-tracking Hessian sum_j 2 Omega_z[j]^2 P_j^T P_j from the Gram tiles."""
+    return sum(2 * q.Omega_z[j] ** 2 * grams[j] for j in range(3))
 
 
 def _accel_coords(ctx: _Ctx, g: _Grid, K, n):
@@ -568,9 +578,10 @@ def _iterate(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, mt: _Metrics, s: _State):
     return new, (ru, rv, sb.stat, ss.stat), sb.failed | ss.failed, (sb.flat, ss.flat)
 
 
-def _solve_tiles(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, s0: _State, skip):
-    """dual_decomposition.solve's loop on one instance's tiles: (state, done, k, failed)."""
-    Hz = _height_hessian(ctx, q)
+def _solve_tiles(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, s0: _State, skip, grams):
+    """dual_decomposition.solve's loop on one instance's tiles: (state, done, k, failed);
+    ``grams``: :func:`_height_grams`."""
+    Hz = _height_hessian(q, grams)
     period = cfg.metric_period
     n_blocks = -(-cfg.max_iter // period)
 
@@ -634,15 +645,16 @@ def _layout(cfg: DMPCConfig):
     ]  # fmt: skip
 
 
-def _instance(cfg: DMPCConfig, dot, scal, zmp, zref, U, T, F, V, phi, theta, skip):
-    """The whole solve of one instance on padded tiles; returns the padded state and info."""
+def _instance(cfg: DMPCConfig, dot, grams, scal, zmp, zref, U, T, F, V, phi, theta, skip):
+    """The whole solve of one instance on padded tiles; returns the padded state and info.
+    ``grams``: :func:`_height_grams`, the same for every instance."""
     dtype = scal.dtype
     ctx = _ctx(cfg, dtype, dot)
     q = _unpack(scal, zmp, zref)
     idx = jax.lax.broadcasted_iota(jnp.int32, scal.shape, 0)
     rho = jnp.sum(jnp.where(idx == _RHO, scal, 0.0))
     s0 = _State(U, T, F, V, phi, theta, rho)
-    s, done, k, failed = _solve_tiles(cfg, ctx, q, s0, skip)
+    s, done, k, failed = _solve_tiles(cfg, ctx, q, s0, skip, grams)
     info = (
         jnp.where(idx == 0, k.astype(dtype), jnp.where(idx == 1, done.astype(dtype), 0.0))
         + jnp.where(idx == 2, failed.astype(dtype), 0.0)
@@ -657,8 +669,14 @@ def _pad_to(x, rows, P, bcols):
     return jnp.pad(x, [(0, 0)] + pad)
 
 
+def _grams(cfg: DMPCConfig, dtype):
+    """:func:`_height_grams` of ``cfg``, by XLA (true products), once for a whole batch."""
+    return _height_grams(_ctx(cfg, dtype, "highest"))
+
+
 def _run_xla(cfg: DMPCConfig, dot, ins, skip):
     scal, rest = ins[0], ins[1:]
+    grams = _grams(cfg, scal.dtype)
     padded = [
         _pad_to(x, rows, P, bc) for x, (rows, _, P, bc) in zip(rest, _layout(cfg), strict=True)
     ]
@@ -666,7 +684,7 @@ def _run_xla(cfg: DMPCConfig, dot, ins, skip):
     # code's vmap from 64 instances on (a reduction feeding a product feeding a dot: 3-4 %
     # off, deterministic; experiments/xla_cpu_vmap_bug.py), and chunks also keep the
     # batched-LAPACK guard of jaxdmpc.batching
-    inst = chunked_vmap(lambda a: _instance(cfg, dot, *a), default_chunk())
+    inst = chunked_vmap(lambda a: _instance(cfg, dot, grams, *a), default_chunk())
     outs, info = inst((scal, *padded, skip))
     lay = _layout(cfg)[2:]
     return tuple(o[:, :rows] for o, (rows, *_) in zip(outs, lay, strict=True)), info
@@ -682,7 +700,8 @@ def _run_pallas(cfg: DMPCConfig, dot, ins, skip, interpret: bool, num_warps: int
     scal = jnp.concatenate(
         [ins[0][:, : N_SCALARS - 1], skip.astype(dtype)[:, None]], axis=1
     )  # the last slot carries skip
-    arrays = (scal,) + tuple(ins[1:])
+    PB = pad_size(cfg.n_b)
+    arrays = (scal,) + tuple(ins[1:]) + _grams(cfg, dtype)  # the three Gram tiles last
 
     def spec(P, bcols):
         if bcols:
@@ -690,6 +709,7 @@ def _run_pallas(cfg: DMPCConfig, dot, ins, skip, interpret: bool, num_warps: int
         return pl.BlockSpec((1, P), lambda i: (i, 0))
 
     in_specs = [pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0))] + [spec(P, bc) for *_, P, bc in lay]
+    in_specs += [pl.BlockSpec((PB, PB), lambda i: (0, 0))] * 3  # every program: the same
     out_lay = lay[2:]
     out_specs = [spec(P, bc) for *_, P, bc in out_lay]
     out_specs.append(pl.BlockSpec((1, N_SCALARS), lambda i: (i, 0)))
@@ -712,9 +732,10 @@ def _run_pallas(cfg: DMPCConfig, dot, ins, skip, interpret: bool, num_warps: int
         skip_i = jnp.sum(jnp.where(ix == N_SCALARS - 1, sc, 0.0)) > 0
         tiles = [
             plt.load(ref, mask=masks(*w), other=0.0)[0]
-            for ref, w in zip(in_refs[1:], lay, strict=True)
+            for ref, w in zip(in_refs[1:-3], lay, strict=True)
         ]
-        outs, info = _instance(cfg, dot, sc, *tiles, skip_i)
+        grams = tuple(ref[...] for ref in in_refs[-3:])
+        outs, info = _instance(cfg, dot, grams, sc, *tiles, skip_i)
         for ref, val, w in zip(out_refs[:-1], outs, out_lay, strict=True):
             plt.store(ref, val[None], mask=masks(*w))
         out_refs[-1][0] = info

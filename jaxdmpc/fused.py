@@ -132,17 +132,19 @@ def _ctx(cfg: DMPCConfig, dtype, dot) -> _Ctx:
 
 
 def _mv(M, x):
-    """M x for x (P,) or (P, k), as a broadcast and a sum (no dot: k may be 2)."""
+    """M x for x (P,) or (P, k), as broadcasts and sums (no dot: k may be 2), one column of x
+    at a time: a (P, P, k) broadcast would put k times the tile in registers (BENCHMARKS.md,
+    "The fused kernel", fourth session)."""
     if x.ndim == 1:
         return jnp.sum(M * x[None, :], axis=1)
-    return jnp.sum(M[:, :, None] * x[None, :, :], axis=1)
+    return jnp.stack([_mv(M, _col(x, j)) for j in range(x.shape[1])], axis=-1)
 
 
 def _mtv(M, x):
-    """M^T x."""
+    """M^T x, as :func:`_mv`."""
     if x.ndim == 1:
         return jnp.sum(M * x[:, None], axis=0)
-    return jnp.sum(M[:, :, None] * x[:, None, :], axis=0)
+    return jnp.stack([_mtv(M, _col(x, j)) for j in range(x.shape[1])], axis=-1)
 
 
 def _mm(ctx: _Ctx, A, B):

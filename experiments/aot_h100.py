@@ -10,9 +10,10 @@ which reports each kernel's registers and spills. So register pressure can be wo
 and only the speed waits for a GPU.
 
 Needs the GPU machine's jax with its CUDA plugin, in a venv of its own (the CUDA wheels are
-several GB; nothing here needs a driver)::
+several GB; nothing here needs a driver) and a Python of 3.12 or later (jax 0.11's floor;
+this VM's ``python3`` is 3.11, its 3.12 is ``/root/.pyenv/versions/3.12.1/bin/python3.12``)::
 
-    python3 -m venv /tmp/v11 && /tmp/v11/bin/pip install "jax[cuda12]==0.11.2" numpy scipy
+    python3.12 -m venv /tmp/v11 && /tmp/v11/bin/pip install "jax[cuda12]==0.11.2" numpy scipy
     PYTHONPATH=$PWD /tmp/v11/bin/python experiments/aot_h100.py \\
         --variants highest:8 highest:4 highest:16 tf32x3:8 --out experiments/results/aot_h100.json
 

@@ -91,27 +91,61 @@ def parse_ptxas(log: str, entry: str = "kernel") -> dict | None:
     return None
 
 
+def h100_sharding():
+    """The sharding of an array on one compile-only H100 (no device needed)."""
+    from jax.experimental import topologies
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    topo = topologies.get_topology_desc(
+        platform="cuda", target_config=H100_TARGET, topology="1x1x1"
+    )
+    return NamedSharding(topologies.make_mesh(topo, (1,), ("d",)), P())
+
+
+def compile_for_h100(fn, *args) -> None:
+    """Lower the jitted ``fn`` at ``args`` (ShapeDtypeStructs on :func:`h100_sharding`) for
+    CUDA and compile it (ptxas reports on stderr), printing "COMPILED <seconds>"."""
+    from jax.sharding import AbstractDevice, AbstractMesh, use_abstract_mesh
+
+    # Pallas reads the compute capability from an (abstract) device while lowering
+    h100 = AbstractMesh((), (), abstract_device=AbstractDevice(H100_NAME, None, "cuda"))
+    t0 = time.perf_counter()
+    with use_abstract_mesh(h100):
+        lowered = fn.trace(*args).lower(lowering_platforms=("cuda",))
+    lowered.compile()
+    print(f"COMPILED {time.perf_counter() - t0:.1f}", flush=True)
+
+
+def run_ptxas_report(cmd: list[str], row: dict) -> dict:
+    """Run ``cmd`` (a script's compile subprocess) with the compile-only environment; add its
+    return code, compile seconds and ptxas' report on the kernel (or the error) to ``row``."""
+    p = subprocess.run(cmd, env=dict(os.environ, **_ENV), capture_output=True, text=True)
+    row["rc"] = p.returncode
+    m = re.search(r"COMPILED ([\d.]+)", p.stdout)
+    row["compile_s"] = float(m[1]) if m else None
+    rep = parse_ptxas(p.stderr)
+    if p.returncode or rep is None:
+        row["error"] = (p.stderr[-2000:] or p.stdout[-2000:]).strip()
+    else:
+        row.update(rep)
+    return row
+
+
 def _compile_one(dot: str, warps: int, batch: int, n_b: int | None = None) -> None:
     """In the subprocess: compile fused.solve_batch for an H100 (compile-only device)."""
     import jax
-    from jax.experimental import topologies
-    from jax.sharding import AbstractDevice, AbstractMesh, NamedSharding, use_abstract_mesh
-    from jax.sharding import PartitionSpec as P
 
     from jaxdmpc import fused
     from jaxdmpc.benchmarks.states import random_pushed_problems
     from jaxdmpc.problem import DMPCConfig
 
-    topo = topologies.get_topology_desc(
-        platform="cuda", target_config=H100_TARGET, topology="1x1x1"
-    )
-    mesh = topologies.make_mesh(topo, (1,), ("d",))
     cfg = DMPCConfig()
     if n_b is not None:  # N = max(n_b, n_s) (DMPCConfig's rule)
         cfg = DMPCConfig(n_b=n_b, n_preview=max(n_b, cfg.n_s))
     with jax.default_device(jax.devices("cpu")[0]):
         one = random_pushed_problems(cfg, 1, seed=1)
-    shard = NamedSharding(mesh, P())
+    shard = h100_sharding()
     sds = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct((batch,) + x.shape[1:], x.dtype, sharding=shard), one
     )
@@ -120,30 +154,16 @@ def _compile_one(dot: str, warps: int, batch: int, n_b: int | None = None) -> No
             cfg, b, method="pallas", interpret=False, dot=dot, num_warps=warps
         )
     )
-    # Pallas reads the compute capability from an (abstract) device while lowering
-    h100 = AbstractMesh((), (), abstract_device=AbstractDevice(H100_NAME, None, "cuda"))
-    t0 = time.perf_counter()
-    with use_abstract_mesh(h100):
-        lowered = fn.trace(sds).lower(lowering_platforms=("cuda",))
-    lowered.compile()
-    print(f"COMPILED {time.perf_counter() - t0:.1f}", flush=True)
+    compile_for_h100(fn, sds)
 
 
 def measure(dot: str, warps: int, batch: int, n_b: int | None = None) -> dict:
-    env = dict(os.environ, **_ENV)
     cmd = [sys.executable, __file__, "--one", f"{dot}:{warps}", "--batch", str(batch)]
     cmd += [] if n_b is None else ["--n-b", str(n_b)]
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    row = {"variant": f"{dot}:{warps}", "dot": dot, "num_warps": warps, "n_b": n_b,
-           "rc": p.returncode}  # fmt: skip
-    m = re.search(r"COMPILED ([\d.]+)", p.stdout)
-    row["compile_s"] = float(m[1]) if m else None
-    rep = parse_ptxas(p.stderr)
-    if p.returncode or rep is None:
-        row["error"] = (p.stderr[-2000:] or p.stdout[-2000:]).strip()
-        return row
-    row.update(rep)
-    row["stack_per_program_bytes"] = rep["stack_frame_bytes"] * 32 * warps
+    row = {"variant": f"{dot}:{warps}", "dot": dot, "num_warps": warps, "n_b": n_b}
+    run_ptxas_report(cmd, row)
+    if "error" not in row:
+        row["stack_per_program_bytes"] = row["stack_frame_bytes"] * 32 * warps
     return row
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -55,10 +54,7 @@ def _compile_one(piece: str, dot: str, warps: int, batch: int) -> None:
     import jax
     import jax.numpy as jnp
     from jax.experimental import pallas as pl
-    from jax.experimental import topologies
     from jax.experimental.pallas import triton as plt
-    from jax.sharding import AbstractDevice, AbstractMesh, NamedSharding, use_abstract_mesh
-    from jax.sharding import PartitionSpec as P
 
     from jaxdmpc import fused as F
     from jaxdmpc.problem import DMPCConfig
@@ -150,31 +146,15 @@ def _compile_one(piece: str, dot: str, warps: int, batch: int) -> None:
             compiler_params=plt.CompilerParams(num_warps=warps),
         )(*a)
 
-    topo = topologies.get_topology_desc(
-        platform="cuda", target_config=aot_h100.H100_TARGET, topology="1x1x1"
-    )
-    shard = NamedSharding(topologies.make_mesh(topo, (1,), ("d",)), P())
+    shard = aot_h100.h100_sharding()
     sds = [jax.ShapeDtypeStruct((batch,) + shapes[n], f32, sharding=shard) for n in names]
-    h100 = AbstractMesh((), (), abstract_device=AbstractDevice(aot_h100.H100_NAME, None, "cuda"))
-    t0 = time.perf_counter()
-    with use_abstract_mesh(h100):
-        lowered = jax.jit(call).trace(*sds).lower(lowering_platforms=("cuda",))
-    lowered.compile()
-    print(f"COMPILED {time.perf_counter() - t0:.1f}", flush=True)
+    aot_h100.compile_for_h100(jax.jit(call), *sds)
 
 
 def measure(piece: str, dot: str, warps: int, batch: int) -> dict:
-    env = dict(os.environ, **aot_h100._ENV)
     cmd = [sys.executable, __file__, "--one", piece, "--dot", dot, "--warps", str(warps)]
-    p = subprocess.run(cmd + ["--batch", str(batch)], env=env, capture_output=True, text=True)
-    row = {"piece": piece, "what": PIECES[piece], "dot": dot, "num_warps": warps,
-           "rc": p.returncode}  # fmt: skip
-    rep = aot_h100.parse_ptxas(p.stderr)
-    if p.returncode or rep is None:
-        row["error"] = (p.stderr[-2000:] or p.stdout[-2000:]).strip()
-        return row
-    row.update(rep)
-    return row
+    row = {"piece": piece, "what": PIECES[piece], "dot": dot, "num_warps": warps}
+    return aot_h100.run_ptxas_report(cmd + ["--batch", str(batch)], row)
 
 
 def main(argv=None) -> list[dict]:

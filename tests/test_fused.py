@@ -149,11 +149,10 @@ def test_guarded_inverse_is_the_library_guard(cfg, lam_min, path):
         g = fused._grid(P, cfg.dt, jnp.float64)
         got = np.asarray(jax.jit(lambda t: fused._sym_inverse_guarded(g, t, n))(tile))
     assert not np.any(got[n:, :]) and not np.any(got[:, n:]), "padding stays zero"
+    assert first_ok == (path == "first"), "the case takes the path it names"
     if path == "never":
-        assert not first_ok
         assert not np.all(np.isfinite(ref)) and not np.all(np.isfinite(got[:n, :n]))
         return
-    assert first_ok == (path == "first"), "the case takes the path it names"
     rel = np.linalg.norm(got[:n, :n] - ref) / np.linalg.norm(ref)
     assert rel <= FLOAT64_RTOL, rel
 

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 
 from .errors import ConfigError
 from .gait import WalkPlan
-from .problem import NOMINAL_WEIGHTS, DMPCConfig, Weights, default_weights
+from .problem import NOMINAL_WEIGHTS, WEIGHT_RULES, DMPCConfig, Weights, default_weights
 from .sim.settings import SimConfig
 from .wbc import WBCConfig
 
@@ -99,16 +99,14 @@ class WeightsConfig:
     gravity: float = NOMINAL_WEIGHTS["gravity"]
     rho: float = NOMINAL_WEIGHTS["rho"]
 
-    _POSITIVE: ClassVar[tuple[str, ...]] = ("omega_b", "omega_u", "mu", "mass", "gravity", "rho")
-
     def __post_init__(self):
-        for f in ("omega_b", "omega_s", "omega_t", "omega_u", "omega_v", "mu", "mass"):
-            _real(f"weights.{f}", getattr(self, f), low=0.0, strict=f in self._POSITIVE)
-        for f in ("gravity", "rho"):
-            _real(f"weights.{f}", getattr(self, f), low=0.0, strict=f in self._POSITIVE)
-        for f, n in (("Omega_z", 3), ("Omega_w", 3), ("inertia", 2)):
-            v = _reals(f"weights.{f}", getattr(self, f), n, low=0.0, strict=False)
-            object.__setattr__(self, f, v)
+        # The ranges are jaxdmpc.problem.WEIGHT_RULES, shared with default_weights.
+        for f, (shape, low, strict) in WEIGHT_RULES.items():
+            if shape == ():
+                _real(f"weights.{f}", getattr(self, f), low=low, strict=strict)
+            else:
+                v = _reals(f"weights.{f}", getattr(self, f), shape[0], low=low, strict=strict)
+                object.__setattr__(self, f, v)
 
     def to_weights(self, dtype=jnp.float32) -> Weights:
         """The :class:`jaxdmpc.problem.Weights` arrays, of ``dtype``."""

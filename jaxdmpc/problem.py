@@ -7,8 +7,8 @@ mass, inertia, references and the measured state, so that a sweep ``vmap``-s ove
 without recompiling.
 
 Horizon rules (section IV.A): ``N = max(n_b, n_s)`` is the preview length of problem (11a);
-every horizon is at least 1 step; ``n_t <= N`` because the torso stage (11b) reads the first
-n_t steps of U*, V*.
+every horizon is at least 1 step (and at most 10000, :data:`INT_BOUNDS`); ``n_t <= N``
+because the torso stage (11b) reads the first n_t steps of U*, V*.
 
 Units: dt in s; mass in kg; inertia in kg m^2; gravity in m/s^2; mu dimensionless.
 """
@@ -19,6 +19,7 @@ import dataclasses
 import math
 from typing import Literal, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -28,6 +29,26 @@ Scheme = Literal["dual", "admm"]
 Preconditioner = Literal["gauss_newton", "none"]
 
 GRAVITY = 9.81
+
+# Upper bounds of the integer DMPC settings. Each is far past any useful value and far below
+# 2**31, so that a typo (3000000000) is a ConfigError here and not an OverflowError in jit.
+# max_iter: the iteration log holds max_iter entries per field and instance (int32 counters);
+# 1e5 iterations at ~1 ms each is minutes per solve of a controller replanning every 25 ms.
+# metric_period: the same bound; any period >= max_iter already means "once, at the first
+# guess", and the log buffer is allocated in blocks of metric_period (a larger one only costs
+# memory). Horizons: the dense preview and the metrics are N x N; 1e4 steps is 400 MB per
+# float32 matrix and 250 s of preview at the default dt. ls_max: 1000 halvings shrink the step
+# below float32's range for any ls_beta <= 0.9, and line_search="parallel" evaluates all
+# ls_max + 1 trials at once.
+INT_BOUNDS = {
+    "n_preview": 10_000,
+    "n_b": 10_000,
+    "n_s": 10_000,
+    "n_t": 10_000,
+    "max_iter": 100_000,
+    "ls_max": 1_000,
+    "metric_period": 100_000,
+}
 
 
 # The settings the fused kernel (jaxdmpc.fused) implements; any other value of these fields
@@ -111,13 +132,13 @@ class DMPCConfig:
 
     def __post_init__(self):
         _check(self.dt > 0 and math.isfinite(self.dt), "dmpc.dt", self.dt, "a finite period > 0 s")
-        for name in ("n_preview", "n_b", "n_s", "n_t", "max_iter", "ls_max", "metric_period"):
+        for name, high in INT_BOUNDS.items():
             v = getattr(self, name)
             _check(
-                isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= high,
                 f"dmpc.{name}",
                 v,
-                "an integer >= 1",
+                f"an integer in [1, {high}]",
             )
         N = self.n_preview
         for name in ("n_b", "n_s", "n_t"):
@@ -255,6 +276,58 @@ NOMINAL_WEIGHTS = {
 }
 
 
+# What each weight may be: (shape, lower bound, strict bound), finite. The one statement of
+# these rules: config.WeightsConfig, default_weights and validate_problem all check them.
+WEIGHT_RULES: dict[str, tuple[tuple[int, ...], float, bool]] = {
+    "omega_b": ((), 0.0, True),
+    "omega_s": ((), 0.0, False),
+    "omega_t": ((), 0.0, False),
+    "omega_u": ((), 0.0, True),
+    "omega_v": ((), 0.0, False),
+    "Omega_z": ((3,), 0.0, False),
+    "Omega_w": ((3,), 0.0, False),
+    "mu": ((), 0.0, True),
+    "mass": ((), 0.0, True),
+    "inertia": ((2,), 0.0, False),
+    "gravity": ((), 0.0, True),
+    "rho": ((), 0.0, True),
+}
+
+
+def _weight_allowed(name: str) -> str:
+    shape, low, strict = WEIGHT_RULES[name]
+    what = "a finite scalar" if shape == () else "finite values"
+    return f"shape {shape}: {what} {'>' if strict else '>='} {low}"
+
+
+def _concrete(value) -> np.ndarray | None:
+    """``value`` as a NumPy array, or None for a tracer (under ``jit`` / ``vmap``)."""
+    return None if isinstance(value, jax.core.Tracer) else np.asarray(value)
+
+
+def check_weight_shape(name: str, value) -> None:
+    """Raise :class:`ConfigError` unless ``value`` has weight ``name``'s shape; traceable."""
+    got = jnp.shape(value)
+    if got != WEIGHT_RULES[name][0]:
+        raise ConfigError(f"weights.{name}", f"array of shape {got}", _weight_allowed(name))
+
+
+def check_weight(name: str, value) -> None:
+    """Raise :class:`ConfigError` unless ``value`` fits :data:`WEIGHT_RULES` for ``name``.
+
+    The shape is checked always; the values only where they are concrete, so that a weight
+    traced under ``jit`` / ``vmap`` (a sweep over mu) passes with its shape checked only.
+    """
+    check_weight_shape(name, value)
+    arr = _concrete(value)
+    if arr is None:
+        return
+    _, low, strict = WEIGHT_RULES[name]
+    ok = np.all(np.isfinite(arr)) and np.all(arr > low if strict else arr >= low)
+    if not ok:
+        raise ConfigError(f"weights.{name}", arr.tolist(), _weight_allowed(name))
+
+
 def default_weights(dtype=jnp.float32, **overrides) -> Weights:
     """The library's nominal weights (mu = 0.5 as in the paper).
 
@@ -267,13 +340,19 @@ def default_weights(dtype=jnp.float32, **overrides) -> Weights:
 
     iCub values: mass 33.06 kg (the icub-models iCubGazeboV2_5 total), upper-body inertia
     0.6 kg m^2 about the CoM (about 15 kg at 0.2 m).
+
+    Each override is checked by :func:`check_weight` after its cast to ``dtype`` (a value
+    that overflows it is not finite); traced overrides get the shape check only.
     """
     base = dict(NOMINAL_WEIGHTS)
     for k in overrides:
         if k not in base:
             raise ConfigError(f"weights.{k}", overrides[k], f"one of {sorted(base)}")
     base.update(overrides)
-    return Weights(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
+    arrays = {k: jnp.asarray(v, dtype) for k, v in base.items()}
+    for k in overrides:
+        check_weight(k, arrays[k])
+    return Weights(**arrays)
 
 
 class PreviewProblem(NamedTuple):
@@ -298,6 +377,42 @@ class PreviewProblem(NamedTuple):
     weights: Weights
 
 
+# The shapes make_problem accepts: the measured states as they are; each reference per step,
+# (N,) + that shape, or that shape alone, held over the N steps.
+_STATE_LAYOUT = {
+    "c0": ((3, 2), "rows pos/vel/acc, columns x/y"),
+    "z0": ((3,), "height, rate, acceleration"),
+    "a0": ((3, 2), "rows angle/rate/acc, columns about x/about y"),
+}
+_REFERENCE_LAYOUT = {
+    "zmp_ref": ((2,), "columns x/y"),
+    "z_ref": ((3,), "columns height/rate/acc"),
+    "a_ref": ((3, 2), "per step rows angle/rate/acc, columns about x/about y"),
+}
+
+
+def _state(name: str, value, dtype) -> jnp.ndarray:
+    shape, layout = _STATE_LAYOUT[name]
+    arr = jnp.asarray(value, dtype)
+    if arr.shape != shape:
+        raise StateError(
+            f"problem.{name}", f"array of shape {arr.shape}", f"shape {shape}: {layout}"
+        )
+    return arr
+
+
+def _reference(name: str, value, N: int, dtype) -> jnp.ndarray:
+    step, layout = _REFERENCE_LAYOUT[name]
+    arr = jnp.asarray(value, dtype)
+    if arr.shape not in ((N, *step), step):
+        raise StateError(
+            f"problem.{name}",
+            f"array of shape {arr.shape}",
+            f"shape {(N, *step)} (steps 1..N = {N}) or {step} (held over the N steps): {layout}",
+        )
+    return jnp.broadcast_to(arr, (N, *step))
+
+
 def make_problem(
     config: DMPCConfig,
     c0,
@@ -312,64 +427,67 @@ def make_problem(
 ) -> PreviewProblem:
     """Assemble a :class:`PreviewProblem`, broadcasting constant references to N steps.
 
+    Shapes (as in :class:`PreviewProblem`): ``c0`` and ``a0`` (3, 2), ``z0`` (3,); each
+    reference either per step, ``zmp_ref`` (N, 2), ``z_ref`` (N, 3), ``a_ref`` (N, 3, 2), or
+    one step's shape, (2,), (3,), (3, 2), held over the N steps. Nothing is reshaped: any
+    other shape raises :class:`StateError` (a (2, 3) ``c0`` laid out x/y by pos/vel/acc
+    would otherwise be read as nonsense), and ``weights`` fields of the wrong shape
+    :class:`ConfigError`. Values are not checked here (see :func:`validate_problem`).
+
     ``z_ref`` defaults to holding the measured height with zero rate; ``a_ref`` to upright.
     """
     N = config.n_preview
-    c0 = jnp.asarray(c0, dtype).reshape(3, 2)
-    z0 = jnp.asarray(z0, dtype).reshape(3)
-    a0 = jnp.zeros((3, 2), dtype) if a0 is None else jnp.asarray(a0, dtype).reshape(3, 2)
-    zmp_ref = jnp.broadcast_to(jnp.asarray(zmp_ref, dtype), (N, 2))
+    c0 = _state("c0", c0, dtype)
+    z0 = _state("z0", z0, dtype)
+    a0 = jnp.zeros((3, 2), dtype) if a0 is None else _state("a0", a0, dtype)
+    zmp_ref = _reference("zmp_ref", zmp_ref, N, dtype)
     if z_ref is None:
         z_ref = jnp.stack([z0[0], jnp.zeros_like(z0[0]), jnp.zeros_like(z0[0])])
-    z_ref = jnp.broadcast_to(jnp.asarray(z_ref, dtype), (N, 3))
-    a_ref = (
-        jnp.zeros((N, 3, 2), dtype)
-        if a_ref is None
-        else jnp.broadcast_to(jnp.asarray(a_ref, dtype), (N, 3, 2))
-    )
-    weights = default_weights(dtype) if weights is None else weights
+    z_ref = _reference("z_ref", z_ref, N, dtype)
+    a_ref = jnp.zeros((N, 3, 2), dtype) if a_ref is None else _reference("a_ref", a_ref, N, dtype)
+    if weights is None:
+        weights = default_weights(dtype)
+    elif not isinstance(weights, Weights):
+        raise ConfigError("weights", type(weights).__name__, "a jaxdmpc.problem.Weights")
+    for name in Weights._fields:
+        check_weight_shape(name, getattr(weights, name))
     return PreviewProblem(c0, z0, a0, zmp_ref, z_ref, a_ref, weights)
 
 
 def validate_problem(config: DMPCConfig, problem: PreviewProblem) -> None:
-    """Eager check of a concrete problem: shapes, finiteness and physical ranges.
+    """Check of one problem: shapes, finiteness and physical ranges.
 
-    Raises :class:`StateError` / :class:`ConfigError` naming the field. Not callable on
-    tracers; the jitted solver reports the same conditions as flags instead.
+    Raises :class:`StateError` / :class:`ConfigError` naming the field. The shapes are checked
+    always; values only where they are concrete: under ``jit`` / ``vmap`` the traced fields
+    pass with their shapes checked, and the jitted solver reports the same conditions as
+    flags instead.
     """
     N = config.n_preview
     shapes = dict(c0=(3, 2), z0=(3,), a0=(3, 2), zmp_ref=(N, 2), z_ref=(N, 3), a_ref=(N, 3, 2))
     for name, shape in shapes.items():
-        arr = np.asarray(getattr(problem, name))
-        if arr.shape != shape:
-            raise StateError(f"problem.{name}", f"array of shape {arr.shape}", f"shape {shape}")
-        if not np.all(np.isfinite(arr)):
-            raise StateError(f"problem.{name}", arr.tolist(), "finite values (no NaN or inf)")
+        got = jnp.shape(getattr(problem, name))
+        if got != shape:
+            raise StateError(f"problem.{name}", f"array of shape {got}", f"shape {shape}")
     w = problem.weights
+    if not isinstance(w, Weights):
+        raise ConfigError("weights", type(w).__name__, "a jaxdmpc.problem.Weights")
     for name in Weights._fields:
-        arr = np.asarray(getattr(w, name))
-        if not np.all(np.isfinite(arr)):
-            raise ConfigError(f"weights.{name}", arr.tolist(), "finite values")
-    positive = ("omega_b", "omega_u", "mu", "mass", "gravity", "rho")
-    for name in positive:
-        v = float(np.asarray(getattr(w, name)))
-        if v <= 0:
-            raise ConfigError(f"weights.{name}", v, "a value > 0")
-    for name in ("omega_s", "omega_t", "omega_v"):
-        v = float(np.asarray(getattr(w, name)))
-        if v < 0:
-            raise ConfigError(f"weights.{name}", v, "a value >= 0")
-    for name in ("Omega_z", "Omega_w", "inertia"):
-        if np.any(np.asarray(getattr(w, name)) < 0):
-            raise ConfigError(
-                f"weights.{name}", np.asarray(getattr(w, name)).tolist(), "values >= 0"
-            )
-    g = float(np.asarray(w.gravity))
-    if float(problem.z0[0]) <= 0:
-        raise StateError("problem.z0[0]", float(problem.z0[0]), "a CoM height > 0 m")
-    if float(problem.z0[2]) <= -g + config.accel_margin:
+        check_weight_shape(name, getattr(w, name))
+    for name in shapes:
+        arr = _concrete(getattr(problem, name))
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise StateError(f"problem.{name}", arr.tolist(), "finite values (no NaN or inf)")
+    for name in Weights._fields:
+        check_weight(name, getattr(w, name))
+    z0, g = _concrete(problem.z0), _concrete(w.gravity)
+    if z0 is None or g is None:
+        return
+    if float(z0[0]) <= 0:
+        raise StateError("problem.z0[0]", float(z0[0]), "a CoM height > 0 m")
+    if float(z0[2]) <= -float(g) + config.accel_margin:
         raise StateError(
             "problem.z0[2]",
-            float(problem.z0[2]),
-            f"a vertical acceleration > -g + margin = {-g + config.accel_margin} (constraint (2))",
+            float(z0[2]),
+            f"a vertical acceleration > -g + margin = {-float(g) + config.accel_margin} "
+            "(constraint (2))",
         )

@@ -319,7 +319,7 @@ def test_nan_in_the_controller_is_caught(robot):
     roll, m = _run(robot, "dmpc", sch._replace(swing=jnp.asarray(swing)))
     assert m["wbc_failed_steps"] == 5 and not m["fallen"] and m["finite"]
     assert np.all(np.isfinite(roll.steps.tau))
-    w = default_weights(jnp.float32, mu=jnp.float32(np.nan))
+    w = default_weights(jnp.float32)._replace(mu=jnp.float32(np.nan))  # (refused as input)
     roll, m = _run(robot, "dmpc", sch, weights=w)  # NaN mu: NaN cones in the DMPC and the QP
     # every planner call and QP step of the survival span (the metrics' span) fails
     n_alive = round(m["survival_time"] / 0.002)
@@ -394,8 +394,8 @@ def test_a_failing_planner_holds_the_robot_at_rest(robot):
 
 
 def test_qp_matches_quadprog_on_rollout_states(robot, zmp_walk):
-    """QPs rebuilt from walking states (double and single support) solved by qpax and by
-    quadprog (float64 active set)."""
+    """QPs rebuilt from walking states (double and single support) solved by the default
+    whole-body solver (``WBCConfig().solver``) and by quadprog (float64 active set)."""
     sch, roll, _ = zmp_walk
     idx = robot.idx
     cfg = wbc.WBCConfig()
@@ -424,9 +424,9 @@ def test_qp_matches_quadprog_on_rollout_states(robot, zmp_walk):
 
 @pytest.mark.timeout(420)
 def test_batch_of_64_on_cpu_completes(robot):
-    """64 environments (two floor frictions, two push amplitudes) through the CPU guard of
-    rollout_batch: one after the other, never a batched LAPACK call (the deadlock of
-    jaxdmpc.batching)."""
+    """64 environments (two push amplitudes) through the CPU guard of rollout_batch: one
+    after the other, so no batched LAPACK call (the deadlock of jaxdmpc.batching, which
+    would hang here until the timeout)."""
     sim = cl.SimConfig()
     sch = cl.make_schedule(STAND, sim, DMPCConfig(), robot, 0.05, (), 1.0)
     n = 64

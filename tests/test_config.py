@@ -6,6 +6,7 @@ import dataclasses
 import pathlib
 import tomllib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -13,9 +14,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxdmpc import config as C
-from jaxdmpc.errors import ConfigError
+from jaxdmpc.errors import ConfigError, StateError
 from jaxdmpc.gait import WalkPlan
-from jaxdmpc.problem import DMPCConfig, default_weights
+from jaxdmpc.problem import (
+    INT_BOUNDS,
+    WEIGHT_RULES,
+    DMPCConfig,
+    Weights,
+    default_weights,
+    make_problem,
+    validate_problem,
+)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TOP_DEFAULT = REPO / "configs" / "default.toml"
@@ -251,6 +260,32 @@ def test_out_of_range(overrides, field):
     _raises(field, overrides=overrides)
 
 
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ("dmpc.max_iter=3000000000", "dmpc.max_iter"),  # once an OverflowError in jit
+        ("dmpc.max_iter=100001", "dmpc.max_iter"),
+        ("dmpc.ls_max=1001", "dmpc.ls_max"),
+        ("dmpc.metric_period=100001", "dmpc.metric_period"),
+        ("dmpc.n_preview=10001", "dmpc.n_preview"),
+        ("dmpc.n_s=3000000000", "dmpc.n_s"),  # the bound, before "<= n_preview"
+        ("dmpc.n_t=10001", "dmpc.n_t"),
+    ],
+)
+def test_integer_settings_are_bounded(override, field):
+    err = _raises(field, overrides=[override])
+    assert err.value == int(override.split("=")[1])
+    assert f"[1, {INT_BOUNDS[field.split('.')[1]]}]" in err.allowed
+
+
+def test_integer_settings_at_their_bounds_load():
+    cfg = C.loads_config(None, ["dmpc.max_iter=100000", "dmpc.metric_period=100000"])
+    assert (cfg.dmpc.max_iter, cfg.dmpc.metric_period) == (100000, 100000)
+    d = DMPCConfig(n_preview=10000, n_b=10000, n_s=10000, n_t=10000, ls_max=1000)
+    assert d.n_couple == 10000
+    assert max(INT_BOUNDS.values()) < 2**31  # int32 in the compiled program
+
+
 def test_push_after_the_end_is_allowed_when_pushes_are_off():
     cfg = C.load_config(None, ["scenario.duration=2.5", "scenario.push_amplitude=0"])
     assert cfg.scenario.pushes[1].t == 3.0
@@ -354,3 +389,141 @@ def test_config_hash():
         "wbc.solver=qpax",
     ):
         assert C.config_hash(C.loads_config(None, [override])) != h, override
+
+
+# --- weights and problem inputs (jaxdmpc.problem) ------------------------------------------
+
+
+def test_weight_rules_cover_every_weight():
+    fields = [f.name for f in dataclasses.fields(C.WeightsConfig)]
+    assert list(WEIGHT_RULES) == list(Weights._fields) == fields
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("mass", -1.0),
+        ("mu", float("nan")),
+        ("mu", 0.0),
+        ("rho", float("inf")),
+        ("mass", 1e39),  # not finite in float32
+        ("omega_s", -1.0),
+        ("inertia", (0.6, -0.1)),
+        ("Omega_z", (1.0, 2.0)),  # once passed, then failed deep in dd.solve_jit
+        ("Omega_w", 1.0),
+        ("mu", (0.5, 0.5)),
+    ],
+)
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast")
+def test_default_weights_checks_shape_and_range(field, value):
+    with pytest.raises(ConfigError) as info:
+        default_weights(**{field: value})
+    assert info.value.field == f"weights.{field}", str(info.value)
+    assert f"shape {WEIGHT_RULES[field][0]}" in info.value.allowed
+
+
+def test_default_weights_and_weights_config_share_their_rules():
+    # at each lower bound: accepted by both where the bound is not strict, by neither where
+    # it is; below it by neither
+    for name, (shape, low, strict) in WEIGHT_RULES.items():
+        for value, ok in ((low, not strict), (low - 1.0, False)):
+            v = value if shape == () else (value,) * shape[0]
+            for build in (default_weights, C.WeightsConfig):
+                if ok:
+                    build(**{name: v})
+                else:
+                    with pytest.raises(ConfigError, match=f"weights.{name}"):
+                        build(**{name: v})
+
+
+def test_default_weights_traced_overrides():
+    mus = jnp.asarray([0.3, 0.5, 0.8])
+    got = jax.vmap(lambda m: default_weights(mu=m).mu)(mus)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(mus))
+    assert float(jax.jit(lambda m: default_weights(mass=m).mass)(30.0)) == 30.0
+    with pytest.raises(ConfigError, match="weights.Omega_z"):  # shapes are checked traced too
+        jax.vmap(lambda m: default_weights(Omega_z=jnp.stack([m, m])))(mus)
+
+
+CFG = DMPCConfig()
+C0 = [[0.0, 0.0], [0.1, 0.05], [0.0, 0.0]]
+Z0 = [0.53, 0.0, 0.0]
+
+
+def _problem(**kw):
+    args = dict(c0=C0, z0=Z0, zmp_ref=np.zeros((CFG.n_preview, 2)))
+    args.update(kw)
+    return make_problem(CFG, args.pop("c0"), args.pop("z0"), args.pop("zmp_ref"), **args)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field, allowed",
+    [
+        # (x, y) by (pos, vel, acc): once reshaped row-major into another state
+        (dict(c0=np.arange(6.0).reshape(2, 3)), "problem.c0", "shape (3, 2): rows pos/vel/acc"),
+        (dict(c0=[0.0, 0.0]), "problem.c0", "shape (3, 2)"),  # once a bare reshape TypeError
+        (dict(c0=np.zeros(6)), "problem.c0", "shape (3, 2)"),  # flat: which layout?
+        (dict(z0=[0.53, 0.0]), "problem.z0", "shape (3,)"),
+        (dict(a0=np.zeros((2, 3))), "problem.a0", "shape (3, 2)"),
+        # once a bare broadcasting ValueError
+        (dict(zmp_ref=np.zeros((41, 2))), "problem.zmp_ref", "shape (40, 2)"),
+        (dict(zmp_ref=np.zeros((40, 3))), "problem.zmp_ref", "or (2,)"),
+        (dict(z_ref=np.zeros((40, 2))), "problem.z_ref", "shape (40, 3)"),
+        (dict(a_ref=np.zeros((40, 2, 3))), "problem.a_ref", "shape (40, 3, 2)"),
+    ],
+)
+def test_make_problem_checks_shapes(kwargs, field, allowed):
+    with pytest.raises(StateError) as info:
+        _problem(**kwargs)
+    assert info.value.field == field, str(info.value)
+    assert allowed in info.value.allowed
+    bad = next(iter(kwargs.values()))
+    assert str(np.shape(bad)) in str(info.value)
+
+
+def test_make_problem_checks_weights():
+    w = default_weights()._replace(Omega_z=jnp.ones(2))
+    with pytest.raises(ConfigError, match="weights.Omega_z"):
+        _problem(weights=w)
+    with pytest.raises(ConfigError, match="weights"):
+        _problem(weights=dict(default_weights()._asdict()))
+
+
+def test_make_problem_documented_forms():
+    N = CFG.n_preview
+    p = _problem(zmp_ref=[0.01, 0.02], z_ref=[0.5, 0.0, 0.0], a_ref=np.full((3, 2), 0.1))
+    assert p.zmp_ref.shape == (N, 2) and p.z_ref.shape == (N, 3) and p.a_ref.shape == (N, 3, 2)
+    np.testing.assert_array_equal(np.asarray(p.zmp_ref), np.tile(np.float32([0.01, 0.02]), (N, 1)))
+    np.testing.assert_array_equal(np.asarray(p.c0), np.asarray(C0, np.float32))
+    q = _problem(zmp_ref=np.zeros((N, 2)), z_ref=np.zeros((N, 3)), a_ref=np.zeros((N, 3, 2)))
+    validate_problem(CFG, p)
+    validate_problem(CFG, q)
+    # traced: shapes are per instance under vmap
+    got = jax.vmap(lambda c: _problem(c0=c).c0)(jnp.zeros((4, 3, 2)))
+    assert got.shape == (4, 3, 2)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("Omega_z", jnp.ones(2)), ("mu", jnp.ones(2)), ("inertia", jnp.ones((2, 1)))],
+)
+def test_validate_problem_checks_weight_shapes(field, value):
+    p = _problem()
+    p = p._replace(weights=p.weights._replace(**{field: value}))
+    with pytest.raises(ConfigError) as info:
+        validate_problem(CFG, p)
+    assert info.value.field == f"weights.{field}", str(info.value)
+    assert str(tuple(value.shape)) in str(info.value) and "shape" in info.value.allowed
+
+
+def test_validate_problem_traced():
+    p = _problem()
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), p)
+    jax.vmap(lambda q: validate_problem(CFG, q))(batch)  # shapes checked, values skipped
+    jax.jit(lambda q: validate_problem(CFG, q))(p)
+    bad = batch._replace(weights=batch.weights._replace(Omega_z=jnp.ones((2, 2))))
+    with pytest.raises(ConfigError, match="weights.Omega_z"):
+        jax.vmap(lambda q: validate_problem(CFG, q))(bad)
+    nan = p._replace(weights=p.weights._replace(mu=jnp.float32(jnp.nan)))
+    with pytest.raises(ConfigError, match="weights.mu"):
+        validate_problem(CFG, nan)

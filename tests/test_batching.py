@@ -13,7 +13,8 @@ from jaxdmpc.benchmarks.states import random_pushed_problems
 def test_chunked_vmap_pads_and_matches_vmap():
     f = lambda x: jnp.linalg.cholesky(x @ x.T + 3 * jnp.eye(3))  # noqa: E731
     xs = jnp.asarray(np.random.default_rng(0).normal(size=(21, 3, 3)), jnp.float32)
-    np.testing.assert_allclose(jax.jit(chunked_vmap(f, 8))(xs), jax.vmap(f)(xs), rtol=1e-6)
+    # the same program on each chunk: bitwise equal (measured), not merely close
+    np.testing.assert_array_equal(jax.jit(chunked_vmap(f, 8))(xs), jax.vmap(f)(xs))
 
 
 @pytest.mark.timeout(300)
@@ -50,7 +51,8 @@ def test_spd_inverse_matches_numpy_and_has_no_lapack_call():
     f = jax.vmap(lambda s, M: s * spd_inverse(M), in_axes=(0, None))
     out = f(jnp.arange(1.0, 4.0), jnp.asarray(A[:8, :8] + 40 * np.eye(8), jnp.float32))
     ref = 3 * np.linalg.inv(A[:8, :8] + 40 * np.eye(8))
-    np.testing.assert_allclose(out[2], ref, rtol=2e-4, atol=1e-6)
+    # float32 inverse of a condition-2.2 matrix: measured 8.6e-7 relative (7 ulps); 1e-5
+    np.testing.assert_allclose(out[2], ref, rtol=1e-5, atol=0)
 
 
 def test_spd_inverse_derivatives_match_finite_differences():

@@ -1,7 +1,8 @@
 """The CasADi + IPOPT reference of problem (11a) against the JAX centralized Newton solve.
 
-Both sides run in float64 (``jax.enable_x64(True)`` per test): the optima agree to ~1e-14
-relative, which float32 rounding of the references (~1e-7) would hide. States: the nominal
+Both sides run in float64 (``jax.enable_x64(True)`` per test): the optima agree to ~1e-15
+relative where constraint (2) is inactive and ~3e-9 where it binds (IPOPT's barrier), which
+float32 rounding of the references (~1e-7) would hide. States: the nominal
 walking state and lateral pushes of 0.3 and 0.6 m/s on the CoM velocity.
 """
 
@@ -24,15 +25,20 @@ from jaxdmpc import objectives as obj
 from jaxdmpc.benchmarks.states import bound_active_problems
 from jaxdmpc.casadi_reference import IpoptReference
 
-CENTRAL_TOL = 1e-6
-"""Relative gap between IPOPT's optimum and the centralized Newton optimum (measured
-<= 1e-14 on these states; both stop at tol <= 1e-8 on a strictly convex-looking problem)."""
+CENTRAL_TOL = 1e-12
+"""Relative gap between IPOPT's objective and the centralized Newton optimum's where (2)
+is inactive (measured <= 1.3e-15 on the three pushes, 2026-12-18): far below the ~1e-7 a
+float32 side would show."""
+CENTRAL_ACTIVE_TOL = 3e-8
+"""The same where (2) binds (measured 1.5e-9 falling, 3.2e-9 dropping): IPOPT's barrier
+approaches the active bound to its tolerance (1e-8) only; ten times the worst measured."""
 OBJECTIVE_TOL = 1e-10
 """Relative gap between IPOPT's objective and cost_11a at IPOPT's (U, V) (measured
 <= 1.5e-15: the same function at the same point, the states differing by the dynamics
 residual only; a wrong weight or a missing term shows at 1e-3 and above)."""
-WARM_TOL = 1e-9
-"""Relative gap between a cold and a multiplier-warm-started solve of the same problem."""
+WARM_TOL = 1e-12
+"""Relative gap between a cold and a multiplier-warm-started solve of the same problem
+(measured 3.8e-16: the same optimum, reached from elsewhere)."""
 PUSHES = (0.0, 0.3, 0.6)  # m/s, added to the lateral CoM velocity
 
 CFG = jaxdmpc.DMPCConfig()
@@ -70,7 +76,8 @@ def test_matches_centralized(reference, push):
         res = reference.solve(p)
         cen = centralized.solve_jit(CFG, p, "11a", 200)
         assert res.status == "Solve_Succeeded" and bool(cen.converged)
-        assert _rel(res.cost, float(cen.cost)) <= CENTRAL_TOL
+        assert cen.U.dtype == jnp.float64 and cen.V.dtype == jnp.float64
+        assert _rel(res.cost, float(cen.cost)) <= CENTRAL_TOL, (res.cost, float(cen.cost))
 
 
 @pytest.mark.parametrize("name", ["falling", "dropping"])
@@ -85,7 +92,8 @@ def test_matches_centralized_with_constraint_2_active(reference, name):
         acc = jaxdmpc.constraints.vertical_accelerations(p.z0[2], cen.V, CFG.dt)
         lb = -float(p.weights.gravity) + CFG.accel_margin
         assert float(jnp.min(acc)) <= lb + 1e-6  # the bound is active at the optimum
-        assert _rel(res.cost, float(cen.cost)) <= CENTRAL_TOL, (res.cost, float(cen.cost))
+        gap = _rel(res.cost, float(cen.cost))
+        assert gap <= CENTRAL_ACTIVE_TOL, (res.cost, float(cen.cost))
 
 
 @pytest.mark.parametrize("push", PUSHES)

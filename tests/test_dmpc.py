@@ -38,6 +38,15 @@ def _rel(x, ref):
     return float(np.linalg.norm(np.asarray(x, np.float64) - ref) / np.linalg.norm(ref))
 
 
+def _consensus(cfg, sol):
+    """||Phi - U|| / ||U|| and ||Theta - V|| / ||V|| on the n coupled steps, from the
+    returned state itself (not the solver's log, which its own stopping test reads)."""
+    s, n = sol.state, cfg.n_couple
+    ru = np.linalg.norm(np.asarray(s.Phi[:n] - s.U[:n])) / np.linalg.norm(np.asarray(s.U[:n]))
+    rv = np.linalg.norm(np.asarray(s.Theta[:n] - s.V[:n])) / np.linalg.norm(np.asarray(s.V[:n]))
+    return float(ru), float(rv)
+
+
 @pytest.fixture(scope="module")
 def central_refs():
     """The float64 centralized optimum of (11a) per state: converged, or no reference."""
@@ -72,9 +81,8 @@ def test_distributed_matches_centralized(name, scheme, central_refs):
     # the objective check on the nominal state: 9.8e-4 relative, under 10 OBJECTIVE_RTOL)
     U0, V0 = _first_guess(jd.DMPCConfig(), p)  # the scheme plays no part: one compile
     assert max(_rel(U0, U_ref), _rel(V0, V_ref)) > TRAJECTORY_RTOL
-    last = int(sol.iterations) - 1
-    assert float(sol.log.res_u[last]) < CONSENSUS_TOL
-    assert float(sol.log.res_v[last]) < CONSENSUS_TOL
+    ru, rv = _consensus(cfg, sol)
+    assert ru < CONSENSUS_TOL and rv < CONSENSUS_TOL, (ru, rv)
     assert not bool(sol.flags.nonfinite) and not bool(sol.flags.outside_cone)
 
 
@@ -257,8 +265,9 @@ def test_nan_state_is_flagged_not_propagated():
     p = p._replace(c0=p.c0.at[1, 0].set(jnp.nan))
     sol = dd.solve_jit(cfg, p)
     assert bool(sol.flags.nonfinite)
-    for x in (sol.U, sol.V, sol.W):  # the fallback (zeros: the first guess is NaN too)
-        assert np.isfinite(np.asarray(x)).all()
+    for x in (sol.U, sol.V):  # the fallback: zeros (the first guess is NaN too)
+        np.testing.assert_array_equal(np.asarray(x), 0.0)
+    assert np.isfinite(np.asarray(sol.W)).all()
     with pytest.raises(StateError, match="problem.c0"):
         jd.validate_problem(cfg, p)
 
@@ -272,9 +281,14 @@ def test_nan_weights_and_broken_multipliers_are_flagged():
     sol = dd.solve_jit(cfg, p._replace(weights=p.weights._replace(mu=jnp.float32(jnp.nan))))
     assert bool(sol.flags.nonfinite)
     p0 = walking_problem(cfg, (0.0, 0.3), omega_s=0.0)
-    sol = dd.solve_jit(jd.DMPCConfig(max_iter=5, scheme="dual"), p0)
+    cfg_d = jd.DMPCConfig(max_iter=5, scheme="dual")
+    sol = dd.solve_jit(cfg_d, p0)
     assert bool(sol.flags.nonfinite)
-    assert np.all(np.isfinite(np.asarray(sol.U))) and np.all(np.isfinite(np.asarray(sol.V)))
+    # the first guess, from a program of its own: it rounds the float32 least squares
+    # (condition ~1e5) differently, by up to 8e-4 relative (test above)
+    U0, V0 = (np.asarray(x) for x in _first_guess(cfg_d, p0))
+    for got, want in ((sol.U, U0), (sol.V, V0)):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-3 * np.abs(want).max())
 
 
 def test_measured_state_outside_cone_is_reported():
@@ -312,8 +326,13 @@ def test_bad_config_names_the_field(kwargs, field):
     "field, value", [("mu", 0.0), ("mu", -0.5), ("mass", 0.0), ("omega_b", -1.0)]
 )
 def test_bad_weights_name_the_field(field, value):
+    """A bad weight is refused where it is made (default_weights) and, set on a problem's
+    weights directly, by the eager check (validate_problem)."""
     cfg = jd.DMPCConfig()
-    p = walking_problem(cfg, **{field: value})
+    with pytest.raises(ConfigError, match=f"weights.{field}"):
+        jd.default_weights(**{field: value})
+    p = walking_problem(cfg)
+    p = p._replace(weights=p.weights._replace(**{field: jnp.float32(value)}))
     with pytest.raises(ConfigError, match=f"weights.{field}"):
         jd.validate_problem(cfg, p)
     with pytest.raises(ConfigError, match="weights.nope"):
@@ -423,6 +442,5 @@ def test_distributed_matches_centralized_where_constraint_2_binds(name, scheme):
     assert float(jnp.min(acc)) <= lb + ACCEL_ATOL
     assert bool(sol.flags.converged), int(sol.iterations)
     assert abs(float(sol.cost) - float(ref.cost)) <= OBJECTIVE_RTOL * float(ref.cost)
-    last = int(sol.iterations) - 1
-    assert float(sol.log.res_u[last]) < CONSENSUS_TOL
-    assert float(sol.log.res_v[last]) < CONSENSUS_TOL
+    ru, rv = _consensus(cfg, sol)
+    assert ru < CONSENSUS_TOL and rv < CONSENSUS_TOL, (ru, rv)

@@ -165,8 +165,10 @@ def test_pallas_kernel_in_interpret_mode_matches(cfg, fused_xla):
     assert np.max(np.abs(np.asarray(got.iterations) - np.asarray(ref.iterations))) <= 1
     for f in ("U", "V", "W"):
         assert np.max(_rel_rows(getattr(got, f), getattr(ref, f))) <= SOLVE_RTOL, f
-    for f in ("phi", "theta"):  # the multipliers come back through the kernel's stores too
-        assert np.max(_rel_rows(getattr(got.state, f), getattr(ref.state, f))) <= 1e-2, f
+    # the multipliers come back through the kernel's stores too; a dual quantity the stopping
+    # tests do not pin as tightly as U, V: measured 3.4e-4 (phi), 2.9e-4 (theta), ~10x that
+    for f in ("phi", "theta"):
+        assert np.max(_rel_rows(getattr(got.state, f), getattr(ref.state, f))) <= 3e-3, f
 
 
 def test_per_instance_solve_under_vmap_is_the_batch_solve(cfg, fused_xla):
@@ -220,11 +222,15 @@ def test_inactive_instance_and_warm_start(cfg, fused_xla):
     off = jax.jit(jax.vmap(lambda p, a: dd.solve(cfg, p, active=a)))(
         batch, jnp.asarray([True, False])
     )
-    np.testing.assert_allclose(np.asarray(got.U[1]), np.asarray(off.U[1]), rtol=1e-5, atol=1e-6)
+    # the same first guess: bitwise equal on this VM (2026-12-18); 1e-6 leaves room for
+    # another CPU's vector width in the two programs' reductions
+    np.testing.assert_allclose(np.asarray(got.U[1]), np.asarray(off.U[1]), rtol=1e-6, atol=0)
     assert not bool(got.flags.converged[1])
     # warm start from the solution: (nearly) nothing left to do
     warm = jax.jit(lambda b, s: fused.solve_batch(cfg, b, init=s, method="xla"))(batch, got.state)
-    assert int(warm.iterations[0]) <= its[0]
+    # measured: 1 iteration warm against 9 cold (an ignored init would repeat the 9)
+    assert int(warm.iterations[0]) <= 2, (int(warm.iterations[0]), its[0])
+    assert _rel_rows(warm.U[:1], got.U[:1])[0] <= SOLVE_RTOL
 
 
 def test_nonfinite_problem_is_flagged_not_propagated(cfg, fused_xla):

@@ -13,8 +13,9 @@ from jaxdmpc.preview import (
     preview_many,
 )
 
-# float32 cumulative sums over 40 steps: a few ulps of the largest partial sum.
-F32_TOL = 2e-5
+# float32 dense products against cumulative sums over 40 steps, relative to the largest
+# value: measured 5e-8 to 9e-8 (under one ulp, 1.2e-7); 1e-6 is about 8 ulps.
+F32_TOL = 1e-6
 
 
 def _recurrence(x0, u, dt):
@@ -49,15 +50,24 @@ def test_dense_equals_cumsum_float32():
         assert np.max(np.abs(x - y)) <= F32_TOL * (1 + np.max(np.abs(x)))
 
 
-def test_condensed_maps_are_lower_triangular_toeplitz():
-    m = condensed_maps(0.01, 12)
-    for P in (m.u_pos, m.u_vel, m.u_acc):
-        P = np.asarray(P)
-        assert np.all(np.triu(P, 1) == 0)
-        # relative: the position map's entries are ~dt^3/6 = 1.7e-7, below allclose's default
-        # atol; 1e-6 is a few float32 ulps of each entry's own formula
-        for k in range(0, 12):
-            np.testing.assert_allclose(np.diag(P, -k), np.diag(P, -k)[0], rtol=1e-6, atol=0)
+def test_condensed_maps_are_the_closed_forms():
+    """Entry (i, j) of the jerk -> state maps, k = i - j >= 0 steps apart, is the constant-
+    jerk integrator's A^k B: position (1 + 3k + 3k^2) dt^3 / 6, velocity (2k + 1) dt^2 / 2,
+    acceleration dt; zero above the diagonal (float64 maps: 1e-12 relative)."""
+    dt, n = 0.01, 12
+    m = condensed_maps(dt, n)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    k = (i - j).astype(float)
+    lower = i >= j
+    forms = {
+        "u_pos": (1 + 3 * k + 3 * k**2) * dt**3 / 6,
+        "u_vel": (2 * k + 1) * dt**2 / 2,
+        "u_acc": np.full_like(k, dt),
+    }
+    for name, want in forms.items():
+        np.testing.assert_allclose(
+            np.asarray(getattr(m, name)), np.where(lower, want, 0.0), rtol=1e-12, atol=0
+        )
 
 
 def test_jerks_from_accelerations_inverts_preview():

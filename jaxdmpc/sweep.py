@@ -23,6 +23,10 @@ base's ``dmpc.n_preview``, the schedule's preview length, checked when the file 
 grid is the Cartesian product of all axes; a random axis contributes its ``samples`` draws
 (``numpy.random.default_rng(run.seed)``: other draws come from another ``run.seed``, more
 from more ``samples``; the rollouts themselves are deterministic, so there is no seed axis).
+Refused, since they would only repeat rollouts: a value listed twice, a horizon axis without
+the DMPC among the planners, a push axis whose every push amplitude is 0. With the DMPC and a
+baseline, a horizon axis multiplies the DMPC's rollouts only (:func:`grid`). A random axis's
+``low`` and ``high`` are checked against the axis's range, not only its draws.
 
 Execution (:func:`run_sweep`): per group, chunks of rollouts split over every local device
 (each device running the same single-device program on its slice; with an explicit
@@ -32,10 +36,13 @@ inside a device, ``rollout_batch``: one ``vmap`` on accelerators, environments o
 the CPU). Under ``jax.distributed`` (several hosts, one process each) the chunk is split over
 the devices of every process, and the metrics are gathered (:class:`_Hosts`). After every
 chunk the metrics of all rollouts done so far are checkpointed with orbax
-(``DIR/checkpoints``), with the sweep's canonical text and a SHA-256 of the results:
-``--resume`` continues from the last complete chunk (a chunk killed midway is recomputed, so a
-resumed sweep equals an uninterrupted one), refuses a checkpoint of another sweep (saying
-which keys differ) and reports a corrupt or partial one. Results: ``DIR/results.csv`` (one row
+(``DIR/checkpoints``), with the sweep's canonical text, a SHA-256 of the results and what
+the numbers depend on besides the file (:func:`environment`: float32 product precision,
+backend, device kind, versions): ``--resume`` continues from the last complete chunk (a chunk
+killed midway is recomputed, so a resumed sweep equals an uninterrupted one), refuses a
+checkpoint of another sweep (saying which keys differ) or of another precision or backend
+(:data:`ENV_REFUSED`; another device kind or version: a warning), and skips a corrupt or
+partial checkpoint for the newest usable one, with a warning. Results: ``DIR/results.csv`` (one row
 per rollout, every parameter and metric; ``results.parquet`` too if pyarrow is importable),
 ``summary.json``, figures and ``report.md`` (:mod:`jaxdmpc.sweep_report`).
 """
@@ -50,8 +57,10 @@ import itertools
 import json
 import math
 import os
+import re
 import time
 import tomllib
+import warnings
 from typing import Any
 
 import jax
@@ -64,9 +73,11 @@ from .errors import ConfigError, JaxdmpcError
 from .metrics import closed_loop_metrics
 
 ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time")
-STATIC_AXES = ("planner", "n_b", "n_s", "n_t")
+HORIZON_AXES = ("n_b", "n_s", "n_t")  # the DMPC's; the baselines do not read them
+STATIC_AXES = ("planner", *HORIZON_AXES)
 AXES = STATIC_AXES + ARRAY_AXES
 PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")  # sweep.name
 SLIP_LIMIT = 0.02  # m: a sole sliding more than this while loaded is a slip (unpushed: ~8 mm)
 # A rollout succeeds when it neither falls nor stops, no sole slips, every recorded signal is
 # finite, and no controller call failed (a planner that returned no plan, or a whole-body QP
@@ -137,8 +148,7 @@ def _number(field: str, v: Any) -> float:
     return float(v)
 
 
-def _values(name: str, spec: Any, rng: np.random.Generator) -> tuple:
-    field = f"axes.{name}"
+def _values(name: str, spec: Any, rng: np.random.Generator, base: Config, field: str) -> tuple:
     if isinstance(spec, list):
         if not spec:
             raise ConfigError(field, spec, "a non-empty list, a range or a distribution")
@@ -151,9 +161,21 @@ def _values(name: str, spec: Any, rng: np.random.Generator) -> tuple:
             n = spec["samples"]
             if not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
                 raise ConfigError(f"{field}.samples", n, "an integer >= 1")
+            if name in STATIC_AXES:
+                raise ConfigError(
+                    field, spec, "a list or a range: the planner and the horizons are not drawn"
+                )
             lo, hi = _number(f"{field}.low", spec["low"]), _number(f"{field}.high", spec["high"])
-            if not hi >= lo:
-                raise ConfigError(f"{field}.high", hi, f">= low = {lo}")
+            if not hi > lo:
+                raise ConfigError(f"{field}.high", hi, f"> low = {lo} (an empty distribution)")
+            # The bounds, not only this seed's draws: otherwise a file would be accepted for
+            # some run.seed and refused for others. Both ends count (numpy's uniform may
+            # round a draw up to high).
+            for key, v in (("low", lo), ("high", hi)):
+                try:
+                    _check_axis(name, (v,), base)
+                except ConfigError as e:
+                    raise ConfigError(f"{field}.{key}", v, e.allowed) from e
             vals = tuple(float(v) for v in rng.uniform(lo, hi, n))
         else:
             if set(spec) != {"start", "stop", "num"}:
@@ -171,14 +193,14 @@ def _values(name: str, spec: Any, rng: np.random.Generator) -> tuple:
     return vals
 
 
-def _check_axis(name: str, vals: tuple, base: Config) -> tuple:
-    field = f"axes.{name}"
+def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
+    field = field or f"axes.{name}"
     if name == "planner":
         bad = [v for v in vals if v not in PLANNERS]
-        if bad or len(set(vals)) != len(vals):
-            raise ConfigError(field, list(vals), f"distinct names among {list(PLANNERS)}")
+        if bad:
+            raise ConfigError(field, list(vals), f"names among {list(PLANNERS)}")
         return vals
-    if name in ("n_b", "n_s", "n_t"):
+    if name in HORIZON_AXES:
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
             raise ConfigError(field, list(vals), "integers")
         N = base.dmpc.n_preview
@@ -208,10 +230,24 @@ def _check_axis(name: str, vals: tuple, base: Config) -> tuple:
     return vals
 
 
+def _check_distinct(field: str, vals: tuple) -> None:
+    """A value listed twice would run the same rollouts twice and weight the success rates."""
+    seen = set()
+    for v in vals:
+        if v in seen:
+            raise ConfigError(
+                field,
+                v,
+                f"distinct values (it is repeated in {list(vals)}: each repeat runs "
+                "the same rollouts again and weights the rates)",
+            )
+        seen.add(v)
+
+
 def _check_groups(axes: dict, base: Config) -> None:
     """Every (n_b, n_s, n_t) group builds a valid DMPCConfig of the base's preview length."""
     N = base.dmpc.n_preview
-    names = [k for k in ("n_b", "n_s", "n_t") if k in axes]
+    names = [k for k in HORIZON_AXES if k in axes]
     for combo in itertools.product(*(axes[k] for k in names)):
         kw = dict(zip(names, combo, strict=True))
         n_b, n_s = kw.get("n_b", base.dmpc.n_b), kw.get("n_s", base.dmpc.n_s)
@@ -249,6 +285,11 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
     for key in ("name", "base"):
         if key in sw and not isinstance(sw[key], str):
             raise ConfigError(f"sweep.{key}", sw[key], "a string")
+    # the name is the default results folder (sweeps/NAME): no path of its own
+    if "name" in sw and not (NAME_RE.fullmatch(sw["name"]) and sw["name"].strip(".")):
+        raise ConfigError(
+            "sweep.name", sw["name"], "letters, digits, '_', '.' and '-' (not only dots)"
+        )
     if "set" in sw and not (
         isinstance(sw["set"], list) and all(isinstance(x, str) for x in sw["set"])
     ):
@@ -276,15 +317,32 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
         )
     if "planners" in sw and "planner" in raw_axes:
         raise ConfigError("sweep.planners", sw["planners"], "absent when axes.planner is given")
+    # the planners are reported under the key the user wrote (or the base's run.planners)
+    fields = {n: f"axes.{n}" for n in AXES}
+    if "planner" not in raw_axes:
+        fields["planner"] = "sweep.planners" if "planners" in sw else "run.planners"
     raw_axes.setdefault("planner", sw.get("planners", list(base.run.planners)))
     rng = np.random.default_rng(base.run.seed)
     axes = {}
     for name in AXES:  # a fixed order: static (group) axes first
         if name in raw_axes:
-            axes[name] = _check_axis(name, _values(name, raw_axes[name], rng), base)
+            vals = _values(name, raw_axes[name], rng, base, fields[name])
+            axes[name] = _check_axis(name, vals, base, fields[name])
+            if isinstance(raw_axes[name], list):
+                _check_distinct(fields[name], axes[name])
     for name in raw_axes:
         if name not in AXES:
             raise ConfigError(f"axes.{name}", raw_axes[name], f"one of {list(AXES)}")
+    if "dmpc" not in axes["planner"]:
+        for name in HORIZON_AXES:
+            if name in axes:
+                raise ConfigError(
+                    f"axes.{name}",
+                    raw_axes[name],
+                    f"a horizon of the DMPC, and no planner is 'dmpc' ({fields['planner']} = "
+                    f"{list(axes['planner'])}): the baselines do not read it, every value "
+                    "would repeat the same walks",
+                )
     _check_groups(axes, base)
     for name in ("push_amplitude", "push_direction", "push_time"):
         if name in axes and not base.scenario.pushes:
@@ -294,9 +352,20 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
                 "an axis of the pushes, and scenario.pushes is empty (every value would repeat "
                 "the same walk)",
             )
-    spec = raw_axes.get("push_time")
-    if isinstance(spec, dict) and "distribution" in spec:  # the bounds, not only the draws
-        _check_axis("push_time", (float(spec["low"]), float(spec["high"]) - 1e-9), base)
+    amps = axes.get("push_amplitude", (base.scenario.push_amplitude,))
+    for name in ("push_direction", "push_time"):
+        if name in axes and max(amps) == 0:
+            source = (
+                f"axes.push_amplitude = {list(amps)}"
+                if "push_amplitude" in axes
+                else "scenario.push_amplitude = 0 and no push_amplitude axis"
+            )
+            raise ConfigError(
+                f"axes.{name}",
+                raw_axes[name],
+                f"an axis of the pushes, and every push amplitude is 0 ({source}): every value "
+                "would repeat the same unpushed walk",
+            )
     name = sw.get("name", "sweep")
     canon = (
         dump_toml(base) + "\n# axes\n" + json.dumps(axes, sort_keys=True) + f"\n# chunk {chunk}\n"
@@ -317,9 +386,22 @@ def load_sweep(path: str, overrides=()) -> Sweep:
 
 
 def grid(sw: Sweep) -> list[dict]:
-    """Every rollout's parameters (the Cartesian product, static axes outermost)."""
+    """Every rollout's parameters (the Cartesian product, static axes outermost). A baseline
+    does not read the DMPC's horizons: its rows hold None there, once, not once per horizon
+    value (the same walk again, weighting its rates)."""
     names = list(sw.axes)
-    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*sw.axes.values())]
+    rows = []
+    for planner in sw.axes["planner"]:
+        levels = [
+            (planner,)
+            if k == "planner"
+            else (None,)
+            if k in HORIZON_AXES and planner != "dmpc"
+            else v
+            for k, v in sw.axes.items()
+        ]
+        rows += [dict(zip(names, combo, strict=True)) for combo in itertools.product(*levels)]
+    return rows
 
 
 # ----------------------------------------------------------------------------- execution
@@ -341,7 +423,7 @@ def _push_forces(cfg: Config, t: np.ndarray, row: dict) -> np.ndarray:
 
 def _group_config(sw: Sweep, row: dict) -> tuple[Config, str]:
     cfg = sw.base
-    kw = {k: row[k] for k in ("n_b", "n_s", "n_t") if k in row}
+    kw = {k: row[k] for k in HORIZON_AXES if row.get(k) is not None}
     if kw:
         cfg = dataclasses.replace(cfg, dmpc=dataclasses.replace(cfg.dmpc, **kw))
     return cfg, row["planner"]
@@ -555,22 +637,58 @@ def _diff_text(old: str, new: str) -> str:
     return "; ".join([f"was '{a}'" for a in gone[:5]] + [f"now '{b}'" for b in added[:5]])
 
 
-def _restore(mgr, sw: Sweep, n_rows: int):
+# What a sweep's numbers depend on besides its sweep file, recorded in every checkpoint. A
+# resume refuses a checkpoint of another float32 product precision or backend (the results
+# would mix two numerics: TF32 products made the whole-body QP fail on an H100,
+# jaxdmpc.linalg.true_float32); another device kind or library version is warned about and
+# resumed (a patch release or another card of the same backend: the metrics are meant to
+# agree). A checkpoint written before these were recorded is resumed with a warning (its
+# chunks' settings unknown; meta "environment_since_step" says from which step they are).
+ENV_REFUSED = ("matmul_precision", "backend")
+ENV_WARNED = ("device_kind", "jax", "jaxlib", "mujoco", "jaxdmpc")
+
+
+class SweepWarning(UserWarning):
+    """A resume that goes on, with something to know (an older checkpoint used, another
+    library version or device kind than the checkpoint's)."""
+
+
+def environment(devices=None) -> dict:
+    """The float32 matrix-product precision (:func:`jaxdmpc.linalg.matmul_precision`), the
+    backend and device kind of ``devices`` (default: JAX's), and the jax, jaxlib, mujoco and
+    jaxdmpc versions: see :data:`ENV_REFUSED`."""
+    import jaxlib
+    import mujoco
+
+    from . import __version__
+    from .linalg import matmul_precision
+
+    dev = (list(devices) if devices is not None else jax.devices())[0]
+    return {
+        "matmul_precision": matmul_precision(),
+        "backend": dev.platform,
+        "device_kind": dev.device_kind,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "mujoco": mujoco.__version__,
+        "jaxdmpc": __version__,
+    }
+
+
+class _Unusable(Exception):
+    """A checkpoint step that cannot be read back (corrupt, partial, another grid)."""
+
+
+def _read_step(mgr, step: int, sw: Sweep, n_rows: int):
     import orbax.checkpoint as ocp
 
-    step = mgr.latest_step()
-    if step is None:
-        return None
     try:
         meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         state = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))[
             "state"
         ]
     except Exception as e:
-        raise SweepError(
-            f"checkpoint {step} in {mgr.directory} is corrupt or partial ({type(e).__name__}: "
-            f"{e}); delete the checkpoints folder to start over"
-        ) from e
+        raise _Unusable(f"corrupt or partial ({type(e).__name__}: {e})") from e
     if meta.get("format") != RESULTS_FORMAT:
         raise SweepError(
             f"checkpoint {step} in {mgr.directory} holds results of format "
@@ -585,17 +703,84 @@ def _restore(mgr, sw: Sweep, n_rows: int):
     values = np.asarray(state["values"])
     done = np.asarray(state["done"])
     if values.shape != (n_rows, len(METRICS)) or done.shape != (n_rows,):
-        raise SweepError(f"checkpoint {step} in {mgr.directory} has the wrong shapes: partial")
+        raise _Unusable(
+            f"partial: values {values.shape}, done {done.shape}, for a grid of {n_rows} rows "
+            f"and {len(METRICS)} metrics"
+        )
     if _digest(values) != meta.get("digest"):
-        raise SweepError(f"checkpoint {step} in {mgr.directory} is corrupt (digest mismatch)")
-    return step, values, done, meta
+        raise _Unusable("corrupt (digest mismatch)")
+    return values, done, meta
 
 
-def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray, extra=None):
+def _check_environment(meta: dict, env: dict, step: int, where: str) -> None:
+    if not any(k in meta for k in ENV_REFUSED):
+        warnings.warn(
+            f"checkpoint {step} in {where} does not record the float32 product precision and "
+            f"backend it was computed with (written by an older jaxdmpc): resuming it with "
+            f"this run's ({', '.join(f'{k} = {env[k]!r}' for k in ENV_REFUSED)}); if those "
+            f"differed, the results mix them",
+            SweepWarning,
+            stacklevel=3,
+        )
+        return
+    for k in ENV_REFUSED:
+        if meta.get(k) != env[k]:
+            raise SweepError(
+                f"checkpoint {step} in {where} was computed with {k} = {meta.get(k)!r}, this "
+                f"run has {k} = {env[k]!r}: a resume would mix the two in one table; resume "
+                f"with the checkpoint's {k}, or use a new --out"
+            )
+    changed = [f"{k} {meta.get(k)!r} -> {env[k]!r}" for k in ENV_WARNED if meta.get(k) != env[k]]
+    if changed:
+        warnings.warn(
+            f"checkpoint {step} in {where} was computed with another {', '.join(changed)}: "
+            f"resuming (the metrics are meant not to depend on it)",
+            SweepWarning,
+            stacklevel=3,
+        )
+
+
+def _restore(mgr, sw: Sweep, n_rows: int, env: dict | None = None):
+    """(step, values, done, meta) of the newest usable checkpoint, or None if there is none.
+
+    A step that cannot be read back (corrupt, partial) is skipped with a warning naming it,
+    for the next older one; none usable: :class:`SweepError`. A checkpoint of another
+    results format or sweep, or of another float32 product precision or backend than
+    ``env`` (default: :func:`environment` of JAX's devices), is refused (:data:`ENV_REFUSED`).
+    """
+    steps = sorted(mgr.all_steps(), reverse=True)
+    if not steps:
+        return None
+    env = environment() if env is None else env
+    bad = []
+    for step in steps:
+        try:
+            values, done, meta = _read_step(mgr, step, sw, n_rows)
+        except _Unusable as e:
+            bad.append(f"checkpoint {step}: {e}")
+            if step != steps[-1]:
+                warnings.warn(
+                    f"checkpoint {step} in {mgr.directory} is unusable ({e}): resuming from an "
+                    f"older one",
+                    SweepWarning,
+                    stacklevel=2,
+                )
+            continue
+        _check_environment(meta, env, step, str(mgr.directory))
+        return step, values, done, meta
+    raise SweepError(
+        f"no usable checkpoint in {mgr.directory}, every one is corrupt or partial "
+        f"({'; '.join(bad)}): delete the checkpoints folder to start over"
+    )
+
+
+def _save(mgr, step: int, sw: Sweep, values: np.ndarray, done: np.ndarray, extra=None, env=None):
+    """``env``: :func:`environment` of the sweep's devices (default: JAX's)."""
     import orbax.checkpoint as ocp
 
+    env = environment() if env is None else env
     meta = {"hash": sw.hash, "text": sw.text, "digest": _digest(values), "step": step,
-            "format": RESULTS_FORMAT, **(extra or {})}  # fmt: skip
+            "format": RESULTS_FORMAT, **env, **(extra or {})}  # fmt: skip
     mgr.save(
         step,
         args=ocp.args.Composite(
@@ -662,13 +847,22 @@ def run_sweep(
     done = np.zeros(n_rows, bool)
     step = 0
     ledger = {"compute_s": 0.0, "computed": 0}  # over every call of this sweep
+    env = environment(devices)
+    since = {"environment_since_step": 0}  # the first step that recorded env
     ckpts = os.path.join(out_dir, "checkpoints")
     if mgr.latest_step() is not None:
         if not resume:
             raise SweepError(f"{ckpts} holds a checkpoint: pass --resume, or use a new --out")
-        step, values, done, meta = _restore(mgr, sw, n_rows)
+        _, values, done, meta = _restore(mgr, sw, n_rows, env)
         per_device = int(meta.get("per_device", per_device))
         ledger = {k: meta.get(k, v) for k, v in ledger.items()}
+        # after the newest step, also an unusable one skipped: orbax saves no step at or
+        # before its latest
+        step = max(mgr.all_steps())
+        recorded = any(k in meta for k in ENV_REFUSED)
+        since["environment_since_step"] = (
+            int(meta.get("environment_since_step", 0)) if recorded else step + 1
+        )
     chunk = per_device * n_dev
     resumed_from = int(done.sum())
     base = sw.base
@@ -723,7 +917,7 @@ def run_sweep(
             now = time.perf_counter()
             ledger["compute_s"] += now - t_chunk
             ledger["computed"] += int(np.sum(~done_before))
-            _save(mgr, step, sw, values, done, {"per_device": per_device, **ledger})
+            _save(mgr, step, sw, values, done, {"per_device": per_device, **ledger, **since}, env)
             t_chunk = time.perf_counter()
             bar.update(len(c))
             chunks_run += 1

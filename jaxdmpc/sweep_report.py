@@ -239,6 +239,8 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
     if hz:
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for (ns, nt), rows in sorted(_by(table, "n_s", "n_t").items(), key=lambda kv: str(kv[0])):
+            if ns in (None, "") and nt in (None, ""):  # a baseline's rows (no horizon)
+                continue
             y = _median([r for r in rows if r["fallen"] == 0], "cop_rms_critical")
             if y is None:
                 continue

@@ -1,6 +1,7 @@
 """Sweeps: bad sweep files are refused naming the field; a 2 x 2 sweep end to end; a killed
 sweep resumes to the same results; 2 host CPU devices give the results of 1; a checkpoint of
-another sweep, or a corrupt one, is refused."""
+another sweep, precision or backend is refused; a corrupt latest one is skipped for the one
+before."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import jax
 import pytest
 
 from jaxdmpc.errors import ConfigError
-from jaxdmpc.sweep import SweepError, grid, loads_sweep, run_sweep
+from jaxdmpc.sweep import SweepError, SweepWarning, environment, grid, loads_sweep, run_sweep
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(REPO, "configs", "sweeps", "tiny.toml")
@@ -46,8 +47,23 @@ def _tiny(extra_axes: str = "", sets: str = "") -> str:
         # the bounds of a distribution are checked, not only this seed's draws
         (
             "push_time = {distribution = 'uniform', low = 0.0, high = 0.45, samples = 1}\n",
-            "axes.push_time",
+            "axes.push_time.high",
         ),
+        (
+            "push_time = {distribution = 'uniform', low = -0.3, high = 0.1, samples = 1}\n",
+            "axes.push_time.low",
+        ),
+        (
+            "mu_hat = {distribution = 'uniform', low = 0.5, high = 0.5, samples = 2}\n",
+            "axes.mu_hat.high",
+        ),  # fmt: skip
+        (
+            "mu_hat = {distribution = 'uniform', low = 0.2, high = 0.5, samples = 0}\n",
+            "axes.mu_hat.samples",
+        ),  # fmt: skip
+        ("n_s = {distribution = 'uniform', low = 5, high = 40, samples = 2}\n", "axes.n_s"),
+        ("mu_hat = [0.3, 0.5, 0.3]\n", "axes.mu_hat"),  # a repeat would weight the rates
+        ("n_t = [10, 10]\n", "axes.n_t"),
         (
             "push_direction = {distribution = 'uniform', low = 'a', high = 1, samples = 2}\n",
             "axes.push_direction.low",
@@ -57,9 +73,76 @@ def _tiny(extra_axes: str = "", sets: str = "") -> str:
     ],
 )
 def test_bad_sweep_files_name_the_field(axes, field):
-    with pytest.raises(ConfigError) as e:
-        loads_sweep(_tiny(axes))
+    with pytest.raises(ConfigError) as e:  # with the DMPC, so that horizon axes are meant
+        loads_sweep(_tiny(axes).replace('["zmp_preview"]', '["dmpc", "zmp_preview"]'))
     assert e.value.field == field, str(e.value)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_random_axis_is_checked_on_its_bounds_whatever_the_seed(seed):
+    """low = -0.05 is out of range whether or not this seed draws below 0 (tiny has a mu
+    list: the friction estimate's axis, under the same rule)."""
+    spec = 'mu_hat = {distribution = "uniform", low = -0.05, high = 0.5, samples = 3}\n'
+    with pytest.raises(ConfigError) as e:
+        loads_sweep(_tiny(spec, sets=f'"run.seed={seed}"'))
+    assert (e.value.field, e.value.value) == ("axes.mu_hat.low", -0.05), str(e.value)
+    assert "friction coefficients > 0" in str(e.value)
+    ok = _tiny(spec.replace("-0.05", "0.05"), sets=f'"run.seed={seed}"')
+    assert loads_sweep(ok).random_axes == ("mu_hat",)
+
+
+def test_axes_that_would_only_repeat_rollouts_are_refused():
+    with pytest.raises(ConfigError) as e:  # a repeated value, named
+        loads_sweep(_tiny().replace("mu = [0.1, 0.5]", "mu = [0.3, 0.3]"))
+    assert (e.value.field, e.value.value) == ("axes.mu", 0.3), str(e.value)
+    # a horizon axis with baselines only (tiny: zmp_preview): they do not read it
+    for axis in ("n_b = [40]\n", "n_s = [5, 40]\n", "n_t = [10, 20]\n"):
+        with pytest.raises(ConfigError) as e:
+            loads_sweep(_tiny(axis))
+        assert e.value.field == f"axes.{axis[:3]}" and "no planner is 'dmpc'" in str(e.value)
+    # push axes when every push amplitude is 0
+    unpushed = _tiny().replace("push_amplitude = [0.0, 1.0]\n", "")
+    for axis in ("push_direction = [0.0, 90.0]\n", "push_time = [0.0, 0.1]\n"):
+        with pytest.raises(ConfigError) as e:
+            loads_sweep(unpushed + axis, overrides=["scenario.push_amplitude=0"])
+        assert e.value.field == f"axes.{axis.split()[0]}", str(e.value)
+        assert "scenario.push_amplitude = 0" in str(e.value)
+        with pytest.raises(ConfigError, match="every push amplitude is 0"):
+            loads_sweep(unpushed + "push_amplitude = [0.0]\n" + axis)
+        assert len(grid(loads_sweep(unpushed + axis))) == 2 * 2  # amplitude 1: pushed
+
+
+def test_baselines_run_once_whatever_the_horizon_axes():
+    """With the DMPC and a baseline, a horizon axis multiplies the DMPC's rollouts only."""
+    import jaxdmpc.sweep as sweep_module
+
+    sw = loads_sweep(_tiny("n_s = [5, 40]\n").replace('["zmp_preview"]', '["dmpc", "zmp_preview"]'))
+    rows = grid(sw)
+    dmpc = [r for r in rows if r["planner"] == "dmpc"]
+    zmp = [r for r in rows if r["planner"] == "zmp_preview"]
+    assert len(dmpc) == 2 * 2 * 2 and len(zmp) == 2 * 2
+    assert {r["n_s"] for r in dmpc} == {5, 40} and {r["n_s"] for r in zmp} == {None}
+    assert len({(r["mu"], r["push_amplitude"]) for r in zmp}) == len(zmp)
+    assert all(list(r) == list(rows[0]) for r in rows)  # one set of CSV columns
+    groups = {tuple(r.get(k) for k in sweep_module.STATIC_AXES) for r in rows}
+    assert groups == {("dmpc", None, 5, None), ("dmpc", None, 40, None),
+                      ("zmp_preview", None, None, None)}  # fmt: skip
+    cfg, planner = sweep_module._group_config(sw, zmp[0])
+    assert planner == "zmp_preview" and cfg.dmpc == sw.base.dmpc
+    assert sweep_module._group_config(sw, dmpc[0])[0].dmpc.n_s == 5
+
+
+def test_planners_and_name_are_reported_under_the_key_written():
+    twice = '["zmp_preview", "zmp_preview"]'
+    for planners, value in ('["dmcp"]', ["dmcp"]), (twice, "zmp_preview"):
+        with pytest.raises(ConfigError) as e:
+            loads_sweep(_tiny().replace('["zmp_preview"]', planners))
+        assert (e.value.field, e.value.value) == ("sweep.planners", value), str(e.value)
+    for name in ("../../etc", "a/b", "..", "tiny sweep", ""):
+        with pytest.raises(ConfigError) as e:
+            loads_sweep(_tiny().replace('name = "tiny"', f'name = "{name}"'))
+        assert (e.value.field, e.value.value) == ("sweep.name", name), str(e.value)
+    assert loads_sweep(_tiny().replace('name = "tiny"', 'name = "tiny-2.b_c"')).name == "tiny-2.b_c"
 
 
 def test_mu_must_be_positive_and_sections_known():
@@ -80,7 +163,8 @@ def test_mu_must_be_positive_and_sections_known():
         loads_sweep(_tiny(), overrides=["scenario.pushes=[]"])
     assert e.value.field == "axes.push_amplitude", str(e.value)
     # a horizon axis whose every group keeps N = max(n_b, n_s) = 40 is fine
-    assert len(grid(loads_sweep(_tiny("n_s = [5, 40]\n")))) == 2 * 2 * 2
+    dmpc = _tiny("n_s = [5, 40]\n").replace('["zmp_preview"]', '["dmpc"]')
+    assert len(grid(loads_sweep(dmpc))) == 2 * 2 * 2
 
 
 def test_grid_is_the_product_with_static_axes_first():
@@ -207,17 +291,110 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path, monk
         mp.setattr(sweep_module, "RESULTS_FORMAT", sweep_module.RESULTS_FORMAT + 1)
         with pytest.raises(SweepError, match="format"):
             run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    # a corrupt latest checkpoint: resumed from the one before, to the same table, with the
+    # next save after the corrupt step (orbax saves no step at or before its latest)
     bad = tmp_path / "corrupt"
     shutil.copytree(out, bad)
-    step = max(int(p.name) for p in (bad / "checkpoints").iterdir() if p.name.isdigit())
-    for root, _, files in os.walk(bad / "checkpoints" / str(step)):
+    (bad / "results.csv").unlink()
+    steps = _steps(bad)
+    _corrupt(bad / "checkpoints" / str(steps[-1]))
+    with pytest.warns(SweepWarning, match=f"checkpoint {steps[-1]} .* unusable"):
+        summary = run_sweep(sw, str(bad), resume=True, progress=False, devices=jax.devices()[:1])
+    assert 0 < summary["resumed_from"] < len(rows) and _csv(bad) == _csv(out1)
+    assert _steps(bad)[-1] == steps[-1] + 1
+    for step in steps:  # every checkpoint corrupt: nothing to resume from
+        _corrupt(out / "checkpoints" / str(step))
+    with pytest.warns(SweepWarning), pytest.raises(SweepError, match="corrupt or partial"):
+        run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+
+
+def _steps(out) -> list[int]:
+    return sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
+
+
+def _corrupt(step_dir) -> None:
+    for root, _, files in os.walk(step_dir):
         for f in files:
             p = os.path.join(root, f)
             if os.path.getsize(p) > 0:
                 with open(p, "r+b") as fh:
                     fh.write(b"\x00garbage\x00")
-    with pytest.raises(SweepError, match="corrupt|partial"):
-        run_sweep(sw, str(bad), resume=True, progress=False, devices=jax.devices()[:1])
+
+
+def _checkpoints(out, sw, steps=(1,), env=None) -> None:
+    """Checkpoints of ``sw`` in ``out`` as run_sweep writes them, without a rollout: step k
+    with its first k rows done (every metric k). ``env``: see ``_save``."""
+    import numpy as np
+
+    import jaxdmpc.sweep as sweep_module
+
+    n = len(grid(sw))
+    mgr = sweep_module._checkpoint_manager(str(out))
+    for k in steps:
+        values = np.full((n, len(sweep_module.METRICS)), np.nan)
+        values[:k] = k
+        done = np.arange(n) < k
+        extra = {"per_device": 1, "compute_s": 1.0, "computed": k}
+        sweep_module._save(mgr, k, sw, values, done, extra, env)
+    mgr.close()
+
+
+def _restore(out, sw, env=None):
+    import jaxdmpc.sweep as sweep_module
+
+    mgr = sweep_module._checkpoint_manager(str(out))
+    try:
+        return sweep_module._restore(mgr, sw, len(grid(sw)), env)
+    finally:
+        mgr.close()
+
+
+def test_resume_refuses_another_matmul_precision_or_backend(tmp_path):
+    """A checkpoint records the float32 product precision and the backend; a resume under
+    another refuses, naming the key and both values (no rollout is run)."""
+    sw = loads_sweep(open(TINY).read())
+    cpu = jax.devices()[:1]
+    with jax.default_matmul_precision("tensorfloat32"):
+        _checkpoints(tmp_path / "tf32", sw, env=environment(cpu))
+    with pytest.raises(SweepError) as e:
+        run_sweep(sw, str(tmp_path / "tf32"), resume=True, progress=False, devices=cpu)
+    assert "matmul_precision = 'tensorfloat32'" in str(e.value)
+    assert "matmul_precision = 'highest (true_float32)'" in str(e.value)
+    _checkpoints(tmp_path / "gpu", sw, env=dict(environment(cpu), backend="gpu"))
+    with pytest.raises(SweepError, match="backend = 'gpu', this run has backend = 'cpu'"):
+        run_sweep(sw, str(tmp_path / "gpu"), resume=True, progress=False, devices=cpu)
+    # what _save records by default, and a resume of the same accepts without a warning
+    _checkpoints(tmp_path / "same", sw)
+    step, _, done, meta = _restore(tmp_path / "same", sw)
+    assert step == 1 and done.sum() == 1 and meta["matmul_precision"] == "highest (true_float32)"
+    assert {k: meta[k] for k in environment()} == environment()
+
+
+def test_resume_warns_on_other_versions_and_takes_unrecorded_checkpoints(tmp_path):
+    sw = loads_sweep(open(TINY).read())
+    env = environment()
+    _checkpoints(tmp_path / "v", sw, env=dict(env, jax="0.0.1", device_kind="TPU v9"))
+    with pytest.warns(SweepWarning, match=r"device_kind 'TPU v9' -> 'cpu', jax '0.0.1' ->"):
+        assert _restore(tmp_path / "v", sw, env)[0] == 1
+    # a checkpoint of a version that recorded none of it: resumed (no work lost), with a note
+    _checkpoints(tmp_path / "old", sw, env={})
+    with pytest.warns(SweepWarning, match="does not record the float32 product precision"):
+        step, values, done, _ = _restore(tmp_path / "old", sw, env)
+    assert step == 1 and done.sum() == 1 and values[0, 0] == 1
+
+
+def test_a_corrupt_latest_checkpoint_resumes_from_the_one_before(tmp_path):
+    sw = loads_sweep(open(TINY).read())
+    _checkpoints(tmp_path, sw, steps=(1, 2))
+    _corrupt(tmp_path / "checkpoints" / "2")
+    with pytest.warns(SweepWarning, match=r"checkpoint 2 in .* is unusable \(corrupt or partial"):
+        step, values, done, _ = _restore(tmp_path, sw)
+    assert step == 1 and done.sum() == 1 and values[0, 0] == 1
+    _corrupt(tmp_path / "checkpoints" / "1")
+    with pytest.warns(SweepWarning), pytest.raises(SweepError) as e:
+        _restore(tmp_path, sw)
+    assert "checkpoint 2: corrupt" in str(e.value) and "checkpoint 1: corrupt" in str(e.value)
+    assert "delete the checkpoints folder" in str(e.value)
 
 
 def _free_port() -> int:

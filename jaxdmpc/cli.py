@@ -53,10 +53,32 @@ def _cmd_run(args) -> int:
         print(
             f"  {planner:12s} CoP RMS {_mm(m['cop_rms'])} mm  critical "
             f"{_mm(m['cop_rms_critical'])} mm  max nu {m['nu_max']:.3f}  "
-            f"CoM height range {1000 * m['com_height_range']:.1f} mm"
-            + (f"  FELL at {m['fall_time']:.2f} s" if m.get("fallen") else "")
+            f"CoM height range {1000 * m['com_height_range']:.1f} mm" + _alarms(m)
         )
     return 0
+
+
+# counts of a run's metrics that say a controller failed, and how the console names them
+_FAILURE_COUNTS = (
+    ("solver_nonfinite_steps", "non-finite plans"),
+    ("planner_failed_calls", "failed planner calls"),
+    ("wbc_failed_steps", "failed whole-body QP steps"),
+)
+
+
+def _alarms(m: dict) -> str:
+    """What the console line of a run must not hide: a fall, a rollout stopped by
+    non-finite physics, non-finite metrics (a '-' in the columns means not measured, not
+    NaN), and controller failures (the counts in summary.json)."""
+    out = []
+    if m.get("fallen"):
+        out.append(f"FELL at {m['fall_time']:.2f} s")
+    if m.get("stopped"):
+        out.append("STOPPED (non-finite physics)")
+    if m.get("finite") is False:
+        out.append("NON-FINITE values")
+    out += [f"{m[key]} {what}" for key, what in _FAILURE_COUNTS if m.get(key)]
+    return "".join(f"  {a}" for a in out)
 
 
 def _passes(text: str) -> tuple[int, ...]:
@@ -74,6 +96,13 @@ def _passes(text: str) -> tuple[int, ...]:
 
 
 def _cmd_bench(args) -> int:
+    from .errors import ConfigError
+
+    if args.repeats < 1:
+        raise ConfigError("--repeats", args.repeats, "an integer >= 1")
+    for b in args.batch_sizes or ():
+        if b < 1:
+            raise ConfigError("--batch-sizes", b, "integers >= 1")
     if args.matmul_precision != "library":
         import jax
 
@@ -81,16 +110,21 @@ def _cmd_bench(args) -> int:
     if args.what == "rollout":
         from .benchmarks import rollout
 
-        rollout.run(
-            batch_sizes=args.batch_sizes or (1, 4),
-            planner=args.planner,
-            duration=args.duration,
-            repeats=min(args.repeats, 5),
-            out=args.out or "bench_rollout.json",
-            wbc_solvers=tuple(args.wbc_solvers),
-            physics_impls=tuple(args.physics_impls),
-            dmpc_kernels=tuple(args.dmpc_kernels),
-        )
+        try:
+            rollout.run(
+                batch_sizes=args.batch_sizes or (1, 4),
+                planner=args.planner,
+                duration=args.duration,
+                repeats=min(args.repeats, 5),
+                out=args.out or "bench_rollout.json",
+                wbc_solvers=tuple(args.wbc_solvers),
+                physics_impls=tuple(args.physics_impls),
+                dmpc_kernels=tuple(args.dmpc_kernels),
+            )
+        except ConfigError as e:  # the flag the user wrote, not the config key it sets
+            if e.field != "scenario.duration":
+                raise
+            raise ConfigError("--duration", args.duration, e.allowed) from None
         return 0
     from .benchmarks import solver
 
@@ -152,12 +186,16 @@ def _cmd_plot(args) -> int:
     from . import dual_decomposition as dd
     from . import gait, plotting
     from .config import load_config
+    from .errors import ConfigError
     from .problem import make_problem
 
     cfg = load_config(args.config, args.overrides)
     dmpc = cfg.dmpc
     ref = gait.zmp_reference(cfg.walk, dmpc.dt)
-    k = min(int(round(args.time / dmpc.dt)), len(ref.t) - 1)
+    end = (len(ref.t) - 1) * dmpc.dt
+    if not 0.0 <= args.time <= end:
+        raise ConfigError("--time", args.time, f"a walk time in [0, {end:g}] s")
+    k = int(round(args.time / dmpc.dt))
     window = gait.preview_window(jnp.asarray(ref.zmp, jnp.float32), k, dmpc.n_preview)
     c0 = np.zeros((3, 2))
     c0[0] = ref.zmp[k]

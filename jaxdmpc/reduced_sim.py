@@ -187,6 +187,14 @@ def rollout(
             u = linear_mpc.solve(dt, c_m, ref, z_ref, lmpc_r, w.gravity).U[0]
             v = height_pd(z_m, z_ref, dt)
             wj = jnp.zeros((2,), dtype)
+        if planner != "dmpc":  # the DMPC's own solve falls back and flags (finish)
+            # A non-finite baseline command (a NaN reference or state) is flagged as the
+            # DMPC's is (flags[2], "nonfinite") and replaced by zero jerks, its controller
+            # state kept: it must not enter the plant for the rest of the run.
+            ok = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(v))
+            u, v = jnp.where(ok, u, 0.0), jnp.where(ok, v, 0.0)
+            ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, carry[1])
+            flags = flags.at[2].set(~ok)
         cop, nu = contact(c_m, z_m, plant.a, f, w)
         fm = f / w.mass
         new = PlantState(

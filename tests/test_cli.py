@@ -103,3 +103,33 @@ def test_help(args):
         [sys.executable, "-m", "jaxdmpc.cli", *args], capture_output=True, text=True, timeout=120
     )
     assert r.returncode == 0 and "usage" in r.stdout
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["bench", "solver", "--repeats", "0"], "--repeats"),
+        (["bench", "rollout", "--batch-sizes", "4", "0"], "--batch-sizes"),
+        (["plot", "convergence", "--time", "-1"], "--time"),
+        (["plot", "convergence", "--time", "1e3"], "--time"),
+    ],
+)
+def test_bad_flag_is_named(argv, flag, capsys):
+    """A bad command-line value is an error naming the flag the user wrote, before any work."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert flag in err and "is invalid" in err, err
+
+
+def test_console_line_names_failures():
+    """The run's console line does not hide what summary.json flags: the columns print '-'
+    for not measured, so non-finite runs and controller failures are named beside them."""
+    from jaxdmpc.cli import _alarms
+
+    assert _alarms({"fallen": False, "finite": True, "wbc_failed_steps": 0}) == ""
+    line = _alarms({"fallen": True, "fall_time": 2.5, "stopped": True, "finite": False,
+                    "solver_nonfinite_steps": 3, "planner_failed_calls": 2,
+                    "wbc_failed_steps": 7})  # fmt: skip
+    for part in ("FELL at 2.50 s", "STOPPED", "NON-FINITE", "3 non-finite plans",
+                 "2 failed planner calls", "7 failed whole-body QP steps"):  # fmt: skip
+        assert part in line, (part, line)

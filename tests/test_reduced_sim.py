@@ -1,0 +1,43 @@
+"""The reduced-model rollout (jaxdmpc.reduced_sim): a non-finite command is flagged, and kept
+out of the plant, for the baselines as for the DMPC (whose solve falls back on its own)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdmpc import reduced_sim
+from jaxdmpc.baselines import zmp_preview
+from jaxdmpc.problem import DMPCConfig, default_weights
+
+Z_C = 0.53  # m, the iCub's CoM height (configs/default.toml)
+T, BAD = 12, 5  # steps run; the step that first previews a NaN reference
+
+
+@pytest.mark.parametrize("planner", ["zmp_preview", "linear_mpc"])
+def test_nonfinite_baseline_command_is_flagged_and_kept_out(planner):
+    cfg = DMPCConfig()
+    N = cfg.n_preview
+    zmp_ref = np.zeros((T + N + 1, 2), np.float32)
+    zmp_ref[:, 1] = 0.02
+    P = 20 if planner == "zmp_preview" else N  # the planner's preview length
+    bad = zmp_ref.copy()
+    bad[P + BAD] = np.nan  # first previewed at step BAD (give or take the current sample)
+    gains = zmp_preview.design(cfg.dt, Z_C, P, 1.0, 1e-6) if planner == "zmp_preview" else None
+
+    def go(ref):
+        rec = reduced_sim.rollout(
+            planner, cfg, default_weights(jnp.float32), jnp.asarray(ref),
+            jnp.zeros((T, 3), jnp.float32), jnp.zeros((3, 2), jnp.float32), Z_C, gains,
+        )  # fmt: skip
+        return jax.tree.map(np.asarray, rec)
+
+    clean, rec = go(zmp_ref), go(bad)
+    assert not clean.flags[:, 2].any()
+    hit = rec.flags[:, 2]
+    first = int(np.argmax(hit))
+    assert hit.any() and BAD - 1 <= first <= BAD, hit  # flagged where the NaN is previewed
+    for x in (rec.c, rec.z, rec.cop, rec.nu):  # nothing non-finite reached the plant
+        assert np.isfinite(x).all()
+    # until then, the run is the clean one
+    np.testing.assert_array_equal(rec.c[: first + 1], clean.c[: first + 1])

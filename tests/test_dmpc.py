@@ -170,7 +170,7 @@ def test_constraint_2_holds_on_every_returned_trajectory(vy, vx, zdd, zd, ay, z)
     p = jd.make_problem(cfg, c0, [z, zd, zdd], np.zeros((cfg.n_preview, 2)), z_ref=[0.53, 0.0, 0.0])
     sol = _solve_small(cfg, p)
     lb = -p.weights.gravity + cfg.accel_margin
-    acc = jd.constraints.vertical_accelerations(p.z0[2], sol.V, cfg.dt)
+    acc = jd.preview.preview(p.z0, sol.V, cfg.dt).acc  # the dynamics, not the projector's helper
     assert float(jnp.min(acc)) >= float(lb) - ACCEL_ATOL
     assert np.isfinite(np.asarray(sol.U)).all() and np.isfinite(np.asarray(sol.V)).all()
 
@@ -435,7 +435,7 @@ def test_distributed_matches_centralized_where_constraint_2_binds(name, scheme):
         assert bool(ref.converged)
     p = bound_active_problems(cfg)[name]
     sol = jd.solve_jit(cfg, p)
-    acc = jd.constraints.vertical_accelerations(p.z0[2], sol.V, cfg.dt)
+    acc = jd.preview.preview(p.z0, sol.V, cfg.dt).acc  # the dynamics, not the projector's helper
     lb = float(-p.weights.gravity + cfg.accel_margin)
     # (2) is active at the returned solution: the projection lands on the bound (measured
     # min z'' - lb = 0.0 on all three; the next-lowest step is 8.0 m/s^2 above)

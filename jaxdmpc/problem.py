@@ -463,7 +463,8 @@ def validate_problem(config: DMPCConfig, problem: PreviewProblem) -> None:
     flags instead.
     """
     N = config.n_preview
-    shapes = dict(c0=(3, 2), z0=(3,), a0=(3, 2), zmp_ref=(N, 2), z_ref=(N, 3), a_ref=(N, 3, 2))
+    shapes = {name: shape for name, (shape, _) in _STATE_LAYOUT.items()}
+    shapes |= {name: (N, *step) for name, (step, _) in _REFERENCE_LAYOUT.items()}
     for name, shape in shapes.items():
         got = jnp.shape(getattr(problem, name))
         if got != shape:

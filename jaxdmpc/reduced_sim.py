@@ -162,7 +162,8 @@ def rollout(
         raise ValueError(f"planner = {planner!r} is invalid: one of {PLANNERS}")
 
     def body(carry, k):
-        plant, ctrl = carry
+        plant, ctrl_prev = carry
+        ctrl = ctrl_prev
         f = forces[k]
         c_m, z_m = measured(plant, f, w.mass)
         ref = preview_window(zmp_ref, k, N)
@@ -191,9 +192,9 @@ def rollout(
             # A non-finite baseline command (a NaN reference or state) is flagged as the
             # DMPC's is (flags[2], "nonfinite") and replaced by zero jerks, its controller
             # state kept: it must not enter the plant for the rest of the run.
-            ok = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(v))
+            ok = dd._finite(u, v)
             u, v = jnp.where(ok, u, 0.0), jnp.where(ok, v, 0.0)
-            ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, carry[1])
+            ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, ctrl_prev)
             flags = flags.at[2].set(~ok)
         cop, nu = contact(c_m, z_m, plant.a, f, w)
         fm = f / w.mass

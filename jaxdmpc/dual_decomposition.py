@@ -417,8 +417,15 @@ def torso_stage(cfg: DMPCConfig, p: PreviewProblem, U, V) -> jnp.ndarray:
 
 # ----------------------------------------------------------------------------- the solve
 def _finite(*trees) -> jnp.ndarray:
-    leaves = [x for t in trees for x in jax.tree.leaves(t)]
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    """True where every floating leaf of ``trees`` is finite (integer and boolean leaves, such
+    as iteration counts and flags, cannot hold a NaN and are skipped)."""
+    leaves = [
+        jnp.all(jnp.isfinite(x))
+        for t in trees
+        for x in jax.tree.leaves(t)
+        if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+    ]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
 def _residuals(s: DMPCState, n: int):

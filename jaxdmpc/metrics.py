@@ -4,12 +4,22 @@ r"""Figures of merit of a rollout (the paper's section V.B), computed with numpy
   windows [t_push, t_push + CRITICAL_WINDOW] after each push onset (Fig. 10-11); None (not
   measured, NaN in a sweep's table) for a walk without a critical window: unpushed, or
   fallen before the first push.
-* Required friction nu = F_t / F_n (Fig. 12): max and its time series; ``slip_time`` the time
-  with nu above the true floor friction mu (the contact would slide).
+* Required friction nu = F_t / F_n (Fig. 12): max and its time series. Slips: in the reduced
+  simulation (:func:`rollout_metrics`, where nu is the contact force the model's motion
+  demands) ``slip_time`` is the time with nu above the true floor friction mu. In MJX
+  (:func:`closed_loop_metrics`) the measured nu is the friction the contact uses, which the
+  friction cone bounds by mu, so nu > mu never happens there; a slip is read from the
+  contact's friction pyramid (:mod:`jaxdmpc.sim.measure`, "friction use"): ``slip_time`` is
+  the time with a loaded sole at the edge of its pyramid (use >= FRICTION_SATURATED) and
+  ``foot_slip_*`` the distance each sole travels while so. ``foot_travel_*`` is the distance
+  a sole travels while loaded at all, which adds the creep of MuJoCo's soft contacts.
 * CoM height range (Fig. 13).
-* Tip-over: the CoP demanded outside the support polygon (sole rectangles of half-size
-  SOLE_HALF around each stance foot; in double support their bounding box), max distance and
-  time spent outside.
+* CoP outside the support: the distance of the CoP to the planned support (sole rectangles of
+  half-size SOLE_HALF around each stance foot of the gait; in double support their bounding
+  box), max and time spent outside. In the reduced simulation the CoP is the model's ZMP and
+  this is the tip-over demand. In MJX the measured CoP lies inside the actual contact by
+  construction, so a distance there says that the actual footholds or their timing differ
+  from the plan (a swing foot still loaded, a foot that moved or turned).
 * Solver health: DMPC iterations, non-converged steps, NaN flags.
 """
 
@@ -21,6 +31,13 @@ from .gait import LEFT, RIGHT, ZMPReference
 
 CRITICAL_WINDOW = 0.6  # s after each push onset: the paper's critical intervals (~2.0 s, 3.0 s)
 SOLE_HALF = (0.08, 0.036)  # m, half-size of the iCub sole box (icub-models iCubGazeboV2_5)
+LOADED_FORCE = 1.0  # N: a sole carrying more normal force than this is loaded (measure's
+# CONTACT_FORCE_MIN, restated here so that the metrics need no MuJoCo import)
+# A sole whose friction use is at least this slides. Sliding contacts measure 1.0000 (a box on
+# a plane, MuJoCo C: every step of a 0.6 m g push at mu = 0.5); a sticking box at 98 % of its
+# friction limit measures a median of 0.983 (sim.measure's note). 1e-3 below 1 leaves room for
+# float32 rounding of the edge forces (about 1e-6 relative).
+FRICTION_SATURATED = 0.999
 
 
 def fmt(value, spec: str = ".1f", scale: float = 1.0) -> str:
@@ -100,12 +117,16 @@ def closed_loop_metrics(
     """Metrics of one MJX rollout (:class:`jaxdmpc.sim.closed_loop.Rollout`, numpy leaves).
 
     Beyond :func:`rollout_metrics`' figures of merit: foot slip (distance travelled by each
-    sole while it carries more than ``CONTACT_FORCE_MIN`` N, m), fall and survival time,
+    sole while it carries more than ``LOADED_FORCE`` and its friction is saturated, m), foot
+    travel (the same while loaded at all: slip and soft-contact creep), fall and survival time,
     whole-body QP health (non-converged and failed steps) and the stop flag. Metrics of a
     walk that fell are computed over its survival span only (the controllers' health over
     the planner calls and QP steps of that span too), so that a fall does not show up as a
     CoP "tracking error" of a robot lying on the floor. CoP, nu and CoM-height figures
-    leave out the first 0.1 s, where the soles settle into the floor.
+    leave out the first 0.1 s, where the soles settle into the floor. ``finite``: every
+    recorded CoP, nu and CoM height is finite; a non-finite physics state is never recorded
+    (the rollout is stopped and frozen at the last finite one: ``stopped``), so ``finite`` is
+    0 only where a finite state measured a non-finite signal.
     """
     s = roll.steps
     T = s.cop.shape[0]
@@ -127,9 +148,11 @@ def closed_loop_metrics(
     center, half = support_box(ref, np.minimum(np.arange(len(tt)), len(ref.t) - 1))
     out = np.linalg.norm(np.maximum(np.abs(cop - center) - half, 0.0), axis=-1)
     ff = np.asarray(s.foot_force, float)[span]
-    loaded = ff[..., 2] > 1.0  # (T, 2)
-    fv = np.asarray(s.foot_vel, float)[span, :, :2]
-    slip = np.sum(np.linalg.norm(fv, axis=-1) * loaded, axis=0) * dt  # (2,)
+    loaded = ff[..., 2] > LOADED_FORCE  # (T, 2)
+    sliding = loaded & (np.asarray(s.friction_use, float)[span] >= FRICTION_SATURATED)
+    speed = np.linalg.norm(np.asarray(s.foot_vel, float)[span, :, :2], axis=-1)  # (T, 2)
+    travel = np.sum(speed * loaded, axis=0) * dt  # (2,)
+    slip = np.sum(speed * sliding, axis=0) * dt
     settle = tt >= 0.1  # the first 0.1 s: the soles settle into the floor
     if not settle.any():  # a walk that ended within 0.1 s: measured over what there is
         settle = np.ones_like(settle)
@@ -153,9 +176,11 @@ def closed_loop_metrics(
         "cop_max_critical": float(np.max(err[crit])) if crit_any else None,
         "nu_max": float(np.max(nu[settle])),
         "nu_max_critical": float(np.max(nu[crit])) if crit_any else None,
-        "slip_time": float(np.sum(nu[settle] > mu_true) * dt),
+        "slip_time": float(np.sum(sliding[settle].any(-1)) * dt),
         "foot_slip_left": float(slip[0]),
         "foot_slip_right": float(slip[1]),
+        "foot_travel_left": float(travel[0]),
+        "foot_travel_right": float(travel[1]),
         "com_height_min": float(np.min(zs)),
         "com_height_max": float(np.max(zs)),
         "com_height_range": float(np.ptp(zs)),

@@ -237,7 +237,8 @@ def run(cfg: Config, out_dir: str, progress: bool = True) -> dict:
 
 KEYS = (
     "fallen", "survival_time", "cop_rms", "cop_rms_critical", "cop_max_critical", "nu_max",
-    "nu_max_critical", "slip_time", "foot_slip_left", "foot_slip_right", "com_height_range",
+    "nu_max_critical", "slip_time", "foot_slip_left", "foot_slip_right", "foot_travel_left",
+    "foot_travel_right", "com_height_range",
     "cop_outside_support_max", "cop_outside_support_time", "wbc_not_converged_steps",
     "wbc_failed_steps", "planner_failed_calls", "solver_iterations_mean",
     "solver_iterations_max", "solver_not_converged_steps", "stopped", "finite",

@@ -78,7 +78,10 @@ STATIC_AXES = ("planner", *HORIZON_AXES)
 AXES = STATIC_AXES + ARRAY_AXES
 PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")  # sweep.name
-SLIP_LIMIT = 0.02  # m: a sole sliding more than this while loaded is a slip (unpushed: ~8 mm)
+# m: a sole sliding farther than this while loaded with its friction saturated is a slip
+# (metrics.closed_loop_metrics' foot_slip_*; the default walk unpushed: 0.36 / 0.44 mm, at
+# touch-down and lift-off, and 6.9 / 7.1 mm of soft-contact creep in foot_travel_*)
+SLIP_LIMIT = 0.02
 # A rollout succeeds when it neither falls nor stops, no sole slips, every recorded signal is
 # finite, and no controller call failed (a planner that returned no plan, or a whole-body QP
 # replaced by its fallback, is not the framework under test holding the robot up).
@@ -95,6 +98,8 @@ METRICS = (
     "slip_time",
     "foot_slip_left",
     "foot_slip_right",
+    "foot_travel_left",
+    "foot_travel_right",
     "com_height_min",
     "com_height_max",
     "com_height_range",
@@ -113,8 +118,9 @@ METRICS = (
 
 # The meaning of the metric columns; a checkpoint of another format is refused on --resume
 # (2: no-window metrics NaN instead of 0, controller health over the survival span, success
-# needing healthy controllers).
-RESULTS_FORMAT = 2
+# needing healthy controllers; 3: slips read from the friction pyramid, foot_slip_* the
+# travel of saturated soles, foot_travel_* added, slip_time the time with one saturated).
+RESULTS_FORMAT = 3
 
 
 class SweepError(JaxdmpcError):
@@ -447,10 +453,10 @@ def auto_chunk(steps: int, device=None, max_chunk: int = 8192) -> int:
 
 
 # What one rollout of a sweep keeps per physics step (cop 2, nu 1, com 3, foot forces 2 x 3,
-# foot velocities 2 x 3, five flags) and, in round figures, its working state (mjx.Data,
-# the planner's and the QP's state, the XLA temporaries of a vmapped step, measured on
-# the CPU at about 0.3 MB per environment) with a factor of 4 of margin.
-RECORD_FLOATS = 23
+# foot velocities 2 x 3, friction use 2, five flags) and, in round figures, its working
+# state (mjx.Data, the planner's and the QP's state, the XLA temporaries of a vmapped step,
+# measured on the CPU at about 0.3 MB per environment) with a factor of 4 of margin.
+RECORD_FLOATS = 25
 WORKING_BYTES = 4 << 20
 
 
@@ -473,6 +479,7 @@ def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times, mu_true) -> li
             com=o["com"],
             foot_force=o["foot_force"],
             foot_vel=o["foot_vel"],
+            friction_use=o["friction_use"],
             fallen=o["fallen"],
             stopped=o["stopped"],
             wbc_converged=o["wbc_converged"],
@@ -583,6 +590,7 @@ def _make_group_fn(cfg: Config, planner: str, robot, devices):
             "com": s.com[:, :1, :],
             "foot_force": s.foot_force,
             "foot_vel": s.foot_vel,
+            "friction_use": s.friction_use,
             "fallen": s.fallen,
             "stopped": s.stopped,
             "wbc_converged": s.wbc_converged,
@@ -961,11 +969,11 @@ def results_table(rows: list[dict], values: np.ndarray) -> list[dict]:
 
 def controller_failed(row: dict) -> bool:
     """A planner call returned no plan, a QP was replaced by its fallback, or a signal was
-    not finite (a row lacking a column counts as healthy there)."""
+    not finite (a row lacking a column counts as healthy there; a NaN count, as a failure)."""
     return bool(
-        row.get("planner_failed_calls", 0) > 0
-        or row.get("wbc_failed_steps", 0) > 0
-        or row.get("finite", 1) != 1
+        not row.get("planner_failed_calls", 0) == 0
+        or not row.get("wbc_failed_steps", 0) == 0
+        or not row.get("finite", 1) == 1
     )
 
 

@@ -181,6 +181,7 @@ def test_measured_contact_forces_match_mujoco_c(robot, zmp_walk):
         d.xfrc_applied[idx.waist_body, :3] = s.push[k]
         mujoco.mj_forward(m, d)
         sole = np.zeros((2, 3))
+        tang, norm = np.zeros(2), np.zeros(2)
         force, pos = np.zeros((d.ncon, 3)), np.zeros((d.ncon, 3))
         for i in range(d.ncon):
             c = d.contact[i]
@@ -188,7 +189,11 @@ def test_measured_contact_forces_match_mujoco_c(robot, zmp_walk):
             mujoco.mj_contactForce(m, d, i, f)  # contact frame: normal, two tangents
             force[i], pos[i] = c.frame.reshape(3, 3).T @ f[:3], c.pos
             for foot, g in enumerate(idx.sole_geoms):
-                sole[foot] += force[i] * (g in (c.geom1, c.geom2))
+                on = g in (c.geom1, c.geom2)
+                sole[foot] += force[i] * on
+                tang[foot] += on * np.sum(np.abs(f[1:3]) / c.friction[:2])
+                norm[foot] += on * f[0]
+        use = np.where(norm > 0, tang / np.where(norm > 0, norm, 1.0), 0.0)
         np.testing.assert_allclose(sole.sum(0), force.sum(0), atol=1e-9)  # only soles touch
         fz = force[:, 2].sum()
         cop = force[:, 2] @ pos[:, :2] / fz
@@ -198,8 +203,79 @@ def test_measured_contact_forces_match_mujoco_c(robot, zmp_walk):
         np.testing.assert_allclose(s.cop[k + 1], cop, atol=COP_TOL)
         # nu's error is the tangential force's over F_z (~Mg): measured 1.4e-6
         np.testing.assert_allclose(s.nu[k + 1], nu, atol=2 * CONTACT_TOL)
+        # friction use per sole, from C's contact-frame forces: sum_c (|f_t1| / mu_1 +
+        # |f_t2| / mu_2) / sum_c f_n (the pyramid's L1 use); float32 rows: 2 CONTACT_TOL
+        np.testing.assert_allclose(s.friction_use[k + 1], use, atol=2 * CONTACT_TOL)
         loaded.add(tuple(sole[:, 2] > measure.CONTACT_FORCE_MIN))
     assert loaded >= {(True, True), (True, False), (False, True)}, loaded
+
+
+# Friction use of a box sticking under a horizontal push p m g at its CoM on a floor of
+# mu = 0.5: (|cos a| + |sin a|) p / mu (the pyramid's L1 use). Measured in float32 MJX from
+# 0.2 s after the push's onset: 5.7e-5 from it along x, 1.9e-3 along the diagonal (where the
+# load jumps between the box's corner contacts every few steps); 5e-3.
+BOX_USE_TOL = 5e-3
+BOX_XML = """<mujoco><option timestep="0.002" cone="pyramidal"/><worldbody>
+<geom type="plane" size="5 5 .1" friction="0.5 0 0"/><body pos="0 0 0.05"><freejoint/>
+<geom name="box" type="box" size=".1 .05 .05" mass="10" friction="0.5 0 0" condim="3"/>
+</body></worldbody></mujoco>"""
+
+
+def test_friction_use_says_stick_below_the_cone_and_slide_on_it():
+    """measure.friction_use of a pushed box in MJX: the closed form while it sticks (along x
+    and along the diagonal, the pyramid's narrow direction), >= FRICTION_SATURATED while it
+    slides (and it does slide: centimetres in 0.5 s); and slipping is not ``nu > mu``: the
+    sliding box's measured nu is the floor's mu, not more."""
+    import types
+
+    from jaxdmpc.metrics import FRICTION_SATURATED
+
+    m = mujoco.MjModel.from_xml_string(BOX_XML)
+    idx = types.SimpleNamespace(sole_geoms=np.asarray([m.geom("box").id, -2]))
+    mx = mjx.put_model(m)
+    mg = 10 * 9.81
+
+    @jax.jit
+    def pushed(f):
+        d = mjx.make_data(mx).replace(qpos=jnp.asarray(m.qpos0))
+        settle = lambda d, _: (mjx.step(mx, d), None)  # noqa: E731
+        d, _ = jax.lax.scan(settle, d, None, 150)
+        d = d.replace(xfrc_applied=d.xfrc_applied.at[1, :3].set(f))
+        x0 = d.qpos[:2]
+
+        def step(d, _):
+            d = mjx.step(mx, d)
+            force, _, _ = measure.contact_forces(idx, d)
+            return d, (measure.friction_use(idx, d), force.sum(0))
+
+        d, (use, f) = jax.lax.scan(step, d, None, 250)
+        return use, f, jnp.linalg.norm(d.qpos[:2] - x0)
+
+    for p, a, slides in ((0.3, 0.0, False), (0.3, 45.0, False), (0.6, 0.0, True),
+                         (0.45, 45.0, True)):  # fmt: skip
+        r = np.deg2rad(a)
+        with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts ranks
+            use, f, moved = pushed(jnp.asarray([p * mg * np.cos(r), p * mg * np.sin(r), 0.0]))
+        use, f = np.asarray(use), np.asarray(f)
+        assert np.all(use[:, 1] == 0.0)  # no second "sole"
+        loaded = f[:, 2] > 1.0  # a sliding box hops: some steps without contact force
+        nu = np.linalg.norm(f[loaded, :2], axis=-1) / f[loaded, 2]
+        if slides:
+            assert np.all(use[loaded, 0] >= FRICTION_SATURATED) and moved > 0.02, (p, a, moved)
+            assert np.all(nu <= 0.5 * (1 + 1e-5)), nu.max()
+        else:
+            expect = (abs(np.cos(r)) + abs(np.sin(r))) * p / 0.5
+            assert np.all(loaded) and moved < 5e-3, (p, a, moved)
+            assert np.max(np.abs(use[100:, 0] - expect)) < BOX_USE_TOL, (p, a, use[100:, 0])
+
+
+def test_robot_index_refuses_an_elliptic_cone(robot):
+    import copy
+
+    m = copy.deepcopy(robot.model)
+    m.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    with pytest.raises(ValueError, match="cone = mjCONE_ELLIPTIC.*mjCONE_PYRAMIDAL"):
+        measure.robot_index(m)
 
 
 # Arm and neck joint accelerations: planned by the whole-body QP, realised by one MuJoCo C

@@ -223,3 +223,28 @@ def test_receding_horizon_steps_match_numpy_loop():
         np.testing.assert_allclose(have, want, rtol=0, atol=ROLL_TOL * np.abs(want).max())
     # The controller does move the ZMP toward the new reference (not a vacuous loop).
     assert zs[-1][0] > 0.05
+
+
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"c0": np.zeros((2, 3), np.float32)}, "linear_mpc.c0"),
+        ({"zmp_ref": np.zeros((N, 3), np.float32)}, "linear_mpc.zmp_ref"),
+        ({"zmp_ref": np.zeros((0, 2), np.float32)}, "linear_mpc.zmp_ref"),
+        ({"r": -1.0}, "linear_mpc.r"),
+        ({"r": float("nan")}, "linear_mpc.r"),
+        ({"z_c": 0.0}, "linear_mpc.z_c"),
+        ({"g": 0.0}, "linear_mpc.g"),
+    ],
+)
+def test_bad_input_names_the_field(kw, field):
+    """A bad shape, or a concrete value out of range, is a StateError naming the field (before
+    the check a negative r gave NaN jerks without a word); r = 0 (no jerk weight) is valid."""
+    from jaxdmpc.errors import StateError
+
+    z = np.zeros
+    args = {"c0": z((3, 2), np.float32), "zmp_ref": z((N, 2), np.float32), "z_c": Z_C, "r": R,
+            "g": G}  # fmt: skip
+    with pytest.raises(StateError, match=field.replace(".", r"\.")):
+        lm.solve(DT, **(args | kw))
+    assert np.isfinite(np.asarray(lm.solve(DT, **(args | {"r": 0.0})).U)).all()

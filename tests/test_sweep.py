@@ -531,8 +531,63 @@ def test_success_needs_healthy_controllers_and_finite_slips():
     assert success(ok)
     for bad in ({"planner_failed_calls": 3.0}, {"wbc_failed_steps": 1.0}, {"finite": 0.0},
                 {"stopped": 1.0}, {"fallen": 1.0}, {"foot_slip_right": 0.03},
-                {"foot_slip_left": float("nan")}, {"foot_slip_right": float("nan")}):  # fmt: skip
+                {"foot_slip_left": float("nan")}, {"foot_slip_right": float("nan")},
+                {"planner_failed_calls": float("nan")}, {"wbc_failed_steps": float("nan")},
+                {"finite": float("nan")}):  # fmt: skip
         assert not success(ok | bad), bad
+    # creep (foot_travel_*) is not a slip
+    assert success(ok | {"foot_travel_left": 0.5, "foot_travel_right": 0.5})
+
+
+def _synthetic_rollout(T, ref, **kw):
+    import numpy as np
+
+    from jaxdmpc.sweep import _Slim
+
+    rng = np.random.default_rng(0)
+    base = dict(cop=ref.zmp + 0.01 * rng.standard_normal((T, 2)), nu=np.full(T, 0.2),
+                com=np.tile([[[0.0, 0.0, 0.5]]], (T, 1, 1)),
+                foot_force=np.ones((T, 2, 3)), foot_vel=np.zeros((T, 2, 3)),
+                friction_use=np.zeros((T, 2)),
+                fallen=np.zeros(T, bool), stopped=np.zeros(T, bool),
+                wbc_converged=np.ones(T, bool), wbc_failed=np.zeros(T, bool))  # fmt: skip
+    plans = _Slim(iterations=np.full(100, 8), flags=np.zeros((100, 5), bool),
+                  failed=np.zeros(100, bool))  # fmt: skip
+    return _Slim(steps=_Slim(base | kw), plans=plans)
+
+
+def test_slips_are_read_from_the_friction_pyramid_not_from_nu():
+    """foot_slip_* is the travel of a loaded sole while its friction is saturated, foot_travel_*
+    its travel while loaded at all (slip and creep), slip_time the time with a loaded sole
+    saturated; nu at the floor's mu (what a pyramidal cone allows at most) is no slip."""
+    import numpy as np
+
+    from jaxdmpc import gait
+    from jaxdmpc.gait import WalkPlan
+    from jaxdmpc.metrics import FRICTION_SATURATED, LOADED_FORCE, closed_loop_metrics
+
+    T, dt = 500, 0.002
+    ref = gait.sample(WalkPlan(), np.arange(T) * dt)
+    ff = np.zeros((T, 2, 3))
+    ff[..., 2] = 100.0
+    ff[450:, 1, 2] = 0.5 * LOADED_FORCE  # the right sole unloaded at the end
+    fv = np.zeros((T, 2, 3))
+    fv[:, 0, 0] = 0.05  # the left sole creeps at 5 cm/s throughout
+    fv[:, 1, 1] = 0.2  # the right one moves only while unloaded
+    fv[:450, 1, 1] = 0.0
+    use = np.full((T, 2), 0.6)
+    use[200:300, 0] = 1.0  # left: saturated for 0.2 s
+    use[250:260, 0] = FRICTION_SATURATED - 1e-4  # ... but for 10 steps just under
+    use[450:, 1] = 1.0  # right: saturated while unloaded: no slip
+    roll = _synthetic_rollout(
+        T, ref, foot_force=ff, foot_vel=fv, friction_use=use, nu=np.full(T, 0.5)
+    )
+    m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5, 0.5)
+    assert m["foot_slip_left"] == pytest.approx(0.05 * 90 * dt)
+    assert m["foot_travel_left"] == pytest.approx(0.05 * T * dt)
+    assert m["foot_slip_right"] == 0.0 and m["foot_travel_right"] == 0.0
+    assert m["slip_time"] == pytest.approx(90 * dt)
+    assert m["nu_max"] == pytest.approx(0.5)
 
 
 def test_critical_window_metrics_are_not_measured_without_a_push():
@@ -542,27 +597,18 @@ def test_critical_window_metrics_are_not_measured_without_a_push():
     from jaxdmpc import gait
     from jaxdmpc.gait import WalkPlan
     from jaxdmpc.metrics import closed_loop_metrics
-    from jaxdmpc.sweep import _Slim
 
     T, dt = 500, 0.002
     plan = WalkPlan()
     ref = gait.sample(plan, np.arange(T) * dt)
-    rng = np.random.default_rng(0)
-    steps = _Slim(cop=ref.zmp + 0.01 * rng.standard_normal((T, 2)), nu=np.full(T, 0.2),
-                  com=np.tile([[[0.0, 0.0, 0.5]]], (T, 1, 1)),
-                  foot_force=np.ones((T, 2, 3)), foot_vel=np.zeros((T, 2, 3)),
-                  fallen=np.zeros(T, bool), stopped=np.zeros(T, bool),
-                  wbc_converged=np.ones(T, bool), wbc_failed=np.zeros(T, bool))  # fmt: skip
-    plans = _Slim(iterations=np.full(100, 8), flags=np.zeros((100, 5), bool),
-                  failed=np.zeros(100, bool))  # fmt: skip
-    roll = _Slim(steps=steps, plans=plans)
+    roll = _synthetic_rollout(T, ref)
     m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5, 0.5)
     assert m["cop_rms_critical"] is None and m["nu_max_critical"] is None
     assert m["cop_rms"] > 0.005
     pushed = closed_loop_metrics(roll, ref.zmp, ref, dt, [0.4], 0.5, 0.5)
     assert pushed["cop_rms_critical"] > 0.005 and pushed["nu_max_critical"] == pytest.approx(0.2)
     # a walk that fell before its push is not credited with a perfect critical window
-    fell = _Slim(steps=_Slim(steps, fallen=np.arange(T) >= 150), plans=plans)
+    fell = _synthetic_rollout(T, ref, fallen=np.arange(T) >= 150)
     m = closed_loop_metrics(fell, ref.zmp, ref, dt, [0.4], 0.5, 0.5)
     assert m["fallen"] and m["cop_rms_critical"] is None
 

@@ -21,8 +21,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
+from ..errors import StateError
 from ..linalg import spd_solve
 from ..preview import condensed_maps, integrator
 
@@ -46,6 +49,22 @@ def zmp_maps(dt: float, n: int, z_c, g, dtype=jnp.float32):
     return Px, Pu
 
 
+def _check(c0, zmp_ref, z_c, r, g) -> None:
+    """Shapes always; z_c, r, g only where concrete (under jit they are traced)."""
+    if np.shape(c0) != (3, 2):
+        raise StateError("linear_mpc.c0", np.shape(c0), "shape (3, 2): (pos, vel, acc) x axes")
+    if np.ndim(zmp_ref) != 2 or np.shape(zmp_ref)[1] != 2 or np.shape(zmp_ref)[0] < 1:
+        raise StateError("linear_mpc.zmp_ref", np.shape(zmp_ref), "shape (N, 2), N >= 1")
+    for name, v, lo, allowed in (("z_c", z_c, 0.0, "> 0, m"), ("r", r, None, ">= 0"),
+                                 ("g", g, 0.0, "> 0, m/s^2")):  # fmt: skip
+        if isinstance(v, jax.core.Tracer):
+            continue
+        a = np.asarray(v, float)
+        bad = a.shape != () or not np.isfinite(a) or (a <= lo if lo is not None else a < 0)
+        if bad:
+            raise StateError(f"linear_mpc.{name}", v, f"a finite scalar {allowed}")
+
+
 def solve(dt: float, c0: jnp.ndarray, zmp_ref: jnp.ndarray, z_c, r, g=9.81) -> LinearMPCSolution:
     """Closed-form unconstrained linear MPC.
 
@@ -53,8 +72,10 @@ def solve(dt: float, c0: jnp.ndarray, zmp_ref: jnp.ndarray, z_c, r, g=9.81) -> L
       dt: sampling period, s (static).
       c0: shape=(3, 2), measured CoM (pos, vel, acc) per axis.
       zmp_ref: shape=(N, 2), reference ZMP at steps 1..N.
-      z_c: CoM height, m. r: jerk weight relative to the ZMP error weight. g: gravity.
+      z_c: CoM height, m (> 0). r: jerk weight relative to the ZMP error weight (>= 0). g:
+        gravity (> 0). Bad shapes, and bad values where concrete: :class:`StateError`.
     """
+    _check(c0, zmp_ref, z_c, r, g)
     n = zmp_ref.shape[0]
     dtype = zmp_ref.dtype
     Px, P = zmp_maps(dt, n, z_c, g, dtype)
@@ -73,7 +94,10 @@ class LinearMPCState(NamedTuple):
 
 
 def step(dt: float, state: LinearMPCState, zmp_ref: jnp.ndarray, z_c, r, g=9.81):
-    """One receding-horizon step: solve, apply the first jerk. Returns (state, u, zmp)."""
+    """One receding-horizon step: solve, apply the first jerk. Returns ``(next_state, u,
+    zmp)``: u shape=(2,) the jerk applied; zmp shape=(2,) the ZMP of ``next_state`` (step 1,
+    the one compared with ``zmp_ref[0]``, as in :func:`solve`; :func:`jaxdmpc.baselines.
+    zmp_preview.step` returns the current state's instead, its window starting at step 0)."""
     sol = solve(dt, state.x, zmp_ref, z_c, r, g)
     A, B = integrator(dt)
     dtype = state.x.dtype

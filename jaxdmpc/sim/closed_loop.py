@@ -232,8 +232,9 @@ def make_schedule(
 class StepRecord(NamedTuple):
     """Per physics step (leading axis T): com (T, 3, 3); torso (T, 2) tilt angles (x, y), rad;
     cop (T, 2); nu (T,); fz (T,); foot_force (T, 2, 3); contact (T, 2) contact mask of the
-    QP; foot_vel (T, 2, 3); tau (T, nu); wbc_converged, wbc_failed (T,) bool; wbc_iterations
-    (T,) int; push (T, 3); fallen, stopped (T,) bool (sticky)."""
+    QP; foot_vel (T, 2, 3); friction_use (T, 2) each sole's friction use in [0, 1] (1: it
+    slides; :mod:`jaxdmpc.sim.measure`); tau (T, nu); wbc_converged, wbc_failed (T,) bool;
+    wbc_iterations (T,) int; push (T, 3); fallen, stopped (T,) bool (sticky)."""
 
     com: jnp.ndarray
     torso: jnp.ndarray
@@ -243,6 +244,7 @@ class StepRecord(NamedTuple):
     foot_force: jnp.ndarray
     contact: jnp.ndarray
     foot_vel: jnp.ndarray
+    friction_use: jnp.ndarray
     tau: jnp.ndarray
     wbc_converged: jnp.ndarray
     wbc_failed: jnp.ndarray
@@ -333,15 +335,6 @@ def initial_data(robot: Robot, mjx_model=None):
         d = d.replace(qpos=jnp.asarray(robot.qpos0, jnp.float32))
         d = mjx.forward(m, d)
     return d
-
-
-def _finite_tree(tree):
-    leaves = [
-        jnp.all(jnp.isfinite(x))
-        for x in jax.tree.leaves(tree)
-        if jnp.issubdtype(x.dtype, jnp.floating)
-    ]
-    return jnp.all(jnp.stack(leaves))
 
 
 @true_float32
@@ -455,7 +448,7 @@ def _rollout(
             init = dd.warm_start(dmpc_cfg, p, ctrl, 0)
             sol = fused.solve_by_kernel(dmpc_cfg, p, init, active)
             seg = _Segment(c, sol.U[0], z, sol.V[0], a, sol.W[0])
-            ok = _finite_tree((sol.U[0], sol.V[0], sol.W[0])) & ~sol.flags.nonfinite
+            ok = dd._finite((sol.U[0], sol.V[0], sol.W[0])) & ~sol.flags.nonfinite
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), sol.state, ctrl)
             iters, flags = sol.iterations, jnp.stack(list(sol.flags))
             log = sol.log if keep_log else None
@@ -468,7 +461,7 @@ def _rollout(
             seg = _Segment(
                 ctrl.x, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
             )
-            ok = _finite_tree(nxt)
+            ok = dd._finite(nxt)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
         else:
             u = linear_mpc.solve(
@@ -478,7 +471,7 @@ def _rollout(
             seg = _Segment(
                 c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
             )
-            ok = _finite_tree(u)
+            ok = dd._finite(u)
         # At rest at the current position: a segment with the running plan's velocity or
         # acceleration would carry them on for as long as the planner fails (the reference,
         # and the robot after it, would run away).
@@ -529,7 +522,7 @@ def _rollout(
         wbc_failed = ~res.finite
         tau = jnp.where(wbc_failed, safe_tau, res.tau)
         d_new = _finish_step(m, d, tau, schedule.push[k], idx.waist_body)
-        ok = _finite_tree((d_new.qpos, d_new.qvel, d_new.qacc)) & ~stopped
+        ok = dd._finite((d_new.qpos, d_new.qvel, d_new.qacc)) & ~stopped
         d_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), d_new, d)
         stopped = stopped | ~ok
         meas_new = measure.measure(idx, d_new, d_new.qacc)
@@ -548,6 +541,7 @@ def _rollout(
             foot_force=meas.foot_force,
             contact=res.contact,
             foot_vel=meas.foot_vel[:, :3],
+            friction_use=meas.friction_use,
             tau=tau,
             wbc_converged=res.converged,
             wbc_failed=wbc_failed,

@@ -35,6 +35,18 @@ the bodies' Jacobians (for the CoM) come from one broadcast expression.
   :math:`f_n = \sum_i p_i`, :math:`f_{t,j} = (p_{2j} - p_{2j+1})\mu_j`) and rotated to the
   world; per foot the total force and the CoP on the floor, and for the whole robot the CoP
   and the required friction :math:`\nu = \lVert F_{xy}\rVert / F_z` (Fig. 12).
+
+  Under a friction cone every contact force obeys :math:`|f_{t,1}| + |f_{t,2}| \le \mu f_n`,
+  so the measured :math:`\nu` never exceeds the floor's :math:`\mu` (it is the friction the
+  contact *uses*, bounded by what the floor offers) and cannot show a slip by itself. A slip
+  is read from the pyramid instead: per foot, its *friction use*
+  :math:`\sum_c (|p_0 - p_1| + |p_2 - p_3|) / \sum_c \sum_i p_i \in [0, 1]`, which is 1
+  exactly when every contact of the sole lies on an edge of its pyramid (one row of each
+  pair at zero force: the contact slides). On a 10 kg box on a plane (mu = 0.5, MuJoCo C,
+  1 s of a horizontal push at the box's CoM): sticking at 0.3 m g, use 0.600; at 0.49 m g,
+  median 0.983 (4.7 mm of soft-contact creep); sliding at 0.6 m g (491 mm), 1.0000 at every
+  step; along the diagonal (the pyramid's narrow direction, sliding from mu / sqrt 2), 0.849
+  at 0.3 m g and 1.0000 sliding at 0.4 m g.
 """
 
 from __future__ import annotations
@@ -67,7 +79,6 @@ class RobotIndex:
       torque_limit: shape=(nu,) N·m, the actuators' ctrlrange.
       quat_dofs: shape=(nv,) bool, the free joint's rotational dofs (MuJoCo's quaternion case
         of ``mj_jacDot``).
-      contact_efc: shape=(ncon,) first efc row of each contact; contact_dim: condim.
       implicit_damping: shape=(nv,) timestep * dof_damping where the integrator treats joint
         damping implicitly (Euler without ``eulerdamp`` disabled), else zeros.
     """
@@ -98,6 +109,11 @@ class RobotIndex:
 
 def robot_index(model: mujoco.MjModel) -> RobotIndex:
     """The :class:`RobotIndex` of a :func:`jaxdmpc.sim.icub.build_icub` model."""
+    if model.opt.cone != mujoco.mjtCone.mjCONE_PYRAMIDAL:
+        raise ValueError(
+            f"robot_index: model.opt.cone = {mujoco.mjtCone(model.opt.cone).name}; the contact "
+            "decoding of measure reads pyramid rows: allowed mjCONE_PYRAMIDAL (build_icub's)"
+        )
     nb, nv = model.nbody, model.nv
     anc = np.zeros((nb, nv), bool)
     for b in range(nb):
@@ -156,6 +172,8 @@ class Measurement(NamedTuple):
     foot_force: (2, 3) total contact force on each sole, N (world); in_contact: (2,) bool.
     cop: (2,) CoP of the whole contact, m (the CoM's ground projection when airborne); nu: ()
     required friction (0 when airborne); fz: () total normal force, N.
+    friction_use: (2,) each sole's friction use in [0, 1] (module note; 1: the sole slides;
+    0 for a sole out of contact).
     """
 
     com: jnp.ndarray
@@ -179,6 +197,7 @@ class Measurement(NamedTuple):
     cop: jnp.ndarray
     nu: jnp.ndarray
     fz: jnp.ndarray
+    friction_use: jnp.ndarray
 
 
 def point_jacobians(idx: RobotIndex, d, points, bodies):
@@ -221,27 +240,55 @@ def point_jacobians(idx: RobotIndex, d, points, bodies):
     )
 
 
-def contact_forces(idx: RobotIndex, d):
-    """Per contact: (world force (ncon, 3), position (ncon, 3), foot (ncon,) 0 left / 1 right /
-    -1 neither). Inactive contacts have zero force."""
+def _pyramid_rows(d):
+    """(the four pyramid-edge forces of each contact (ncon, 4), zero where inactive; the
+    contacts)."""
     c = d._impl.contact
     efc = np.asarray(c.efc_address)
     if efc.size == 0:
-        z = jnp.zeros((0, 3), d.qvel.dtype)
-        return z, z, jnp.zeros((0,), jnp.int32)
+        return jnp.zeros((0, 4), d.qvel.dtype), c
     if not np.all(np.asarray(c.dim) == 3):
-        raise ValueError("contact_forces: every sole contact must have condim 3")
+        raise ValueError(
+            f"contact_forces: contact dim = {sorted(set(np.asarray(c.dim).tolist()))}; "
+            "every sole contact must have condim 3"
+        )
     rows = d._impl.efc_force[efc[:, None] + np.arange(4)[None]]  # (ncon, 4)
-    active = jnp.asarray(efc >= 0)[:, None]
-    fn = rows.sum(-1)
-    ft = jnp.stack([rows[:, 0] - rows[:, 1], rows[:, 2] - rows[:, 3]], -1) * c.friction[:, :2]
-    local = jnp.concatenate([fn[:, None], ft], -1) * active
-    world = jnp.einsum("ci,cij->cj", local, c.frame)
+    return rows * jnp.asarray(efc >= 0)[:, None], c
+
+
+def _foot_of(idx: RobotIndex, c):
     g = c.geom[:, 1]
     foot = jnp.where(g == idx.sole_geoms[0], 0, jnp.where(g == idx.sole_geoms[1], 1, -1))
     foot = jnp.where(c.geom[:, 0] == idx.sole_geoms[0], 0, foot)
-    foot = jnp.where(c.geom[:, 0] == idx.sole_geoms[1], 1, foot)
-    return world, c.pos, foot
+    return jnp.where(c.geom[:, 0] == idx.sole_geoms[1], 1, foot)
+
+
+def contact_forces(idx: RobotIndex, d):
+    """Per contact: (world force (ncon, 3), position (ncon, 3), foot (ncon,) 0 left / 1 right /
+    -1 neither). Inactive contacts have zero force."""
+    rows, c = _pyramid_rows(d)
+    if rows.shape[0] == 0:
+        z = jnp.zeros((0, 3), d.qvel.dtype)
+        return z, z, jnp.zeros((0,), jnp.int32)
+    fn = rows.sum(-1)
+    ft = jnp.stack([rows[:, 0] - rows[:, 1], rows[:, 2] - rows[:, 3]], -1) * c.friction[:, :2]
+    local = jnp.concatenate([fn[:, None], ft], -1)
+    world = jnp.einsum("ci,cij->cj", local, c.frame)
+    return world, c.pos, _foot_of(idx, c)
+
+
+def friction_use(idx: RobotIndex, d) -> jnp.ndarray:
+    """(2,) each sole's friction use (module note): 1 where every contact of the sole is on an
+    edge of its friction pyramid (the sole slides), 0 for a sole without contact force."""
+    rows, c = _pyramid_rows(d)
+    if rows.shape[0] == 0:
+        return jnp.zeros((2,), d.qvel.dtype)
+    tang = jnp.abs(rows[:, 0] - rows[:, 1]) + jnp.abs(rows[:, 2] - rows[:, 3])
+    norm = rows.sum(-1)
+    foot = _foot_of(idx, c)
+    on = jnp.stack([foot == 0, foot == 1])  # (2, ncon)
+    t, n = jnp.sum(tang * on, -1), jnp.sum(norm * on, -1)
+    return jnp.where(n > 0, t / jnp.where(n > 0, n, 1.0), 0.0)
 
 
 @true_float32
@@ -310,4 +357,5 @@ def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
         cop=cop,
         nu=nu,
         fz=fz,
+        friction_use=friction_use(idx, d),
     )

@@ -52,6 +52,7 @@ VARIANTS = {
 }
 KEYS = ("fallen", "cop_rms", "cop_rms_critical", "cop_max_critical", "nu_max",
         "nu_max_critical", "com_height_range", "foot_slip_left", "foot_slip_right",
+        "foot_travel_left", "foot_travel_right",
         "wbc_not_converged_steps", "planner_failed_calls")  # fmt: skip
 
 
@@ -94,7 +95,8 @@ def main(argv=None):
                     f"{fmt(m['cop_rms_critical'], '5.1f', 1e3)} / max "
                     f"{fmt(m['cop_max_critical'], '6.1f', 1e3)} mm  nu max {m['nu_max']:.3f} "
                     f"dz {1e3 * m['com_height_range']:5.1f} mm  slip "
-                    f"{1e3 * max(m['foot_slip_left'], m['foot_slip_right']):5.1f} mm",
+                    f"{1e3 * max(m['foot_slip_left'], m['foot_slip_right']):5.1f} mm (travel "
+                    f"{1e3 * max(m['foot_travel_left'], m['foot_travel_right']):5.1f} mm)",
                     flush=True,
                 )
             with open(args.out, "w") as f:  # after each framework: a kill keeps what ran

@@ -57,6 +57,7 @@ def _emulated_dot(lhs, rhs, dimension_numbers, precision=None, preferred_element
 
 
 KEYS = ("fallen", "nu_max", "cop_rms", "com_height_range", "foot_slip_left", "foot_slip_right",
+        "foot_travel_left", "foot_travel_right",
         "wbc_not_converged_steps", "wbc_failed_steps", "planner_failed_calls")  # fmt: skip
 
 
@@ -90,7 +91,8 @@ def main(argv=None):
                 f"{mode:13s} {planner:12s} WBC not converged {m['wbc_not_converged_steps']:5d}"
                 f" / failed {m['wbc_failed_steps']:4d} of {row['steps']} steps  fallen "
                 f"{m['fallen']!s:5s} max nu {m['nu_max']:.3f}  slip "
-                f"{1e3 * max(m['foot_slip_left'], m['foot_slip_right']):6.1f} mm",
+                f"{1e3 * max(m['foot_slip_left'], m['foot_slip_right']):6.1f} mm (travel "
+                f"{1e3 * max(m['foot_travel_left'], m['foot_travel_right']):6.1f} mm)",
                 flush=True,
             )
             with open(args.out, "w") as f:

@@ -10,9 +10,15 @@ r"""Figures of merit of a rollout (the paper's section V.B), computed with numpy
   (:func:`closed_loop_metrics`) the measured nu is the friction the contact uses, which the
   friction cone bounds by mu, so nu > mu never happens there; a slip is read from the
   contact's friction pyramid (:mod:`jaxdmpc.sim.measure`, "friction use"): ``slip_time`` is
-  the time with a loaded sole at the edge of its pyramid (use >= FRICTION_SATURATED) and
-  ``foot_slip_*`` the distance each sole travels while so. ``foot_travel_*`` is the distance
-  a sole travels while loaded at all, which adds the creep of MuJoCo's soft contacts.
+  the time with a loaded sole's contact forces on the surface of their pyramids (use >=
+  FRICTION_SATURATED) and ``foot_slip_*`` the distance each sole travels while so.
+  ``foot_travel_*`` is the distance a sole travels while loaded at all, which adds the creep
+  of MuJoCo's soft contacts. A sticking contact near its limit saturates now and then (a
+  box at 90 % of its friction limit on 1-2 % of the steps, in stick-slip), so slip_time is
+  not 0 for a walk that holds (touch-down and lift-off: 30-90 ms over a six-step walk); the
+  distance is the figure that says a sole slid. The use is a sole's total, weighted by the
+  normal force: a sole pivoting on one loaded corner while its light corners slide reads
+  below saturation (a turn on the spot is not counted as a slip).
 * CoM height range (Fig. 13).
 * CoP outside the support: the distance of the CoP to the planned support (sole rectangles of
   half-size SOLE_HALF around each stance foot of the gait; in double support their bounding
@@ -36,7 +42,7 @@ LOADED_FORCE = 1.0  # N: a sole carrying more normal force than this is loaded (
 # A sole whose friction use is at least this slides. Sliding contacts measure 1.0000 (a box on
 # a plane, MuJoCo C: every step of a 0.6 m g push at mu = 0.5); a sticking box at 98 % of its
 # friction limit measures a median of 0.983 (sim.measure's note). 1e-3 below 1 leaves room for
-# float32 rounding of the edge forces (about 1e-6 relative).
+# float32 rounding of the pyramid's row forces (about 1e-6 relative).
 FRICTION_SATURATED = 0.999
 
 
@@ -111,7 +117,6 @@ def closed_loop_metrics(
     ref: ZMPReference,
     dt: float,
     push_times,
-    mu_true: float,
     com_height: float,
 ) -> dict:
     """Metrics of one MJX rollout (:class:`jaxdmpc.sim.closed_loop.Rollout`, numpy leaves).
@@ -122,8 +127,9 @@ def closed_loop_metrics(
     whole-body QP health (non-converged and failed steps) and the stop flag. Metrics of a
     walk that fell are computed over its survival span only (the controllers' health over
     the planner calls and QP steps of that span too), so that a fall does not show up as a
-    CoP "tracking error" of a robot lying on the floor. CoP, nu and CoM-height figures
-    leave out the first 0.1 s, where the soles settle into the floor. ``finite``: every
+    CoP "tracking error" of a robot lying on the floor. CoP, nu, CoM-height and slip figures
+    leave out the first 0.1 s, where the soles settle into the floor. No floor friction is
+    needed: the slips are read from the friction pyramid (module note). ``finite``: every
     recorded CoP, nu and CoM height is finite; a non-finite physics state is never recorded
     (the rollout is stopped and frozen at the last finite one: ``stopped``), so ``finite`` is
     0 only where a finite state measured a non-finite signal.
@@ -151,11 +157,11 @@ def closed_loop_metrics(
     loaded = ff[..., 2] > LOADED_FORCE  # (T, 2)
     sliding = loaded & (np.asarray(s.friction_use, float)[span] >= FRICTION_SATURATED)
     speed = np.linalg.norm(np.asarray(s.foot_vel, float)[span, :, :2], axis=-1)  # (T, 2)
-    travel = np.sum(speed * loaded, axis=0) * dt  # (2,)
-    slip = np.sum(speed * sliding, axis=0) * dt
     settle = tt >= 0.1  # the first 0.1 s: the soles settle into the floor
     if not settle.any():  # a walk that ended within 0.1 s: measured over what there is
         settle = np.ones_like(settle)
+    travel = np.sum(speed * (loaded & settle[:, None]), axis=0) * dt  # (2,)
+    slip = np.sum(speed * (sliding & settle[:, None]), axis=0) * dt
     plans = roll.plans
     # the planner's calls of the survival span (one a planner period, from t = 0)
     J = np.asarray(plans.iterations).shape[0]

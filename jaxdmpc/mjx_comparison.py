@@ -52,7 +52,7 @@ def pushed(cfg: Config, schedule, amplitude: float):
 def metrics_of(cfg: Config, roll, schedule, ref, push_times) -> dict:
     """:func:`jaxdmpc.metrics.closed_loop_metrics` of a rollout of the config's scenario."""
     return closed_loop_metrics(
-        roll, np.asarray(schedule.zmp), ref, cfg.sim.physics_dt, push_times, cfg.scenario.mu,
+        roll, np.asarray(schedule.zmp), ref, cfg.sim.physics_dt, push_times,
         cfg.scenario.com_height,
     )  # fmt: skip
 

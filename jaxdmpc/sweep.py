@@ -469,7 +469,7 @@ class _Slim(dict):
     __getattr__ = dict.__getitem__
 
 
-def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times, mu_true) -> list[dict]:
+def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times) -> list[dict]:
     rows = []
     for i in range(n):
         o = jax.tree.map(lambda x, i=i: x[i], out)
@@ -492,7 +492,6 @@ def _metrics_rows(out, n: int, zmp, ref, cfg: Config, push_times, mu_true) -> li
             ref,
             cfg.sim.physics_dt,
             push_times[i],
-            mu_true[i],
             cfg.scenario.com_height,
         )
         rows.append(m)
@@ -913,7 +912,7 @@ def run_sweep(
                 [p.t + s for p in cfg.scenario.pushes] if a > 0 else []
                 for s, a in zip(shift, amps, strict=True)
             ]
-            ms = _metrics_rows(out, len(rows_mine), zmp, ref, cfg, pts, mu[mine])
+            ms = _metrics_rows(out, len(rows_mine), zmp, ref, cfg, pts)
             local_values = np.asarray(
                 [[np.nan if m[k] is None else float(m[k]) for k in METRICS] for m in ms], float
             )

@@ -99,7 +99,7 @@ def _run(
     fn = _rollout_fn(robot, planner, wbc_solver, plan_after_fall, kernel)
     roll = jax.tree.map(np.asarray, fn(w, schedule))
     ref = gait.sample(STAND, np.arange(schedule.zmp.shape[0]) * 0.002)
-    m = closed_loop_metrics(roll, np.asarray(schedule.zmp), ref, 0.002, [], 0.5, Z_C)
+    m = closed_loop_metrics(roll, np.asarray(schedule.zmp), ref, 0.002, [], Z_C)
     return roll, m
 
 
@@ -204,8 +204,12 @@ def test_measured_contact_forces_match_mujoco_c(robot, zmp_walk):
         # nu's error is the tangential force's over F_z (~Mg): measured 1.4e-6
         np.testing.assert_allclose(s.nu[k + 1], nu, atol=2 * CONTACT_TOL)
         # friction use per sole, from C's contact-frame forces: sum_c (|f_t1| / mu_1 +
-        # |f_t2| / mu_2) / sum_c f_n (the pyramid's L1 use); float32 rows: 2 CONTACT_TOL
-        np.testing.assert_allclose(s.friction_use[k + 1], use, atol=2 * CONTACT_TOL)
+        # |f_t2| / mu_2) / sum_c f_n (the pyramid's L1 use), on the loaded soles: its error is
+        # the forces' (CONTACT_TOL Mg) over the sole's own normal force, twice for the ratio
+        on = sole[:, 2] > measure.CONTACT_FORCE_MIN
+        tol = 2 * CONTACT_TOL * Mg / np.maximum(sole[:, 2], measure.CONTACT_FORCE_MIN)
+        assert np.all(np.abs(s.friction_use[k + 1] - use)[on] <= tol[on]), (j, use, tol)
+        assert np.all(s.friction_use[k + 1][on] < 0.999)  # none of them slides here
         loaded.add(tuple(sole[:, 2] > measure.CONTACT_FORCE_MIN))
     assert loaded >= {(True, True), (True, False), (False, True)}, loaded
 
@@ -328,7 +332,9 @@ def test_stands_two_seconds(robot, planner):
     # first 0.25 s of preview penalise the horizontal acceleration through h^s, is the slowest:
     # 11 mm left after 2.4 s)
     assert np.linalg.norm(com[-1, :2]) < 0.015
-    assert m["foot_slip_left"] < 5e-3 and m["foot_slip_right"] < 5e-3
+    # the soles creep under the soft contact (foot_travel) but do not slide (foot_slip)
+    assert m["foot_travel_left"] < 5e-3 and m["foot_travel_right"] < 5e-3
+    assert m["foot_slip_left"] < 1e-3 and m["foot_slip_right"] < 1e-3
 
 
 @pytest.mark.parametrize("planner", PLANNERS)
@@ -366,7 +372,8 @@ def test_walks_two_steps_with_the_warm_started_admm_qp(robot, zmp_walk):
     assert m["wbc_not_converged_steps"] <= 2  # measured 0 of 1200
     assert np.all(np.asarray(roll.steps.wbc_iterations) == wbc.WBCConfig().admm_iter)
     assert roll.steps.com[-1, 0, 0] > 0.6 * WALK.step_length
-    assert m["foot_slip_left"] < 0.015 and m["foot_slip_right"] < 0.015
+    assert m["foot_travel_left"] < 0.015 and m["foot_travel_right"] < 0.015
+    assert m["foot_slip_left"] < 2e-3 and m["foot_slip_right"] < 2e-3
 
 
 def test_walks_two_steps_with_the_fused_dmpc_kernel(robot):

@@ -573,20 +573,24 @@ def test_slips_are_read_from_the_friction_pyramid_not_from_nu():
     ff[450:, 1, 2] = 0.5 * LOADED_FORCE  # the right sole unloaded at the end
     fv = np.zeros((T, 2, 3))
     fv[:, 0, 0] = 0.05  # the left sole creeps at 5 cm/s throughout
-    fv[:, 1, 1] = 0.2  # the right one moves only while unloaded
-    fv[:450, 1, 1] = 0.0
+    fv[280:320, 1, 1] = 0.1  # the right one slides for 40 steps
+    fv[450:, 1, 1] = 0.2  # ... and moves while unloaded
     use = np.full((T, 2), 0.6)
+    use[:50] = 1.0  # saturated while the soles settle (the first 0.1 s): not counted
     use[200:300, 0] = 1.0  # left: saturated for 0.2 s
     use[250:260, 0] = FRICTION_SATURATED - 1e-4  # ... but for 10 steps just under
+    use[280:320, 1] = 1.0  # right: saturated, partly at the same steps as the left
     use[450:, 1] = 1.0  # right: saturated while unloaded: no slip
     roll = _synthetic_rollout(
         T, ref, foot_force=ff, foot_vel=fv, friction_use=use, nu=np.full(T, 0.5)
     )
-    m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5, 0.5)
+    m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5)
     assert m["foot_slip_left"] == pytest.approx(0.05 * 90 * dt)
-    assert m["foot_travel_left"] == pytest.approx(0.05 * T * dt)
-    assert m["foot_slip_right"] == 0.0 and m["foot_travel_right"] == 0.0
-    assert m["slip_time"] == pytest.approx(90 * dt)
+    assert m["foot_travel_left"] == pytest.approx(0.05 * (T - 50) * dt)
+    assert m["foot_slip_right"] == pytest.approx(0.1 * 40 * dt)
+    assert m["foot_travel_right"] == pytest.approx(0.1 * 40 * dt)
+    # the time with at least one sole saturated: 90 left steps and 20 more of the right's
+    assert m["slip_time"] == pytest.approx(110 * dt)
     assert m["nu_max"] == pytest.approx(0.5)
 
 
@@ -602,14 +606,14 @@ def test_critical_window_metrics_are_not_measured_without_a_push():
     plan = WalkPlan()
     ref = gait.sample(plan, np.arange(T) * dt)
     roll = _synthetic_rollout(T, ref)
-    m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5, 0.5)
+    m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5)
     assert m["cop_rms_critical"] is None and m["nu_max_critical"] is None
     assert m["cop_rms"] > 0.005
-    pushed = closed_loop_metrics(roll, ref.zmp, ref, dt, [0.4], 0.5, 0.5)
+    pushed = closed_loop_metrics(roll, ref.zmp, ref, dt, [0.4], 0.5)
     assert pushed["cop_rms_critical"] > 0.005 and pushed["nu_max_critical"] == pytest.approx(0.2)
     # a walk that fell before its push is not credited with a perfect critical window
     fell = _synthetic_rollout(T, ref, fallen=np.arange(T) >= 150)
-    m = closed_loop_metrics(fell, ref.zmp, ref, dt, [0.4], 0.5, 0.5)
+    m = closed_loop_metrics(fell, ref.zmp, ref, dt, [0.4], 0.5)
     assert m["fallen"] and m["cop_rms_critical"] is None
 
 

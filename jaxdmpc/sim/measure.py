@@ -41,8 +41,8 @@ the bodies' Jacobians (for the CoM) come from one broadcast expression.
   contact *uses*, bounded by what the floor offers) and cannot show a slip by itself. A slip
   is read from the pyramid instead: per foot, its *friction use*
   :math:`\sum_c (|p_0 - p_1| + |p_2 - p_3|) / \sum_c \sum_i p_i \in [0, 1]`, which is 1
-  exactly when every contact of the sole lies on an edge of its pyramid (one row of each
-  pair at zero force: the contact slides). On a 10 kg box on a plane (mu = 0.5, MuJoCo C,
+  exactly when every contact force of the sole lies on the surface of its pyramid (one row
+  of each pair at zero force: the contact slides). On a 10 kg box on a plane (mu = 0.5, MuJoCo C,
   1 s of a horizontal push at the box's CoM): sticking at 0.3 m g, use 0.600; at 0.49 m g,
   median 0.983 (4.7 mm of soft-contact creep); sliding at 0.6 m g (491 mm), 1.0000 at every
   step; along the diagonal (the pyramid's narrow direction, sliding from mu / sqrt 2), 0.849
@@ -247,6 +247,8 @@ def _pyramid_rows(d):
     efc = np.asarray(c.efc_address)
     if efc.size == 0:
         return jnp.zeros((0, 4), d.qvel.dtype), c
+    # MJX gives every contact slot fixed rows and zeroes an inactive contact's (its force is
+    # 0); the mask covers MuJoCo's -1 address of a contact without rows
     if not np.all(np.asarray(c.dim) == 3):
         raise ValueError(
             f"contact_forces: contact dim = {sorted(set(np.asarray(c.dim).tolist()))}; "
@@ -278,8 +280,9 @@ def contact_forces(idx: RobotIndex, d):
 
 
 def friction_use(idx: RobotIndex, d) -> jnp.ndarray:
-    """(2,) each sole's friction use (module note): 1 where every contact of the sole is on an
-    edge of its friction pyramid (the sole slides), 0 for a sole without contact force."""
+    """(2,) each sole's friction use (module note): 1 where every contact force of the sole is
+    on the surface of its friction pyramid (the sole slides), 0 for a sole without contact
+    force."""
     rows, c = _pyramid_rows(d)
     if rows.shape[0] == 0:
         return jnp.zeros((2,), d.qvel.dtype)

@@ -37,8 +37,8 @@ from .gait import LEFT, RIGHT, ZMPReference
 
 CRITICAL_WINDOW = 0.6  # s after each push onset: the paper's critical intervals (~2.0 s, 3.0 s)
 SOLE_HALF = (0.08, 0.036)  # m, half-size of the iCub sole box (icub-models iCubGazeboV2_5)
-LOADED_FORCE = 1.0  # N: a sole carrying more normal force than this is loaded (measure's
-# CONTACT_FORCE_MIN, restated here so that the metrics need no MuJoCo import)
+LOADED_FORCE = 1.0  # N: a sole carrying more normal force than this is loaded (in contact:
+# sim.measure's CONTACT_FORCE_MIN is this value; defined here, where no MuJoCo import is needed)
 # A sole whose friction use is at least this slides. Sliding contacts measure 1.0000 (a box on
 # a plane, MuJoCo C: every step of a 0.6 m g push at mu = 0.5); a sticking box at 98 % of its
 # friction limit measures a median of 0.983 (sim.measure's note). 1e-3 below 1 leaves room for

@@ -21,13 +21,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import StateError
 from ..linalg import spd_solve
 from ..preview import condensed_maps, integrator
+from ..problem import _concrete
 
 
 class LinearMPCSolution(NamedTuple):
@@ -57,9 +57,10 @@ def _check(c0, zmp_ref, z_c, r, g) -> None:
         raise StateError("linear_mpc.zmp_ref", np.shape(zmp_ref), "shape (N, 2), N >= 1")
     for name, v, lo, allowed in (("z_c", z_c, 0.0, "> 0, m"), ("r", r, None, ">= 0"),
                                  ("g", g, 0.0, "> 0, m/s^2")):  # fmt: skip
-        if isinstance(v, jax.core.Tracer):
+        a = _concrete(v)
+        if a is None:
             continue
-        a = np.asarray(v, float)
+        a = a.astype(float)
         bad = a.shape != () or not np.isfinite(a) or (a <= lo if lo is not None else a < 0)
         if bad:
             raise StateError(f"linear_mpc.{name}", v, f"a finite scalar {allowed}")

@@ -59,9 +59,10 @@ import mujoco
 import numpy as np
 
 from ..linalg import true_float32
+from ..metrics import LOADED_FORCE
 from . import icub
 
-CONTACT_FORCE_MIN = 1.0  # N: a foot with less normal force than this is "not in contact"
+CONTACT_FORCE_MIN = LOADED_FORCE  # N: a foot with less normal force than this is "not in contact"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,14 +248,14 @@ def _pyramid_rows(d):
     efc = np.asarray(c.efc_address)
     if efc.size == 0:
         return jnp.zeros((0, 4), d.qvel.dtype), c
-    # MJX gives every contact slot fixed rows and zeroes an inactive contact's (its force is
-    # 0); the mask covers MuJoCo's -1 address of a contact without rows
     if not np.all(np.asarray(c.dim) == 3):
         raise ValueError(
             f"contact_forces: contact dim = {sorted(set(np.asarray(c.dim).tolist()))}; "
             "every sole contact must have condim 3"
         )
     rows = d._impl.efc_force[efc[:, None] + np.arange(4)[None]]  # (ncon, 4)
+    # MJX gives every contact slot fixed rows and zeroes an inactive contact's (its force is
+    # 0); the mask covers MuJoCo's -1 address of a contact without rows
     return rows * jnp.asarray(efc >= 0)[:, None], c
 
 
@@ -265,33 +266,36 @@ def _foot_of(idx: RobotIndex, c):
     return jnp.where(c.geom[:, 0] == idx.sole_geoms[1], 1, foot)
 
 
-def contact_forces(idx: RobotIndex, d):
-    """Per contact: (world force (ncon, 3), position (ncon, 3), foot (ncon,) 0 left / 1 right /
-    -1 neither). Inactive contacts have zero force."""
+def _contacts(idx: RobotIndex, d):
+    """(world force (ncon, 3), position (ncon, 3), foot (ncon,), friction use (2,)): one
+    decoding of the pyramid rows for :func:`contact_forces` and :func:`friction_use`."""
     rows, c = _pyramid_rows(d)
     if rows.shape[0] == 0:
         z = jnp.zeros((0, 3), d.qvel.dtype)
-        return z, z, jnp.zeros((0,), jnp.int32)
+        return z, z, jnp.zeros((0,), jnp.int32), jnp.zeros((2,), d.qvel.dtype)
     fn = rows.sum(-1)
     ft = jnp.stack([rows[:, 0] - rows[:, 1], rows[:, 2] - rows[:, 3]], -1) * c.friction[:, :2]
     local = jnp.concatenate([fn[:, None], ft], -1)
     world = jnp.einsum("ci,cij->cj", local, c.frame)
-    return world, c.pos, _foot_of(idx, c)
+    foot = _foot_of(idx, c)
+    tang = jnp.abs(rows[:, 0] - rows[:, 1]) + jnp.abs(rows[:, 2] - rows[:, 3])
+    on = jnp.stack([foot == 0, foot == 1])  # (2, ncon)
+    t, n = jnp.sum(tang * on, -1), jnp.sum(fn * on, -1)
+    use = jnp.where(n > 0, t / jnp.where(n > 0, n, 1.0), 0.0)
+    return world, c.pos, foot, use
+
+
+def contact_forces(idx: RobotIndex, d):
+    """Per contact: (world force (ncon, 3), position (ncon, 3), foot (ncon,) 0 left / 1 right /
+    -1 neither). Inactive contacts have zero force."""
+    return _contacts(idx, d)[:3]
 
 
 def friction_use(idx: RobotIndex, d) -> jnp.ndarray:
     """(2,) each sole's friction use (module note): 1 where every contact force of the sole is
     on the surface of its friction pyramid (the sole slides), 0 for a sole without contact
     force."""
-    rows, c = _pyramid_rows(d)
-    if rows.shape[0] == 0:
-        return jnp.zeros((2,), d.qvel.dtype)
-    tang = jnp.abs(rows[:, 0] - rows[:, 1]) + jnp.abs(rows[:, 2] - rows[:, 3])
-    norm = rows.sum(-1)
-    foot = _foot_of(idx, c)
-    on = jnp.stack([foot == 0, foot == 1])  # (2, ncon)
-    t, n = jnp.sum(tang * on, -1), jnp.sum(norm * on, -1)
-    return jnp.where(n > 0, t / jnp.where(n > 0, n, 1.0), 0.0)
+    return _contacts(idx, d)[3]
 
 
 @true_float32
@@ -327,7 +331,7 @@ def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
     M = M + jnp.diag(jnp.asarray(idx.implicit_damping, M.dtype))
     h = d.qfrc_bias - d.qfrc_passive
 
-    force, pos, foot = contact_forces(idx, d)
+    force, pos, foot, use = _contacts(idx, d)
     foot_force = jnp.stack([jnp.sum(force * (foot == i)[:, None], 0) for i in range(2)])
     fz_c = force[:, 2]
     fz = jnp.sum(fz_c)
@@ -360,5 +364,5 @@ def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
         cop=cop,
         nu=nu,
         fz=fz,
-        friction_use=friction_use(idx, d),
+        friction_use=use,
     )

@@ -25,8 +25,9 @@ grid is the Cartesian product of all axes; a random axis contributes its ``sampl
 from more ``samples``; the rollouts themselves are deterministic, so there is no seed axis).
 Refused, since they would only repeat rollouts: a value listed twice, a horizon axis without
 the DMPC among the planners, a push axis whose every push amplitude is 0. With the DMPC and a
-baseline, a horizon axis multiplies the DMPC's rollouts only (:func:`grid`). A random axis's
-``low`` and ``high`` are checked against the axis's range, not only its draws.
+baseline, a horizon axis multiplies the DMPC's rollouts only, and a walk of push amplitude 0
+comes once whatever the push direction and time axes (:func:`grid`: None in those columns).
+A random axis's ``low`` and ``high`` are checked against the axis's range, not only its draws.
 
 Execution (:func:`run_sweep`): per group, chunks of rollouts split over every local device
 (each device running the same single-device program on its slice; with an explicit
@@ -119,8 +120,10 @@ METRICS = (
 # The meaning of the metric columns; a checkpoint of another format is refused on --resume
 # (2: no-window metrics NaN instead of 0, controller health over the survival span, success
 # needing healthy controllers; 3: slips read from the friction pyramid, foot_slip_* the
-# travel of saturated soles, foot_travel_* added, slip_time the time with one saturated).
-RESULTS_FORMAT = 3
+# travel of saturated soles, foot_travel_* added, slip_time the time with one saturated;
+# 4: the rows of the grid, a walk of push amplitude 0 once, not once per push direction and
+# time).
+RESULTS_FORMAT = 4
 
 
 class SweepError(JaxdmpcError):
@@ -391,12 +394,17 @@ def load_sweep(path: str, overrides=()) -> Sweep:
     return loads_sweep(text, source=path, overrides=overrides, base_dir=os.path.dirname(path))
 
 
+PUSH_SHAPE_AXES = ("push_direction", "push_time")  # not read by a walk of push amplitude 0
+
+
 def grid(sw: Sweep) -> list[dict]:
-    """Every rollout's parameters (the Cartesian product, static axes outermost). A baseline
-    does not read the DMPC's horizons: its rows hold None there, once, not once per horizon
-    value (the same walk again, weighting its rates)."""
+    """Every rollout's parameters (the Cartesian product, static axes outermost). An axis a
+    rollout does not read holds None in its row, and the row comes once, not once per value
+    of that axis (the same walk again, weighting its rates): the DMPC's horizons in a
+    baseline's rows, the push direction and time in the rows of push amplitude 0."""
     names = list(sw.axes)
-    rows = []
+    base_amp = sw.base.scenario.push_amplitude
+    rows, seen = [], set()
     for planner in sw.axes["planner"]:
         levels = [
             (planner,)
@@ -406,7 +414,14 @@ def grid(sw: Sweep) -> list[dict]:
             else v
             for k, v in sw.axes.items()
         ]
-        rows += [dict(zip(names, combo, strict=True)) for combo in itertools.product(*levels)]
+        for combo in itertools.product(*levels):
+            row = dict(zip(names, combo, strict=True))
+            if row.get("push_amplitude", base_amp) == 0:
+                row.update({k: None for k in PUSH_SHAPE_AXES if k in row})
+            key = tuple(row.values())
+            if key not in seen:  # product order kept: the static groups stay contiguous
+                seen.add(key)
+                rows.append(row)
     return rows
 
 
@@ -415,8 +430,8 @@ def _push_forces(cfg: Config, t: np.ndarray, row: dict) -> np.ndarray:
     from .sim.closed_loop import push_profile
 
     amp = row.get("push_amplitude", cfg.scenario.push_amplitude)
-    ang = math.radians(row.get("push_direction", 0.0))
-    shift = row.get("push_time", 0.0)
+    ang = math.radians(row.get("push_direction") or 0.0)  # None: a walk of amplitude 0
+    shift = row.get("push_time") or 0.0
     rot = np.array(
         [[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1]]
     )
@@ -699,8 +714,8 @@ def _read_step(mgr, step: int, sw: Sweep, n_rows: int):
     if meta.get("format") != RESULTS_FORMAT:
         raise SweepError(
             f"checkpoint {step} in {mgr.directory} holds results of format "
-            f"{meta.get('format', 1)}, this version writes format {RESULTS_FORMAT} (metrics "
-            f"computed otherwise): delete the checkpoints folder to start over"
+            f"{meta.get('format', 1)}, this version writes format {RESULTS_FORMAT} (rows or "
+            f"metrics computed otherwise): delete the checkpoints folder to start over"
         )
     if meta.get("hash") != sw.hash:
         raise SweepError(
@@ -906,7 +921,7 @@ def run_sweep(
             mine = hosts.own(len(pad))  # this process's slice of the chunk
             out = fn(mu[mine], mu_hat[mine], push[mine], sched)
             rows_mine = [rows[i] for i in pad[mine]]
-            shift = [r.get("push_time", 0.0) for r in rows_mine]
+            shift = [r.get("push_time") or 0.0 for r in rows_mine]
             amps = [r.get("push_amplitude", base.scenario.push_amplitude) for r in rows_mine]
             pts = [
                 [p.t + s for p in cfg.scenario.pushes] if a > 0 else []

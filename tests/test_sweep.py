@@ -15,6 +15,7 @@ import sys
 import time
 
 import jax
+import numpy as np
 import pytest
 
 from jaxdmpc.errors import ConfigError
@@ -170,9 +171,36 @@ def test_mu_must_be_positive_and_sections_known():
 def test_grid_is_the_product_with_static_axes_first():
     sw = loads_sweep(_tiny("push_direction = {start = 0.0, stop = 90.0, num = 3}\n"))
     rows = grid(sw)
-    assert len(rows) == 1 * 2 * 2 * 3 and list(rows[0]) == [
+    # tiny: mu [0.1, 0.5] x push_amplitude [0, 1]; the unpushed walk once per mu
+    assert len(rows) == 1 * 2 * (1 + 3) and list(rows[0]) == [
         "planner", "mu", "push_amplitude", "push_direction"
     ]  # fmt: skip
+
+
+def test_an_unpushed_walk_runs_once_whatever_the_push_shape_axes():
+    """Amplitude 0 reads neither the push direction nor its time: one row, None there."""
+    import jaxdmpc.sweep as sweep_module
+
+    sw = loads_sweep(_tiny("push_direction = [0.0, 90.0, 180.0]\npush_time = [0.0, 0.1]\n"))
+    rows = grid(sw)
+    unpushed = [r for r in rows if r["push_amplitude"] == 0]
+    pushed = [r for r in rows if r["push_amplitude"] == 1]
+    assert len(unpushed) == 2 and len(pushed) == 2 * 3 * 2
+    assert all(r["push_direction"] is None and r["push_time"] is None for r in unpushed)
+    assert {(r["push_direction"], r["push_time"]) for r in pushed} == {
+        (d, s) for d in (0.0, 90.0, 180.0) for s in (0.0, 0.1)
+    }
+    assert len({tuple(r.values()) for r in rows}) == len(rows)  # no walk twice
+    assert all(list(r) == list(rows[0]) for r in rows)  # one set of CSV columns
+    cfg, _ = sweep_module._group_config(sw, rows[0])
+    t = np.arange(0.0, 0.6, 0.01)
+    assert not np.any(sweep_module._push_forces(cfg, t, unpushed[0]))
+    # a pushed row: the push turned by its direction and moved by its time
+    r = next(r for r in pushed if r["push_direction"] == 90.0 and r["push_time"] == 0.1)
+    f = sweep_module._push_forces(cfg, t, r)
+    f0 = sweep_module._push_forces(cfg, t, {**r, "push_direction": 0.0, "push_time": 0.0})
+    k = np.flatnonzero(np.abs(f0).sum(axis=-1) > 0)
+    assert k.size and np.allclose(f[k + 10, 1], f0[k, 0]) and np.allclose(f[k + 10, 0], -f0[k, 1])
 
 
 def _csv(path):

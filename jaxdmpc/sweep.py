@@ -80,8 +80,10 @@ AXES = STATIC_AXES + ARRAY_AXES
 PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")  # sweep.name
 # m: a sole sliding farther than this while loaded with its friction saturated is a slip
-# (metrics.closed_loop_metrics' foot_slip_*; the default walk unpushed: 0.36 / 0.44 mm, at
-# touch-down and lift-off, and 6.9 / 7.1 mm of soft-contact creep in foot_travel_*)
+# (metrics.closed_loop_metrics' foot_slip_*; the default walk unpushed, DMPC, after the 0.1 s
+# settle: 0.36 / 0.44 mm left / right, at touch-down and lift-off, and 6.9 / 7.0 mm of
+# soft-contact creep in foot_travel_*; `jaxdmpc run --set scenario.push_amplitude=0`,
+# 2026-12-20)
 SLIP_LIMIT = 0.02
 # A rollout succeeds when it neither falls nor stops, no sole slips, every recorded signal is
 # finite, and no controller call failed (a planner that returned no plan, or a whole-body QP

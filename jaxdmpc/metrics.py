@@ -2,8 +2,10 @@ r"""Figures of merit of a rollout (the paper's section V.B), computed with numpy
 
 * CoP tracking: RMS of ||p - p^r|| over the run, and the max and RMS inside the critical
   windows [t_push, t_push + CRITICAL_WINDOW] after each push onset (Fig. 10-11); None (not
-  measured, NaN in a sweep's table) for a walk without a critical window: unpushed, or
-  fallen before the first push.
+  measured, NaN in a sweep's table) for a walk without a critical window (unpushed) and, in
+  MJX, for a walk that fell or stopped before the end of one of its windows (the samples
+  before a fall are not comparable with another walk's whole window; the fall is its own
+  figure). A window past the end of the rollout is measured over what the rollout has.
 * Required friction nu = F_t / F_n (Fig. 12): max and its time series. Slips: in the reduced
   simulation (:func:`rollout_metrics`, where nu is the contact force the model's motion
   demands) ``slip_time`` is the time with nu above the true floor friction mu. In MJX
@@ -21,11 +23,12 @@ r"""Figures of merit of a rollout (the paper's section V.B), computed with numpy
   below saturation (a turn on the spot is not counted as a slip).
 * CoM height range (Fig. 13).
 * CoP outside the support: the distance of the CoP to the planned support (sole rectangles of
-  half-size SOLE_HALF around each stance foot of the gait; in double support their bounding
-  box), max and time spent outside. In the reduced simulation the CoP is the model's ZMP and
-  this is the tip-over demand. In MJX the measured CoP lies inside the actual contact by
-  construction, so a distance there says that the actual footholds or their timing differ
-  from the plan (a swing foot still loaded, a foot that moved or turned).
+  half-size SOLE_HALF around each stance foot of the gait; in double support their convex
+  hull, :func:`support_distance`), max and time spent outside. In the reduced simulation
+  the CoP is the model's ZMP and this is the tip-over demand. In MJX the measured CoP lies
+  inside the actual contact by construction, so a distance there says that the actual
+  footholds or their timing differ from the plan (a swing foot still loaded, a foot that
+  moved or turned).
 * Solver health: DMPC iterations, non-converged steps, NaN flags.
 """
 
@@ -54,22 +57,47 @@ def fmt(value, spec: str = ".1f", scale: float = 1.0) -> str:
     return format(scale * value, spec)
 
 
-def support_box(ref: ZMPReference, k: np.ndarray):
-    """(center (T, 2), half (T, 2)) of the support rectangle at steps k."""
+HULL_SEARCH_STEPS = 60  # golden-section steps on [0, 1]: the bracket shrinks to 0.618^60,
+# 3e-13 of the soles' distance (a few 1e-14 m), below float64 rounding of the distances
+
+
+def support_distance(ref: ZMPReference, k: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Distance (T,), m, of the points p (T, 2) to the planned support at steps k; 0 inside.
+
+    The support is the stance sole's rectangle (half-size ``SOLE_HALF`` around the foot of the
+    gait) and, in double support, the convex hull of both soles: for two rectangles of one
+    orientation, the segment between their centres swept by the rectangle, so the distance
+    is min over lam in [0, 1] of the distance to the rectangle centred at
+    (1 - lam) a + lam b, a function convex in lam (golden-section search,
+    ``HULL_SEARCH_STEPS``). The soles' bounding box, used before, counted points up to 55 mm
+    outside the hull as inside (its open corners at 3.32 s of the default walk).
+    """
     half = np.asarray(SOLE_HALF)
     phase = ref.phase[k]
-    left, right = ref.left[k], ref.right[k]
-    lo = np.where(
-        (phase == LEFT)[:, None],
-        left - half,
-        np.where((phase == RIGHT)[:, None], right - half, np.minimum(left, right) - half),
-    )
-    hi = np.where(
-        (phase == LEFT)[:, None],
-        left + half,
-        np.where((phase == RIGHT)[:, None], right + half, np.maximum(left, right) + half),
-    )
-    return 0.5 * (lo + hi), 0.5 * (hi - lo)
+    a = np.where((phase == RIGHT)[:, None], ref.right[k], ref.left[k])
+    b = np.where((phase == LEFT)[:, None], ref.left[k], ref.right[k])
+    p = np.asarray(p, float)
+
+    def dist(lam):
+        q = np.abs(p - a - lam[:, None] * (b - a)) - half
+        return np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    lo, hi = np.zeros(len(p)), np.ones(len(p))
+    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+    f1, f2 = dist(x1), dist(x2)
+    for _ in range(HULL_SEARCH_STEPS):
+        left = f1 <= f2  # the minimum lies in [lo, x2]
+        lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
+        x_new = np.where(left, hi - g * (hi - lo), lo + g * (hi - lo))
+        f_new = dist(x_new)
+        x1, x2, f1, f2 = (
+            np.where(left, x_new, x2),
+            np.where(left, x1, x_new),
+            np.where(left, f_new, f2),
+            np.where(left, f1, f_new),
+        )
+    return np.minimum.reduce([f1, f2, dist(lo), dist(hi)])
 
 
 def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: float) -> dict:
@@ -84,8 +112,7 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
     crit = np.zeros(T, bool)
     for tp in push_times:
         crit |= (t >= tp) & (t < tp + CRITICAL_WINDOW)
-    center, half = support_box(ref, np.minimum(np.arange(T), len(ref.t) - 1))
-    out = np.linalg.norm(np.maximum(np.abs(cop - center) - half, 0.0), axis=-1)
+    out = support_distance(ref, np.minimum(np.arange(T), len(ref.t) - 1), cop)
     finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
     flags = np.asarray(rec.flags)
     iters = np.asarray(rec.iterations)
@@ -151,8 +178,7 @@ def closed_loop_metrics(
     crit = np.zeros(tt.shape, bool)
     for tp in push_times:
         crit |= (tt >= tp) & (tt < tp + CRITICAL_WINDOW)
-    center, half = support_box(ref, np.minimum(np.arange(len(tt)), len(ref.t) - 1))
-    out = np.linalg.norm(np.maximum(np.abs(cop - center) - half, 0.0), axis=-1)
+    out = support_distance(ref, np.minimum(np.arange(len(tt)), len(ref.t) - 1), cop)
     ff = np.asarray(s.foot_force, float)[span]
     loaded = ff[..., 2] > LOADED_FORCE  # (T, 2)
     sliding = loaded & (np.asarray(s.friction_use, float)[span] >= FRICTION_SATURATED)
@@ -170,7 +196,11 @@ def closed_loop_metrics(
     flags = np.asarray(plans.flags)[calls]
     zs = z[settle]
     finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
-    crit_any = bool(crit.any())
+    # a window the fall (or stop) cut short is not measured: its few samples before the fall
+    # would be compared with another walk's whole window (and flatter it)
+    end = n_alive * dt
+    cut = n_alive < T and any(tp + CRITICAL_WINDOW > end and tp < T * dt for tp in push_times)
+    crit_any = bool(crit.any()) and not cut
     return {
         "fallen": bool(fallen.any()),
         "fall_time": float(t[np.argmax(fallen)]) if fallen.any() else None,

@@ -124,7 +124,8 @@ METRICS = (
 # needing healthy controllers; 3: slips read from the friction pyramid, foot_slip_* the
 # travel of saturated soles, foot_travel_* added, slip_time the time with one saturated;
 # 4: the rows of the grid, a walk of push amplitude 0 once, not once per push direction and
-# time).
+# time; no critical-window figures for a walk that fell inside a window; the CoP's distance
+# to the double support taken to the soles' convex hull, not their bounding box).
 RESULTS_FORMAT = 4
 
 

@@ -104,26 +104,89 @@ def _axis_text(name, values, max_levels: int = MAX_LEVELS) -> str:
     return f"{name} = {len(values)} values in [{min(values):.4g}, {max(values):.4g}]"
 
 
-def per_planner(table) -> dict:
-    """{planner: success, fall, stop and controller-failure rates
-    (:func:`jaxdmpc.sweep.controller_failed`), medians of max nu and of the critical CoP RMS,
-    WBC health}.
+def _cell(r) -> tuple:
+    """The walk's values of the array axes (one floor, one push), shared by the planners and
+    horizon groups of a sweep: rows of one cell are the same walk under other controllers."""
+    from .sweep import ARRAY_AXES
 
-    The critical CoP RMS median is over the walks that did not fall and have a critical window
-    (a pushed walk); max nu's over every walk (each measured over its survival span)."""
+    return tuple(r.get(k) for k in ARRAY_AXES)
+
+
+def _stood(r) -> bool:
+    return float(r["fallen"]) < 0.5 and float(r.get("stopped", 0) or 0) < 0.5
+
+
+def stood_cells(rows) -> set:
+    """The cells (:func:`_cell`) where every one of ``rows`` neither fell nor stopped.
+
+    A figure compared between controllers is taken over these only: over each controller's
+    own standing walks, one that falls on the hardest pushes would drop its worst cases and
+    look better than one that holds them (a 33 % fall rate reading as the best tracking)."""
+    ok: dict = {}
+    for r in rows:
+        c = _cell(r)
+        ok[c] = ok.get(c, True) and _stood(r)
+    return {c for c, v in ok.items() if v}
+
+
+# Within this share of the floor's mu, a walk's max nu is at the friction cone's cap: in MJX
+# the measured nu cannot exceed mu (jaxdmpc.metrics), so there it says mu, not the demand.
+NU_CAPPED_SHARE = 0.99
+
+
+def nu_rows(table, random_axes=()) -> tuple[list, float | None]:
+    """(the rows at the grid's highest floor friction, that friction or None): max nu is
+    compared there, where the cone caps it least (pooled over a friction grid, the rows
+    below a planner's demand read nu = mu and the median says the grid). A random friction
+    axis of more than ``MAX_LEVELS`` draws: its top bin (:func:`binned`)."""
+    levels = binned(table, "mu", random_axes)
+    mus = [r.get("mu") for r in levels if r.get("mu") not in (None, "")]
+    if not mus:
+        return list(table), None
+    top = max(float(m) for m in mus)
+    return [r for r, b in zip(table, levels, strict=True) if b.get("mu") == top], top
+
+
+def per_planner(table, random_axes=()) -> dict:
+    """{planner: success, fall, stop and controller-failure rates
+    (:func:`jaxdmpc.sweep.controller_failed`), max nu, the critical CoP RMS, WBC health}.
+
+    The critical CoP RMS median is over the walks of the cells where every planner and
+    horizon group of the table stood (:func:`stood_cells`; ``cop_rms_critical_walks`` of
+    them have a critical window, i.e. a push); max nu's median over the walks at the highest
+    floor friction (:func:`nu_rows`, ``nu_mu``), with the share of them at the cone's cap
+    (``nu_max_capped_share``, :data:`NU_CAPPED_SHARE`)."""
     from .sweep import controller_failed
 
+    stood = stood_cells(table)
+    nu_all, nu_mu = nu_rows(table, random_axes)
     per = {}
     for (planner,), rows in _by(table, "planner").items():
-        standing = [r for r in rows if r["fallen"] == 0]
+        matched = [r for r in rows if _cell(r) in stood]
+        at_top = [r for r in nu_all if r["planner"] == planner]
+        capped = [
+            r
+            for r in at_top
+            if r.get("mu") not in (None, "")
+            and np.isfinite(float(r["nu_max"]))
+            and float(r["nu_max"]) >= NU_CAPPED_SHARE * float(r["mu"])
+        ]
         per[str(planner)] = {
             "rollouts": len(rows),
             "success_rate": _mean(rows, lambda r: r["success"] > 0.5),
             "fall_rate": _mean(rows, lambda r: r["fallen"] > 0.5),
             "stop_rate": _mean(rows, lambda r: r.get("stopped", 0) > 0.5),
             "controller_failure_rate": _mean(rows, controller_failed),
-            "nu_max_median": _median(rows, "nu_max"),
-            "cop_rms_critical_median": _median(standing, "cop_rms_critical"),
+            "nu_max_median": _median(at_top, "nu_max"),
+            "nu_mu": nu_mu,
+            "nu_max_capped_share": len(capped) / len(at_top) if at_top else None,
+            "cop_rms_critical_median": _median(matched, "cop_rms_critical"),
+            "cop_rms_critical_walks": sum(
+                1
+                for r in matched
+                if r.get("cop_rms_critical") not in (None, "")
+                and np.isfinite(float(r["cop_rms_critical"]))
+            ),
             # the whole-body QP's health: on a sound setup a walk that succeeds has none
             # (a float32 product on TF32 made them thousands, jaxdmpc.linalg.true_float32)
             "wbc_not_converged_steps_median": _median(rows, "wbc_not_converged_steps"),
@@ -138,7 +201,7 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int, ledger=None, resum
     import jax
 
     n = len(table)
-    per = per_planner(table)
+    per = per_planner(table, sw.random_axes)
     ledger = ledger or {"compute_s": wall, "computed": n}
     comp_s, computed = float(ledger["compute_s"]), int(ledger["computed"])
     duration = sw.base.scenario.resolved_duration(sw.base.walk)
@@ -210,20 +273,29 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
         ax.set_title("lowest floor friction from which the walk succeeds")
         paths.append(save(fig, os.path.join(out_dir, "mu_min.png")))
     fig, ax = plt.subplots(figsize=(6, 3.4))
+    nu_table, nu_mu = nu_rows(table, random_axes)
     for p in planners:
-        vals = [float(r["nu_max"]) for r in table if str(r["planner"]) == p]
+        vals = [float(r["nu_max"]) for r in nu_table if str(r["planner"]) == p]
         vals = [v for v in vals if np.isfinite(v)]  # NaN: a rollout with non-finite signals
         if vals:
             ax.hist(vals, bins=20, alpha=0.5, label=p)
-    ax.set_xlabel("max required friction nu")
+    if nu_mu is not None:
+        ax.axvline(nu_mu, color="k", lw=0.8, ls="--", label=f"floor mu (the cap), {nu_mu:.3g}")
+    where = "" if nu_mu is None else f", walks at the grid's highest mu = {nu_mu:.3g}"
+    ax.set_xlabel(f"max required friction nu{where}")
     ax.set_ylabel("rollouts")
     ax.legend(fontsize=8)
     paths.append(save(fig, os.path.join(out_dir, "nu_max_hist.png")))
     if amps:
         fig, ax = plt.subplots(figsize=(6, 3.4))
+        stood = stood_cells(table)  # the pushes every planner withstood (cells of table)
         for p in planners:
             by = _by(
-                [r for r in table_b if str(r["planner"]) == p and r["fallen"] == 0],
+                [
+                    rb
+                    for r, rb in zip(table, table_b, strict=True)
+                    if str(r["planner"]) == p and _cell(r) in stood
+                ],
                 "push_amplitude",
             )
             xs = sorted(a for (a,) in by)
@@ -233,20 +305,24 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
                 ax.plot(*zip(*keep, strict=True), "o-", label=p)
         ax.set_xlabel("push amplitude")
         ax.set_ylabel("CoP RMS error, critical windows (mm)")
+        ax.set_title("median over the walks every planner kept standing", fontsize=8)
         ax.legend(fontsize=8)
         paths.append(save(fig, os.path.join(out_dir, "cop_vs_push.png")))
     hz = [k for k in ("n_s", "n_t") if any(r.get(k) not in (None, "") for r in table)]
     if hz:
         fig, ax = plt.subplots(figsize=(6, 3.4))
+        # the walks every horizon group kept standing (the DMPC's rows; a baseline has none)
+        stood = stood_cells([r for r in table if any(r.get(k) not in (None, "") for k in hz)])
         for (ns, nt), rows in sorted(_by(table, "n_s", "n_t").items(), key=lambda kv: str(kv[0])):
             if ns in (None, "") and nt in (None, ""):  # a baseline's rows (no horizon)
                 continue
-            y = _median([r for r in rows if r["fallen"] == 0], "cop_rms_critical")
+            y = _median([r for r in rows if _cell(r) in stood], "cop_rms_critical")
             if y is None:
                 continue
             ax.scatter([ns if ns not in (None, "") else nt], [1e3 * y], label=f"n_s={ns}, n_t={nt}")
         ax.set_xlabel("horizon (steps of dmpc.dt)")
         ax.set_ylabel("CoP RMS error, critical windows (mm)")
+        ax.set_title("median over the walks every horizon kept standing", fontsize=8)
         ax.legend(fontsize=6)
         paths.append(save(fig, os.path.join(out_dir, "horizons.png")))
     return paths
@@ -278,8 +354,8 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
         + ", ".join(_axis_text(k, v) for k, v in summary["axes"].items()),
         "",
         "| planner | rollouts | success rate | fall rate | stop rate | controller failures "
-        "| median max nu | median critical CoP RMS, standing walks (mm) "
-        "| WBC steps not converged / failed (median) |",
+        "| median max nu (at mu; capped) | median critical CoP RMS, pushes every planner "
+        "withstood (mm; walks) | WBC steps not converged / failed (median) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -290,11 +366,23 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
         lines.append(
             f"| {p} | {s['rollouts']} | {s['success_rate']:.2f} | {s['fall_rate']:.2f} | "
             f"{fmt(s.get('stop_rate'), '.2f')} | {fmt(s.get('controller_failure_rate'), '.2f')} | "
-            f"{fmt(s['nu_max_median'], '.3f')} | "
-            f"{fmt(s['cop_rms_critical_median'], '.1f', 1e3)} | "
+            f"{fmt(s['nu_max_median'], '.3f')} ({fmt(s.get('nu_mu'), '.3g')}; "
+            f"{fmt(s.get('nu_max_capped_share'), '.0%')}) | "
+            f"{fmt(s['cop_rms_critical_median'], '.1f', 1e3)} "
+            f"({_n(s.get('cop_rms_critical_walks'))}) | "
             f"{_n(s.get('wbc_not_converged_steps_median'))} / "
             f"{_n(s.get('wbc_failed_steps_median'))} |"
         )
+    lines += [
+        "",
+        "Max nu: the median over the walks at the grid's highest floor friction (in brackets, "
+        "that friction and the share of those walks at the friction cone's cap, where the "
+        "measured nu says mu, not the demand). Critical CoP RMS: the median over the walks "
+        "of the pushes (a floor and a push) that every planner and horizon of the sweep "
+        "withstood, so that a planner falling on the hardest pushes does not drop its worst "
+        "cases (in brackets, how many walks); a walk that fell inside a critical window has "
+        "none.",
+    ]
     ok = [r for r in table if r.get("success", 0) > 0.5]
     sick = _median(ok, "wbc_not_converged_steps") if ok else None
     admm = summary.get("wbc_solver") == "admm"
@@ -318,7 +406,7 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
             "",
             "| planner | "
             + " | ".join(f"amp {a}" for a in next(iter(summary["mu_min"].values())))
-            + " | paper |",
+            + " | paper (peak nu at mu = 0.5) |",
             "|---|" + "---|" * (len(next(iter(summary["mu_min"].values()))) + 1),
         ]
         lowest = min((float(r["mu"]) for r in table if r.get("mu") not in (None, "")), default=None)
@@ -334,8 +422,12 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
         lines += [
             "",
             "mu_min is taken over every other axis of the sweep together (a friction counts "
-            "only when every rollout at it and above succeeds); the paper's values are for "
-            "its own walk and push.",
+            "only when every rollout at it and above succeeds, a sole sliding less than "
+            "SLIP_LIMIT included). The paper's column is another figure, for its own walk and "
+            "push: the peak required friction nu of the walk on its nominal floor, mu = 0.5 "
+            "(Fig. 12), the friction below which its contacts could slip; a walk may still "
+            "succeed below it by slipping a little, or fail above it for another reason. Set "
+            "side by side, they are not equal by definition.",
         ]
     lines += ["", *[f"![{os.path.basename(f)}]({os.path.basename(f)})" for f in figs]]
     text = "\n".join(lines) + "\n"
@@ -374,7 +466,7 @@ def plot(out_dir: str) -> list[str]:
     with open(path) as f:
         summary = json.load(f)
     # what derives from the table is recomputed (a summary from an older version may lack it)
-    summary["per_planner"] = per_planner(table)
+    summary["per_planner"] = per_planner(table, summary.get("random_axes", ()))
     if summary.get("mu_min") is not None:
         summary["mu_min"] = mu_min(table, summary.get("random_axes", ()))
     try:  # atomic; a read-only results folder keeps its summary

@@ -499,6 +499,46 @@ def test_mu_min_of_a_grid_and_of_random_draws():
     assert list(got.values())[0] is None and list(got.values())[-1] == pytest.approx(0.56)
 
 
+def test_report_compares_planners_on_the_walks_all_kept_and_nu_where_uncapped(tmp_path):
+    """The critical CoP median is over the pushes every planner withstood (a planner falling on
+    the hardest push does not drop its worst case), max nu's at the highest floor friction
+    (below a planner's demand MJX reads nu = mu: pooled, the median says the grid)."""
+    from jaxdmpc.sweep_report import nu_rows, per_planner, stood_cells, write_report
+
+    def row(planner, mu, amp, cop, fallen=False, demand=0.3):
+        r = _row(planner, mu, amp, not fallen)
+        return r | {"cop_rms_critical": np.nan if fallen else cop, "nu_max": min(demand, mu)}
+
+    table = []
+    for mu in (0.2, 0.3, 0.5):
+        table += [row("a", mu, 1, 0.010, demand=0.25), row("a", mu, 2, 0.020, demand=0.25),
+                  row("a", mu, 3, 0.005, fallen=True, demand=0.25),
+                  row("b", mu, 1, 0.012, demand=0.34), row("b", mu, 2, 0.022, demand=0.34),
+                  row("b", mu, 3, 0.030, demand=0.34)]  # fmt: skip
+    assert stood_cells(table) == {(mu, None, a, None, None) for mu in (0.2, 0.3, 0.5)
+                                  for a in (1, 2)}  # fmt: skip
+    per = per_planner(table)
+    # b over amplitudes 1 and 2 only (a fell at 3): 0.012 / 0.022 at every mu
+    assert per["a"]["cop_rms_critical_median"] == pytest.approx(0.015)
+    assert per["b"]["cop_rms_critical_median"] == pytest.approx(0.017)
+    assert per["a"]["cop_rms_critical_walks"] == per["b"]["cop_rms_critical_walks"] == 6
+    # over b's own standing walks the median would be 0.022: b would look worse than it is
+    assert np.median([r["cop_rms_critical"] for r in table if r["planner"] == "b"]) == 0.022
+    rows, top = nu_rows(table)
+    assert top == 0.5 and {r["mu"] for r in rows} == {0.5}
+    assert per["a"]["nu_max_median"] == pytest.approx(0.25) and per["a"]["nu_mu"] == 0.5
+    assert per["b"]["nu_max_median"] == pytest.approx(0.34)  # pooled: 0.30, the grid's middle
+    assert per["b"]["nu_max_capped_share"] == 0.0
+    low = [r for r in table if r["mu"] < 0.5]  # topped at 0.3: b's demand is over the cap
+    assert per_planner(low)["b"]["nu_max_capped_share"] == 1.0
+    summary = {"name": "t", "rollouts": len(table), "duration_s": 1.0, "devices": 1,
+               "device_kind": "cpu", "wall_time_s": 1.0, "rollouts_per_s": 2.0, "chunk": 2,
+               "hash": "x", "axes": {"mu": [0.2, 0.3, 0.5]}, "per_planner": per,
+               "mu_min": None}  # fmt: skip
+    text = write_report(str(tmp_path), summary, table)
+    assert "| b | 9 |" in text and "0.340 (0.5; 0%) | 17.0 (6) |" in text
+
+
 def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):
     from jaxdmpc.sweep_report import per_planner, write_report
 

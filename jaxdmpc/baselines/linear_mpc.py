@@ -9,10 +9,14 @@ preview of :mod:`jaxdmpc.preview`. Over N steps,
     \;\Rightarrow\; U^* = -(P^T P + r I)^{-1} P^T (P_x \hat c_k - P^r),
 
 with P = P^{pos}_u - (z_c/g) P^{acc}_u and P_x likewise (one matrix for both axes). Applied in
-receding horizon (first jerk only) it is Wieber's trajectory-free linear MPC without its ZMP
-constraints; with r = omega_u / (omega_b g^2) it minimises G^b at constant height, which makes
-it the DMPC's first guess (section III.C: "an admissible initial guess can be derived from an
-unconstrained implementation of a ZMP Preview controller").
+receding horizon (first jerk only) it is Wieber 2006's restatement of Kajita's preview control
+as a finite-horizon linear MPC (ZMP tracking, no integral action), the "unconstrained
+implementation of the ZMP Preview Control as described in [2]" that the paper compares its
+DMPC against (section V.A). It is not Wieber's trajectory-free scheme, which tracks no ZMP
+reference and keeps the ZMP inside the support by constraints (a QP): this one's previewed
+ZMP can leave the sole. With r = omega_u / (omega_b g^2) it minimises G^b at constant height,
+which makes it the DMPC's first guess (section III.C: "an admissible initial guess can be
+derived from an unconstrained implementation of a ZMP Preview controller").
 
 Units: z_c in m, r in (m / (m/s^3))^2 = s^6.
 """

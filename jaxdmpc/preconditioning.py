@@ -4,10 +4,12 @@ The balance objective is, for a fixed height trajectory, a least-squares in the 
 jerks whose Hessian has a condition number above 1e6 (the divergent mode of the cart-table
 model is seen mostly by H^u, omega_u / omega_b ~ 1e-4). A plain gradient step cannot converge
 in the paper's "fewer than 30 iterations" on it; a step in the metric of the Gauss-Newton
-curvature can. Each metric below is the Gauss-Newton Hessian of its subproblem's cost at the
-first guess, computed once per solve from the condensed maps (:mod:`jaxdmpc.preview`):
+curvature can. Each metric below is the Gauss-Newton Hessian of its subproblem's cost, built
+from the condensed maps (:mod:`jaxdmpc.preview`) at the first guess and rebuilt at the current
+iterate every ``dmpc.metric_period`` iterations (default 3):
 
-* U  (13a): 2 omega_b J^T J + 2 omega_u I, J = diag(g + z''^0) P^pos - diag(z^0) P^acc.
+* U  (13a): 2 omega_b J^T J + 2 omega_u I, J = diag(z) P^acc - diag(g + z'') P^pos (the Jacobian of
+  the balance residual, below; its sign matters for the U-Theta blocks B, not for J^T J).
 * Theta (13a): 2 sum_j Omega_z,j^2 P_j^T P_j + 2 omega_b sum_axes K^T K,
   K = diag(p^r - c^0) P^acc + diag(c''^0) P^pos.
 * Phi (13b): P^acc^T diag(kappa) P^acc, kappa the curvature of omega_s h^s in c''.

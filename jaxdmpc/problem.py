@@ -75,7 +75,8 @@ class DMPCConfig:
       scheme: ``"dual"`` (the paper's dual decomposition (13)) or ``"admm"`` (augmented
         Lagrangian variant).
       preconditioner: ``"gauss_newton"`` (scaled projected gradient, metric from the
-        Gauss-Newton curvature at the initial guess) or ``"none"`` (plain gradient, Fig. 4).
+        Gauss-Newton curvature at the first guess, rebuilt every ``metric_period``
+        iterations) or ``"none"`` (plain gradient, Fig. 4).
       ls_max: maximum number of backtracking halvings per subproblem step.
       ls_beta: backtracking factor.
       ls_sigma: Armijo sufficient-decrease constant.

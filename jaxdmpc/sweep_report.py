@@ -153,9 +153,10 @@ def per_planner(table, random_axes=()) -> dict:
 
     The critical CoP RMS median is over the walks of the cells where every planner and
     horizon group of the table stood (:func:`stood_cells`; ``cop_rms_critical_walks`` of
-    them have a critical window, i.e. a push); max nu's median over the walks at the highest
-    floor friction (:func:`nu_rows`, ``nu_mu``), with the share of them at the cone's cap
-    (``nu_max_capped_share``, :data:`NU_CAPPED_SHARE`)."""
+    them have a critical window, i.e. a push); max nu's median over those walks at the
+    highest floor friction (:func:`nu_rows`, ``nu_mu``; a falling robot drags its soles at
+    the cap), with the share of them at the cone's cap (``nu_max_capped_share``,
+    :data:`NU_CAPPED_SHARE`)."""
     from .sweep import controller_failed
 
     stood = stood_cells(table)
@@ -163,7 +164,7 @@ def per_planner(table, random_axes=()) -> dict:
     per = {}
     for (planner,), rows in _by(table, "planner").items():
         matched = [r for r in rows if _cell(r) in stood]
-        at_top = [r for r in nu_all if r["planner"] == planner]
+        at_top = [r for r in nu_all if r["planner"] == planner and _cell(r) in stood]
         capped = [
             r
             for r in at_top
@@ -354,8 +355,8 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
         + ", ".join(_axis_text(k, v) for k, v in summary["axes"].items()),
         "",
         "| planner | rollouts | success rate | fall rate | stop rate | controller failures "
-        "| median max nu (at mu; capped) | median critical CoP RMS, pushes every planner "
-        "withstood (mm; walks) | WBC steps not converged / failed (median) |",
+        "| median max nu, pushes all withstood (at mu; capped) | median critical CoP RMS, "
+        "pushes all withstood (mm; walks) | WBC steps not converged / failed (median) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -375,13 +376,12 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
         )
     lines += [
         "",
-        "Max nu: the median over the walks at the grid's highest floor friction (in brackets, "
-        "that friction and the share of those walks at the friction cone's cap, where the "
-        "measured nu says mu, not the demand). Critical CoP RMS: the median over the walks "
-        "of the pushes (a floor and a push) that every planner and horizon of the sweep "
-        "withstood, so that a planner falling on the hardest pushes does not drop its worst "
-        "cases (in brackets, how many walks); a walk that fell inside a critical window has "
-        "none.",
+        "Both medians are over the walks of the pushes (a floor and a push) that every "
+        "planner and horizon of the sweep withstood, so that a planner falling on the "
+        "hardest pushes does not drop its worst cases. Max nu: those walks at the grid's "
+        "highest floor friction (in brackets, that friction and the share of them at the "
+        "friction cone's cap, where the measured nu says mu, not the demand). Critical CoP "
+        "RMS: in brackets, how many walks.",
     ]
     ok = [r for r in table if r.get("success", 0) > 0.5]
     sick = _median(ok, "wbc_not_converged_steps") if ok else None

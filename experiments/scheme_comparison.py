@@ -13,8 +13,8 @@ from jaxdmpc.benchmarks.states import PUSHES, walking_problem
 
 OUT = os.path.join(os.path.dirname(__file__), "results")
 VARIANTS = {
-    "dual (paper), dual Newton step": dict(scheme="dual"),
-    "dual (paper), half dual step": dict(scheme="dual", dual_step=0.5),
+    "dual (paper), dual Newton step": dict(scheme="dual", dual_step=1.0),
+    "dual (paper), half dual step (default)": dict(scheme="dual", dual_step=0.5),
     "dual (paper), plain gradient": dict(scheme="dual", preconditioner="none"),
     "admm, no relaxation": dict(scheme="admm", admm_relaxation=1.0),
     "admm (default), relaxation 1.5": dict(scheme="admm"),

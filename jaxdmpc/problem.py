@@ -91,7 +91,12 @@ class DMPCConfig:
       preview_method: ``"cumsum"`` or ``"dense"``, see :mod:`jaxdmpc.preview`.
       metric_period: the scaled-gradient metrics are rebuilt every this many iterations
         (1: every iteration, >= max_iter: once at the first guess).
-      dual_step: factor on the dual step of the paper's scheme (1: the dual Newton step).
+      dual_step: factor on the dual Newton step of the paper's scheme (1: the full step).
+        The default 0.5 damps the dual ascent: with the full step the iteration can cycle
+        (one primal step per dual step on a nonconvex objective) and stop far from the
+        optimum (float32, default horizons: lateral_0.6 not converged in 50 iterations;
+        n_b = 10, n_s = 16: 4.4 times the optimum cost after 200), where 0.5 converges on
+        every benchmark state of the default horizons in 19-24 (experiments/dual_step.py).
       admm_adaptive: adapt rho by residual balancing (``scheme="admm"``).
       admm_relaxation: over-relaxation factor of ADMM, in (0, 2); 1 is plain ADMM.
       bound_step: how a step meets constraint (2): ``"two_metric"`` (Bertsekas' two-metric
@@ -125,7 +130,7 @@ class DMPCConfig:
     accel_margin: float = 0.5
     preview_method: Literal["dense", "cumsum"] = "dense"
     metric_period: int = 3
-    dual_step: float = 1.0
+    dual_step: float = 0.5
     admm_adaptive: bool = False
     admm_relaxation: float = 1.5
     bound_step: Literal["two_metric", "project"] = "two_metric"

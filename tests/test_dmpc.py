@@ -63,9 +63,9 @@ def central_refs():
 _first_guess = jax.jit(lambda cfg, p: dd.assemble(cfg, p, dd.init_state(cfg, p)), static_argnums=0)
 
 
-# The paper's dual scheme is checked on the nominal state only: on pushed states it does not
-# converge within max_iter (measured in BENCHMARKS.md), which is why ADMM is the default.
-CASES = [(n, "admm") for n in PUSHES] + [("nominal", "dual")]
+# Both schemes on every state: the paper's dual scheme with its default damped dual step
+# (dual_step 0.5; the full step stops unconverged on lateral_0.6, experiments/dual_step.py).
+CASES = [(n, s) for s in ("admm", "dual") for n in PUSHES]
 
 
 @pytest.mark.parametrize("name, scheme", CASES)

@@ -152,21 +152,34 @@ def metrics_table(m: dict, keys) -> list[str]:
     return rows + [f"| {k} | " + " | ".join(_fmt(m[p][k]) for p in m) + " |" for k in keys]
 
 
-def paper_claims(d: dict, z: dict) -> list[str]:
+def paper_claims(d: dict, z: dict, lin: dict | None = None) -> list[str]:
     """The table of the paper's figures of merit against the measured DMPC (``d``) and ZMP
-    Preview Control (``z``) metrics."""
-    return [
+    Preview Control (``z``) metrics; with ``lin`` (the linear MPC's), the CoP rows against it
+    too: the paper's baseline, "an unconstrained implementation of the ZMP Preview Control
+    as described in [2]", reads as Kajita's pattern generator and as the unconstrained MPC
+    replanning from the measured state, and the two differ in the closed loop."""
+    rows = [
         "| claim | paper | measured here |",
         "|---|---|---|",
         f"| required friction (max nu), DMPC | 0.25 | {d['nu_max']:.3f} |",
         f"| required friction (max nu), ZMP Preview Control | 0.34 | {z['nu_max']:.3f} |",
-        f"| CoP tracking better in critical intervals (RMS) | > 50% | "
-        f"{gain(d['cop_rms_critical'], z['cop_rms_critical'])} |",
-        f"| CoP tracking better in critical intervals (max) | > 50% | "
-        f"{gain(d['cop_max_critical'], z['cop_max_critical'])} |",
-        f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
-        f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |",
     ]
+    if lin is not None:
+        rows.append(f"| required friction (max nu), linear MPC | - | {lin['nu_max']:.3f} |")
+    for name, b in (("ZMP Preview Control", z), ("the linear MPC", lin)):
+        if b is None:
+            continue
+        for stat in ("RMS", "max"):
+            key = f"cop_{stat.lower()}_critical"
+            rows.append(
+                f"| CoP tracking better in critical intervals ({stat}), against {name} | "
+                f"> 50% | {gain(d[key], b[key])} |"
+            )
+    rows.append(
+        f"| CoM height varies under DMPC, fixed under ZMP preview | yes | "
+        f"{d['com_height_range'] * 1000:.1f} mm vs {z['com_height_range'] * 1000:.1f} mm |"
+    )
+    return rows
 
 
 def gain(a: float, b: float) -> str:
@@ -204,7 +217,7 @@ def report(summary: dict) -> str:
     ]
     if "dmpc" in m and "zmp_preview" in m:
         lines += [
-            *paper_claims(m["dmpc"], m["zmp_preview"]),
+            *paper_claims(m["dmpc"], m["zmp_preview"], m.get("linear_mpc")),
             "",
             "The paper's numbers come from a full iCub under a whole-body controller in "
             "Arboris; these come from the reduced model, where each planner's own model is "

@@ -265,7 +265,7 @@ def report(summary: dict) -> str:
     if "dmpc" in m and "zmp_preview" in m:
         d, z = m["dmpc"], m["zmp_preview"]
         lines += [
-            *paper_claims(d, z),
+            *paper_claims(d, z, m.get("linear_mpc")),
             f"| both walk the pushed plan without falling | yes | DMPC fell: {d['fallen']}, "
             f"ZMP preview fell: {z['fallen']} |",
             "",

@@ -27,11 +27,25 @@ j\tau^3/6`:
   top-priority tasks, the height with the CoM gains ``wbc.kp_com`` (or with the baselines'
   stiff height PD when ``wbc.dmpc_height_pd``).
 * ``zmp_preview``: Kajita's preview control designed at the planner period, run on its own
-  cart-table state (a pattern generator, as in [2]; the robot's state enters only through
-  the whole-body controller's CoM feedback). Height: a constant reference under a stiff PD
+  cart-table state (a pattern generator; the robot's state enters only through the
+  whole-body controller's CoM feedback). Height: a constant reference under a stiff PD
   (``wbc.kp_height``); torso: posture task only.
 * ``linear_mpc``: Wieber's unconstrained MPC from the measured CoM state, height and torso as
-  for ``zmp_preview``.
+  for ``zmp_preview``. The paper's baseline, "an unconstrained implementation of the ZMP
+  Preview Control as described in [2]", reads as either of the two (its reference list is
+  not in our copy): the reports set the DMPC against both (``comparison.paper_claims``).
+
+Not modelled in the whole-body QP: the joint ranges (MuJoCo enforces them as constraint
+forces the QP does not see; at the standing pose the nearest are 0.175 rad away, shoulder
+pitch, and 0.235 rad, ankle pitch; the 0.3 rad torso swing of ZMP preview's hip strategy
+under twice the paper's push would come within about 0.05 rad of torso_pitch's -0.349 rad
+if it were all in that joint).
+Recorded signals: the CoP and nu of step k come from the contact forces of step k - 1 (one
+sample of sensor delay) and are compared with the reference of step k: a lag of at most
+1.9 mm of reference motion, 0.9 mm RMS in the critical windows of the default walk, the same
+for every framework. The fall test (CoM below 0.7 of its reference height, or the chest
+tilted past 0.7 rad) catches a rigid lean about the ankles at 45-49 degrees: a fall that
+starts within about 0.5 s of the end of a rollout can go unflagged.
 
 Failures are caught, flagged per step and handled in defined safe modes, never propagated:
 

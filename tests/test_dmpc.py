@@ -419,12 +419,14 @@ def test_two_metric_changes_nothing_where_the_bound_is_inactive():
 # Where (2) binds the ADMM scheme needs more iterations than max_iter = 50 to reach the
 # consensus tolerance: its multiplier step rho = 1e-4 closes the horizontal consensus slowly
 # while J^b sits at its float32 resolution (measured: 175 iterations falling, 180 dropping;
-# float64 151 and 118; the paper's dual scheme 22 on the falling CoM; BENCHMARKS.md).
+# float64 151 and 118; the paper's dual scheme 27 on the falling CoM with its default half
+# dual step, 22 with the full one; BENCHMARKS.md).
 BOUND_MAX_ITER = 300
 
 
-# The paper's dual scheme only on the falling CoM: on the stiff dropping state, as on the
-# pushed ones above, its multipliers diverge (measured: consensus residual 1.25 after 200).
+# The paper's dual scheme only on the falling CoM: on the stiff dropping state its multipliers
+# diverge with either dual step (measured: consensus residual 1.25 after 200 with the full
+# step; 300 iterations unconverged and outside the cone with either, 2026-12-20).
 @pytest.mark.parametrize(
     "name, scheme", [("falling", "admm"), ("dropping", "admm"), ("falling", "dual")]
 )

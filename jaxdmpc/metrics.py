@@ -57,47 +57,37 @@ def fmt(value, spec: str = ".1f", scale: float = 1.0) -> str:
     return format(scale * value, spec)
 
 
-HULL_SEARCH_STEPS = 60  # golden-section steps on [0, 1]: the bracket shrinks to 0.618^60,
-# 3e-13 of the soles' distance (a few 1e-14 m), below float64 rounding of the distances
-
-
 def support_distance(ref: ZMPReference, k: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Distance (T,), m, of the points p (T, 2) to the planned support at steps k; 0 inside.
 
     The support is the stance sole's rectangle (half-size ``SOLE_HALF`` around the foot of the
     gait) and, in double support, the convex hull of both soles: for two rectangles of one
-    orientation, the segment between their centres swept by the rectangle, so the distance
-    is min over lam in [0, 1] of the distance to the rectangle centred at
-    (1 - lam) a + lam b, a function convex in lam (golden-section search,
-    ``HULL_SEARCH_STEPS``). The soles' bounding box, used before, counted points up to 55 mm
-    outside the hull as inside (its open corners at 3.32 s of the default walk).
+    orientation, the segment from a to b between their centres swept by the rectangle, so the
+    distance is min over lam in [0, 1] of f(lam), the distance to the rectangle centred at
+    a + lam (b - a). f^2 is convex and piecewise quadratic in lam, its pieces bounded where
+    an axis of p - a - lam (b - a) crosses +-h; its minimum lies at 0, 1, one of those four
+    breaks or the vertex of the piece with both axes outside (four sign pairs), so f is
+    evaluated at those ten points, clipped to [0, 1], and the least taken: exact, no search.
+    The soles' bounding box, used before, counted points up to 55 mm outside the hull as
+    inside (its open corners at 3.32 s of the default walk).
     """
-    half = np.asarray(SOLE_HALF)
+    h = np.asarray(SOLE_HALF)
     phase = ref.phase[k]
     a = np.where((phase == RIGHT)[:, None], ref.right[k], ref.left[k])
-    b = np.where((phase == LEFT)[:, None], ref.left[k], ref.right[k])
-    p = np.asarray(p, float)
-
-    def dist(lam):
-        q = np.abs(p - a - lam[:, None] * (b - a)) - half
-        return np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-
-    g = (np.sqrt(5.0) - 1.0) / 2.0
-    lo, hi = np.zeros(len(p)), np.ones(len(p))
-    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-    f1, f2 = dist(x1), dist(x2)
-    for _ in range(HULL_SEARCH_STEPS):
-        left = f1 <= f2  # the minimum lies in [lo, x2]
-        lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
-        x_new = np.where(left, hi - g * (hi - lo), lo + g * (hi - lo))
-        f_new = dist(x_new)
-        x1, x2, f1, f2 = (
-            np.where(left, x_new, x2),
-            np.where(left, x1, x_new),
-            np.where(left, f_new, f2),
-            np.where(left, f1, f_new),
-        )
-    return np.minimum.reduce([f1, f2, dist(lo), dist(hi)])
+    d = np.where((phase == LEFT)[:, None], ref.left[k], ref.right[k]) - a  # 0 in single support
+    c = np.asarray(p, float) - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        breaks = [(c[:, i] - s * h[i]) / d[:, i] for i in range(2) for s in (1.0, -1.0)]
+        dd = np.sum(d * d, axis=-1)
+        vertices = [
+            np.sum(d * (c - np.array([sx, sy]) * h), axis=-1) / dd
+            for sx in (1.0, -1.0)
+            for sy in (1.0, -1.0)
+        ]
+    lam = np.stack([np.zeros(len(c)), np.ones(len(c)), *breaks, *vertices], axis=-1)
+    lam = np.clip(np.nan_to_num(lam, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)  # (T, 10)
+    q = np.abs(c[:, None, :] - lam[..., None] * d[:, None, :]) - h
+    return np.min(np.linalg.norm(np.maximum(q, 0.0), axis=-1), axis=-1)
 
 
 def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: float) -> dict:

@@ -86,11 +86,16 @@ def mu_min(table, random_axes=()) -> dict:
     return res
 
 
-def _median(rows, key):
-    """Median of ``key`` over the rows that have it (NaN: not measured, e.g. a critical-window
-    metric of a walk without a push), None if none has."""
+def _measured(rows, key) -> list[float]:
+    """``key``'s values over the rows that have it (NaN: not measured, e.g. a critical-window
+    metric of a walk without a push)."""
     vals = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
-    vals = [v for v in vals if np.isfinite(v)]
+    return [v for v in vals if np.isfinite(v)]
+
+
+def _median(rows, key):
+    """Median of ``key`` over the rows that have it (:func:`_measured`), None if none has."""
+    vals = _measured(rows, key)
     return float(np.median(vals)) if vals else None
 
 
@@ -182,12 +187,7 @@ def per_planner(table, random_axes=()) -> dict:
             "nu_mu": nu_mu,
             "nu_max_capped_share": len(capped) / len(at_top) if at_top else None,
             "cop_rms_critical_median": _median(matched, "cop_rms_critical"),
-            "cop_rms_critical_walks": sum(
-                1
-                for r in matched
-                if r.get("cop_rms_critical") not in (None, "")
-                and np.isfinite(float(r["cop_rms_critical"]))
-            ),
+            "cop_rms_critical_walks": len(_measured(matched, "cop_rms_critical")),
             # the whole-body QP's health: on a sound setup a walk that succeeds has none
             # (a float32 product on TF32 made them thousands, jaxdmpc.linalg.true_float32)
             "wbc_not_converged_steps_median": _median(rows, "wbc_not_converged_steps"),

@@ -11,6 +11,7 @@ __all__ = [
     "PUSHES",
     "pd_hold",
     "random_qp",
+    "synthetic_rollout",
     "walking_problem",
     "walking_reference",
 ]
@@ -38,3 +39,21 @@ def random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:
     x0 = rng.standard_normal(n)
     G = rng.standard_normal((p, n))
     return wbc.QP(Q, c, A, A @ x0, G, G @ x0 + rng.uniform(0.1, 1.0, p))
+
+
+def synthetic_rollout(T, ref, **kw):
+    """A closed-loop rollout record (:class:`jaxdmpc.sim.closed_loop.Rollout`'s numpy leaves)
+    of T steps with known signals: the CoP 10 mm of noise about ``ref.zmp``, nu 0.2, loaded
+    soles at rest, healthy controllers; ``kw`` replaces any step signal."""
+    from jaxdmpc.sweep import _Slim
+
+    rng = np.random.default_rng(0)
+    base = dict(cop=ref.zmp + 0.01 * rng.standard_normal((T, 2)), nu=np.full(T, 0.2),
+                com=np.tile([[[0.0, 0.0, 0.5]]], (T, 1, 1)),
+                foot_force=np.ones((T, 2, 3)), foot_vel=np.zeros((T, 2, 3)),
+                friction_use=np.zeros((T, 2)),
+                fallen=np.zeros(T, bool), stopped=np.zeros(T, bool),
+                wbc_converged=np.ones(T, bool), wbc_failed=np.zeros(T, bool))  # fmt: skip
+    plans = _Slim(iterations=np.full(100, 8), flags=np.zeros((100, 5), bool),
+                  failed=np.zeros(100, bool))  # fmt: skip
+    return _Slim(steps=_Slim(base | kw), plans=plans)

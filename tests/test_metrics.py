@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from known_problems import synthetic_rollout
 from scipy.spatial import ConvexHull
 
 from jaxdmpc import gait
@@ -40,16 +41,8 @@ def _error_profile():
 
 
 def _steps(ref, e, nu, **kw):
-    from jaxdmpc.sweep import _Slim
-
     cop = ref.zmp + np.stack([e, np.zeros(T)], axis=-1)
-    s = dict(cop=cop, nu=nu, com=np.tile([[[0.0, 0.0, 0.5]]], (T, 1, 1)),
-             foot_force=np.ones((T, 2, 3)), foot_vel=np.zeros((T, 2, 3)),
-             friction_use=np.zeros((T, 2)), fallen=np.zeros(T, bool), stopped=np.zeros(T, bool),
-             wbc_converged=np.ones(T, bool), wbc_failed=np.zeros(T, bool))  # fmt: skip
-    plans = _Slim(iterations=np.full(100, 8), flags=np.zeros((100, 5), bool),
-                  failed=np.zeros(100, bool))  # fmt: skip
-    return _Slim(steps=_Slim(s | kw), plans=plans)
+    return synthetic_rollout(T, ref, cop=cop, nu=nu, **kw)
 
 
 def test_critical_window_is_the_push_onset_plus_the_window_in_mjx_metrics():
@@ -138,7 +131,7 @@ def test_support_distance_is_the_distance_to_the_soles_convex_hull():
             int(ref.phase[k]), [ref.left[k], ref.right[k]]
         )
         pts = np.concatenate([f + signs * h for f in feet])
-        # 1e-9 m: the golden-section bracket (3e-13 of the feet's distance) and rounding
+        # 1e-9 m: float64 rounding of the closed form and of the reference's edge projections
         assert got[i] == pytest.approx(_hull_distance(pts, p[i]), abs=1e-9), (k, p[i])
     assert np.sum(got == 0) > 3 and np.sum(got > 0) > 10  # both sides of the boundary seen
     # a diagonal double support: the bounding box's open corner lies outside the hull

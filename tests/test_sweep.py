@@ -17,6 +17,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from known_problems import synthetic_rollout
 
 from jaxdmpc.errors import ConfigError
 from jaxdmpc.sweep import SweepError, SweepWarning, environment, grid, loads_sweep, run_sweep
@@ -607,23 +608,6 @@ def test_success_needs_healthy_controllers_and_finite_slips():
     assert success(ok | {"foot_travel_left": 0.5, "foot_travel_right": 0.5})
 
 
-def _synthetic_rollout(T, ref, **kw):
-    import numpy as np
-
-    from jaxdmpc.sweep import _Slim
-
-    rng = np.random.default_rng(0)
-    base = dict(cop=ref.zmp + 0.01 * rng.standard_normal((T, 2)), nu=np.full(T, 0.2),
-                com=np.tile([[[0.0, 0.0, 0.5]]], (T, 1, 1)),
-                foot_force=np.ones((T, 2, 3)), foot_vel=np.zeros((T, 2, 3)),
-                friction_use=np.zeros((T, 2)),
-                fallen=np.zeros(T, bool), stopped=np.zeros(T, bool),
-                wbc_converged=np.ones(T, bool), wbc_failed=np.zeros(T, bool))  # fmt: skip
-    plans = _Slim(iterations=np.full(100, 8), flags=np.zeros((100, 5), bool),
-                  failed=np.zeros(100, bool))  # fmt: skip
-    return _Slim(steps=_Slim(base | kw), plans=plans)
-
-
 def test_slips_are_read_from_the_friction_pyramid_not_from_nu():
     """foot_slip_* is the travel of a loaded sole while its friction is saturated, foot_travel_*
     its travel while loaded at all (slip and creep), slip_time the time with a loaded sole
@@ -649,7 +633,7 @@ def test_slips_are_read_from_the_friction_pyramid_not_from_nu():
     use[250:260, 0] = FRICTION_SATURATED - 1e-4  # ... but for 10 steps just under
     use[280:320, 1] = 1.0  # right: saturated, partly at the same steps as the left
     use[450:, 1] = 1.0  # right: saturated while unloaded: no slip
-    roll = _synthetic_rollout(
+    roll = synthetic_rollout(
         T, ref, foot_force=ff, foot_vel=fv, friction_use=use, nu=np.full(T, 0.5)
     )
     m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5)
@@ -673,14 +657,14 @@ def test_critical_window_metrics_are_not_measured_without_a_push():
     T, dt = 500, 0.002
     plan = WalkPlan()
     ref = gait.sample(plan, np.arange(T) * dt)
-    roll = _synthetic_rollout(T, ref)
+    roll = synthetic_rollout(T, ref)
     m = closed_loop_metrics(roll, ref.zmp, ref, dt, [], 0.5)
     assert m["cop_rms_critical"] is None and m["nu_max_critical"] is None
     assert m["cop_rms"] > 0.005
     pushed = closed_loop_metrics(roll, ref.zmp, ref, dt, [0.4], 0.5)
     assert pushed["cop_rms_critical"] > 0.005 and pushed["nu_max_critical"] == pytest.approx(0.2)
     # a walk that fell before its push is not credited with a perfect critical window
-    fell = _synthetic_rollout(T, ref, fallen=np.arange(T) >= 150)
+    fell = synthetic_rollout(T, ref, fallen=np.arange(T) >= 150)
     m = closed_loop_metrics(fell, ref.zmp, ref, dt, [0.4], 0.5)
     assert m["fallen"] and m["cop_rms_critical"] is None
 

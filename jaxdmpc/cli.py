@@ -17,6 +17,9 @@ import sys
 
 from .errors import JaxdmpcError
 
+# = jaxdmpc.config.PLANNERS (tests/test_cli.py), spelled out: parsing imports no jax
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc", "constrained_mpc")
+
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -235,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks that print a table and write JSON")
     b.add_argument("what", choices=["solver", "rollout"], help="which benchmark")
     b.add_argument("--out", default=None, help="JSON file to write (bench_<what>.json)")
-    b.add_argument("--planner", default="dmpc", choices=["dmpc", "zmp_preview", "linear_mpc"],
+    b.add_argument("--planner", default="dmpc", choices=PLANNERS,
                    help="rollout: the framework of the closed loop")  # fmt: skip
     b.add_argument("--duration", type=float, default=0.2,
                    help="rollout: simulated seconds per environment")  # fmt: skip

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from . import gait, plotting, reduced_sim
+from . import gait, plotting, reduced_sim, support
 from .baselines import zmp_preview
 from .config import Config, config_hash, config_to_dict, dump_toml
 from .metrics import CRITICAL_WINDOW, rollout_metrics
@@ -56,6 +56,7 @@ def run_planner(cfg: Config, planner: str, ref, forces, c0, keep_log: bool = Tru
         )
     w = cfg.weights.to_weights(jnp.float32)
     lmpc_r = cfg.zmp_preview.r / cfg.zmp_preview.q_e
+    seg = tuple(jnp.asarray(x, jnp.float32) for x in support.segments(ref))
 
     @jax.jit
     def go(zmp_ref, forces):
@@ -70,6 +71,8 @@ def run_planner(cfg: Config, planner: str, ref, forces, c0, keep_log: bool = Tru
             gains,
             lmpc_r,
             keep_log=keep_log and planner == "dmpc",
+            support=seg,
+            cmpc=cfg.constrained_mpc,
         )
 
     rec = go(jnp.asarray(ref.zmp, jnp.float32), jnp.asarray(forces, jnp.float32))

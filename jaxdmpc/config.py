@@ -7,6 +7,7 @@ A :class:`Config` has one section per idea, each a frozen dataclass that validat
 ``[weights]``   :class:`WeightsConfig`, the traced weights (:class:`jaxdmpc.problem.Weights`)
 ``[walk]``      :class:`jaxdmpc.gait.WalkPlan`, the footstep plan
 ``[zmp_preview]`` :class:`ZMPPreviewConfig`, the Kajita baseline's weights and preview
+``[constrained_mpc]`` :class:`jaxdmpc.baselines.constrained_mpc.ConstrainedMPCConfig`
 ``[scenario]``  :class:`ScenarioConfig`, CoM height, true floor friction, pushes
 ``[sim]``       :class:`jaxdmpc.sim.settings.SimConfig`, the MJX iCub and the loop's periods
 ``[wbc]``       :class:`jaxdmpc.wbc.WBCConfig`, the whole-body QP's gains, weights, solver
@@ -44,14 +45,18 @@ from typing import Any, ClassVar, Literal
 
 import jax.numpy as jnp
 
+from .baselines.constrained_mpc import ConstrainedMPCConfig
 from .errors import ConfigError
 from .gait import WalkPlan
 from .problem import NOMINAL_WEIGHTS, WEIGHT_RULES, DMPCConfig, Weights, default_weights
 from .sim.settings import SimConfig
 from .wbc import WBCConfig
 
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc", "constrained_mpc")
 """Planner names accepted in ``run.planners``."""
+DEFAULT_PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+"""``run.planners`` by default: the DMPC and the paper's baselines (the constrained MPC,
+not in the paper's comparison, is one more rollout of the quickstart's minutes on a CPU)."""
 
 _DEFAULT_RESOURCE = "configs/default.toml"
 
@@ -226,7 +231,7 @@ class RunConfig:
     """
 
     plant: Literal["mjx", "reduced"] = "mjx"
-    planners: tuple[str, ...] = PLANNERS
+    planners: tuple[str, ...] = DEFAULT_PLANNERS
     seed: int = 0
 
     def __post_init__(self):
@@ -252,6 +257,7 @@ class Config:
     weights: WeightsConfig = dataclasses.field(default_factory=WeightsConfig)
     walk: WalkPlan = dataclasses.field(default_factory=WalkPlan)
     zmp_preview: ZMPPreviewConfig = dataclasses.field(default_factory=ZMPPreviewConfig)
+    constrained_mpc: ConstrainedMPCConfig = dataclasses.field(default_factory=ConstrainedMPCConfig)
     scenario: ScenarioConfig = dataclasses.field(default_factory=ScenarioConfig)
     sim: SimConfig = dataclasses.field(default_factory=SimConfig)
     wbc: WBCConfig = dataclasses.field(default_factory=WBCConfig)

@@ -177,3 +177,17 @@ def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
 def spd_solve(M: jnp.ndarray, b: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     """M^-1 b for SPD M, shape=(n, n), b shape=(n,) or (n, k)."""
     return jnp.dot(spd_inverse(M, jitter), b, precision="highest")
+
+
+def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:
+    """Inverse of a lower-triangular matrix with a nonzero diagonal, shape=(n, n), by forward
+    substitution in a ``lax.fori_loop`` of n row updates: plain XLA operations, so a ``vmap``
+    of it is no batched LAPACK call (the CPU deadlock of the module note). Row i of the
+    inverse is (e_i - sum_{j<i} L_ij B_j) / L_ii, rows at and below i still zero."""
+    n = L.shape[-1]
+    eye = jnp.eye(n, dtype=L.dtype)
+
+    def row(i, B):
+        return B.at[i].set((eye[i] - jnp.dot(L[i], B, precision="highest")) / L[i, i])
+
+    return jax.lax.fori_loop(0, n, row, jnp.zeros_like(L))

@@ -36,10 +36,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .gait import LEFT, RIGHT, ZMPReference
+from . import support
+from .gait import ZMPReference
+from .support import SOLE_HALF as SOLE_HALF
 
 CRITICAL_WINDOW = 0.6  # s after each push onset: the paper's critical intervals (~2.0 s, 3.0 s)
-SOLE_HALF = (0.08, 0.036)  # m, half-size of the iCub sole box (icub-models iCubGazeboV2_5)
 LOADED_FORCE = 1.0  # N: a sole carrying more normal force than this is loaded (in contact:
 # sim.measure's CONTACT_FORCE_MIN is this value; defined here, where no MuJoCo import is needed)
 # A sole whose friction use is at least this slides. Sliding contacts measure 1.0000 (a box on
@@ -61,33 +62,11 @@ def support_distance(ref: ZMPReference, k: np.ndarray, p: np.ndarray) -> np.ndar
     """Distance (T,), m, of the points p (T, 2) to the planned support at steps k; 0 inside.
 
     The support is the stance sole's rectangle (half-size ``SOLE_HALF`` around the foot of the
-    gait) and, in double support, the convex hull of both soles: for two rectangles of one
-    orientation, the segment from a to b between their centres swept by the rectangle, so the
-    distance is min over lam in [0, 1] of f(lam), the distance to the rectangle centred at
-    a + lam (b - a). f^2 is convex and piecewise quadratic in lam, its pieces bounded where
-    an axis of p - a - lam (b - a) crosses +-h; its minimum lies at 0, 1, one of those four
-    breaks or the vertex of the piece with both axes outside (four sign pairs), so f is
-    evaluated at those ten points, clipped to [0, 1], and the least taken: exact, no search.
-    The soles' bounding box, used before, counted points up to 55 mm outside the hull as
-    inside (its open corners at 3.32 s of the default walk).
+    gait) and, in double support, the convex hull of both soles, the distance in closed form
+    (:mod:`jaxdmpc.support`). The soles' bounding box, used before, counted points up to 55 mm
+    outside the hull as inside (its open corners at 3.32 s of the default walk).
     """
-    h = np.asarray(SOLE_HALF)
-    phase = ref.phase[k]
-    a = np.where((phase == RIGHT)[:, None], ref.right[k], ref.left[k])
-    d = np.where((phase == LEFT)[:, None], ref.left[k], ref.right[k]) - a  # 0 in single support
-    c = np.asarray(p, float) - a
-    with np.errstate(divide="ignore", invalid="ignore"):
-        breaks = [(c[:, i] - s * h[i]) / d[:, i] for i in range(2) for s in (1.0, -1.0)]
-        dd = np.sum(d * d, axis=-1)
-        vertices = [
-            np.sum(d * (c - np.array([sx, sy]) * h), axis=-1) / dd
-            for sx in (1.0, -1.0)
-            for sy in (1.0, -1.0)
-        ]
-    lam = np.stack([np.zeros(len(c)), np.ones(len(c)), *breaks, *vertices], axis=-1)
-    lam = np.clip(np.nan_to_num(lam, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)  # (T, 10)
-    q = np.abs(c[:, None, :] - lam[..., None] * d[:, None, :]) - h
-    return np.min(np.linalg.norm(np.maximum(q, 0.0), axis=-1), axis=-1)
+    return support.distance(ref, k, p)
 
 
 def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: float) -> dict:

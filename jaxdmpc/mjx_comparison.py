@@ -80,7 +80,7 @@ def rollout_fn(cfg: Config, robot, planner: str, keep_log=False, keep_frames=Fal
         return cl.rollout(
             planner, robot, cfg.sim, cfg.wbc, cfg.dmpc, weights, schedule,
             cfg.scenario.com_height, zmp_gains=gains, lmpc_r=lmpc_r, keep_log=keep_log,
-            keep_frames=keep_frames, progress=progress,
+            keep_frames=keep_frames, progress=progress, cmpc=cfg.constrained_mpc,
         )  # fmt: skip
 
     return jax.jit(go)

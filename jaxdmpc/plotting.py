@@ -14,6 +14,7 @@ STYLE = {
     "dmpc": ("tab:blue", "DMPC"),
     "zmp_preview": ("black", "ZMP Preview Control"),
     "linear_mpc": ("tab:green", "linear MPC (Wieber 2006)"),
+    "constrained_mpc": ("tab:purple", "constrained linear MPC (Wieber 2006)"),
 }
 
 

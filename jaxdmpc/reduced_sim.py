@@ -20,6 +20,9 @@ planner asks of the contact when its own model is exact. Planners (Fig. 7):
 * ``zmp_preview``: Kajita's preview control on (c); height held by a stiff jerk PD on z;
   torso not controlled (a stays upright).
 * ``linear_mpc``: Wieber's unconstrained linear MPC on (c); height and torso as above.
+* ``constrained_mpc``: Wieber's linear MPC with the ZMP constrained to the planned support
+  (:mod:`jaxdmpc.baselines.constrained_mpc`), warm-started from the shifted previous ADMM
+  state; height and torso as above.
 * ``dmpc``: the DMPC of :mod:`jaxdmpc.dual_decomposition`, warm-started from the shifted
   previous solution, gives (u, v, w).
 
@@ -36,7 +39,7 @@ import numpy as np
 
 from . import dual_decomposition as dd
 from . import fused
-from .baselines import linear_mpc, zmp_preview
+from .baselines import constrained_mpc, linear_mpc, zmp_preview
 from .config import PLANNERS
 from .gait import preview_window
 from .linalg import true_float32
@@ -125,6 +128,8 @@ def rollout(
     zmp_gains: zmp_preview.ZMPPreviewGains | None = None,
     lmpc_r: float = 1e-6,
     keep_log: bool = False,
+    support: tuple[jnp.ndarray, jnp.ndarray] | None = None,
+    cmpc: constrained_mpc.ConstrainedMPCConfig | None = None,
 ) -> StepRecord:
     """Closed-loop rollout of one planner on the reduced model.
 
@@ -138,6 +143,9 @@ def rollout(
       zmp_gains: preview-control gains (``planner="zmp_preview"``), designed at cfg.dt.
       lmpc_r: jerk weight of the linear MPC relative to the ZMP error.
       keep_log: also return the DMPC IterationLog of every step.
+      support: ``(a, d)``, shape=(T + N, 2) each, the planned support at each sample
+        (:func:`jaxdmpc.support.segments`, padded like ``zmp_ref``; ``constrained_mpc``).
+      cmpc: the constrained MPC's settings (static; ``constrained_mpc``).
     """
     dt, N = cfg.dt, cfg.n_preview
     dtype = zmp_ref.dtype
@@ -158,6 +166,11 @@ def rollout(
         ctrl0 = zmp_preview.init(plant0.c, zmp_gains, win)
     elif planner == "linear_mpc":
         ctrl0 = jnp.zeros((), dtype)
+    elif planner == "constrained_mpc":
+        if support is None or cmpc is None:
+            raise ValueError("planner 'constrained_mpc' needs support and cmpc")
+        op = constrained_mpc.operator(dt, N, z_ref, w.gravity, cmpc, dtype)
+        ctrl0 = constrained_mpc.cold_start(N, dtype)
     else:
         raise ValueError(f"planner = {planner!r} is invalid: one of {PLANNERS}")
 
@@ -184,6 +197,16 @@ def rollout(
             ctrl, u, _ = zmp_preview.step(zmp_gains, ctrl._replace(x=c_m), win)
             v = height_pd(z_m, z_ref, dt)
             wj = jnp.zeros((2,), dtype)
+        elif planner == "constrained_mpc":
+            seg_a = preview_window(support[0], k, N)
+            seg_d = preview_window(support[1], k, N)
+            warm = constrained_mpc.shift(ctrl, 1)
+            sol = constrained_mpc.solve(cmpc, op, c_m, ref, seg_a, seg_d, warm)
+            u, ctrl = sol.U[0], sol.state
+            iters = jnp.int32(cmpc.iterations)
+            flags = constrained_mpc.flags(sol)
+            v = height_pd(z_m, z_ref, dt)
+            wj = jnp.zeros((2,), dtype)
         else:
             u = linear_mpc.solve(dt, c_m, ref, z_ref, lmpc_r, w.gravity).U[0]
             v = height_pd(z_m, z_ref, dt)
@@ -196,6 +219,8 @@ def rollout(
             u, v = jnp.where(ok, u, 0.0), jnp.where(ok, v, 0.0)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, ctrl_prev)
             flags = flags.at[2].set(~ok)
+            if planner == "constrained_mpc":
+                flags = flags.at[0].set(flags[0] & ok)
         cop, nu = contact(c_m, z_m, plant.a, f, w)
         fm = f / w.mass
         new = PlantState(

@@ -77,7 +77,7 @@ ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time")
 HORIZON_AXES = ("n_b", "n_s", "n_t")  # the DMPC's; the baselines do not read them
 STATIC_AXES = ("planner", *HORIZON_AXES)
 AXES = STATIC_AXES + ARRAY_AXES
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc", "constrained_mpc")
 NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")  # sweep.name
 # m: a sole sliding farther than this while loaded with its friction saturated is a slip
 # (metrics.closed_loop_metrics' foot_slip_*; the default walk unpushed, DMPC, after the 0.1 s
@@ -599,6 +599,7 @@ def _make_group_fn(cfg: Config, planner: str, robot, devices):
             mjx_model=m,
             zmp_gains=gains,
             lmpc_r=lmpc_r,
+            cmpc=cfg.constrained_mpc,
         )
         s, p = r.steps, r.plans
         return {

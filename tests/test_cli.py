@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-from jaxdmpc.cli import main
+from jaxdmpc import config
+from jaxdmpc.cli import PLANNERS, main
 
 
 def test_run_mjx_writes_summary_report_and_figures(tmp_path, capsys):
@@ -51,10 +52,12 @@ def test_run_reduced_writes_summary_report_and_figures(tmp_path):
         "walk.n_steps=2",
         "--set",
         "scenario.pushes=[{t=1.2, duration=0.1, force=[0.0, 60.0, 0.0]}]",
+        "--set",
+        f"run.planners={json.dumps(list(PLANNERS))}",
     ]
     assert main([*args, "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert set(s["metrics"]) == {"dmpc", "zmp_preview", "linear_mpc"}
+    assert set(s["metrics"]) == set(PLANNERS) == set(config.PLANNERS)
     for m in s["metrics"].values():
         assert m["finite"] and m["cop_rms"] > 0 and m["nu_max"] > 0
     # the push is seen: against the same walk unpushed (a few seconds, the planners being

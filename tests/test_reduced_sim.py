@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from jaxdmpc import reduced_sim
-from jaxdmpc.baselines import zmp_preview
+from jaxdmpc.baselines import constrained_mpc, zmp_preview
 from jaxdmpc.problem import DMPCConfig, default_weights
 
 Z_C = 0.53  # m, the iCub's CoM height (configs/default.toml)
 T, BAD = 12, 5  # steps run; the step that first previews a NaN reference
 
 
-@pytest.mark.parametrize("planner", ["zmp_preview", "linear_mpc"])
+@pytest.mark.parametrize("planner", ["zmp_preview", "linear_mpc", "constrained_mpc"])
 def test_nonfinite_baseline_command_is_flagged_and_kept_out(planner):
     cfg = DMPCConfig()
     N = cfg.n_preview
@@ -25,10 +25,15 @@ def test_nonfinite_baseline_command_is_flagged_and_kept_out(planner):
     bad[P + BAD] = np.nan  # first previewed at step BAD (give or take the current sample)
     gains = zmp_preview.design(cfg.dt, Z_C, P, 1.0, 1e-6) if planner == "zmp_preview" else None
 
+    # double support, feet 0.136 m apart (constrained_mpc)
+    seg = (jnp.tile(jnp.asarray([[0.0, 0.068]]), (T + N + 1, 1)),
+           jnp.tile(jnp.asarray([[0.0, -0.136]]), (T + N + 1, 1)))  # fmt: skip
+
     def go(ref):
         rec = reduced_sim.rollout(
             planner, cfg, default_weights(jnp.float32), jnp.asarray(ref),
             jnp.zeros((T, 3), jnp.float32), jnp.zeros((3, 2), jnp.float32), Z_C, gains,
+            support=seg, cmpc=constrained_mpc.ConstrainedMPCConfig(),
         )  # fmt: skip
         return jax.tree.map(np.asarray, rec)
 

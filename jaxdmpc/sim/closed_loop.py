@@ -34,6 +34,10 @@ j\tau^3/6`:
   for ``zmp_preview``. The paper's baseline, "an unconstrained implementation of the ZMP
   Preview Control as described in [2]", reads as either of the two (its reference list is
   not in our copy): the reports set the DMPC against both (``comparison.paper_claims``).
+* ``constrained_mpc``: Wieber's linear MPC with the previewed ZMP constrained to the planned
+  support (:mod:`jaxdmpc.baselines.constrained_mpc`), from the measured state like
+  ``linear_mpc``, its ADMM state carried from one planner call to the next (unshifted: the
+  planner period is shorter than the preview step); height and torso as for ``zmp_preview``.
 
 Not modelled in the whole-body QP: the joint ranges (MuJoCo enforces them as constraint
 forces the QP does not see; at the standing pose the nearest are 0.175 rad away, shoulder
@@ -71,16 +75,16 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from .. import batching, fused, gait, wbc
+from .. import batching, fused, gait, support, wbc
 from .. import dual_decomposition as dd
-from ..baselines import linear_mpc, zmp_preview
+from ..baselines import constrained_mpc, linear_mpc, zmp_preview
 from ..errors import ConfigError
 from ..linalg import true_float32
 from ..problem import DMPCConfig, PreviewProblem, Weights
 from . import icub, measure
 from .settings import SimConfig
 
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")  # = jaxdmpc.config.PLANNERS
+PLANNERS = ("dmpc", "zmp_preview", "linear_mpc", "constrained_mpc")  # = config.PLANNERS
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -175,7 +179,9 @@ class Schedule(NamedTuple):
     stance: (T, 2) bool planned stance (left, right); swing: (T, 2, 3, 3) sole-centre
     (pos, vel, acc); zmp: (T, 2) ZMP reference; push: (T, 3) waist force, N;
     preview: (J, N, 2) ZMP reference on the DMPC's preview grid after each planner instant;
-    zmp_planner: (J + N_L + 1, 2) the reference at the planner period (ZMP preview control).
+    zmp_planner: (J + N_L + 1, 2) the reference at the planner period (ZMP preview control);
+    support_a, support_d: (J, N, 2) the planned support on the preview grid
+    (:func:`jaxdmpc.support.segments`; the constrained MPC).
     """
 
     stance: jnp.ndarray
@@ -184,6 +190,8 @@ class Schedule(NamedTuple):
     push: jnp.ndarray
     preview: jnp.ndarray
     zmp_planner: jnp.ndarray
+    support_a: jnp.ndarray
+    support_d: jnp.ndarray
 
 
 def push_profile(t: np.ndarray, pushes, amplitude: float) -> np.ndarray:
@@ -229,7 +237,9 @@ def make_schedule(
     swing = np.stack([pos, vel, acc], axis=2)[:T]  # (T, 2, 3, 3)
     tp = np.arange(J) * sim.planner_period
     grid = tp[:, None] + dmpc.dt * np.arange(1, dmpc.n_preview + 1)[None]
-    preview = gait.sample(plan, grid.reshape(-1)).zmp.reshape(J, dmpc.n_preview, 2)
+    on_grid = gait.sample(plan, grid.reshape(-1))
+    preview = on_grid.zmp.reshape(J, dmpc.n_preview, 2)
+    seg_a, seg_d = (x.reshape(J, dmpc.n_preview, 2) for x in support.segments(on_grid))
     tz = np.arange(J + zmp_preview_steps + 1) * sim.planner_period
     zmp_planner = gait.sample(plan, tz).zmp
     f = jnp.float32
@@ -240,6 +250,8 @@ def make_schedule(
         push=jnp.asarray(push_profile(t[:T], pushes, push_amplitude), f),
         preview=jnp.asarray(preview, f),
         zmp_planner=jnp.asarray(zmp_planner, f),
+        support_a=jnp.asarray(seg_a, f),
+        support_d=jnp.asarray(seg_d, f),
     )
 
 
@@ -367,6 +379,7 @@ def rollout(
     keep_log: bool = False,
     keep_frames: bool = False,
     progress=None,
+    cmpc: constrained_mpc.ConstrainedMPCConfig | None = None,
 ) -> Rollout:
     """One closed-loop rollout (pure JAX; jit it, vmap it over ``schedule``, ``weights`` and
     ``mjx_model`` fields such as ``geom_friction``).
@@ -385,20 +398,23 @@ def rollout(
       keep_frames: keep qpos at every planner instant (for rendering).
       progress: a host function called with the planner-period index every 25 periods
         (``jax.debug.callback``), e.g. to advance a progress bar.
+      cmpc: the constrained MPC's settings (static; default
+        :class:`~jaxdmpc.baselines.constrained_mpc.ConstrainedMPCConfig()`).
     """
     if planner not in PLANNERS:
         raise ConfigError("planner", planner, f"one of {PLANNERS}")
     if planner == "zmp_preview" and zmp_gains is None:
         raise ConfigError("zmp_gains", None, "preview gains for planner 'zmp_preview'")
+    cmpc = constrained_mpc.ConstrainedMPCConfig() if cmpc is None else cmpc
     return _with_rank_promotion(_rollout)(
         planner, robot, sim, wbc_cfg, dmpc_cfg, weights, schedule, z_ref, mjx_model,
-        zmp_gains, lmpc_r, keep_log, keep_frames, progress,
+        zmp_gains, lmpc_r, keep_log, keep_frames, progress, cmpc,
     )  # fmt: skip
 
 
 def _rollout(
     planner, robot, sim, wbc_cfg, dmpc_cfg, weights, schedule, z_ref, mjx_model, zmp_gains,
-    lmpc_r, keep_log, keep_frames, progress,
+    lmpc_r, keep_log, keep_frames, progress, cmpc,
 ):  # fmt: skip
     m = robot.mjx_model if mjx_model is None else mjx_model
     idx = robot.idx
@@ -446,6 +462,9 @@ def _rollout(
         # The measured position and velocity, at zero acceleration: the initial forward runs
         # without torques, and its CoM acceleration (0.8 m/s^2 forward) is a collapsing robot's.
         ctrl0 = zmp_preview.init(meas0.com[:, :2].at[2].set(0.0), zmp_gains, win0)
+    elif planner == "constrained_mpc":
+        op = constrained_mpc.operator(dmpc_cfg.dt, N, z_ref, weights.gravity, cmpc, f32)
+        ctrl0 = constrained_mpc.cold_start(N, f32)
     else:
         ctrl0 = jnp.zeros((), f32)
 
@@ -478,14 +497,24 @@ def _rollout(
             ok = dd._finite(nxt)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
         else:
-            u = linear_mpc.solve(
-                dmpc_cfg.dt, c, schedule.preview[k], z_ref, lmpc_r, weights.gravity
-            ).U[0]
+            if planner == "constrained_mpc":
+                sol = constrained_mpc.solve(
+                    cmpc, op, c, schedule.preview[k], schedule.support_a[k],
+                    schedule.support_d[k], ctrl,
+                )  # fmt: skip
+                u = sol.U[0]
+                iters, flags = jnp.int32(cmpc.iterations), constrained_mpc.flags(sol)
+                ok = dd._finite((u, sol.state))
+                ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), sol.state, ctrl)
+            else:
+                u = linear_mpc.solve(
+                    dmpc_cfg.dt, c, schedule.preview[k], z_ref, lmpc_r, weights.gravity
+                ).U[0]
+                ok = dd._finite(u)
             zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
             seg = _Segment(
                 c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
             )
-            ok = dd._finite(u)
         # At rest at the current position: a segment with the running plan's velocity or
         # acceleration would carry them on for as long as the planner fails (the reference,
         # and the robot after it, would run away).

@@ -80,8 +80,12 @@ class ConstrainedMPCConfig:
         linear MPC's r (``zmp_preview.r / zmp_preview.q_e``), so that the two plan alike
         wherever no constraint binds.
       margin: m, the support shrunk by this on every side (>= 0, below the sole's half-width).
-      iterations: ADMM iterations per control step (1-10000).
-      rho: ADMM penalty, in the units of q (> 0).
+      iterations: ADMM iterations per control step (1-10000). At the defaults 40 cold
+        iterations reach the float64 optimum's first jerk to 1.6e-6 (relative) in float32;
+        the trajectory-free scheme (q = 0) converges far slower (rho 0.03-0.1 and 300 or
+        more: 1e-2 at 320), its dual spread over six decades
+        (``experiments/constrained_mpc_convergence.py``, BENCHMARKS.md).
+      rho: ADMM penalty, in the units of q (> 0); 1-3 best for q = 1 (the same table).
       relaxation: ADMM over-relaxation alpha, in (0, 2).
       penalty: kappa, the exact penalty on the distance to the support, in the units of q
         times m (> 0): the constraints hold exactly while the multipliers' norms stay below

@@ -9,7 +9,9 @@ the largest relative error of the first jerk over the states and the largest dis
 the plan's ZMP outside the support. Both the constrained ZMP tracking (q = 1, the default)
 and the trajectory-free scheme (q = 0).
 
-    python experiments/constrained_mpc_convergence.py [--out experiments/results/constrained_mpc_convergence.json]
+    python experiments/constrained_mpc_convergence.py [--out FILE]
+
+(default FILE: experiments/results/constrained_mpc_convergence.json)
 """
 
 from __future__ import annotations

@@ -52,9 +52,10 @@ def _cmd_run(args) -> int:
     cfg = load_config(args.config, args.overrides)
     summary = comparison.run(cfg, args.out, progress=not args.no_progress)
     print(f"wrote {os.path.join(args.out, 'report.md')} and summary.json")
+    width = max(12, *map(len, summary["metrics"]))
     for planner, m in summary["metrics"].items():
         print(
-            f"  {planner:12s} CoP RMS {_mm(m['cop_rms'])} mm  critical "
+            f"  {planner:{width}s} CoP RMS {_mm(m['cop_rms'])} mm  critical "
             f"{_mm(m['cop_rms_critical'])} mm  max nu {m['nu_max']:.3f}  "
             f"CoM height range {1000 * m['com_height_range']:.1f} mm" + _alarms(m)
         )

@@ -1,8 +1,10 @@
 """How many ADMM iterations the constrained linear MPC needs, and at which rho.
 
-States: the default walk at five samples (double support, both single supports, the
-transitions), each with a CoM velocity that makes the unconstrained linear MPC's preview
-leave the shrunk support. Reference: the float64 solve after 3000 iterations (the tests check
+States: the default walk at six samples: the initial double support (feet side by side),
+left, right, left and right stance, and a double support with the feet one step apart; all
+but the last with a CoM velocity that makes the unconstrained linear MPC's preview leave the
+shrunk support (by 30-121 mm; the last, k = 150, stays inside: no constraint binds).
+Reference: the float64 solve after 3000 iterations (the tests check
 it against scipy's SLSQP on the half-plane QP, to 1e-5 m of ZMP). For each rho and iteration
 count, float32 and cold (no warm start: the closed loops warm-start from the previous plan),
 the largest relative error of the first jerk over the states and the largest distance of
@@ -30,8 +32,8 @@ from jaxdmpc import gait, support
 from jaxdmpc.baselines import constrained_mpc as cm
 
 DT, N, Z_C, G = 0.025, 40, 0.53, 9.81
-STATES = [(60, (0.0, 0.0)), (80, (0.0, 0.35)), (100, (0.3, -0.2)), (126, (0.2, 0.3)),
-          (150, (0.1, 0.1))]  # fmt: skip
+STATES = [(20, (0.0, 0.5)), (60, (0.0, 0.0)), (80, (0.0, 0.35)), (100, (0.3, -0.2)),
+          (126, (0.2, 0.3)), (150, (0.1, 0.1))]  # fmt: skip
 ITERS = (10, 20, 40, 80, 160, 320)
 
 

@@ -66,7 +66,9 @@ class StepRecord(NamedTuple):
     c: (T, 3, 2) measured CoM state; z: (T, 3); a: (T, 3, 2); cop: (T, 2); zmp_ref: (T, 2);
     nu: (T,) required friction; force: (T, 3) push; iterations: (T,) DMPC iterations (0 for
     the baselines); flags: (T, 5) DMPC flags (converged, measured_outside_cone, nonfinite,
-    line_search_failed, outside_cone); log: DMPC IterationLog per step (T, max_iter) or None.
+    line_search_failed, outside_cone; for ``constrained_mpc`` column 4 is "plan outside the
+    support", :func:`jaxdmpc.baselines.constrained_mpc.flags`); log: DMPC IterationLog per
+    step (T, max_iter) or None.
     """
 
     c: jnp.ndarray
@@ -216,6 +218,8 @@ def rollout(
             # DMPC's is (flags[2], "nonfinite") and replaced by zero jerks, its controller
             # state kept: it must not enter the plant for the rest of the run.
             ok = dd._finite(u, v)
+            if planner == "constrained_mpc":  # as in the MJX loop: the carried state too
+                ok = ok & dd._finite(ctrl)
             u, v = jnp.where(ok, u, 0.0), jnp.where(ok, v, 0.0)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, ctrl_prev)
             flags = flags.at[2].set(~ok)

@@ -16,7 +16,8 @@ a + lam d is f^2(lam) = sum_i (|c_i - lam d_i| - h_i)_+^2: convex and piecewise 
 in lam, its pieces bounded where an axis of c - lam d crosses +-h_i. Its minimum over [0, 1]
 is at 0, 1, one of those four breaks, or the vertex of the piece with both axes outside (four
 sign pairs): f is evaluated at these ten points, clipped to [0, 1], and the least taken. The
-closest point is then a + lam d + clip(c - lam d, -h, h). Exact, no search, and written for
+closest point is then a + lam d + clip(c - lam d, -h, h). Exact (in float32, two steps of
+coordinate descent after the pick settle near-ties, :func:`_lambda`), no search, and written for
 numpy and jax.numpy alike (``xp``): the metrics use it on the host, the constrained linear
 MPC (:mod:`jaxdmpc.baselines.constrained_mpc`) projects on it in its ADMM iterations.
 
@@ -36,7 +37,7 @@ def segments(ref: ZMPReference, k=None) -> tuple[np.ndarray, np.ndarray]:
     """(a, d) of the support at samples ``k`` (default all), shape=(len(k), 2) each, m: a the
     stance foot (the left one in double support), d the vector to the other foot in double
     support, 0 in single support."""
-    k = np.arange(len(ref.t)) if k is None else np.asarray(k)
+    k = np.arange(len(ref.t)) if k is None else np.atleast_1d(np.asarray(k))
     phase = ref.phase[k]
     a = np.where((phase == RIGHT)[:, None], ref.right[k], ref.left[k])
     d = np.where((phase == LEFT)[:, None], ref.left[k], ref.right[k]) - a
@@ -66,7 +67,16 @@ def _lambda(c, d, h, xp):
     q = xp.abs(c[..., None, :] - lam[..., None] * d[..., None, :]) - h.reshape(lead + (1, 2))
     dist2 = xp.sum(xp.maximum(q, 0.0) ** 2, axis=-1)
     best = xp.argmin(dist2, axis=-1)
-    return xp.take_along_axis(lam, best[..., None], axis=-1)[..., 0]
+    lam = xp.take_along_axis(lam, best[..., None], axis=-1)[..., 0]
+    # Two steps of exact coordinate descent (the box offset e, then lam given e): in float32
+    # the argmin can pick a near-tie whose lam is off by sqrt(eps) times the distance
+    # (measured: 7.7e-5 m at 0.38 m, d along one axis, the feet side by side); after them
+    # 8.8e-8. In float64 they change nothing the tests can see (1e-16).
+    hb = h.reshape(lead + (2,))
+    for _ in range(2):
+        e = xp.clip(c - lam[..., None] * d, -hb, hb)
+        lam = xp.clip(xp.where(dd > 0, xp.sum(d * (c - e), axis=-1) / dd_safe, 0.0), 0.0, 1.0)
+    return lam
 
 
 def closest_point(p, a, d, half=SOLE_HALF, xp=np):

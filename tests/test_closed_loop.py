@@ -27,7 +27,7 @@ from jaxdmpc.sim import measure
 
 DURATION = 2.4  # s, every scenario below (one compile per planner)
 Z_C = 0.53
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
+PLANNERS = cl.PLANNERS  # dmpc, zmp_preview, linear_mpc, constrained_mpc
 # Jacobians in float32 MJX against MuJoCo C in float64: entries are O(1) m/rad, float32
 # accumulates ~1e-6 relative over the 33 bodies; 1e-4 leaves a margin.
 JAC_TOL = 1e-4
@@ -474,6 +474,21 @@ def test_a_failing_planner_holds_the_robot_at_rest(robot):
     drift = np.abs(com[-1] - com[k]).max()
     print(f"CoM drift after the planner failed: {1e3 * drift:.1f} mm")
     assert drift < 0.02
+
+
+def test_constrained_mpc_recovers_from_a_non_finite_preview_window(robot):
+    """A NaN preview at planner periods 40-49 only: exactly those calls fail (and are not
+    converged), the ADMM state carried past them is the last finite one, so every call after
+    converges again, and the robot stands."""
+    sch = _schedule(robot, STAND)
+    preview = np.asarray(sch.preview).copy()
+    preview[40:50] = np.nan
+    roll, m = _run(robot, "constrained_mpc", sch._replace(preview=jnp.asarray(preview)))
+    failed = np.asarray(roll.plans.failed)
+    np.testing.assert_array_equal(np.flatnonzero(failed), np.arange(40, 50))
+    conv = np.asarray(roll.plans.flags)[:, 0]
+    assert conv[:40].all() and conv[50:].all() and not conv[40:50].any()
+    assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
 
 
 def test_qp_matches_quadprog_on_rollout_states(robot, zmp_walk):

@@ -22,9 +22,11 @@ from jaxdmpc.problem import DMPCConfig, default_weights
 DT, N, Z_C, G = 0.025, 40, 0.53, 9.81
 PLAN = gait.WalkPlan()
 REF = gait.zmp_reference(PLAN, DT, PLAN.duration + N * DT)
-# (sample k, CoM velocity) of states around every phase, each pushed so that the unconstrained
-# linear MPC's preview leaves the shrunk support (by 32-121 mm, asserted below)
-STATES = [(60, (0.0, 0.0)), (80, (0.0, 0.35)), (100, (0.3, -0.2)), (126, (0.2, 0.3))]
+# (sample k, CoM velocity): the initial double support (feet side by side), left, right and
+# left stance, a double support with the feet a step apart, each pushed so that the
+# unconstrained linear MPC's preview leaves the shrunk support (by 30-121 mm, asserted below)
+STATES = [(20, (0.0, 0.5)), (60, (0.0, 0.0)), (80, (0.0, 0.35)), (100, (0.3, -0.2)),
+          (126, (0.2, 0.3))]  # fmt: skip
 HARD = cm.ConstrainedMPCConfig(iterations=3000)  # far past convergence: the float64 optimum
 
 
@@ -81,17 +83,17 @@ def optima():
 def test_admm_reaches_the_slsqp_optimum_of_the_half_plane_qp(optima, k, vel):
     """float64 (x64 on: the reference's precision), 3000 iterations: the ADMM's fixed point is
     the QP's optimum. Measured: ZMP within 9e-7 m, first jerk within 1.2e-5 m/s^3 of
-    |U_0| >= 6.9 (SLSQP stops at ftol 1e-16 on a cost of condition 1e6)."""
+    |U_0| >= 6.9 (SLSQP stops at ftol 1e-16)."""
     U_ref, Z_ref = optima[k]
     with jax.enable_x64(True):
         sol = run(HARD, k, vel, jnp.float64)
     np.testing.assert_allclose(np.asarray(sol.zmp), Z_ref, atol=1e-5)
     np.testing.assert_allclose(np.asarray(sol.U[0]), U_ref[0], rtol=1e-4, atol=1e-3)
     assert float(sol.violation) < 1e-9
-    # the constraints bind: the unconstrained plan leaves the shrunk support by 32-121 mm
+    # the constraints bind: the unconstrained plan leaves the shrunk support by 30-121 mm
     c0, zr, a, d = instance(k, vel)
     free = np.asarray(linear_mpc.solve(DT, jnp.asarray(c0), jnp.asarray(zr), Z_C, 1e-6).zmp)
-    assert support.closest_point(free, a, d, HARD.half)[1].max() > 0.03
+    assert support.closest_point(free, a, d, HARD.half)[1].max() > 0.025
 
 
 @pytest.mark.parametrize("k, vel", STATES)
@@ -111,11 +113,11 @@ def test_default_settings_in_float32_are_at_the_optimum(optima, k, vel):
 def test_where_no_constraint_binds_it_is_the_unconstrained_linear_mpc():
     """Standing in double support at the ZMP reference: the linear MPC's preview stays inside
     the shrunk support, and the constrained MPC plans the same jerks (float32: 1e-3 of the
-    largest, the two solves' different roundings of a condition-1e6 system)."""
+    largest, the two solves' different roundings)."""
     c0, zr, a, d = instance(10, (0.0, 0.0))
     free = linear_mpc.solve(DT, jnp.asarray(c0, jnp.float32), jnp.asarray(zr, jnp.float32),
                             Z_C, 1e-6)  # fmt: skip
-    assert support.closest_point(np.asarray(free.zmp, float), a, d, HARD.half)[1].max() == 0
+    assert support.closest_point(np.asarray(free.zmp, float), a, d, HARD.half)[1].max() < 1e-12
     sol = run(cm.ConstrainedMPCConfig(), 10, (0.0, 0.0))
     scale = np.abs(np.asarray(free.U)).max()
     np.testing.assert_allclose(np.asarray(sol.U), np.asarray(free.U), atol=1e-3 * scale)
@@ -169,11 +171,14 @@ def test_vmap_is_the_loop_of_single_solves():
 
 
 def test_closest_point_in_jax_is_numpys_and_the_projection():
-    """The jnp closest point equals numpy's (float32 rounding), lies in the set, and no point
-    of the set (sampled densely) is nearer."""
+    """The jnp closest point equals numpy's (float32 rounding: 1e-6 m; before the
+    coordinate-descent steps a near-tie in float32 put it 7.7e-5 m off with d along one axis),
+    lies in the set, and no point of the set (sampled densely) is nearer."""
     rng = np.random.default_rng(0)
     a = rng.uniform(-0.1, 0.1, (64, 2))
     d = np.where(rng.uniform(size=(64, 1)) < 0.5, 0.0, rng.uniform(-0.15, 0.15, (64, 2)))
+    d[8:24, 0] = 0.0  # the feet side by side (d along y), and one behind the other
+    d[24:40:2, 1] = 0.0
     p = a + rng.uniform(-0.3, 0.3, (64, 2))
     q_np, dist_np = support.closest_point(p, a, d)
     q_j, dist_j = support.closest_point(*(jnp.asarray(x, jnp.float32) for x in (p, a, d)),
@@ -184,7 +189,7 @@ def test_closest_point_in_jax_is_numpys_and_the_projection():
     h = np.asarray(support.SOLE_HALF)
     lam = np.linspace(0, 1, 41)[:, None, None]
     e = np.stack(np.meshgrid(np.linspace(-1, 1, 41), np.linspace(-1, 1, 41)), -1).reshape(-1, 2)
-    for i in range(8):
+    for i in range(0, 40, 3):
         pts = (a[i] + lam * d[i] + e[None] * h).reshape(-1, 2)
         assert np.linalg.norm(pts - p[i], axis=-1).min() >= dist_np[i] - 1e-12
 
@@ -208,20 +213,35 @@ def test_bad_settings_and_shapes_name_the_field():
 
 
 def test_reduced_model_walk_keeps_the_plan_in_the_support():
-    """The default pushed walk on the reduced model: every solve converged and feasible, and
-    where the linear MPC's preview leaves the support the constrained one's does not."""
+    """The default walk on the reduced model, its pushes at three times the default (120 N
+    for 0.1 s: at the default the linear MPC's plan stays inside the shrunk support and the
+    constraints never bind). Replanned from the states the linear MPC's own walk measured,
+    its preview leaves the support (measured 35 mm, at 2 steps); the constrained MPC's walk
+    has every solve converged and every plan inside (flag 4: within INFEASIBLE_TOL), and the
+    constraints changed the motion (the commanded accelerations differ)."""
     cfg = DMPCConfig()
     w = default_weights(jnp.float32)
     T = 200  # 5 s: both pushes of the default scenario (2.0 s, 3.0 s)
     t = np.arange(T) * DT
     pushes = config_from_dict({}).scenario.pushes
-    forces = jnp.asarray(reduced_sim.push_forces(t, pushes, 1.0), jnp.float32)
+    forces = jnp.asarray(reduced_sim.push_forces(t, pushes, 3.0), jnp.float32)
     seg = tuple(jnp.asarray(x, jnp.float32) for x in support.segments(REF))
     c0 = jnp.asarray(np.stack([REF.zmp[0], [0, 0], [0, 0]]), jnp.float32)
-    rec = jax.jit(lambda z: reduced_sim.rollout(
-        "constrained_mpc", cfg, w, z, forces, c0, Z_C, support=seg,
-        cmpc=cm.ConstrainedMPCConfig()))(jnp.asarray(REF.zmp, jnp.float32))  # fmt: skip
-    flags = np.asarray(rec.flags)
+    zr = jnp.asarray(REF.zmp, jnp.float32)
+
+    lin = jax.tree.map(np.asarray, jax.jit(lambda: reduced_sim.rollout(
+        "linear_mpc", cfg, w, zr, forces, c0, Z_C))())  # fmt: skip
+    con = jax.tree.map(np.asarray, jax.jit(lambda: reduced_sim.rollout(
+        "constrained_mpc", cfg, w, zr, forces, c0, Z_C, support=seg,
+        cmpc=cm.ConstrainedMPCConfig()))())  # fmt: skip
+    windows = np.arange(T)[:, None] + np.arange(1, N + 1)[None]  # rows k+1..k+N
+    plans = jax.vmap(lambda c, z: linear_mpc.solve(DT, c, z, Z_C, 1e-6).zmp)(
+        jnp.asarray(lin.c), jnp.asarray(REF.zmp[windows], jnp.float32)
+    )
+    a, d = support.segments(REF, windows.reshape(-1))
+    out = support.closest_point(np.asarray(plans, float).reshape(-1, 2), a, d, HARD.half)[1]
+    assert out.max() > 0.02
+    flags = con.flags
     assert flags[:, 0].all() and not flags[:, 2].any() and not flags[:, 4].any()
-    assert (np.asarray(rec.iterations) == 40).all()
-    assert np.isfinite(np.asarray(rec.cop)).all()
+    assert (con.iterations == 40).all() and np.isfinite(con.cop).all()
+    assert np.abs(con.c[:, 2] - lin.c[:, 2]).max() > 0.1  # m/s^2

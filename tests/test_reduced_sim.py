@@ -46,3 +46,31 @@ def test_nonfinite_baseline_command_is_flagged_and_kept_out(planner):
         assert np.isfinite(x).all()
     # until then, the run is the clean one
     np.testing.assert_array_equal(rec.c[: first + 1], clean.c[: first + 1])
+
+
+@pytest.mark.parametrize("planner", ["linear_mpc", "constrained_mpc"])
+def test_a_planner_recovers_once_the_nan_has_left_its_preview(planner):
+    """The NaN row of the test above, a run long enough for it to leave the preview window:
+    flagged while previewed, then clean again; the constrained MPC's ADMM state carried
+    through the NaN steps is the last finite one (a NaN there would never leave: measured by
+    removing the rollback, flags to the end of the run), so it converges again."""
+    cfg = DMPCConfig()
+    N = cfg.n_preview
+    T_long = BAD + N + 25
+    zmp_ref = np.zeros((T_long + N + 1, 2), np.float32)
+    zmp_ref[:, 1] = 0.02
+    zmp_ref[N + BAD] = np.nan
+    seg = (jnp.tile(jnp.asarray([[0.0, 0.068]]), (T_long + N + 1, 1)),
+           jnp.tile(jnp.asarray([[0.0, -0.136]]), (T_long + N + 1, 1)))  # fmt: skip
+    rec = jax.tree.map(np.asarray, reduced_sim.rollout(
+        planner, cfg, default_weights(jnp.float32), jnp.asarray(zmp_ref),
+        jnp.zeros((T_long, 3), jnp.float32), jnp.zeros((3, 2), jnp.float32), Z_C,
+        support=seg, cmpc=constrained_mpc.ConstrainedMPCConfig(),
+    ))  # fmt: skip
+    hit = np.flatnonzero(rec.flags[:, 2])
+    # previewed from step BAD (row N + BAD = k + N) until it is the first previewed row (k + 1)
+    np.testing.assert_array_equal(hit, np.arange(BAD, BAD + N))
+    assert np.isfinite(rec.c).all()
+    if planner == "constrained_mpc":
+        conv = rec.flags[:, 0]
+        assert conv[:BAD].all() and conv[BAD + N :].all() and not conv[BAD : BAD + N].any()

@@ -33,9 +33,10 @@ form:
     y \leftarrow y + \rho (\hat Z - z),
 
 and the jerks U = K^{-1} P^\top w of the last w. K depends on (dt, N, z_c, q, r, rho) only,
-so M is formed once (well conditioned, :func:`operator`) and an iteration is one N x N
-product and N projections: no factorisation per control step. The prox is the exact penalty
-kappa dist(Z_i, S_i) (move towards the projection by at most kappa / rho). Without jerk bounds
+so M is formed once (through B = P^-1, well conditioned: :func:`operator`) and an iteration
+is one N x N product and N projections: no factorisation per control step. The prox is the
+exact penalty kappa dist(Z_i, S_i) (move towards the projection by at most kappa / rho).
+Without jerk bounds
 the cart-table preview can always hold the ZMP in the support over the horizon (the CoM then
 diverges past it); the price is in the multipliers, about 0.9 per m/s of sideways CoM
 velocity in single support (measured: 0.7, 1.6 and 7.1 at 1, 2 and 8 m/s). While they stay
@@ -169,12 +170,12 @@ def operator(dt: float, n: int, z_c, g, cfg: ConstrainedMPCConfig, dtype=jnp.flo
     """:class:`Operator` for the preview (dt, n) at CoM height z_c (m) and gravity g (either
     may be traced: a sweep over the CoM height).
 
-    K = (q + rho) P^T P + r I has a condition number of about 1e6 at the defaults (P's
-    singular values span 6.6e-4 to 7.3e-2 at dt = 25 ms, N = 40), too many for float32. P is
-    lower triangular with the nonzero diagonal dt^3/6 - z_c dt / g, so with B = P^-1,
-    M = P K^-1 P^T = ((q + rho) I + r B^T B)^-1, of condition 2.1 at the defaults, and
-    G = K^-1 P^T = B M: in float32 both within 6e-7 (relative, max entry) of the float64
-    matrices, where K's route was 8e-5 off.
+    K = (q + rho) P^T P + r I has a condition number of 5.7e3 at the defaults (P's singular
+    values span 6.6e-4 to 7.3e-2 at dt = 25 ms, N = 40), and M formed through its float32
+    inverse is 8e-5 off (relative, max entry). P is lower triangular with the nonzero diagonal
+    dt^3/6 - z_c dt / g, so with B = P^-1, M = P K^-1 P^T = ((q + rho) I + r B^T B)^-1, of
+    condition 2.1 at the defaults, and G = K^-1 P^T = B M: in float32 both within 6e-7 of the
+    float64 matrices.
     """
     m = condensed_maps(float(dt), int(n))
     k = jnp.asarray(z_c, dtype) / jnp.asarray(g, dtype)
@@ -195,7 +196,10 @@ def cold_start(n: int, dtype=jnp.float32) -> State:
 
 def shift(state: State, steps: int) -> State:
     """The warm start one solve ``steps`` preview steps later: rows shifted up, the last
-    repeated (``steps = 0``: unchanged, for a planner period shorter than dt)."""
+    repeated (``steps = 0``: unchanged, for a planner period shorter than dt); 0 <= steps <= N."""
+    n = state.z.shape[0]
+    if not (isinstance(steps, int) and 0 <= steps <= n):
+        raise ConfigError("constrained_mpc.shift.steps", steps, f"an integer in [0, N = {n}]")
     if steps == 0:
         return state
 

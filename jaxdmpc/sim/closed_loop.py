@@ -282,7 +282,8 @@ class StepRecord(NamedTuple):
 
 class PlanRecord(NamedTuple):
     """Per planner period (leading axis J): iterations (J,) int; flags (J, 5) DMPC flags
-    (converged, measured_outside_cone, nonfinite, line_search_failed, outside_cone);
+    (converged, measured_outside_cone, nonfinite, line_search_failed, outside_cone; for
+    ``constrained_mpc`` column 4 is "plan outside the support");
     failed (J,) bool; log: the DMPC IterationLog (J, max_iter) or None; qpos (J, nq), qvel
     (J, nv): the state at each planner instant (``keep_frames``: rendering, QP checks) or
     None."""

@@ -69,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from .config import Config, dump_toml, load_config
+from .config import PLANNERS, Config, dump_toml, load_config
 from .errors import ConfigError, JaxdmpcError
 from .metrics import closed_loop_metrics
 
@@ -77,7 +77,6 @@ ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time")
 HORIZON_AXES = ("n_b", "n_s", "n_t")  # the DMPC's; the baselines do not read them
 STATIC_AXES = ("planner", *HORIZON_AXES)
 AXES = STATIC_AXES + ARRAY_AXES
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc", "constrained_mpc")
 NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")  # sweep.name
 # m: a sole sliding farther than this while loaded with its friction saturated is a slip
 # (metrics.closed_loop_metrics' foot_slip_*; the default walk unpushed, DMPC, after the 0.1 s

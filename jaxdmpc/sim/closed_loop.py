@@ -78,13 +78,12 @@ import numpy as np
 from .. import batching, fused, gait, support, wbc
 from .. import dual_decomposition as dd
 from ..baselines import constrained_mpc, linear_mpc, zmp_preview
+from ..config import PLANNERS
 from ..errors import ConfigError
 from ..linalg import true_float32
 from ..problem import DMPCConfig, PreviewProblem, Weights
 from . import icub, measure
 from .settings import SimConfig
-
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc", "constrained_mpc")  # = config.PLANNERS
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -40,13 +40,12 @@ import os
 import tomllib
 import typing
 from collections.abc import Mapping, Sequence
-from numbers import Real
 from typing import Any, ClassVar, Literal
 
 import jax.numpy as jnp
 
 from .baselines.constrained_mpc import ConstrainedMPCConfig
-from .errors import ConfigError
+from .errors import ConfigError, check_real, is_real
 from .gait import WalkPlan
 from .problem import NOMINAL_WEIGHTS, WEIGHT_RULES, DMPCConfig, Weights, default_weights
 from .sim.settings import SimConfig
@@ -62,19 +61,12 @@ _DEFAULT_RESOURCE = "configs/default.toml"
 
 
 def _real(field: str, value: Any, *, low: float | None = None, strict: bool = True) -> None:
-    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok and low is not None:
-        ok = value > low if strict else value >= low
-    if not ok:
-        bound = "" if low is None else f" {'>' if strict else '>='} {low}"
-        raise ConfigError(field, value, f"a finite real number{bound}")
+    check_real(field, value, low, low_open=strict)
 
 
 def _reals(field: str, value: Any, n: int, *, low: float, strict: bool) -> tuple[float, ...]:
     ok = isinstance(value, tuple | list) and len(value) == n
-    ok = ok and all(
-        isinstance(v, Real) and not isinstance(v, bool) and math.isfinite(v) for v in value
-    )
+    ok = ok and all(is_real(v) for v in value)
     ok = ok and all(v > low if strict else v >= low for v in value)
     if not ok:
         rel = ">" if strict else ">="
@@ -168,9 +160,7 @@ class Push:
         _real("push.duration", self.duration, low=0.0, strict=True)
         force = self.force
         ok = isinstance(force, tuple | list) and len(force) == 3
-        ok = ok and all(
-            isinstance(v, Real) and not isinstance(v, bool) and math.isfinite(v) for v in force
-        )
+        ok = ok and all(is_real(v) for v in force)
         if not ok:
             raise ConfigError("push.force", force, "an array of 3 finite forces (N)")
         object.__setattr__(self, "force", tuple(force))

@@ -47,14 +47,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from numbers import Integral, Real
+from numbers import Integral
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdmpc.errors import ConfigError
+from jaxdmpc.errors import ConfigError, check_real
 
 DOUBLE = 0
 """Support code: both feet on the ground (also 'no swing foot')."""
@@ -67,12 +67,7 @@ _EPS_T = 1e-9  # s; sampled times k*dt land within rounding of the segment bound
 
 
 def _real(field: str, value, *, low: float, strict: bool) -> None:
-    ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
-    if ok:
-        ok = value > low if strict else value >= low
-    if not ok:
-        rel = ">" if strict else ">="
-        raise ConfigError(field, value, f"a finite real number {rel} {low}")
+    check_real(field, value, low, low_open=strict)
 
 
 @dataclass(frozen=True)
@@ -99,13 +94,11 @@ class WalkPlan:
 
     def __post_init__(self):
         sl = self.step_length
-        if not (isinstance(sl, Real) and not isinstance(sl, bool) and math.isfinite(sl)):
-            raise ConfigError("walk.step_length", sl, "a finite real number (m)")
+        check_real("walk.step_length", sl, unit="(m)")
         _real("walk.step_width", self.step_width, low=0.0, strict=True)
         _real("walk.step_period", self.step_period, low=0.0, strict=True)
         r = self.double_support_ratio
-        if not (isinstance(r, Real) and not isinstance(r, bool) and 0.0 <= r < 1.0):
-            raise ConfigError("walk.double_support_ratio", r, "a real number in [0, 1)")
+        check_real("walk.double_support_ratio", r, 0.0, 1.0, low_open=False, what="a real number")
         n = self.n_steps
         if not (isinstance(n, Integral) and not isinstance(n, bool) and n >= 0):
             raise ConfigError("walk.n_steps", n, "an integer >= 0")
@@ -252,11 +245,11 @@ def zmp_reference(plan: WalkPlan, dt: float, duration: float | None = None) -> Z
     Returns:
       A :class:`ZMPReference` with ``T = floor(duration / dt) + 1`` samples.
     """
-    if not (isinstance(dt, Real) and math.isfinite(dt) and dt > 0):
-        raise ConfigError("gait.dt", dt, "a finite sampling period > 0 (s)")
+    check_real("gait.dt", dt, 0.0, what="a finite sampling period", unit="(s)")
     duration = plan.duration if duration is None else duration
-    if not (isinstance(duration, Real) and math.isfinite(duration) and duration >= 0):
-        raise ConfigError("gait.duration", duration, "a finite duration >= 0 (s) or None")
+    check_real(
+        "gait.duration", duration, 0.0, low_open=False, what="a finite duration", unit="(s) or None"
+    )
     n_samples = int(math.floor(duration / dt + _EPS_T)) + 1
     t = np.arange(n_samples, dtype=np.float64) * dt
     zmp, phase, left, right, swing, swing_phase, _ = _evaluate(plan, t)

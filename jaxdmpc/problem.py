@@ -16,14 +16,13 @@ Units: dt in s; mass in kg; inertia in kg m^2; gravity in m/s^2; mu dimensionles
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ConfigError, StateError
+from .errors import ConfigError, StateError, check_real
 
 Scheme = Literal["dual", "admm"]
 Preconditioner = Literal["gauss_newton", "none"]
@@ -137,7 +136,7 @@ class DMPCConfig:
     kernel: Literal["xla", "fused"] = "xla"
 
     def __post_init__(self):
-        _check(self.dt > 0 and math.isfinite(self.dt), "dmpc.dt", self.dt, "a finite period > 0 s")
+        check_real("dmpc.dt", self.dt, 0.0, what="a finite period", unit="s")
         for name, high in INT_BOUNDS.items():
             v = getattr(self, name)
             _check(
@@ -170,11 +169,12 @@ class DMPCConfig:
             "'dense' or 'cumsum'",
         )
         _check(
-            0 < self.admm_relaxation < 2,
-            "dmpc.admm_relaxation",
-            self.admm_relaxation,
-            "a factor in (0, 2)",
+            isinstance(self.admm_adaptive, bool),
+            "dmpc.admm_adaptive",
+            self.admm_adaptive,
+            "true or false",
         )
+        check_real("dmpc.admm_relaxation", self.admm_relaxation, 0.0, 2.0, what="a factor")
         _check(
             self.line_search in ("sequential", "parallel"),
             "dmpc.line_search",
@@ -193,22 +193,25 @@ class DMPCConfig:
                 got = getattr(self, name)
                 why = f"{value!r} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
                 _check(got == value, f"dmpc.{name}", got, why)
-        _check(0 < self.ls_beta < 1, "dmpc.ls_beta", self.ls_beta, "a factor in (0, 1)")
-        _check(0 < self.ls_sigma < 0.5, "dmpc.ls_sigma", self.ls_sigma, "a constant in (0, 0.5)")
+        check_real("dmpc.ls_beta", self.ls_beta, 0.0, 1.0, what="a factor")
+        check_real("dmpc.ls_sigma", self.ls_sigma, 0.0, 0.5, what="a constant")
         for name in ("tol_consensus", "tol_stationarity"):
-            v = getattr(self, name)
-            _check(v > 0 and math.isfinite(v), f"dmpc.{name}", v, "a finite tolerance > 0")
-        _check(
-            self.dual_step > 0 and math.isfinite(self.dual_step),
+            check_real(f"dmpc.{name}", getattr(self, name), 0.0, what="a finite tolerance")
+        check_real(
             "dmpc.dual_step",
             self.dual_step,
-            "a finite factor > 0 (the dual ascent (14c), (14d))",
+            0.0,
+            what="a finite factor",
+            unit="(the dual ascent (14c), (14d))",
         )
-        _check(
-            0 <= self.accel_margin < GRAVITY,
+        check_real(
             "dmpc.accel_margin",
             self.accel_margin,
-            f"a margin in [0, {GRAVITY}) m/s^2",
+            0.0,
+            GRAVITY,
+            low_open=False,
+            what="a margin",
+            unit="m/s^2",
         )
 
     @property
@@ -219,7 +222,9 @@ class DMPCConfig:
     @classmethod
     def from_seconds(cls, dt: float, t_b: float, t_s: float, t_t: float, **kw) -> DMPCConfig:
         """Build a config from horizons in seconds (rounded to whole steps)."""
-        _check(dt > 0, "dmpc.dt", dt, "a period > 0 s")
+        check_real("dmpc.dt", dt, 0.0, what="a finite period", unit="s")
+        for name, t in (("t_b", t_b), ("t_s", t_s), ("t_t", t_t)):
+            check_real(f"dmpc.{name}", t, 0.0, what="a finite horizon", unit="s")
         n_b, n_s, n_t = (max(1, round(t / dt)) for t in (t_b, t_s, t_t))
         return cls(dt=dt, n_preview=max(n_b, n_s), n_b=n_b, n_s=n_s, n_t=n_t, **kw)
 

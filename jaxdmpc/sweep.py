@@ -70,7 +70,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .config import PLANNERS, Config, dump_toml, load_config
-from .errors import ConfigError, JaxdmpcError
+from .errors import ConfigError, JaxdmpcError, is_real
 from .metrics import closed_loop_metrics
 
 ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time")
@@ -148,13 +148,8 @@ class Sweep:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
 
 
-def _is_number(v: Any) -> bool:
-    """A finite int or float (TOML's booleans are not numbers here)."""
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _number(field: str, v: Any) -> float:
-    if not _is_number(v):
+    if not is_real(v):
         raise ConfigError(field, v, "a finite number")
     return float(v)
 
@@ -219,7 +214,7 @@ def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
         if bad:
             raise ConfigError(field, bad[0], f"a horizon in [1, dmpc.n_preview = {N}] steps")
         return vals
-    if not all(_is_number(v) for v in vals):
+    if not all(is_real(v) for v in vals):
         raise ConfigError(field, list(vals), "finite numbers")
     vals = tuple(float(v) for v in vals)
     if name in ("mu", "mu_hat") and min(vals) <= 0:

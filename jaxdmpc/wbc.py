@@ -83,7 +83,6 @@ Cholesky is the deadlock of :mod:`jaxdmpc.batching`: the closed loop never ``vma
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import NamedTuple
 
 import jax
@@ -92,7 +91,7 @@ import numpy as np
 import qpax
 
 from . import admmqp, ipqp
-from .errors import ConfigError
+from .errors import ConfigError, check_real
 from .linalg import true_float32
 from .sim.icub import SOLE_HALF_SIZE
 from .sim.measure import Measurement, RobotIndex
@@ -163,11 +162,7 @@ class WBCConfig:
                 if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                     raise ConfigError(f"wbc.{f.name}", v, "an integer >= 1")
                 continue
-            if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)):
-                raise ConfigError(f"wbc.{f.name}", v, "a finite real number")
-            strict = f.name in STRICTLY_POSITIVE
-            if v < 0 or (strict and v == 0):
-                raise ConfigError(f"wbc.{f.name}", v, "a number > 0" if strict else "a number >= 0")
+            check_real(f"wbc.{f.name}", v, 0.0, low_open=f.name in STRICTLY_POSITIVE)
 
 
 class Targets(NamedTuple):

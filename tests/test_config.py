@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 import tomllib
+import typing
 
 import jax
 import jax.numpy as jnp
@@ -321,6 +322,43 @@ def test_direct_construction_validates():
         C.ScenarioConfig(pushes=((1.0, 0.1, (0.0, 0.0, 0.0)),))
     with pytest.raises(ConfigError, match="walk"):
         C.Config(walk=DMPCConfig())
+
+
+def _real_fields():
+    """(section, field) of every float setting of every section, read from the type hints."""
+    for sec in dataclasses.fields(C.Config):
+        cls = typing.get_type_hints(C.Config)[sec.name]
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if hints[f.name] is float:
+                yield sec.name, f.name
+
+
+REAL_FIELDS = list(_real_fields())
+
+
+def test_real_fields_found():
+    # the walk of the type hints finds the sections' float settings (not an empty grid)
+    got = set(REAL_FIELDS)
+    for want in [
+        ("dmpc", "dt"),
+        ("sim", "physics_dt"),
+        ("wbc", "admm_rho"),
+        ("walk", "step_length"),
+    ]:
+        assert want in got
+    assert len(REAL_FIELDS) > 40
+
+
+@pytest.mark.parametrize("bad", [True, "0.1", None, float("nan"), float("inf")])
+@pytest.mark.parametrize(("section", "name"), REAL_FIELDS)
+def test_direct_construction_rejects_non_reals(section, name, bad):
+    # the dataclasses are public API (jd.DMPCConfig(dt=...)): a bool, a string, None or a
+    # non-finite number gives the ConfigError naming the field, never a TypeError or a pass
+    default = getattr(C.Config(), section)
+    with pytest.raises(ConfigError) as info:
+        dataclasses.replace(default, **{name: bad})
+    assert info.value.field == f"{section}.{name}", str(info.value)
 
 
 def test_helpers():

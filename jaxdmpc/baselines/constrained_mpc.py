@@ -57,8 +57,7 @@ r); rho, kappa in the units of q (rho per m^2, kappa per m).
 from __future__ import annotations
 
 import dataclasses
-import math
-from numbers import Integral, Real
+from numbers import Integral
 from typing import NamedTuple
 
 import jax
@@ -66,7 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import support
-from ..errors import ConfigError, StateError
+from ..errors import ConfigError, StateError, check_real
 from ..linalg import spd_inverse, tril_inverse, true_float32
 from ..preview import condensed_maps
 
@@ -102,16 +101,8 @@ class ConstrainedMPCConfig:
     penalty: float = 10.0
 
     def __post_init__(self):
-        def real(name, low, strict, high=math.inf):
-            v = getattr(self, name)
-            ok = isinstance(v, Real) and not isinstance(v, bool) and math.isfinite(v)
-            ok = ok and (v > low if strict else v >= low) and v < high
-            if not ok:
-                rel = ">" if strict else ">="
-                top = f" and < {high:g}" if math.isfinite(high) else ""
-                raise ConfigError(
-                    f"constrained_mpc.{name}", v, f"a finite real number {rel} {low:g}{top}"
-                )
+        def real(name, low, strict, high=None):
+            check_real(f"constrained_mpc.{name}", getattr(self, name), low, high, low_open=strict)
 
         real("zmp_weight", 0.0, False)
         real("jerk_weight", 0.0, True)

@@ -72,16 +72,15 @@ of the state; batch with ``jax.vmap``. The gains are constants (not traced): a
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from numbers import Integral, Real
+from numbers import Integral
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdmpc.errors import ConfigError, SolverError, StateError
+from jaxdmpc.errors import ConfigError, SolverError, StateError, check_real
 from jaxdmpc.preview import integrator
 
 DARE_TOL = 1e-12
@@ -185,10 +184,7 @@ class ZMPPreviewGains:
 
 
 def _positive(name: str, value) -> float:
-    real = isinstance(value, Real) and not isinstance(value, bool)
-    if not (real and math.isfinite(value) and value > 0):
-        raise ConfigError(f"zmp_preview.{name}", value, "a finite real number > 0")
-    return float(value)
+    return check_real(f"zmp_preview.{name}", value, 0.0)
 
 
 def augmented_system(

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
-from ..errors import ConfigError
+from ..errors import ConfigError, check_real
 from .icub import DEFAULT_ROBOT, available_robots
 
 PLANNER_STATES = ("measured", "planned")
@@ -63,13 +62,11 @@ class SimConfig:
                 "one of " + ", ".join(map(repr, PLANNER_STATES)),
             )
         for name in ("physics_dt", "planner_period", "fall_tilt", "safe_kp", "safe_kd"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"sim.{name}", v, "a finite number > 0")
-        if not (isinstance(self.lift_height, int | float) and self.lift_height >= 0):
-            raise ConfigError("sim.lift_height", self.lift_height, "a height >= 0 m")
-        if not 0 < self.fall_height_ratio < 1:
-            raise ConfigError("sim.fall_height_ratio", self.fall_height_ratio, "in (0, 1)")
+            check_real(f"sim.{name}", getattr(self, name), 0.0, what="a finite number")
+        check_real(
+            "sim.lift_height", self.lift_height, 0.0, low_open=False, what="a height", unit="m"
+        )
+        check_real("sim.fall_height_ratio", self.fall_height_ratio, 0.0, 1.0, what="a ratio")
         ratio = self.planner_period / self.physics_dt
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ConfigError(

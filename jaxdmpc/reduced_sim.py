@@ -214,17 +214,14 @@ def rollout(
             v = height_pd(z_m, z_ref, dt)
             wj = jnp.zeros((2,), dtype)
         if planner != "dmpc":  # the DMPC's own solve falls back and flags (finish)
-            # A non-finite baseline command (a NaN reference or state) is flagged as the
-            # DMPC's is (flags[2], "nonfinite") and replaced by zero jerks, its controller
-            # state kept: it must not enter the plant for the rest of the run.
-            ok = dd._finite(u, v)
-            if planner == "constrained_mpc":  # as in the MJX loop: the carried state too
-                ok = ok & dd._finite(ctrl)
+            # A non-finite baseline command or carried state (a NaN reference or state) is
+            # flagged as the DMPC's is (flags[2], "nonfinite", and not converged) and replaced
+            # by zero jerks, the previous controller state kept: it must not enter the plant
+            # for the rest of the run. (Only the constrained MPC sets flags of its own.)
+            ok = dd._finite(u, v) & dd._finite(ctrl)
             u, v = jnp.where(ok, u, 0.0), jnp.where(ok, v, 0.0)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, ctrl_prev)
-            flags = flags.at[2].set(~ok)
-            if planner == "constrained_mpc":
-                flags = flags.at[0].set(flags[0] & ok)
+            flags = flags.at[2].set(~ok).at[0].set(flags[0] & ok)
         cop, nu = contact(c_m, z_m, plant.a, f, w)
         fm = f / w.mass
         new = PlantState(

@@ -48,7 +48,7 @@ def test_nonfinite_baseline_command_is_flagged_and_kept_out(planner):
     np.testing.assert_array_equal(rec.c[: first + 1], clean.c[: first + 1])
 
 
-@pytest.mark.parametrize("planner", ["linear_mpc", "constrained_mpc"])
+@pytest.mark.parametrize("planner", ["zmp_preview", "linear_mpc", "constrained_mpc"])
 def test_a_planner_recovers_once_the_nan_has_left_its_preview(planner):
     """The NaN row of the test above, a run long enough for it to leave the preview window:
     flagged while previewed, then clean again; the constrained MPC's ADMM state carried
@@ -62,14 +62,21 @@ def test_a_planner_recovers_once_the_nan_has_left_its_preview(planner):
     zmp_ref[N + BAD] = np.nan
     seg = (jnp.tile(jnp.asarray([[0.0, 0.068]]), (T_long + N + 1, 1)),
            jnp.tile(jnp.asarray([[0.0, -0.136]]), (T_long + N + 1, 1)))  # fmt: skip
+    # ZMP preview's window is the current sample (its integral error reads it) and P = 20
+    # previewed ones, and it carries the integral: the rollback must keep a NaN out of it
+    P = 20 if planner == "zmp_preview" else N
+    gains = zmp_preview.design(cfg.dt, Z_C, P, 1.0, 1e-6) if planner == "zmp_preview" else None
     rec = jax.tree.map(np.asarray, reduced_sim.rollout(
         planner, cfg, default_weights(jnp.float32), jnp.asarray(zmp_ref),
-        jnp.zeros((T_long, 3), jnp.float32), jnp.zeros((3, 2), jnp.float32), Z_C,
+        jnp.zeros((T_long, 3), jnp.float32), jnp.zeros((3, 2), jnp.float32), Z_C, gains,
         support=seg, cmpc=constrained_mpc.ConstrainedMPCConfig(),
     ))  # fmt: skip
     hit = np.flatnonzero(rec.flags[:, 2])
-    # previewed from step BAD (row N + BAD = k + N) until it is the first previewed row (k + 1)
-    np.testing.assert_array_equal(hit, np.arange(BAD, BAD + N))
+    # previewed from the step whose window first holds row N + BAD until the last that does
+    # (the MPCs' windows are rows k+1..k+N, ZMP preview's k..k+P)
+    first = N + BAD - P
+    last = N + BAD if planner == "zmp_preview" else N + BAD - 1
+    np.testing.assert_array_equal(hit, np.arange(first, last + 1))
     assert np.isfinite(rec.c).all()
     if planner == "constrained_mpc":
         conv = rec.flags[:, 0]

@@ -436,7 +436,8 @@ def solve(
     A non-finite solution (or measurement) gives ``finite = False`` and zero outputs (torques,
     accelerations and forces): the caller decides the safe mode
     (:mod:`jaxdmpc.sim.closed_loop`). ``warm``: the previous result's ``warm``
-    (``solver="admm"``; default :func:`cold_start`); ignored by the other solvers.
+    (``solver="admm"``; default :func:`cold_start`); ignored by the other solvers. The
+    result's ``warm`` is this solve's, or after a non-finite one the ``warm`` it was given.
     """
     with jax.numpy_rank_promotion("allow"):
         return _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm)
@@ -445,11 +446,17 @@ def solve(
 def _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm=None):
     qp, mask, F0 = build_qp(cfg, idx, meas, targets, q_posture, mu_hat)
     if cfg.solver == "admm":
+        if warm is None:
+            warm = cold_start(idx, qp.Q.dtype)
         r = admmqp.solve_eq_box(
             *admm_form(qp, idx.nu), iters=cfg.admm_iter, rho=cfg.admm_rho, warm=warm
         )
         ok = jnp.all(jnp.isfinite(r.x)) & jnp.all(jnp.isfinite(r.z)) & jnp.all(jnp.isfinite(r.y))
-        nxt = jax.tree.map(lambda a: jnp.where(ok, a, 0.0), (r.z, r.y))
+        # a non-finite solve (NaN data: the closed loop's safe mode) hands on the warm start
+        # it was given, not zeros: the next QP starts where the last finite one ended rather
+        # than cold (40 cold iterations leave walking QPs' qdd 2.5e-4 off quadprog's, 40
+        # warm 6.5e-5: BENCHMARKS.md, the null-space ADMM)
+        nxt = jax.tree.map(lambda a, w: jnp.where(ok, a, w), (r.z, r.y), tuple(warm))
         conv = jnp.maximum(r.r_prim, r.r_dual) < cfg.admm_tol
         return _result(idx, meas, r.x, mask, F0, conv, cfg.admm_iter, nxt)
     # qpax's own stop tests the KKT residual with the slacks floored at sqrt(eps) (3.5e-4 in

@@ -191,3 +191,10 @@ def test_wbc_admm_warm_matches_quadprog_on_the_standing_qp():
     assert bool(res.finite) and bool(res.converged) and int(res.iterations) == 5
     close(res)
     assert wbc.solve(wbc.WBCConfig(), idx, meas, tgt, q_post, mu).warm is None
+    # a non-finite QP (NaN targets: the closed loop's safe mode) hands on the warm start it
+    # was given, not the cold start (zeros), so the next finite QP starts warm
+    bad = wbc.solve(cfg, idx, meas, tgt._replace(com=tgt.com * jnp.nan), q_post, mu, res.warm)
+    assert not bool(bad.finite) and not bool(bad.converged)
+    for got, want in zip(bad.warm, res.warm, strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert float(jnp.abs(res.warm[1]).max()) > 0  # not the zeros of a cold start

@@ -60,10 +60,6 @@ not in the paper's comparison, is one more rollout of the quickstart's minutes o
 _DEFAULT_RESOURCE = "configs/default.toml"
 
 
-def _real(field: str, value: Any, *, low: float | None = None, strict: bool = True) -> None:
-    check_real(field, value, low, low_open=strict)
-
-
 def _reals(field: str, value: Any, n: int, *, low: float, strict: bool) -> tuple[float, ...]:
     ok = isinstance(value, tuple | list) and len(value) == n
     ok = ok and all(is_real(v) for v in value)
@@ -100,7 +96,7 @@ class WeightsConfig:
         # The ranges are jaxdmpc.problem.WEIGHT_RULES, shared with default_weights.
         for f, (shape, low, strict) in WEIGHT_RULES.items():
             if shape == ():
-                _real(f"weights.{f}", getattr(self, f), low=low, strict=strict)
+                check_real(f"weights.{f}", getattr(self, f), low, low_open=strict)
             else:
                 v = _reals(f"weights.{f}", getattr(self, f), shape[0], low=low, strict=strict)
                 object.__setattr__(self, f, v)
@@ -127,11 +123,11 @@ class ZMPPreviewConfig:
 
     def __post_init__(self):
         for f in ("q_e", "r", "preview"):
-            _real(f"zmp_preview.{f}", getattr(self, f), low=0.0, strict=True)
+            check_real(f"zmp_preview.{f}", getattr(self, f), 0.0)
 
     def n_preview(self, dt: float) -> int:
         """N_L, the preview length in samples of period ``dt`` (s): round(preview / dt)."""
-        _real("zmp_preview.dt", dt, low=0.0, strict=True)
+        check_real("zmp_preview.dt", dt, 0.0)
         return max(1, round(self.preview / dt))
 
 
@@ -156,8 +152,8 @@ class Push:
     _ERROR_PREFIX: ClassVar[str] = "push"
 
     def __post_init__(self):
-        _real("push.t", self.t, low=0.0, strict=False)
-        _real("push.duration", self.duration, low=0.0, strict=True)
+        check_real("push.t", self.t, 0.0, low_open=False)
+        check_real("push.duration", self.duration, 0.0)
         force = self.force
         ok = isinstance(force, tuple | list) and len(force) == 3
         ok = ok and all(is_real(v) for v in force)
@@ -194,10 +190,10 @@ class ScenarioConfig:
     pushes: tuple[Push, ...] = dataclasses.field(default_factory=_fig9_pushes)
 
     def __post_init__(self):
-        _real("scenario.duration", self.duration, low=0.0, strict=False)
-        _real("scenario.com_height", self.com_height, low=0.0, strict=True)
-        _real("scenario.mu", self.mu, low=0.0, strict=True)
-        _real("scenario.push_amplitude", self.push_amplitude, low=0.0, strict=False)
+        check_real("scenario.duration", self.duration, 0.0, low_open=False)
+        check_real("scenario.com_height", self.com_height, 0.0)
+        check_real("scenario.mu", self.mu, 0.0)
+        check_real("scenario.push_amplitude", self.push_amplitude, 0.0, low_open=False)
         pushes = self.pushes
         if not (isinstance(pushes, tuple | list) and all(isinstance(p, Push) for p in pushes)):
             raise ConfigError("scenario.pushes", pushes, "an array of Push tables")

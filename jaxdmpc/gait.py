@@ -66,10 +66,6 @@ RIGHT = 2
 _EPS_T = 1e-9  # s; sampled times k*dt land within rounding of the segment boundaries (G1).
 
 
-def _real(field: str, value, *, low: float, strict: bool) -> None:
-    check_real(field, value, low, low_open=strict)
-
-
 @dataclass(frozen=True)
 class WalkPlan:
     """Straight walk on flat ground.
@@ -95,15 +91,15 @@ class WalkPlan:
     def __post_init__(self):
         sl = self.step_length
         check_real("walk.step_length", sl, unit="(m)")
-        _real("walk.step_width", self.step_width, low=0.0, strict=True)
-        _real("walk.step_period", self.step_period, low=0.0, strict=True)
+        check_real("walk.step_width", self.step_width, 0.0)
+        check_real("walk.step_period", self.step_period, 0.0)
         r = self.double_support_ratio
         check_real("walk.double_support_ratio", r, 0.0, 1.0, low_open=False, what="a real number")
         n = self.n_steps
         if not (isinstance(n, Integral) and not isinstance(n, bool) and n >= 0):
             raise ConfigError("walk.n_steps", n, "an integer >= 0")
-        _real("walk.initial_double_support", self.initial_double_support, low=0.0, strict=False)
-        _real("walk.final_double_support", self.final_double_support, low=0.0, strict=False)
+        check_real("walk.initial_double_support", self.initial_double_support, 0.0, low_open=False)
+        check_real("walk.final_double_support", self.final_double_support, 0.0, low_open=False)
 
     @property
     def single_support(self) -> float:
@@ -273,7 +269,7 @@ def swing_foot_position(plan: WalkPlan, t_array, lift_height: float = 0.03) -> n
     lift-off it switches to the other foot (use ``ZMPReference.left``/``right`` for both
     feet's ground-plane paths).
     """
-    _real("gait.lift_height", lift_height, low=0.0, strict=False)
+    check_real("gait.lift_height", lift_height, 0.0, low_open=False)
     t = _times(t_array)
     _, _, left, right, swing, swing_phase, tracked = _evaluate(plan, t)
     xy = np.where((tracked == LEFT)[:, None], left, right)

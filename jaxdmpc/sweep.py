@@ -70,7 +70,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .config import PLANNERS, Config, dump_toml, load_config
-from .errors import ConfigError, JaxdmpcError, is_real
+from .errors import ConfigError, JaxdmpcError, check_real, is_real
 from .metrics import closed_loop_metrics
 
 ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time")
@@ -149,9 +149,7 @@ class Sweep:
 
 
 def _number(field: str, v: Any) -> float:
-    if not is_real(v):
-        raise ConfigError(field, v, "a finite number")
-    return float(v)
+    return check_real(field, v, what="a finite number")
 
 
 def _values(name: str, spec: Any, rng: np.random.Generator, base: Config, field: str) -> tuple:

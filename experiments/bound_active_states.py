@@ -19,15 +19,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
-import platform
-import subprocess
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from provenance import provenance
 
 import jaxdmpc as jd
 from jaxdmpc import centralized
@@ -40,22 +38,6 @@ def _consensus(cfg, sol):
     ru = np.linalg.norm(np.asarray(s.Phi[:n] - s.U[:n])) / np.linalg.norm(np.asarray(s.U[:n]))
     rv = np.linalg.norm(np.asarray(s.Theta[:n] - s.V[:n])) / np.linalg.norm(np.asarray(s.V[:n]))
     return float(ru), float(rv)
-
-
-def _machine():
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import os
-
-    backend = f"{jax.default_backend()}, jax {jax.__version__}"
-    return f"{platform.node()} {cpu} x{os.cpu_count()} ({backend})"
 
 
 def main(argv=None):
@@ -190,19 +172,8 @@ def main(argv=None):
                 f"{name:9s} {r['solver']:22s} {r['setting']:28s} {r['iterations']:5d} "
                 f"{r['converged']!s:>5s} {r['cost']:11.4f} {r['rel_gap']:+9.2e} {tail}"
             )
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
-    dirty = bool(
-        subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
-        ).stdout.strip()
-    )
     out = {
-        "commit": commit,
-        "worktree_dirty": dirty,
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "machine": _machine(),
+        **provenance(),
         "accel_lower_bound": lb,
         "centralized_float64": refs,
         "rows": rows,

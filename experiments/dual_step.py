@@ -17,12 +17,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
-import subprocess
-import time
 
 import jax
 import jax.numpy as jnp
+from provenance import provenance
 
 import jaxdmpc as jd
 from jaxdmpc import centralized
@@ -73,12 +71,7 @@ def main(argv=None):
                     print(f"{cname:22s} {push:17s} dual_step {ds:4.2f}: {r['iterations']:4d} it "
                           f"{'converged' if r['converged'] else 'NOT converged':13s} cost "
                           f"{r['cost']:.6g} (centralized {opt:.6g})", flush=True)  # fmt: skip
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
-    meta = {"max_iter": args.max_iter, "dtype": args.dtype, "commit": commit,
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-            "machine": platform.platform()}  # fmt: skip
+    meta = {"max_iter": args.max_iter, "dtype": args.dtype, **provenance()}
     with open(out, "w") as f:
         json.dump({**meta, "rows": rows}, f, indent=1)
     print("wrote", out)

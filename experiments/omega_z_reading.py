@@ -24,10 +24,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -35,6 +33,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from provenance import provenance
 
 from jaxdmpc import centralized, config, mjx_comparison, support
 from jaxdmpc import dual_decomposition as dd
@@ -50,17 +49,6 @@ SETTINGS = {
     "Omega_z=(30,10,0.5) (default)": [],
     "Omega_z=(3,1,0.05), omega_u=3e-4": ["weights.Omega_z=[3.0,1.0,0.05]", "weights.omega_u=3e-4"],
 }
-
-
-def _machine():
-    cpu = platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    backend = f"{jax.default_backend()}, jax {jax.__version__}"
-    return f"{platform.node()} {cpu} x{os.cpu_count()} ({backend})"
 
 
 def first_problem(cfg):
@@ -247,13 +235,8 @@ def main(argv=None):
                 f"fall_time {w.get('fall_time')} survival {w.get('survival_time')} s "
                 f"({w['wall_s']:.0f} s wall)"
             )
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
     out = {
-        "commit": commit,
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "machine": _machine(),
+        **provenance(),
         "state": "the MJX closed loop's first planner call "
         "(closed_loop._rollout: initial_data, empty segment, schedule.preview[0])",
         "rows": rows,

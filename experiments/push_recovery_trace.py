@@ -15,16 +15,14 @@ iterations and not-converged periods.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
-import subprocess
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from provenance import provenance
 
 from jaxdmpc import support
 from jaxdmpc.config import load_config
@@ -32,17 +30,6 @@ from jaxdmpc.metrics import support_distance
 from jaxdmpc.mjx_comparison import rollout_fn, setup
 
 OUTSIDE = 1e-4  # m: a point farther than this from the planned support is outside it
-
-
-def _git(*args):
-    try:
-        out = subprocess.run(
-            ["git", *args], capture_output=True, text=True, check=True,
-            cwd=os.path.dirname(os.path.abspath(__file__)),
-        )  # fmt: skip
-        return out.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def _intervals(mask, dt, dist):
@@ -194,7 +181,6 @@ def main(argv=None):
         series["com_outside_support_m"].append(float(com_out[k]))
         series["cop_outside_support_m"].append(float(cop_out[k]))
     if a.out:
-        dirty = _git("status", "--porcelain", "--untracked-files=no")
         doc = {
             "script": "experiments/push_recovery_trace.py",
             "argv": argv if argv is not None else __import__("sys").argv[1:],
@@ -210,16 +196,7 @@ def main(argv=None):
                 "wbc.w_torso": cfg.wbc.w_torso,
                 "pushes": [[p.t, p.duration, list(p.force)] for p in cfg.scenario.pushes],
             },
-            "commit": _git("rev-parse", "--short", "HEAD"),
-            "tree_modified": None if dirty is None else dirty.splitlines(),
-            "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "machine": {
-                "platform": platform.platform(),
-                "processor": platform.processor() or platform.machine(),
-                "cpus": os.cpu_count(),
-                "jax": jax.__version__,
-                "device": jax.devices()[0].device_kind,
-            },
+            **provenance(),
             "rollout_wall_s": wall,
             "summary": summary(cfg, a, r, sched, ref, k_fall),
             "series": {"note": f"every 25th physics step (dt {dt} s) from --from-time", **series},

@@ -47,12 +47,15 @@ import jax.numpy as jnp
 from .baselines.constrained_mpc import ConstrainedMPCConfig
 from .errors import ConfigError, check_real, is_real
 from .gait import WalkPlan
+from .planners import BUILTIN
+from .planners import check as check_planner
 from .problem import NOMINAL_WEIGHTS, WEIGHT_RULES, DMPCConfig, Weights, default_weights
 from .sim.settings import SimConfig
 from .wbc import WBCConfig
 
-PLANNERS = ("dmpc", "zmp_preview", "linear_mpc", "constrained_mpc")
-"""Planner names accepted in ``run.planners``."""
+PLANNERS = BUILTIN
+"""The built-in planner names; ``run.planners`` also takes the names and import specs of
+:mod:`jaxdmpc.planners` (a planner of your own)."""
 DEFAULT_PLANNERS = ("dmpc", "zmp_preview", "linear_mpc")
 """``run.planners`` by default: the DMPC and the paper's baselines (the constrained MPC,
 not in the paper's comparison, is one more rollout of the quickstart's minutes on a CPU)."""
@@ -212,7 +215,10 @@ class RunConfig:
       plant: ``"mjx"``, the iCub in MJX under the whole-body controller
         (:mod:`jaxdmpc.sim.closed_loop`), or ``"reduced"``, each planner driving its own
         previewed dynamics (:mod:`jaxdmpc.reduced_sim`).
-      planners: the planners to run, each one of :data:`PLANNERS`, without repeats.
+      planners: the planners to run, without repeats: each one of :data:`PLANNERS`, a name
+        given to :func:`jaxdmpc.planners.register` or an import spec
+        ``"package.module:NAME"`` / ``"path/to/file.py:NAME"`` of a
+        :class:`jaxdmpc.planners.Planner` (imported when the config is built).
       seed: seed of the run's ``jax.random`` key (integer >= 0).
     """
 
@@ -225,10 +231,10 @@ class RunConfig:
             raise ConfigError("run.plant", self.plant, "one of ['mjx', 'reduced']")
         p = self.planners
         ok = isinstance(p, tuple | list) and len(p) >= 1 and len(set(p)) == len(p)
-        if not (ok and all(isinstance(x, str) and x in PLANNERS for x in p)):
-            raise ConfigError(
-                "run.planners", p, f"a non-empty array without repeats of {list(PLANNERS)}"
-            )
+        if not ok:
+            raise ConfigError("run.planners", p, "a non-empty array of planners without repeats")
+        for i, x in enumerate(p):
+            check_planner(f"run.planners[{i}]", x)
         object.__setattr__(self, "planners", tuple(p))
         s = self.seed
         if not (isinstance(s, int) and not isinstance(s, bool) and s >= 0):

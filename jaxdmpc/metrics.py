@@ -101,7 +101,7 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
         "finite": finite,
         "solver_iterations_mean": float(np.mean(iters)),
         "solver_iterations_max": int(np.max(iters)),
-        "solver_not_converged_steps": int(np.sum(iters > 0) - np.sum(flags[:, 0])),
+        "solver_not_converged_steps": int(np.sum((iters > 0) & ~flags[:, 0])),
         "solver_nonfinite_steps": int(np.sum(flags[:, 2])),
     }
     return m
@@ -197,7 +197,7 @@ def closed_loop_metrics(
         "planner_failed_calls": int(np.sum(np.asarray(plans.failed, bool)[calls])),
         "solver_iterations_mean": float(np.mean(iters)),
         "solver_iterations_max": int(np.max(iters)),
-        "solver_not_converged_steps": int(np.sum(iters > 0) - np.sum(flags[:, 0])),
+        "solver_not_converged_steps": int(np.sum((iters > 0) & ~flags[:, 0])),
         "solver_nonfinite_steps": int(np.sum(flags[:, 2])),
         "finite": finite,
     }

@@ -18,6 +18,20 @@ STYLE = {
 }
 
 
+def planner_label(name: str) -> str:
+    """A legend label: the built-ins' from :data:`STYLE`, a custom planner's
+    ``Planner.label`` (or its name, also when it cannot be imported here)."""
+    from .errors import ConfigError
+    from .planners import label
+
+    if name in STYLE:
+        return STYLE[name][1]
+    try:
+        return label(name)
+    except ConfigError:
+        return name
+
+
 def save(fig, path: str, dpi: int = 110) -> str:
     """Lay out, write and close ``fig``; return ``path``."""
     fig.tight_layout()
@@ -96,7 +110,8 @@ def rollouts(records: dict, dt: float, out_dir: str) -> list[str]:
             axis = 0 if name == "cop_x.png" else 1
             ax.plot(t, np.asarray(any_rec.zmp_ref)[:, axis], ":", color="gray", label="reference")
         for planner, rec in records.items():
-            color, label = STYLE.get(planner, (None, planner))
+            color = STYLE.get(planner, (None, None))[0]
+            label = planner_label(planner)
             ax.plot(t, get(rec), color=color, label=label, lw=1.2)
         _push_marks(ax, t, any_rec.force)
         ax.set_xlabel("t (s)")

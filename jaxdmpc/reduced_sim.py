@@ -25,6 +25,9 @@ planner asks of the contact when its own model is exact. Planners (Fig. 7):
   state; height and torso as above.
 * ``dmpc``: the DMPC of :mod:`jaxdmpc.dual_decomposition`, warm-started from the shifted
   previous solution, gives (u, v, w).
+* any other name: a :class:`jaxdmpc.planners.Planner` (registered or an import spec), called
+  every dt with the measured state; its height and torso jerks are applied where it plans
+  them, else height and torso as for the baselines.
 
 One rollout is a ``lax.scan`` over control steps, written for one robot (vmap for batches).
 """
@@ -38,9 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import dual_decomposition as dd
-from . import fused
+from . import fused, planners
 from .baselines import constrained_mpc, linear_mpc, zmp_preview
-from .config import PLANNERS
 from .gait import preview_window
 from .linalg import true_float32
 from .preview import integrator
@@ -136,7 +138,8 @@ def rollout(
     """Closed-loop rollout of one planner on the reduced model.
 
     Args:
-      planner: one of :data:`PLANNERS` (static).
+      planner: a built-in name (:data:`jaxdmpc.planners.BUILTIN`) or one that
+        :func:`jaxdmpc.planners.get` resolves to a :class:`~jaxdmpc.planners.Planner` (static).
       cfg: DMPC settings; ``cfg.dt`` is the control period of every planner (static).
       weights: the :class:`Weights` (mass, inertia, mu estimate, DMPC weights).
       zmp_ref: shape=(T + N, 2), ZMP reference sampled at dt (padded at the end).
@@ -146,7 +149,8 @@ def rollout(
       lmpc_r: jerk weight of the linear MPC relative to the ZMP error.
       keep_log: also return the DMPC IterationLog of every step.
       support: ``(a, d)``, shape=(T + N, 2) each, the planned support at each sample
-        (:func:`jaxdmpc.support.segments`, padded like ``zmp_ref``; ``constrained_mpc``).
+        (:func:`jaxdmpc.support.segments`, padded like ``zmp_ref``; ``constrained_mpc``, and
+        :attr:`jaxdmpc.planners.PlannerInput.support_a` of a custom planner).
       cmpc: the constrained MPC's settings (static; ``constrained_mpc``).
     """
     dt, N = cfg.dt, cfg.n_preview
@@ -158,7 +162,19 @@ def rollout(
     a_ref = jnp.zeros((N, 3, 2), dtype)
     zr = jnp.broadcast_to(jnp.asarray([z_ref, 0.0, 0.0], dtype), (N, 3))
 
-    if planner == "dmpc":
+    custom = planners.get(planner)
+    custom = None if isinstance(custom, str) else custom
+    ctx = planners.Context(dt, N, dt, float(z_ref), "reduced")
+
+    def planner_input(c, z, a, k):
+        seg = (None, None) if support is None else (
+            preview_window(support[0], k, N), preview_window(support[1], k, N)
+        )  # fmt: skip
+        return planners.PlannerInput(c, z, a, preview_window(zmp_ref, k, N), *seg, w, k)
+
+    if custom is not None:
+        ctrl0 = custom.init(ctx, planner_input(plant0.c, z0, plant0.a, jnp.int32(0)))
+    elif planner == "dmpc":
         p0 = PreviewProblem(plant0.c, z0, plant0.a, zmp_ref[1 : N + 1], zr, a_ref, w)
         ctrl0 = dd.init_state(cfg, p0)
     elif planner == "zmp_preview":
@@ -173,8 +189,6 @@ def rollout(
             raise ValueError("planner 'constrained_mpc' needs support and cmpc")
         op = constrained_mpc.operator(dt, N, z_ref, w.gravity, cmpc, dtype)
         ctrl0 = constrained_mpc.cold_start(N, dtype)
-    else:
-        raise ValueError(f"planner = {planner!r} is invalid: one of {PLANNERS}")
 
     def body(carry, k):
         plant, ctrl_prev = carry
@@ -185,7 +199,13 @@ def rollout(
         iters = jnp.int32(0)
         flags = jnp.zeros((5,), bool)
         log = None
-        if planner == "dmpc":
+        if custom is not None:
+            ctrl, cmd = custom.step(ctx, ctrl, planner_input(c_m, z_m, plant.a, k))
+            u, v, wj, iters, conv = planners.command_arrays(cmd, dtype)
+            flags = flags.at[0].set(conv)
+            v = v if custom.height else height_pd(z_m, z_ref, dt)
+            wj = wj if custom.torso else jnp.zeros((2,), dtype)
+        elif planner == "dmpc":
             p = PreviewProblem(c_m, z_m, plant.a, ref, zr, a_ref, w)
             init = dd.warm_start(cfg, p, ctrl, 1)
             sol = fused.solve_by_kernel(cfg, p, init)
@@ -217,9 +237,11 @@ def rollout(
             # A non-finite baseline command or carried state (a NaN reference or state) is
             # flagged as the DMPC's is (flags[2], "nonfinite", and not converged) and replaced
             # by zero jerks, the previous controller state kept: it must not enter the plant
-            # for the rest of the run. (Only the constrained MPC sets flags of its own.)
-            ok = dd._finite(u, v) & dd._finite(ctrl)
+            # for the rest of the run. (The constrained MPC and a custom planner set flags[0]
+            # of their own.)
+            ok = dd._finite(u, v, wj) & dd._finite(ctrl)
             u, v = jnp.where(ok, u, 0.0), jnp.where(ok, v, 0.0)
+            wj = jnp.where(ok, wj, 0.0)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), ctrl, ctrl_prev)
             flags = flags.at[2].set(~ok).at[0].set(flags[0] & ok)
         cop, nu = contact(c_m, z_m, plant.a, f, w)

@@ -69,6 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from . import planners
 from .config import PLANNERS, Config, dump_toml, load_config
 from .errors import ConfigError, JaxdmpcError, check_real, is_real
 from .metrics import closed_loop_metrics
@@ -200,9 +201,10 @@ def _values(name: str, spec: Any, rng: np.random.Generator, base: Config, field:
 def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
     field = field or f"axes.{name}"
     if name == "planner":
-        bad = [v for v in vals if v not in PLANNERS]
-        if bad:
-            raise ConfigError(field, list(vals), f"names among {list(PLANNERS)}")
+        for i, v in enumerate(vals):
+            planners.check(f"{field}[{i}]", v)
+        if len(set(vals)) != len(vals):
+            raise ConfigError(field, list(vals), "planners without repeats")
         return vals
     if name in HORIZON_AXES:
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
@@ -303,7 +305,11 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
         and sw["planners"]
         and all(isinstance(x, str) for x in sw["planners"])
     ):
-        raise ConfigError("sweep.planners", sw["planners"], f"a non-empty list among {PLANNERS}")
+        raise ConfigError(
+            "sweep.planners",
+            sw["planners"],
+            f"a non-empty list of planners ({list(PLANNERS)} or those of jaxdmpc.planners)",
+        )
     base_path = sw.get("base", "")
     sets = list(sw.get("set", [])) + list(overrides)
     path = os.path.join(base_dir, base_path) if base_path else None

@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 from .linalg import matmul_precision  # noqa: E402
 from .metrics import fmt  # noqa: E402
+from .planners import file_stem  # noqa: E402
 from .plotting import save  # noqa: E402
 
 PAPER = {"mu_min": {"dmpc": 0.25, "zmp_preview": 0.34}, "horizon": "n_t = n_s = 0.25 s best"}
@@ -261,7 +262,7 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
             ax.set_ylabel("push amplitude")
             ax.set_title(f"success rate, {p}")
             fig.colorbar(im, ax=ax)
-            paths.append(save(fig, os.path.join(out_dir, f"success_{p}.png")))
+            paths.append(save(fig, os.path.join(out_dir, f"success_{file_stem(p)}.png")))
         mm = mu_min(table, random_axes)
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for p in planners:

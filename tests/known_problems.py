@@ -57,3 +57,20 @@ def synthetic_rollout(T, ref, **kw):
     plans = _Slim(iterations=np.full(100, 8), flags=np.zeros((100, 5), bool),
                   failed=np.zeros(100, bool))  # fmt: skip
     return _Slim(steps=_Slim(base | kw), plans=plans)
+
+
+def lmpc_plugin(nan_from: int = 10**9, nan_to: int = 10**9, r: float = 1e-6):
+    """The built-in linear MPC (jerk weight ``r``) through the plug-in interface of
+    :mod:`jaxdmpc.planners`, its command NaN at calls nan_from <= k < nan_to. It carries a
+    call counter (reported as its iteration count) to show the carried state's rollback."""
+    import jax.numpy as jnp
+
+    from jaxdmpc.baselines import linear_mpc
+    from jaxdmpc.planners import Command, Planner
+
+    def step(ctx, n, inp):
+        u = linear_mpc.solve(ctx.dt, inp.c, inp.zmp_ref, ctx.z_ref, r, inp.weights.gravity).U[0]
+        bad = (inp.k >= nan_from) & (inp.k < nan_to)
+        return n + 1.0, Command(u=jnp.where(bad, jnp.nan, u), iterations=n.astype(jnp.int32))
+
+    return Planner(lambda ctx, inp: jnp.zeros((), jnp.float32), step)

@@ -596,3 +596,44 @@ def test_an_explicit_matmul_precision_wins(robot):
     assert precisions(lowered()) == {"HIGHEST, HIGHEST"}
     with jax.default_matmul_precision("bfloat16"):
         assert precisions(lowered()) - {"HIGHEST, HIGHEST"}
+
+
+def test_a_plugin_planner_runs_the_closed_loop_as_the_builtin_it_re_implements(robot):
+    """The linear MPC through :mod:`jaxdmpc.planners` (tests/known_problems.lmpc_plugin), its
+    command NaN at planner calls 100-109, against the built-in linear MPC whose preview is
+    NaN at those calls, on a pushed stand: the plug-in sees what the built-in computes from
+    and its command is applied, and its failures held, the same way, so every physics record
+    is bitwise the built-in's; the failed calls are flagged (failed, flags[2], not
+    converged) and its carried counter is rolled back over them."""
+    from known_problems import lmpc_plugin
+
+    from jaxdmpc import planners
+
+    push = Push(t=0.3, duration=0.15, force=(0.0, 40.0, 0.0))
+    sch = _schedule(robot, STAND, [push])
+    preview = np.asarray(sch.preview).copy()
+    preview[100:110] = np.nan
+    ref, m_ref = _run(robot, "linear_mpc", sch._replace(preview=jnp.asarray(preview)))
+    planners.register("cl_lmpc_plugin", lmpc_plugin(100, 110))
+    try:
+        got, m = _run(robot, "cl_lmpc_plugin", sch)
+    finally:
+        planners.unregister("cl_lmpc_plugin")
+    for a, b, name in zip(jax.tree.leaves(got.steps), jax.tree.leaves(ref.steps),
+                          got.steps._fields, strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b, name)
+    failed = np.asarray(got.plans.failed)
+    np.testing.assert_array_equal(failed, np.asarray(ref.plans.failed))
+    np.testing.assert_array_equal(np.flatnonzero(failed), np.arange(100, 110))
+    flags = np.asarray(got.plans.flags)
+    np.testing.assert_array_equal(flags[:, 2], failed)
+    np.testing.assert_array_equal(flags[:, 0], ~failed)
+    it = np.asarray(got.plans.iterations)
+    np.testing.assert_array_equal(it[100:111], np.full(11, 100))
+    assert m == m_ref | {
+        "solver_iterations_mean": m["solver_iterations_mean"],
+        "solver_iterations_max": m["solver_iterations_max"],
+        "solver_not_converged_steps": 10,
+        "solver_nonfinite_steps": 10,
+    }
+    assert not m["fallen"] and m["planner_failed_calls"] == 10

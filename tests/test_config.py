@@ -239,7 +239,7 @@ _PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
         (["zmp_preview.r=0"], "zmp_preview.r"),
         (["walk.double_support_ratio=1"], "walk.double_support_ratio"),
         (["walk.n_steps=-1"], "walk.n_steps"),
-        (['run.planners=["dmpc", "mpc"]'], "run.planners"),
+        (['run.planners=["dmpc", "mpc"]'], "run.planners[1]"),
         (["run.planners=[]"], "run.planners"),
         (['run.planners=["dmpc", "dmpc"]'], "run.planners"),
         (["run.seed=-1"], "run.seed"),
@@ -299,7 +299,7 @@ def test_run_plant_is_checked_on_direct_construction():
 
 
 def test_bad_planner_lists_choices():
-    err = _raises("run.planners", overrides=['run.planners=["mpc"]'])
+    err = _raises("run.planners[0]", overrides=['run.planners=["mpc"]'])
     for name in C.PLANNERS:
         assert name in err.allowed
 

@@ -683,3 +683,29 @@ def test_every_shipped_sweep_loads(path):
 
     sw = load_sweep(os.path.join(REPO, "configs", "sweeps", path))
     assert len(grid(sw)) >= 1
+
+
+def test_a_sweep_of_a_plugin_planner_named_by_its_import_spec(tmp_path):
+    """The example plug-in (experiments/dcm_planner.py), named in sweep.planners by its file
+    spec, beside a built-in: it is swept, tabled, reported and plotted (its heatmap under a
+    file-safe name), and a bad spec in the list is refused naming its place."""
+    spec = os.path.join(REPO, "experiments", "dcm_planner.py") + ":PLANNER"
+    text = (
+        open(TINY)
+        .read()
+        .replace('planners = ["zmp_preview"]', f'planners = ["zmp_preview", "{spec}"]')
+        .replace("mu = [0.1, 0.5]", "mu = [0.5]")
+        .replace("push_amplitude = [0.0, 1.0]", "push_amplitude = [1.0]")
+    )
+    with pytest.raises(ConfigError, match=r"sweep\.planners\[1\]"):
+        loads_sweep(text.replace(spec, "math:pi"))
+    sw = loads_sweep(text)
+    summary = run_sweep(sw, str(tmp_path), progress=False, devices=jax.devices()[:1])
+    rows = _csv(tmp_path)
+    assert sorted(r["planner"] for r in rows) == sorted(["zmp_preview", spec])
+    assert all(float(r["success"]) == 1.0 for r in rows), rows  # a 30 N push on mu 0.5
+    assert set(summary["per_planner"]) == {"zmp_preview", spec}
+    from jaxdmpc.planners import file_stem
+
+    assert (tmp_path / f"success_{file_stem(spec)}.png").stat().st_size > 0
+    assert spec in (tmp_path / "report.md").read_text()

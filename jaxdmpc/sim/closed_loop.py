@@ -38,6 +38,10 @@ j\tau^3/6`:
   support (:mod:`jaxdmpc.baselines.constrained_mpc`), from the measured state like
   ``linear_mpc``, its ADMM state carried from one planner call to the next (unshifted: the
   planner period is shorter than the preview step); height and torso as for ``zmp_preview``.
+* any other name: a :class:`jaxdmpc.planners.Planner` (registered or an import spec), called
+  every planner period with the state the DMPC gets (measured positions and velocities, the
+  running plan's accelerations); its height and torso are tracked as the DMPC's where it
+  plans them (``Planner.height``, ``Planner.torso``), else as for ``zmp_preview``.
 
 Not modelled in the whole-body QP: the joint ranges (MuJoCo enforces them as constraint
 forces the QP does not see; at the standing pose the nearest are 0.175 rad away, shoulder
@@ -75,12 +79,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from .. import batching, fused, gait, support, wbc
+from .. import batching, fused, gait, planners, support, wbc
 from .. import dual_decomposition as dd
 from ..baselines import constrained_mpc, linear_mpc, zmp_preview
-from ..config import PLANNERS
 from ..errors import ConfigError
 from ..linalg import true_float32
+from ..planners import BUILTIN as PLANNERS  # noqa: F401  (the built-in planners' names)
 from ..problem import DMPCConfig, PreviewProblem, Weights
 from . import icub, measure
 from .settings import SimConfig
@@ -385,7 +389,8 @@ def rollout(
     ``mjx_model`` fields such as ``geom_friction``).
 
     Args:
-      planner: one of :data:`PLANNERS` (static).
+      planner: a built-in name (:data:`jaxdmpc.planners.BUILTIN`) or one that
+        :func:`jaxdmpc.planners.get` resolves to a :class:`~jaxdmpc.planners.Planner` (static).
       robot, sim, wbc_cfg, dmpc_cfg: static settings.
       weights: DMPC weights (traced; ``weights.mu`` is the planner's friction estimate).
       schedule: from :func:`make_schedule`.
@@ -401,8 +406,7 @@ def rollout(
       cmpc: the constrained MPC's settings (static; default
         :class:`~jaxdmpc.baselines.constrained_mpc.ConstrainedMPCConfig()`).
     """
-    if planner not in PLANNERS:
-        raise ConfigError("planner", planner, f"one of {PLANNERS}")
+    planners.check("planner", planner)
     if planner == "zmp_preview" and zmp_gains is None:
         raise ConfigError("zmp_gains", None, "preview gains for planner 'zmp_preview'")
     cmpc = constrained_mpc.ConstrainedMPCConfig() if cmpc is None else cmpc
@@ -452,7 +456,20 @@ def _rollout(
         jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32),
     )  # fmt: skip
     # ----- planner state
-    if planner == "dmpc":
+    custom = planners.get(planner)
+    custom = None if isinstance(custom, str) else custom
+    ctx = planners.Context(dmpc_cfg.dt, N, Tp, float(z_ref), "mjx")
+
+    def planner_input(c, z, a, k):
+        return planners.PlannerInput(
+            c, z, a, schedule.preview[k], schedule.support_a[k], schedule.support_d[k],
+            weights, jnp.asarray(k, jnp.int32),
+        )  # fmt: skip
+
+    if custom is not None:
+        _, c0, z0, a0 = problem(meas0, seg0, 0)
+        ctrl0 = custom.init(ctx, planner_input(c0, z0, a0, 0))
+    elif planner == "dmpc":
         p0, *_ = problem(meas0, seg0, 0)
         ctrl0 = dd.init_state(dmpc_cfg, p0)
     elif planner == "zmp_preview":
@@ -473,7 +490,19 @@ def _rollout(
         iters = jnp.int32(0)
         flags = jnp.zeros((5,), bool)
         log = None
-        if planner == "dmpc":
+        if custom is not None:
+            nxt, cmd = custom.step(ctx, ctrl, planner_input(c, z, a, k))
+            u, v, w, iters, conv = planners.command_arrays(cmd, f32)
+            zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
+            seg = _Segment(
+                c, u, z if custom.height else zc, v if custom.height else jnp.zeros((), f32),
+                a if custom.torso else jnp.zeros((3, 2), f32),
+                w if custom.torso else jnp.zeros((2,), f32),
+            )  # fmt: skip
+            ok = dd._finite(seg) & dd._finite(nxt)
+            ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
+            flags = flags.at[0].set(conv & ok).at[2].set(~ok)
+        elif planner == "dmpc":
             # Once fallen (or stopped) no iteration, unless sim.plan_after_fall: the plan is
             # outside every metric's span, and under vmap its max_iter solves would hold the
             # batch (SimConfig.plan_after_fall).
@@ -526,8 +555,10 @@ def _rollout(
         seg = jax.tree.map(lambda s, h: jnp.where(ok, s, h), seg, hold)
         return ctrl, seg, (iters, flags, ~ok, log)
 
-    torso_weight = jnp.asarray(1.0 if planner == "dmpc" else 0.0, f32)
-    if planner == "dmpc" and not wbc_cfg.dmpc_height_pd:
+    plans_torso = planner == "dmpc" or (custom is not None and custom.torso)
+    plans_height = planner == "dmpc" or (custom is not None and custom.height)
+    torso_weight = jnp.asarray(1.0 if plans_torso else 0.0, f32)
+    if plans_height and not wbc_cfg.dmpc_height_pd:
         gains = jnp.asarray([[wbc_cfg.kp_com] * 3, [wbc_cfg.kd_com] * 3], f32)
     else:
         gains = jnp.asarray(

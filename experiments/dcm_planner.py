@@ -32,9 +32,10 @@ import jax.numpy as jnp
 from jaxdmpc.planners import Command, Planner
 
 K_DCM = 3.0
-"""DCM error decay rate k, 1/s (a third of omega = 4.4 rad/s at the default 0.5 m height)."""
+"""DCM error decay rate k, 1/s (omega = 4.30 rad/s at the default 0.53 m height)."""
 TAU = 0.05
-"""Time constant of the acceleration lag, s: two planner periods of the reduced model."""
+"""Time constant of the acceleration lag, s: two planner periods of the reduced model, five
+of the MJX closed loop."""
 
 
 def dcm_reference(zmp_ref, omega, dt: float):

@@ -48,7 +48,7 @@ from .baselines.constrained_mpc import ConstrainedMPCConfig
 from .errors import ConfigError, check_real, is_real
 from .gait import WalkPlan
 from .planners import BUILTIN
-from .planners import check as check_planner
+from .planners import check_all as check_planners
 from .problem import NOMINAL_WEIGHTS, WEIGHT_RULES, DMPCConfig, Weights, default_weights
 from .sim.settings import SimConfig
 from .wbc import WBCConfig
@@ -230,11 +230,9 @@ class RunConfig:
         if self.plant not in ("mjx", "reduced"):
             raise ConfigError("run.plant", self.plant, "one of ['mjx', 'reduced']")
         p = self.planners
-        ok = isinstance(p, tuple | list) and len(p) >= 1 and len(set(p)) == len(p)
-        if not ok:
+        if not (isinstance(p, tuple | list) and len(p) >= 1):
             raise ConfigError("run.planners", p, "a non-empty array of planners without repeats")
-        for i, x in enumerate(p):
-            check_planner(f"run.planners[{i}]", x)
+        check_planners("run.planners", p)
         object.__setattr__(self, "planners", tuple(p))
         s = self.seed
         if not (isinstance(s, int) and not isinstance(s, bool) and s >= 0):

@@ -4,12 +4,15 @@ The built-in planners (:data:`BUILTIN`: the DMPC and the baselines) are selected
 other balance controller that plans CoM (and optionally height and torso) jerks from the
 measured state and the ZMP reference can take their place everywhere a planner name is read
 (``run.planners``, a sweep's ``planners`` or ``axes.planner``, :func:`jaxdmpc.reduced_sim.
-rollout`, :func:`jaxdmpc.sim.closed_loop.rollout`), so that it is pushed, swept over mu and
-scored with the same metrics as the DMPC. Give it as
+rollout`, :func:`jaxdmpc.sim.closed_loop.rollout`; not ``jaxdmpc bench``, which measures the
+built-ins), so that it is pushed, swept over mu and scored with the same metrics as the DMPC.
+Give it as
 
 * a name registered with :func:`register` (from Python, before the run), or
-* an import spec ``"package.module:NAME"`` or ``"path/to/file.py:NAME"`` (a path relative
-  to the working directory), whose ``NAME`` is a :class:`Planner`; a TOML file can name it.
+* an import spec ``"package.module:NAME"`` (a module Python can import: on ``sys.path``, which
+  the ``jaxdmpc`` command does not extend by the working directory) or
+  ``"path/to/file.py:NAME"`` (a path relative to the working directory), whose ``NAME`` is a
+  :class:`Planner`; a TOML file can name it. Each file or module is imported once.
 
 A :class:`Planner` is two pure JAX functions (jit, vmap and scan are applied around them):
 
@@ -27,10 +30,11 @@ What the loop does with it is what it does with the built-in baselines:
   jerks are used only when the planner declares ``height=True`` / ``torso=True``; otherwise the
   height is held at ``z_ref`` by the loop's height PD and the torso is left to the posture
   task, as for ZMP preview control and the linear MPC;
-* a non-finite command or carried state is never applied: the previous carried state is kept,
-  the call is flagged (``flags[2]``, "nonfinite", and not converged; in the closed loop the
-  reference holds the current position at rest and ``plans.failed`` is set), exactly as for
-  the baselines;
+* a non-finite command (of what is applied: ``v`` and ``w`` only where planned) or carried
+  state is never applied: the previous carried state is kept, the call is flagged
+  (``flags[2]``, "nonfinite", and ``flags[0]`` cleared; on the reduced model zero jerks are
+  applied, in the MJX closed loop the reference holds the current position at rest and
+  ``plans.failed`` is set), as for the built-in baselines;
 * ``Command.iterations`` and ``Command.converged`` fill the rollout's per-call iteration count
   and ``flags[0]``, so a sweep reports unconverged calls of an iterative planner too.
 
@@ -79,8 +83,10 @@ class PlannerInput(NamedTuple):
 
     Attributes:
       c: shape=(3, 2), the CoM's horizontal state, rows position, velocity, acceleration
-        (x, y columns), m, m/s, m/s^2. Measured position and velocity; the acceleration is
-        the running plan's (a 2 ms contact simulation's is noise), as the DMPC gets it.
+        (x, y columns), m, m/s, m/s^2, as the DMPC gets it. In the MJX closed loop: measured
+        position and velocity, the acceleration the running plan's (a 2 ms contact
+        simulation's is noise); on the reduced model: the plant's, the push's acceleration
+        included.
       z: shape=(3,), the CoM height's state, likewise.
       a: shape=(3, 2), the torso's roll/pitch state (rad, rad/s, rad/s^2).
       zmp_ref: shape=(n_preview, 2), the ZMP reference at the next ``n_preview`` samples of
@@ -112,7 +118,9 @@ class Command(NamedTuple):
       v: shape=(), vertical CoM jerk, m/s^3 (read when ``Planner.height``; else may be None).
       w: shape=(2,), torso roll/pitch jerk, rad/s^3 (read when ``Planner.torso``; else None).
       iterations: shape=(), int, iterations of an iterative planner (None: 0).
-      converged: shape=(), bool (None: True).
+      converged: shape=(), bool (None: True). The metrics count a call as not converged
+        where ``iterations > 0`` and not ``converged``, as for the built-ins (whose
+        non-iterative baselines report 0 iterations): an iterative planner reports both.
     """
 
     u: Any
@@ -134,7 +142,8 @@ class Planner:
         gains); False: the height PD holds ``z_ref``.
       torso: the planner plans the torso (``Command.w`` is tracked as the DMPC's torso is);
         False: no torso task beyond the posture.
-      label: the name the figures and the report give it (default: its spec or name).
+      label: the name the legends of the main job's rollout figures give it (default: its
+        spec or name; tables, reports and sweep figures use the spec or name).
     """
 
     init: Callable[[Context, PlannerInput], Any]
@@ -192,11 +201,14 @@ def _load_spec(field: str, spec: str) -> Planner:
         if module is None:
             loader = importlib.util.spec_from_file_location(mod_name, path)
             module = importlib.util.module_from_spec(loader)
+            # registered before it runs, as an import does: a dataclass of a module with
+            # postponed annotations looks its module up while the module runs
+            sys.modules[mod_name] = module
             try:
                 loader.loader.exec_module(module)
             except Exception as e:
+                del sys.modules[mod_name]
                 raise ConfigError(field, spec, f"{_ALLOWED}; importing it raised {e!r}") from e
-            sys.modules[mod_name] = module
     else:
         try:
             module = importlib.import_module(where)
@@ -227,9 +239,18 @@ def check(field: str, name: Any) -> str:
         return name
     if ":" not in name:
         raise ConfigError(field, name, _ALLOWED)
-    if name not in _SPECS:
-        _SPECS[name] = _load_spec(field, name)
+    key = _spec_key(name)
+    if key not in _SPECS:
+        _SPECS[key] = _load_spec(field, name)
     return name
+
+
+def _spec_key(spec: str) -> str:
+    """An import spec with a file path made absolute (relative paths are read from the
+    working directory): two spellings of one file share one import, and a relative spec
+    after a change of directory is the other file's."""
+    where, _, attr = spec.rpartition(":")
+    return f"{os.path.abspath(where)}:{attr}" if where.endswith(".py") else spec
 
 
 def get(name: str, field: str = "planner") -> str | Planner:
@@ -237,7 +258,26 @@ def get(name: str, field: str = "planner") -> str | Planner:
     check(field, name)
     if name in BUILTIN:
         return name
-    return _REGISTRY[name] if name in _REGISTRY else _SPECS[name]
+    return _REGISTRY[name] if name in _REGISTRY else _SPECS[_spec_key(name)]
+
+
+def check_all(field: str, names) -> tuple:
+    """``names`` (a sequence of planner names) checked one by one (``field[i]``) and for
+    repeats: two names of one planner (``p.py:P`` and ``./p.py:P``, or a registered name and
+    a spec of the same object) would run it twice."""
+    names = tuple(names)
+    seen = {}
+    for i, n in enumerate(names):
+        check(f"{field}[{i}]", n)
+        p = get(n)
+        ident = p if isinstance(p, str) else id(p)
+        if ident in seen:
+            raise ConfigError(
+                field, list(names), f"planners without repeats ({names[seen[ident]]!r} and "
+                f"{n!r} are the same planner)"
+            )  # fmt: skip
+        seen[ident] = i
+    return names
 
 
 def label(name: str) -> str:
@@ -267,5 +307,37 @@ def command_arrays(cmd: Command, dtype):
 
 
 def file_stem(name: str) -> str:
-    """``name`` made safe for a file name (an import spec holds ``/`` and ``:``)."""
-    return "".join(ch if ch.isalnum() or ch in "_.-" else "_" for ch in name)
+    """``name`` made safe for a file name: itself where it is (the built-ins), else with
+    ``_`` for each other character (an import spec holds ``/`` and ``:``) and 8 hex digits of
+    its hash, so that two specs never share a file."""
+    safe = "".join(ch if ch.isalnum() or ch in "_.-" else "_" for ch in name)
+    if safe == name:
+        return name
+    return f"{safe}_{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+
+
+def source_digest(name: str) -> str | None:
+    """SHA-256 (first 16 hex digits) of the source file of a custom planner's ``step`` (and
+    ``init``, where another file), for a sweep's checkpoints: a resume after the planner's code
+    changed would mix two planners in one table. None for a built-in, or where Python cannot
+    tell the file (a planner defined in an interactive session)."""
+    import inspect
+
+    p = get(name)
+    if isinstance(p, str):
+        return None
+    h = hashlib.sha256()
+    files = []
+    for fn in (p.step, p.init):
+        try:
+            path = inspect.getsourcefile(fn)
+        except TypeError:  # a builtin or C function
+            path = None
+        if path is None or not os.path.isfile(path):
+            return None
+        if path not in files:
+            files.append(path)
+    for path in files:
+        with open(path, "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()[:16]

@@ -41,8 +41,9 @@ chunk the metrics of all rollouts done so far are checkpointed with orbax
 the numbers depend on besides the file (:func:`environment`: float32 product precision,
 backend, device kind, versions): ``--resume`` continues from the last complete chunk (a chunk
 killed midway is recomputed, so a resumed sweep equals an uninterrupted one), refuses a
-checkpoint of another sweep (saying which keys differ) or of another precision or backend
-(:data:`ENV_REFUSED`; another device kind or version: a warning), and skips a corrupt or
+checkpoint of another sweep (saying which keys differ), of another precision or backend
+(:data:`ENV_REFUSED`; another device kind or version: a warning) or of a custom planner
+whose source file has changed (:func:`jaxdmpc.planners.source_digest`), and skips a corrupt or
 partial checkpoint for the newest usable one, with a warning. Results: ``DIR/results.csv`` (one row
 per rollout, every parameter and metric; ``results.parquet`` too if pyarrow is importable),
 ``summary.json``, figures and ``report.md`` (:mod:`jaxdmpc.sweep_report`).
@@ -201,11 +202,7 @@ def _values(name: str, spec: Any, rng: np.random.Generator, base: Config, field:
 def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
     field = field or f"axes.{name}"
     if name == "planner":
-        for i, v in enumerate(vals):
-            planners.check(f"{field}[{i}]", v)
-        if len(set(vals)) != len(vals):
-            raise ConfigError(field, list(vals), "planners without repeats")
-        return vals
+        return planners.check_all(field, vals)
     if name in HORIZON_AXES:
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
             raise ConfigError(field, list(vals), "integers")
@@ -754,6 +751,14 @@ def _check_environment(meta: dict, env: dict, step: int, where: str) -> None:
                 f"run has {k} = {env[k]!r}: a resume would mix the two in one table; resume "
                 f"with the checkpoint's {k}, or use a new --out"
             )
+    code, was = env.get("planner_code", {}), meta.get("planner_code", {})
+    for p in sorted(set(code) | set(was)):
+        if code.get(p) != was.get(p):
+            raise SweepError(
+                f"checkpoint {step} in {where} was computed with planner {p!r} of source digest "
+                f"{was.get(p)!r}, its code now has {code.get(p)!r}: a resume would mix two "
+                f"planners in one table; restore its code, or use a new --out"
+            )
     changed = [f"{k} {meta.get(k)!r} -> {env[k]!r}" for k in ENV_WARNED if meta.get(k) != env[k]]
     if changed:
         warnings.warn(
@@ -872,6 +877,10 @@ def run_sweep(
     step = 0
     ledger = {"compute_s": 0.0, "computed": 0}  # over every call of this sweep
     env = environment(devices)
+    # a custom planner's code (jaxdmpc.planners): its change between runs is refused at resume
+    env["planner_code"] = {
+        p: planners.source_digest(p) for p in sw.axes["planner"] if p not in PLANNERS
+    }
     since = {"environment_since_step": 0}  # the first step that recorded env
     ckpts = os.path.join(out_dir, "checkpoints")
     if mgr.latest_step() is not None:

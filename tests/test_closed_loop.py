@@ -625,15 +625,55 @@ def test_a_plugin_planner_runs_the_closed_loop_as_the_builtin_it_re_implements(r
     failed = np.asarray(got.plans.failed)
     np.testing.assert_array_equal(failed, np.asarray(ref.plans.failed))
     np.testing.assert_array_equal(np.flatnonzero(failed), np.arange(100, 110))
-    flags = np.asarray(got.plans.flags)
+    flags, flags_ref = np.asarray(got.plans.flags), np.asarray(ref.plans.flags)
+    np.testing.assert_array_equal(flags[:, 1:], flags_ref[:, 1:])  # the built-in's flags
     np.testing.assert_array_equal(flags[:, 2], failed)
-    np.testing.assert_array_equal(flags[:, 0], ~failed)
+    np.testing.assert_array_equal(flags[:, 0], ~failed)  # its own Command.converged
+    assert not flags_ref[:, 0].any()  # (the built-in reports no convergence)
     it = np.asarray(got.plans.iterations)
     np.testing.assert_array_equal(it[100:111], np.full(11, 100))
     assert m == m_ref | {
         "solver_iterations_mean": m["solver_iterations_mean"],
         "solver_iterations_max": m["solver_iterations_max"],
-        "solver_not_converged_steps": 10,
-        "solver_nonfinite_steps": 10,
+        "solver_not_converged_steps": 10,  # its failed calls, of 100 iterations each
     }
+    assert m["solver_nonfinite_steps"] == m_ref["solver_nonfinite_steps"] == 10
     assert not m["fallen"] and m["planner_failed_calls"] == 10
+
+
+def test_a_plugin_planning_height_and_torso_has_them_tracked(robot):
+    """``Planner(height=True, torso=True)`` in the MJX loop: its v and w reach the whole-body
+    QP's height and torso tasks. The plug-in (the linear MPC's u) asks, through jerk PDs (a
+    triple pole at 8 rad/s), for the CoM 20 mm lower and the torso pitched 0.1 rad. The torso
+    follows (0.0998 rad after 2.4 s of standing, measured 2026-12-21); the CoM goes down 4.8
+    mm and stays (the posture task, which holds the knees, outweighs the rest: the plan
+    starts from the measured height each period). Without ``height`` the loop holds z_ref
+    with its stiff PD, without ``torso`` the posture task holds the
+    torso upright: 3 mm and 0.03 rad tell the two apart."""
+    from known_problems import lmpc_plugin
+
+    from jaxdmpc import planners
+    from jaxdmpc.planners import Planner
+
+    base = lmpc_plugin()
+    k = jnp.asarray([512.0, 192.0, 24.0], jnp.float32)  # (s + 8)^3
+
+    def step(ctx, n, inp):
+        n, cmd = base.step(ctx, n, inp)
+        dz = inp.z - jnp.asarray([ctx.z_ref - 0.02, 0.0, 0.0], jnp.float32)
+        da = inp.a - jnp.asarray([[0.0, 0.1], [0.0, 0.0], [0.0, 0.0]], jnp.float32)
+        return n, cmd._replace(v=-(k @ dz), w=-(k @ da))
+
+    planners.register("cl_height_torso", Planner(base.init, step, height=True, torso=True))
+    try:
+        roll, m = _run(robot, "cl_height_torso", _schedule(robot, STAND))
+    finally:
+        planners.unregister("cl_height_torso")
+    com, torso = np.asarray(roll.steps.com)[:, 0, 2], np.asarray(roll.steps.torso)
+    print(
+        f"CoM height {com[0]:.4f} -> {com[-1]:.4f} m (target {Z_C - 0.02}), torso "
+        f"{torso[0]} -> {torso[-1]} rad; at 1.2 s {com[600]:.4f} m, {torso[600]} rad"
+    )
+    assert not m["fallen"] and m["finite"] and m["planner_failed_calls"] == 0
+    assert com[-1] < Z_C - 3e-3
+    assert abs(torso[-1, 1] - 0.1) < 0.03 and abs(torso[-1, 0]) < 0.03

@@ -75,7 +75,7 @@ def test_builtin_and_registered_names_and_import_specs_resolve(registered):
     assert planners.label("mine") == "mine"
     cfg = Config(run=RunConfig(planners=("dmpc", "mine", DCM)))
     assert cfg.run.planners == ("dmpc", "mine", DCM)
-    assert planners.file_stem(DCM).endswith("dcm_planner.py_PLANNER")
+    assert "dcm_planner.py_PLANNER_" in planners.file_stem(DCM)
     assert "/" not in planners.file_stem(DCM) and ":" not in planners.file_stem(DCM)
 
 
@@ -157,42 +157,98 @@ def test_a_mis_shaped_command_is_an_error_naming_the_field(registered):
         _reduced(name, _walk(8))
 
 
-def test_a_planner_that_plans_height_and_torso_drives_them():
-    """``height=True`` / ``torso=True``: the command's v and w reach the plant (the default
-    holds the height by the loop's PD and leaves the torso alone)."""
+@pytest.mark.parametrize("height, torso", [(False, False), (True, False), (False, True),
+                                           (True, True)])  # fmt: skip
+def test_a_planner_that_plans_height_or_torso_drives_it(registered, height, torso):
+    """``height=True`` / ``torso=True``: the command's v / w reach the plant, each alone;
+    otherwise the loop's height PD holds z_ref and the torso is left alone."""
 
     def step(ctx, s, inp):
         return s, Command(u=jnp.zeros(2), v=jnp.float32(0.1), w=jnp.full(2, 0.2))
 
-    walk = _walk(8)
-    for height, torso in ((False, False), (True, True)):
-        name = f"hw_{height}"
-        planners.register(name, Planner(lambda ctx, inp: (), step, height=height, torso=torso))
-        try:
-            rec = _reduced(name, walk)
-        finally:
-            planners.unregister(name)
-        dt = DMPCConfig().dt
-        # the jerk integrated from rest: acceleration at step k is k dt jerk
-        az = rec.a[:, 2, :]
-        if torso:
-            np.testing.assert_allclose(az[-1], 0.2 * 7 * dt, rtol=1e-5)
-            assert rec.z[-1, 0] > Z_C
-        else:
-            assert not az.any() and abs(rec.z[-1, 0] - Z_C) < 1e-6
+    name = registered(f"hw_{height}_{torso}", Planner(lambda c, i: (), step, height, torso))
+    rec = _reduced(name, _walk(8))
+    dt = DMPCConfig().dt
+    # a jerk integrated from rest: the acceleration at step k is k dt jerk
+    if torso:
+        np.testing.assert_allclose(rec.a[-1, 2], 0.2 * 7 * dt, rtol=1e-5)
+    else:
+        assert not rec.a.any()
+    if height:
+        np.testing.assert_allclose(rec.z[-1, 2], 0.1 * 7 * dt, rtol=1e-5)
+    else:
+        assert abs(rec.z[-1, 0] - Z_C) < 1e-6 and abs(rec.z[-1, 2]) < 1e-6
+
+
+def test_a_non_finite_carried_state_is_rolled_back(registered):
+    """A state that turns NaN at call 40 (its command finite): that call is flagged and its
+    command not applied (zero jerk), the state kept, so the next call is clean again."""
+    lm = lmpc_plugin()
+
+    def step(ctx, n, inp):
+        n2, cmd = lm.step(ctx, n, inp)
+        return jnp.where(inp.k == 40, jnp.nan, n2), cmd
+
+    rec = _reduced(registered("nan_state", Planner(lm.init, step)), _walk())
+    np.testing.assert_array_equal(np.flatnonzero(rec.flags[:, 2]), [40])
+    np.testing.assert_array_equal(rec.iterations[39:42], [39, 40, 40])
+    assert np.isfinite(rec.c).all()
+
+
+def test_an_unplanned_non_finite_height_or_torso_jerk_is_not_read(registered):
+    """v and w are read only where planned: a NaN v or w of a planner with ``height`` and
+    ``torso`` False is no failure (the loop's own height and torso are applied)."""
+    lm = lmpc_plugin()
+
+    def step(ctx, n, inp):
+        n, cmd = lm.step(ctx, n, inp)
+        return n, cmd._replace(v=jnp.float32(jnp.nan), w=jnp.full(2, jnp.nan))
+
+    walk = _walk()
+    rec = _reduced(registered("nan_vw", Planner(lm.init, step)), walk)
+    ref = _reduced(registered("clean_vw", lmpc_plugin()), walk)
+    assert not rec.flags[:, 2].any()
+    np.testing.assert_array_equal(rec.c, ref.c)
+
+
+def test_a_plugin_file_with_a_dataclass_and_two_spellings_of_one_file(tmp_path, monkeypatch):
+    """A plug-in file using dataclasses under postponed annotations imports (the module is in
+    sys.modules while it runs); ``p.py:P`` and ``./p.py:P`` are one planner, refused as a
+    repeat; their file names differ from each other's and from a look-alike's."""
+    (tmp_path / "p.py").write_text(
+        "from __future__ import annotations\n"
+        "import dataclasses\n"
+        "import jax.numpy as jnp\n"
+        "from jaxdmpc.planners import Command, Planner\n"
+        "@dataclasses.dataclass(frozen=True)\n"
+        "class Gains:\n"
+        "    k: float = 1.0\n"
+        "G = Gains()\n"
+        "P = Planner(lambda c, i: (), lambda c, s, i: (s, Command(u=-G.k * i.c[1])))\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    assert isinstance(planners.get("p.py:P"), Planner)
+    assert planners.get("./p.py:P") is planners.get("p.py:P")
+    with pytest.raises(ConfigError, match="are the same planner"):
+        RunConfig(planners=("p.py:P", "./p.py:P"))
+    stems = {planners.file_stem(n) for n in ("a/b.py:P", "a_b.py:P", "a/b.py_P")}
+    assert len(stems) == 3 and planners.file_stem("zmp_preview") == "zmp_preview"
 
 
 # ------------------------------------------------------------------------- the main job
 def test_the_example_dcm_planner_runs_in_the_main_job_beside_the_builtins(tmp_path):
     """experiments/dcm_planner.py, named in run.planners, through the whole main job on the
     reduced model: its metrics in summary.json and the report under its key, its label on
-    the figures. Its CoP stays with the reference about as the linear MPC's does (measured
-    2026-12-21: critical CoP RMS 28.1 mm against 27.8 mm; 40 mm would be a DCM gain or lag
-    gone wrong)."""
+    the figures (plotting.planner_label). Its CoP stays with the reference about as the
+    linear MPC's does (measured 2026-12-21: critical CoP RMS 28.1 mm against 27.8 mm; 40 mm
+    would be a DCM gain or lag gone wrong)."""
     from jaxdmpc import comparison
 
     cfg = load_config(None, ["run.plant='reduced'", f"run.planners=['linear_mpc', '{DCM}']"])
     comparison.run(cfg, str(tmp_path), progress=False)
+    from jaxdmpc.plotting import planner_label
+
+    assert planner_label(DCM) == "DCM tracking (example plug-in)"
     summary = json.load(open(tmp_path / "summary.json"))
     m = summary["metrics"][DCM]
     assert m["finite"] and m["solver_nonfinite_steps"] == 0

@@ -678,18 +678,22 @@ def test_random_axes_are_known():
 @pytest.mark.parametrize(
     "path", sorted(os.listdir(os.path.join(REPO, "configs", "sweeps"))), ids=lambda p: p
 )
-def test_every_shipped_sweep_loads(path):
+def test_every_shipped_sweep_loads(path, monkeypatch):
     from jaxdmpc.sweep import load_sweep
 
+    monkeypatch.chdir(REPO)  # where they run from (dcm_plugin_cpu names a file relative to it)
     sw = load_sweep(os.path.join(REPO, "configs", "sweeps", path))
     assert len(grid(sw)) >= 1
 
 
 def test_a_sweep_of_a_plugin_planner_named_by_its_import_spec(tmp_path):
-    """The example plug-in (experiments/dcm_planner.py), named in sweep.planners by its file
-    spec, beside a built-in: it is swept, tabled, reported and plotted (its heatmap under a
-    file-safe name), and a bad spec in the list is refused naming its place."""
-    spec = os.path.join(REPO, "experiments", "dcm_planner.py") + ":PLANNER"
+    """The example plug-in (experiments/dcm_planner.py, a copy), named in sweep.planners by its
+    file spec, beside a built-in: it is swept, tabled, reported and plotted (its heatmap under
+    a file-safe name); a bad spec in the list is refused naming its place; a resume is refused
+    once the plug-in's source has changed."""
+    src = tmp_path / "my_dcm.py"  # a copy: its code is changed below
+    shutil.copy(os.path.join(REPO, "experiments", "dcm_planner.py"), src)
+    spec = f"{src}:PLANNER"
     text = (
         open(TINY)
         .read()
@@ -700,12 +704,19 @@ def test_a_sweep_of_a_plugin_planner_named_by_its_import_spec(tmp_path):
     with pytest.raises(ConfigError, match=r"sweep\.planners\[1\]"):
         loads_sweep(text.replace(spec, "math:pi"))
     sw = loads_sweep(text)
-    summary = run_sweep(sw, str(tmp_path), progress=False, devices=jax.devices()[:1])
-    rows = _csv(tmp_path)
+    out = tmp_path / "out"
+    summary = run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1])
+    rows = _csv(out)
     assert sorted(r["planner"] for r in rows) == sorted(["zmp_preview", spec])
     assert all(float(r["success"]) == 1.0 for r in rows), rows  # a 30 N push on mu 0.5
     assert set(summary["per_planner"]) == {"zmp_preview", spec}
     from jaxdmpc.planners import file_stem
 
-    assert (tmp_path / f"success_{file_stem(spec)}.png").stat().st_size > 0
-    assert spec in (tmp_path / "report.md").read_text()
+    assert (out / f"success_{file_stem(spec)}.png").stat().st_size > 0
+    assert spec in (out / "report.md").read_text()
+    # resuming after the plug-in's code changed is refused: the table would mix two planners
+    run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1], resume=True)
+    with open(src, "a") as f:
+        f.write("\nK_DCM = 2.0\n")
+    with pytest.raises(SweepError, match="source digest"):
+        run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1], resume=True)

@@ -286,7 +286,9 @@ class StepRecord(NamedTuple):
 class PlanRecord(NamedTuple):
     """Per planner period (leading axis J): iterations (J,) int; flags (J, 5) DMPC flags
     (converged, measured_outside_cone, nonfinite, line_search_failed, outside_cone; for
-    ``constrained_mpc`` column 4 is "plan outside the support");
+    ``constrained_mpc`` column 4 is "plan outside the support"; for every planner but the
+    DMPC, column 2 is set and column 0 cleared where the call failed; column 0 of a custom
+    planner is its ``Command.converged``);
     failed (J,) bool; log: the DMPC IterationLog (J, max_iter) or None; qpos (J, nq), qvel
     (J, nv): the state at each planner instant (``keep_frames``: rendering, QP checks) or
     None."""
@@ -501,7 +503,7 @@ def _rollout(
             )  # fmt: skip
             ok = dd._finite(seg) & dd._finite(nxt)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
-            flags = flags.at[0].set(conv & ok).at[2].set(~ok)
+            flags = flags.at[0].set(conv)
         elif planner == "dmpc":
             # Once fallen (or stopped) no iteration, unless sim.plan_after_fall: the plan is
             # outside every metric's span, and under vmap its max_iter solves would hold the
@@ -553,6 +555,8 @@ def _rollout(
             jnp.zeros((2,), f32),
         )  # fmt: skip
         seg = jax.tree.map(lambda s, h: jnp.where(ok, s, h), seg, hold)
+        if planner != "dmpc":  # flagged as the DMPC's own solve flags it (and reduced_sim)
+            flags = flags.at[2].set(flags[2] | ~ok).at[0].set(flags[0] & ok)
         return ctrl, seg, (iters, flags, ~ok, log)
 
     plans_torso = planner == "dmpc" or (custom is not None and custom.torso)

@@ -2,6 +2,7 @@
 
 from . import baselines as baselines
 from . import objectives as objectives
+from . import planners as planners
 from . import preview as preview
 from .dual_decomposition import DMPCSolution as DMPCSolution
 from .dual_decomposition import DMPCState as DMPCState

@@ -272,10 +272,10 @@ def check_all(field: str, names) -> tuple:
         p = get(n)
         ident = p if isinstance(p, str) else id(p)
         if ident in seen:
-            raise ConfigError(
-                field, list(names), f"planners without repeats ({names[seen[ident]]!r} and "
-                f"{n!r} are the same planner)"
+            same = "listed twice" if names[seen[ident]] == n else (
+                f"the same planner as {names[seen[ident]]!r}"
             )  # fmt: skip
+            raise ConfigError(field, n, f"planners without repeats: {n!r} is {same}")
         seen[ident] = i
     return names
 

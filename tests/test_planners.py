@@ -229,7 +229,7 @@ def test_a_plugin_file_with_a_dataclass_and_two_spellings_of_one_file(tmp_path, 
     monkeypatch.chdir(tmp_path)
     assert isinstance(planners.get("p.py:P"), Planner)
     assert planners.get("./p.py:P") is planners.get("p.py:P")
-    with pytest.raises(ConfigError, match="are the same planner"):
+    with pytest.raises(ConfigError, match="is the same planner as 'p.py:P'"):
         RunConfig(planners=("p.py:P", "./p.py:P"))
     stems = {planners.file_stem(n) for n in ("a/b.py:P", "a_b.py:P", "a/b.py_P")}
     assert len(stems) == 3 and planners.file_stem("zmp_preview") == "zmp_preview"

@@ -136,10 +136,13 @@ def test_baselines_run_once_whatever_the_horizon_axes():
 
 def test_planners_and_name_are_reported_under_the_key_written():
     twice = '["zmp_preview", "zmp_preview"]'
-    for planners, value in ('["dmcp"]', ["dmcp"]), (twice, "zmp_preview"):
+    for planners, field, value in (
+        ('["dmcp"]', "sweep.planners[0]", "dmcp"),
+        (twice, "sweep.planners", "zmp_preview"),
+    ):
         with pytest.raises(ConfigError) as e:
             loads_sweep(_tiny().replace('["zmp_preview"]', planners))
-        assert (e.value.field, e.value.value) == ("sweep.planners", value), str(e.value)
+        assert (e.value.field, e.value.value) == (field, value), str(e.value)
     for name in ("../../etc", "a/b", "..", "tiny sweep", ""):
         with pytest.raises(ConfigError) as e:
             loads_sweep(_tiny().replace('name = "tiny"', f'name = "{name}"'))

@@ -268,8 +268,7 @@ def check_all(field: str, names) -> tuple:
     names = tuple(names)
     seen = {}
     for i, n in enumerate(names):
-        check(f"{field}[{i}]", n)
-        p = get(n)
+        p = get(n, f"{field}[{i}]")
         ident = p if isinstance(p, str) else id(p)
         if ident in seen:
             same = "listed twice" if names[seen[ident]] == n else (

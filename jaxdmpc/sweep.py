@@ -18,8 +18,9 @@ Axes (``AXES``): array axes are ``vmap``-ed inside one compiled rollout, the tru
 friction ``mu``, the controller's estimate ``mu_hat``, ``push_amplitude`` (factor on every
 push), ``push_direction`` (deg, rotates every push's horizontal force), ``push_time`` (s,
 added to every push's start); static axes form groups that each compile once: ``planner``
-(a built-in or a planner of your own, :mod:`jaxdmpc.planners`) and the horizons ``n_b``, ``n_s``, ``n_t`` (steps; max(n_b, n_s) of every group must be the
-base's ``dmpc.n_preview``, the schedule's preview length, checked when the file is read). The
+(a built-in or a planner of your own, :mod:`jaxdmpc.planners`) and the horizons ``n_b``,
+``n_s``, ``n_t`` (steps; max(n_b, n_s) of every group must be the base's
+``dmpc.n_preview``, the schedule's preview length, checked when the file is read). The
 grid is the Cartesian product of all axes; a random axis contributes its ``samples`` draws
 (``numpy.random.default_rng(run.seed)``: other draws come from another ``run.seed``, more
 from more ``samples``; the rollouts themselves are deterministic, so there is no seed axis).

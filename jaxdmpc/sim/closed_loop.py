@@ -487,6 +487,12 @@ def _rollout(
     else:
         ctrl0 = jnp.zeros((), f32)
 
+    zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
+
+    def cart_segment(c, u):
+        """A plan of the CoM alone (the baselines'): the height held at z_ref, no torso."""
+        return _Segment(c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32))
+
     def plan(ctrl, meas, prev, k, status):
         p, c, z, a = problem(meas, prev, k)
         iters = jnp.int32(0)
@@ -495,12 +501,9 @@ def _rollout(
         if custom is not None:
             nxt, cmd = custom.step(ctx, ctrl, planner_input(c, z, a, k))
             u, v, w, iters, conv = planners.command_arrays(cmd, f32)
-            zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
-            seg = _Segment(
-                c, u, z if custom.height else zc, v if custom.height else jnp.zeros((), f32),
-                a if custom.torso else jnp.zeros((3, 2), f32),
-                w if custom.torso else jnp.zeros((2,), f32),
-            )  # fmt: skip
+            seg = cart_segment(c, u)
+            seg = seg._replace(z=z, v=v) if custom.height else seg
+            seg = seg._replace(a=a, w=w) if custom.torso else seg
             ok = dd._finite(seg) & dd._finite(nxt)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
             flags = flags.at[0].set(conv)
@@ -521,10 +524,7 @@ def _rollout(
                 schedule.zmp_planner, k, zmp_gains.n_preview, include_current=True
             )
             nxt, u, _ = zmp_preview.step(zmp_gains, ctrl, win)
-            zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
-            seg = _Segment(
-                ctrl.x, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
-            )
+            seg = cart_segment(ctrl.x, u)
             ok = dd._finite(nxt)
             ctrl = jax.tree.map(lambda new, old: jnp.where(ok, new, old), nxt, ctrl)
         else:
@@ -542,10 +542,7 @@ def _rollout(
                     dmpc_cfg.dt, c, schedule.preview[k], z_ref, lmpc_r, weights.gravity
                 ).U[0]
                 ok = dd._finite(u)
-            zc = jnp.asarray([z_ref, 0.0, 0.0], f32)
-            seg = _Segment(
-                c, u, zc, jnp.zeros((), f32), jnp.zeros((3, 2), f32), jnp.zeros((2,), f32)
-            )
+            seg = cart_segment(c, u)
         # At rest at the current position: a segment with the running plan's velocity or
         # acceleration would carry them on for as long as the planner fails (the reference,
         # and the robot after it, would run away).

@@ -112,8 +112,10 @@ def _cmd_bench(args) -> int:
 
         jax.config.update("jax_default_matmul_precision", args.matmul_precision)
     if args.what == "rollout":
+        from . import planners
         from .benchmarks import rollout
 
+        planners.check("--planner", args.planner)  # a plug-in is imported here, once
         try:
             rollout.run(
                 batch_sizes=args.batch_sizes or (1, 4),
@@ -239,8 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks that print a table and write JSON")
     b.add_argument("what", choices=["solver", "rollout"], help="which benchmark")
     b.add_argument("--out", default=None, help="JSON file to write (bench_<what>.json)")
-    b.add_argument("--planner", default="dmpc", choices=PLANNERS,
-                   help="rollout: the framework of the closed loop")  # fmt: skip
+    b.add_argument("--planner", default="dmpc", metavar="PLANNER",
+                   help="rollout: the framework of the closed loop, " + ", ".join(PLANNERS)
+                   + " or a plug-in's import spec (pkg.mod:NAME, path/file.py:NAME)")  # fmt: skip
     b.add_argument("--duration", type=float, default=0.2,
                    help="rollout: simulated seconds per environment")  # fmt: skip
     b.add_argument(

@@ -4,8 +4,8 @@ The built-in planners (:data:`BUILTIN`: the DMPC and the baselines) are selected
 other balance controller that plans CoM (and optionally height and torso) jerks from the
 measured state and the ZMP reference can take their place everywhere a planner name is read
 (``run.planners``, a sweep's ``planners`` or ``axes.planner``, :func:`jaxdmpc.reduced_sim.
-rollout`, :func:`jaxdmpc.sim.closed_loop.rollout`; not ``jaxdmpc bench``, which measures the
-built-ins), so that it is pushed, swept over mu and scored with the same metrics as the DMPC.
+rollout`, :func:`jaxdmpc.sim.closed_loop.rollout`, ``jaxdmpc bench rollout --planner``), so
+that it is pushed, swept over mu, scored with the same metrics and timed like the DMPC.
 Give it as
 
 * a name registered with :func:`register` (from Python, before the run), or

@@ -1,6 +1,7 @@
 """The console script: the main job end to end on a short scenario, errors, help."""
 
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -8,6 +9,8 @@ import pytest
 
 from jaxdmpc import config
 from jaxdmpc.cli import PLANNERS, main
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_run_mjx_writes_summary_report_and_figures(tmp_path, capsys):
@@ -113,6 +116,8 @@ def test_help(args):
     [
         (["bench", "solver", "--repeats", "0"], "--repeats"),
         (["bench", "rollout", "--batch-sizes", "4", "0"], "--batch-sizes"),
+        (["bench", "rollout", "--planner", "no_such_planner"], "--planner"),
+        (["bench", "rollout", "--planner", "no/such/file.py:P"], "--planner"),
         (["plot", "convergence", "--time", "-1"], "--time"),
         (["plot", "convergence", "--time", "1e3"], "--time"),
     ],
@@ -122,6 +127,22 @@ def test_bad_flag_is_named(argv, flag, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert flag in err and "is invalid" in err, err
+
+
+def test_bench_rollout_takes_a_plug_in(monkeypatch):
+    """``jaxdmpc bench rollout --planner path/file.py:NAME``: the spec is imported once, before
+    the benchmark, and reaches it as written (the closed loop resolves it, as in a run)."""
+    from jaxdmpc import planners
+    from jaxdmpc.benchmarks import rollout
+
+    seen = {}
+    monkeypatch.setattr(rollout, "run", lambda **kw: seen.update(kw))
+    spec = "experiments/dcm_planner.py:PLANNER"
+    monkeypatch.chdir(REPO)
+    assert main(["bench", "rollout", "--planner", spec, "--batch-sizes", "1"]) == 0
+    assert seen["planner"] == spec and seen["batch_sizes"] == [1]
+    assert isinstance(planners.get(spec), planners.Planner)
+    assert planners.source_digest(spec) is not None  # what the JSON records
 
 
 def test_console_line_names_failures():

@@ -29,7 +29,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from .. import gait, wbc
+from .. import gait, planners, wbc
 from ..baselines import zmp_preview
 from ..errors import ConfigError
 from ..linalg import matmul_precision, true_float32
@@ -64,7 +64,9 @@ def run(
 
     ``dmpc_kernels``: the ``dmpc.kernel`` values (``"xla"``, ``"fused"``) of the DMPC
     planner's closed-loop rows, one row each per solver and batch size."""
-    # a bad name is a ConfigError (on wbc_solvers, wbc.solver or wbc.admm_iter) before any work
+    # a bad name is a ConfigError (on planner, wbc_solvers, wbc.solver or wbc.admm_iter)
+    # before any work
+    planners.check("planner", planner)
     wcfgs = {name: _wbc_config(name) for name in wbc_solvers}
     impls = _physics_impls(physics_impls)
     sim = cl.SimConfig()
@@ -108,6 +110,8 @@ def run(
     result = {
         "benchmark": "rollout",
         "planner": planner,
+        # a plug-in's code (None for a built-in): the numbers are that code's
+        "planner_source_digest": planners.source_digest(planner),
         "physics_dt": sim.physics_dt,
         "planner_period": sim.planner_period,
         "device": getattr(dev, "device_kind", str(dev)),

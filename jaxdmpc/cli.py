@@ -112,10 +112,10 @@ def _cmd_bench(args) -> int:
 
         jax.config.update("jax_default_matmul_precision", args.matmul_precision)
     if args.what == "rollout":
-        from . import planners
         from .benchmarks import rollout
 
-        planners.check("--planner", args.planner)  # a plug-in is imported here, once
+        flags = {"scenario.duration": ("--duration", args.duration),
+                 "planner": ("--planner", args.planner)}  # fmt: skip
         try:
             rollout.run(
                 batch_sizes=args.batch_sizes or (1, 4),
@@ -128,9 +128,9 @@ def _cmd_bench(args) -> int:
                 dmpc_kernels=tuple(args.dmpc_kernels),
             )
         except ConfigError as e:  # the flag the user wrote, not the config key it sets
-            if e.field != "scenario.duration":
+            if e.field not in flags:
                 raise
-            raise ConfigError("--duration", args.duration, e.allowed) from None
+            raise ConfigError(*flags[e.field], e.allowed) from None
         return 0
     from .benchmarks import solver
 

@@ -130,8 +130,9 @@ def test_bad_flag_is_named(argv, flag, capsys):
 
 
 def test_bench_rollout_takes_a_plug_in(monkeypatch):
-    """``jaxdmpc bench rollout --planner path/file.py:NAME``: the spec is imported once, before
-    the benchmark, and reaches it as written (the closed loop resolves it, as in a run)."""
+    """``jaxdmpc bench rollout --planner path/file.py:NAME``: the spec reaches the benchmark as
+    written (which checks it first, a bad one reported under ``--planner``: above) and names
+    a Planner with a source digest for the JSON."""
     from jaxdmpc import planners
     from jaxdmpc.benchmarks import rollout
 

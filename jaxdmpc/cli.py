@@ -171,7 +171,9 @@ def _cmd_sweep(args) -> int:
           f"{summary['rollouts_per_s'] or 0:.3g} rollouts/s")  # fmt: skip
     if summary.get("mu_min"):
         for planner, d in summary["mu_min"].items():
-            print(f"  mu_min {planner:12s} " + "  ".join(f"amp {a}: {v}" for a, v in d.items()))
+            # the report's format: a grid value from linspace reads 0.400, not 0.39999999999999997
+            cells = (f"amp {a}: {'none' if v is None else f'{v:.3f}'}" for a, v in d.items())
+            print(f"  mu_min {planner:12s} " + "  ".join(cells))
     return 0
 
 

@@ -146,6 +146,25 @@ def test_bench_rollout_takes_a_plug_in(monkeypatch):
     assert planners.source_digest(spec) is not None  # what the JSON records
 
 
+def test_sweep_console_prints_mu_min_as_the_report_does(monkeypatch, capsys):
+    """``jaxdmpc sweep`` prints mu_min to three decimals, as report.md does: a friction of a
+    linspace axis (``mu = {start, stop, num}``) reads 0.400, not 0.39999999999999997."""
+    import numpy as np
+
+    from jaxdmpc import sweep
+
+    mu = float(np.linspace(0.15, 0.6, 10)[5])
+    assert repr(mu) == "0.39999999999999997"  # the value the full paper grid gives
+    summary = {"rollouts": 2, "rollouts_per_s": 0.5,
+               "mu_min": {"dmpc": {"1.0": mu, "2.0": None}}}  # fmt: skip
+    monkeypatch.setattr(sweep, "run_sweep", lambda *a, **kw: summary)
+    monkeypatch.chdir(REPO)
+    assert main(["sweep", "configs/sweeps/tiny.toml", "--out", "unused", "--no-progress"]) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if "mu_min dmpc" in ln]
+    assert line and line[0].split() == ["mu_min", "dmpc", "amp", "1.0:", "0.400", "amp", "2.0:",
+                                        "none"], line  # fmt: skip
+
+
 def test_console_line_names_failures():
     """The run's console line does not hide what summary.json flags: the columns print '-'
     for not measured, so non-finite runs and controller failures are named beside them."""

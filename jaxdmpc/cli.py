@@ -170,9 +170,11 @@ def _cmd_sweep(args) -> int:
     print(f"wrote {out}/results.csv, summary.json, report.md: {summary['rollouts']} rollouts, "
           f"{summary['rollouts_per_s'] or 0:.3g} rollouts/s")  # fmt: skip
     if summary.get("mu_min"):
+        from .sweep_report import format_mu_min
+
+        lowest = min(summary["axes"]["mu"])  # the grid's frictions, as the report reads them
         for planner, d in summary["mu_min"].items():
-            # the report's format: a grid value from linspace reads 0.400, not 0.39999999999999997
-            cells = (f"amp {a}: {'none' if v is None else f'{v:.3f}'}" for a, v in d.items())
+            cells = (f"amp {a}: {format_mu_min(v, lowest)}" for a, v in d.items())
             print(f"  mu_min {planner:12s} " + "  ".join(cells))
     return 0
 

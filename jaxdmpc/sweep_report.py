@@ -87,6 +87,15 @@ def mu_min(table, random_axes=()) -> dict:
     return res
 
 
+def format_mu_min(v, lowest=None) -> str:
+    """A mu_min cell as the report (and ``jaxdmpc sweep``'s console line) prints it: "none",
+    or three decimals (a linspace friction reads 0.400, not 0.39999999999999997), with "<= "
+    where the grid's lowest friction ``lowest`` already succeeds (an upper bound)."""
+    if v is None:
+        return "none"
+    return f"<= {v:.3f}" if lowest is not None and v <= lowest else f"{v:.3f}"
+
+
 def _measured(rows, key) -> list[float]:
     """``key``'s values over the rows that have it (NaN: not measured, e.g. a critical-window
     metric of a walk without a push)."""
@@ -411,15 +420,10 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
             "|---|" + "---|" * (len(next(iter(summary["mu_min"].values()))) + 1),
         ]
         lowest = min((float(r["mu"]) for r in table if r.get("mu") not in (None, "")), default=None)
-
-        def _mu(v):  # the grid's lowest friction already succeeds: an upper bound
-            if v is None:
-                return "none"
-            return f"<= {v:.3f}" if lowest is not None and v <= lowest else f"{v:.3f}"
-
         for p, d in summary["mu_min"].items():
             paper = PAPER["mu_min"].get(p, "-")
-            lines.append(f"| {p} | " + " | ".join(_mu(v) for v in d.values()) + f" | {paper} |")
+            cells = " | ".join(format_mu_min(v, lowest) for v in d.values())
+            lines.append(f"| {p} | {cells} | {paper} |")
         lines += [
             "",
             "mu_min is taken over every other axis of the sweep together (a friction counts "

@@ -147,22 +147,23 @@ def test_bench_rollout_takes_a_plug_in(monkeypatch):
 
 
 def test_sweep_console_prints_mu_min_as_the_report_does(monkeypatch, capsys):
-    """``jaxdmpc sweep`` prints mu_min to three decimals, as report.md does: a friction of a
-    linspace axis (``mu = {start, stop, num}``) reads 0.400, not 0.39999999999999997."""
+    """``jaxdmpc sweep`` prints mu_min as report.md does: three decimals (a friction of a
+    linspace axis, ``mu = {start, stop, num}``, reads 0.400, not 0.39999999999999997), and
+    "<= " where the grid's lowest friction already succeeds."""
     import numpy as np
 
     from jaxdmpc import sweep
 
-    mu = float(np.linspace(0.15, 0.6, 10)[5])
-    assert repr(mu) == "0.39999999999999997"  # the value the full paper grid gives
-    summary = {"rollouts": 2, "rollouts_per_s": 0.5,
-               "mu_min": {"dmpc": {"1.0": mu, "2.0": None}}}  # fmt: skip
+    grid = [float(m) for m in np.linspace(0.15, 0.6, 10)]
+    assert repr(grid[5]) == "0.39999999999999997"  # the value the full paper grid gives
+    summary = {"rollouts": 2, "rollouts_per_s": 0.5, "axes": {"mu": grid},
+               "mu_min": {"dmpc": {"1.0": grid[5], "2.0": None, "3.0": grid[0]}}}  # fmt: skip
     monkeypatch.setattr(sweep, "run_sweep", lambda *a, **kw: summary)
     monkeypatch.chdir(REPO)
     assert main(["sweep", "configs/sweeps/tiny.toml", "--out", "unused", "--no-progress"]) == 0
     line = [ln for ln in capsys.readouterr().out.splitlines() if "mu_min dmpc" in ln]
     assert line and line[0].split() == ["mu_min", "dmpc", "amp", "1.0:", "0.400", "amp", "2.0:",
-                                        "none"], line  # fmt: skip
+                                        "none", "amp", "3.0:", "<=", "0.150"], line  # fmt: skip
 
 
 def test_console_line_names_failures():

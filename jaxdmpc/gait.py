@@ -66,6 +66,32 @@ RIGHT = 2
 _EPS_T = 1e-9  # s; sampled times k*dt land within rounding of the segment boundaries (G1).
 
 
+def in_window(t: np.ndarray, start: float, duration: float) -> np.ndarray:
+    """Which sampled times ``t`` (s, e.g. ``k * dt``) lie in ``[start, start + duration)``.
+
+    Both ends within ``_EPS_T`` of rounding: a sample time and a boundary that are equal in
+    decimal can differ by an ulp in floating point (``30 * 0.01 = 0.3`` but ``0.2 + 0.1 =
+    0.30000000000000004``; ``120 * 0.01 = 1.2`` but ``1.1 + 0.1 = 1.2000000000000002``),
+    which exact comparisons turn into a sample more or fewer: a 0.1 s push at 0.2 s would act
+    for 11 samples of 0.01 s instead of 10, a 0.6 s window at 1.1 s of 0.002 s cover 301.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    return (t >= start - _EPS_T) & (t < start + duration - _EPS_T)
+
+
+def push_profile(t: np.ndarray, pushes, amplitude: float) -> np.ndarray:
+    """Rectangular pushes (``t``, ``duration``, ``force`` (3,) in N) sampled at ``t``.
+
+    Returns:
+      shape=(len(t), 3), N: the sum of the pushes acting at each sample (:func:`in_window`),
+      scaled by ``amplitude``.
+    """
+    F = np.zeros((len(t), 3))
+    for p in pushes:
+        F[in_window(t, p.t, p.duration)] += amplitude * np.asarray(p.force, float)
+    return F
+
+
 @dataclass(frozen=True)
 class WalkPlan:
     """Straight walk on flat ground.
@@ -224,8 +250,11 @@ def _evaluate(plan: WalkPlan, t: np.ndarray):
 
 def _times(t_array) -> np.ndarray:
     t = np.asarray(t_array, dtype=np.float64)
-    if t.ndim != 1 or not np.all(np.isfinite(t)):
-        raise ConfigError("gait.t", t.shape, "a 1-D array of finite times in s")
+    if t.ndim != 1:
+        raise ConfigError("gait.t", f"shape {t.shape}", "a 1-D array of finite times in s")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise ConfigError(f"gait.t[{bad[0]}]", float(t[bad[0]]), "a finite time in s")
     return t
 
 
@@ -294,9 +323,9 @@ def preview_window(
       shape=(n, ...) or (n + 1, ...), same dtype as ``ref_zmp``.
     """
     ref = jnp.asarray(ref_zmp)
-    n = int(n)
-    if n < 1:
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
         raise ConfigError("gait.preview_window.n", n, "an integer >= 1")
+    n = int(n)
     pad = jnp.broadcast_to(ref[-1:], (n,) + ref.shape[1:])
     padded = jnp.concatenate([ref, pad], axis=0)
     k = jnp.clip(jnp.asarray(k, jnp.int32), 0, ref.shape[0] - 1)

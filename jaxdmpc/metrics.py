@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import support
-from .gait import ZMPReference
+from .gait import ZMPReference, in_window
 from .support import SOLE_HALF as SOLE_HALF
 
 CRITICAL_WINDOW = 0.6  # s after each push onset: the paper's critical intervals (~2.0 s, 3.0 s)
@@ -48,6 +48,14 @@ LOADED_FORCE = 1.0  # N: a sole carrying more normal force than this is loaded (
 # friction limit measures a median of 0.983 (sim.measure's note). 1e-3 below 1 leaves room for
 # float32 rounding of the pyramid's row forces (about 1e-6 relative).
 FRICTION_SATURATED = 0.999
+# A CoP farther than this from the planned support counts as outside it (the metrics'
+# ``cop_outside_support_time``). The reduced model's CoP is its exact ZMP, in float32 (about
+# 1e-7 m of rounding at the walk's 1 m scale): 0.1 mm is rounding-free. MJX's is measured from
+# the soft contacts: the main job's DMPC and ZMP-preview walks, which keep to the planned
+# footholds, read up to 0.33 and 0.42 mm outside them (experiments/results/main_job_cpu), so
+# 1 mm counts a real departure from the plan, not the contact's spread.
+OUTSIDE_SUPPORT_REDUCED = 1e-4  # m
+OUTSIDE_SUPPORT_MJX = 1e-3  # m
 
 
 def fmt(value, spec: str = ".1f", scale: float = 1.0) -> str:
@@ -80,7 +88,7 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
     err = np.linalg.norm(cop - zr, axis=-1)
     crit = np.zeros(T, bool)
     for tp in push_times:
-        crit |= (t >= tp) & (t < tp + CRITICAL_WINDOW)
+        crit |= in_window(t, tp, CRITICAL_WINDOW)
     out = support_distance(ref, np.minimum(np.arange(T), len(ref.t) - 1), cop)
     finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
     flags = np.asarray(rec.flags)
@@ -97,7 +105,7 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
         "com_height_max": float(np.max(z)),
         "com_height_range": float(np.ptp(z)),
         "cop_outside_support_max": float(np.max(out)),
-        "cop_outside_support_time": float(np.sum(out > 1e-4) * dt),
+        "cop_outside_support_time": float(np.sum(out > OUTSIDE_SUPPORT_REDUCED) * dt),
         "finite": finite,
         "solver_iterations_mean": float(np.mean(iters)),
         "solver_iterations_max": int(np.max(iters)),
@@ -123,8 +131,9 @@ def closed_loop_metrics(
     whole-body QP health (non-converged and failed steps) and the stop flag. Metrics of a
     walk that fell are computed over its survival span only (the controllers' health over
     the planner calls and QP steps of that span too), so that a fall does not show up as a
-    CoP "tracking error" of a robot lying on the floor. CoP, nu, CoM-height and slip figures
-    leave out the first 0.1 s, where the soles settle into the floor. No floor friction is
+    CoP "tracking error" of a robot lying on the floor. The CoP tracking, nu, CoM-height and
+    slip figures leave out the first 0.1 s, where the soles settle into the floor; the CoP's
+    distance to the support (``cop_outside_support_*``) is over the whole span. No floor friction is
     needed: the slips are read from the friction pyramid (module note). ``finite``: every
     recorded CoP, nu and CoM height is finite; a non-finite physics state is never recorded
     (the rollout is stopped and frozen at the last finite one: ``stopped``), so ``finite`` is
@@ -146,7 +155,7 @@ def closed_loop_metrics(
     err = np.linalg.norm(cop - zr, axis=-1)
     crit = np.zeros(tt.shape, bool)
     for tp in push_times:
-        crit |= (tt >= tp) & (tt < tp + CRITICAL_WINDOW)
+        crit |= in_window(tt, tp, CRITICAL_WINDOW)
     out = support_distance(ref, np.minimum(np.arange(len(tt)), len(ref.t) - 1), cop)
     ff = np.asarray(s.foot_force, float)[span]
     loaded = ff[..., 2] > LOADED_FORCE  # (T, 2)
@@ -191,7 +200,7 @@ def closed_loop_metrics(
         "com_height_range": float(np.ptp(zs)),
         "com_height_nominal": float(com_height),
         "cop_outside_support_max": float(np.max(out)),
-        "cop_outside_support_time": float(np.sum(out > 1e-3) * dt),
+        "cop_outside_support_time": float(np.sum(out > OUTSIDE_SUPPORT_MJX) * dt),
         "wbc_not_converged_steps": int(np.sum(~np.asarray(s.wbc_converged, bool)[span])),
         "wbc_failed_steps": int(np.sum(np.asarray(s.wbc_failed, bool)[span])),
         "planner_failed_calls": int(np.sum(np.asarray(plans.failed, bool)[calls])),

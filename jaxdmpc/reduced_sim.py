@@ -38,12 +38,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import dual_decomposition as dd
 from . import fused, planners
 from .baselines import constrained_mpc, linear_mpc, zmp_preview
-from .gait import preview_window
+from .errors import ConfigError, StateError
+from .gait import preview_window, push_profile
 from .linalg import true_float32
 from .preview import integrator
 from .problem import DMPCConfig, PreviewProblem, Weights
@@ -93,7 +93,14 @@ def measured(s: PlantState, force: jnp.ndarray, mass) -> tuple[jnp.ndarray, jnp.
 
 
 def contact(c, z, a, force, w: Weights):
-    """(CoP (2,), nu ()) from the measured state and the push, see the module docstring."""
+    """(CoP (2,), nu ()) from the measured state and the push, see the module docstring.
+
+    The normal force is floored at 1e-6 N. A motion that would need the floor to pull
+    (M (z'' + g) at or below the push's upward force; constraint (2) rules it out for the
+    DMPC, and the baselines' stiff height PD keeps z'' near 0) therefore reads a CoP and a
+    nu divided by 1e-6 N, metres and ratios in the thousands and beyond, rather than NaNs
+    that would void the walk's metrics: in a table they stand out as a lost contact.
+    """
     F = w.mass * jnp.concatenate([c[2], (z[2] + w.gravity)[None]]) - force
     hx, hy = w.inertia[0] * a[2, 0], w.inertia[1] * a[2, 1]
     Fz = jnp.maximum(F[2], 1e-6)
@@ -118,6 +125,27 @@ def height_pd(z, z_ref, dt):
     p = HEIGHT_POLE
     k = jnp.asarray([p**3, 3 * p**2, 3 * p], z.dtype)
     return -(k[0] * (z[0] - z_ref) + k[1] * z[1] + k[2] * z[2])
+
+
+def _check_inputs(planner, zmp_ref, forces, rows, support, zmp_gains, cmpc):
+    """StateError/ConfigError naming the argument, before anything is traced: a short
+    reference would be read clamped (``zmp_ref[k]`` past its end is its last row)."""
+    if forces.ndim != 2 or forces.shape[1] != 3:
+        raise StateError("reduced_sim.forces", tuple(forces.shape), "shape (T, 3), N")
+    want = f"shape (T + n_preview, 2) = ({rows}, 2) or longer (T = {forces.shape[0]} steps)"
+    named = [("zmp_ref", zmp_ref)]
+    if support is not None:
+        named += [("support.a", support[0]), ("support.d", support[1])]
+    for name, x in named:
+        if x.ndim != 2 or x.shape[1] != 2 or x.shape[0] < rows:
+            raise StateError(f"reduced_sim.{name}", tuple(x.shape), want)
+    if planner == "zmp_preview" and zmp_gains is None:
+        raise ConfigError(
+            "reduced_sim.zmp_gains", None, "preview-control gains (zmp_preview.design)"
+        )
+    if planner == "constrained_mpc" and (support is None or cmpc is None):
+        field = "reduced_sim.support" if support is None else "reduced_sim.cmpc"
+        raise ConfigError(field, None, "the support (a, d) and a ConstrainedMPCConfig")
 
 
 @true_float32
@@ -156,6 +184,7 @@ def rollout(
     dt, N = cfg.dt, cfg.n_preview
     dtype = zmp_ref.dtype
     T = forces.shape[0]
+    _check_inputs(planner, zmp_ref, forces, T + N, support, zmp_gains, cmpc)
     w = weights
     z0 = jnp.asarray([z_ref, 0.0, 0.0], dtype)
     plant0 = PlantState(jnp.asarray(c0, dtype), z0, jnp.zeros((3, 2), dtype))
@@ -178,15 +207,11 @@ def rollout(
         p0 = PreviewProblem(plant0.c, z0, plant0.a, zmp_ref[1 : N + 1], zr, a_ref, w)
         ctrl0 = dd.init_state(cfg, p0)
     elif planner == "zmp_preview":
-        if zmp_gains is None:
-            raise ValueError("planner 'zmp_preview' needs zmp_gains")
         win = preview_window(zmp_ref, 0, zmp_gains.n_preview, include_current=True)
         ctrl0 = zmp_preview.init(plant0.c, zmp_gains, win)
     elif planner == "linear_mpc":
         ctrl0 = jnp.zeros((), dtype)
     elif planner == "constrained_mpc":
-        if support is None or cmpc is None:
-            raise ValueError("planner 'constrained_mpc' needs support and cmpc")
         op = constrained_mpc.operator(dt, N, z_ref, w.gravity, cmpc, dtype)
         ctrl0 = constrained_mpc.cold_start(N, dtype)
 
@@ -258,10 +283,5 @@ def rollout(
     return recs
 
 
-def push_forces(t: np.ndarray, pushes, amplitude: float) -> np.ndarray:
-    """Sample a list of rectangular pushes (t, duration, force (3,)) at times t, shape=(T, 3)."""
-    F = np.zeros((len(t), 3))
-    for p in pushes:
-        on = (t >= p.t) & (t < p.t + p.duration)
-        F[on] += amplitude * np.asarray(p.force, float)
-    return F
+push_forces = push_profile
+"""The pushes sampled at t, shape=(T, 3): :func:`jaxdmpc.gait.push_profile`."""

@@ -369,7 +369,9 @@ def test_walks_two_steps_with_the_warm_started_admm_qp(robot, zmp_walk):
     roll, m = _run(robot, "zmp_preview", sch, wbc_solver="admm")
     np.testing.assert_allclose(roll.steps.com[:, 0], ip.steps.com[:, 0], atol=ADMM_WALK_TOL)
     assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
-    assert m["wbc_not_converged_steps"] <= 2  # measured 0 of 1200
+    # measured 0 of 1200; 2 leave room for a step whose residual sits at admm_tol and
+    # another CPU's float32 rounding carries over it (a real regression costs many steps)
+    assert m["wbc_not_converged_steps"] <= 2
     assert np.all(np.asarray(roll.steps.wbc_iterations) == wbc.WBCConfig().admm_iter)
     assert roll.steps.com[-1, 0, 0] > 0.6 * WALK.step_length
     assert m["foot_travel_left"] < 0.015 and m["foot_travel_right"] < 0.015

@@ -203,6 +203,12 @@ def test_bad_sampling_raises_config_error():
         gait.zmp_reference(gait.WalkPlan(), DT, -1.0)
     with pytest.raises(ConfigError, match="gait.lift_height"):
         gait.swing_foot_position(gait.WalkPlan(), [0.0], lift_height=-0.01)
+    # a non-finite sample time: the error names its index and value
+    with pytest.raises(ConfigError, match=r"gait.t\[2\] = nan") as info:
+        gait.sample(gait.WalkPlan(), [0.0, 0.01, np.nan, 0.03])
+    assert info.value.field == "gait.t[2]"
+    with pytest.raises(ConfigError, match=r"gait.t = 'shape \(2, 2\)'"):
+        gait.sample(gait.WalkPlan(), np.zeros((2, 2)))
 
 
 def test_preview_window_clamps_and_jits():
@@ -222,5 +228,31 @@ def test_preview_window_clamps_and_jits():
     )
     assert rows.shape == (10, 2, 2)
     np.testing.assert_array_equal(rows[-1], ref[[9, 9]])
-    with pytest.raises(ConfigError, match="preview_window.n"):
-        gait.preview_window(jnp.asarray(ref), 0, 0)
+    for n in (0, 2.7, True, "4"):  # 2.7 was truncated to a window of 2
+        with pytest.raises(ConfigError, match="preview_window.n"):
+            gait.preview_window(jnp.asarray(ref), 0, n)
+
+
+@pytest.mark.parametrize("dt", [0.002, 0.01, 0.025])
+def test_in_window_takes_the_samples_of_the_decimal_interval(dt):
+    """A window [start, start + duration) of sample times k * dt covers exactly the samples
+    round(start / dt) <= k < round((start + duration) / dt), though the floating-point ends
+    and k * dt differ by an ulp at many onsets (e.g. 1.1 + 0.6 > 850 * 0.002 = 1.7)."""
+    t = np.arange(round(4.0 / dt)) * dt
+    for k0 in range(0, round(3.0 / dt)):
+        start = round(k0 * dt, 6)  # the onset as a config spells it
+        for duration in (0.1, 0.6):
+            got = np.flatnonzero(gait.in_window(t, start, duration))
+            want = np.arange(k0, k0 + round(duration / dt))
+            np.testing.assert_array_equal(got, want, err_msg=f"start {start}, {duration} s")
+
+
+def test_push_profile_sums_the_pushes_over_their_samples():
+    Push = dataclasses.make_dataclass("Push", ["t", "duration", "force"])
+    pushes = [Push(0.2, 0.1, (0.0, 30.0, 0.0)), Push(0.25, 0.1, (10.0, 0.0, 0.0))]
+    F = gait.push_profile(np.arange(60) * DT, pushes, 2.0)
+    assert F.shape == (60, 3)
+    # 0.2 + 0.1 = 0.30000000000000004 > 30 * 0.01: an exact comparison gave the push 11 rows
+    np.testing.assert_array_equal(np.flatnonzero(F[:, 1]), np.arange(20, 30))
+    np.testing.assert_array_equal(np.flatnonzero(F[:, 0]), np.arange(25, 35))
+    assert np.all(F[20:30, 1] == 60.0) and np.all(F[25:35, 0] == 20.0)

@@ -14,6 +14,8 @@ from jaxdmpc import gait
 from jaxdmpc.gait import DOUBLE, LEFT, RIGHT, WalkPlan
 from jaxdmpc.metrics import (
     CRITICAL_WINDOW,
+    FRICTION_SATURATED,
+    LOADED_FORCE,
     SOLE_HALF,
     closed_loop_metrics,
     rollout_metrics,
@@ -24,12 +26,17 @@ DT = 0.002
 T = 1000  # 2.0 s
 PUSH = 0.4  # s: the window is steps [200, 500)
 K0, K1 = round(PUSH / DT), round((PUSH + CRITICAL_WINDOW) / DT)
+# onsets whose window's end and k * DT differ by an ulp: 550 * 0.002 = 1.1, but 1.1 + 0.6 =
+# 1.7000000000000002 > 850 * 0.002 = 1.7 (compared exactly, the window covered [550, 851), one
+# sample too many; the same at 0.81 s)
+PUSHES = (PUSH, 1.1, 0.81)
 
 
-def _error_profile():
+def _error_profile(push=PUSH):
     """CoP error along x (m) and nu, each sample of the window distinct, and the samples just
     outside it larger than any inside: a window shifted or widened by one step changes the
     RMS, the max and the critical nu."""
+    K0, K1 = round(push / DT), round((push + CRITICAL_WINDOW) / DT)
     e = np.full(T, 0.001)
     e[K0:K1] = 0.010 + 1e-5 * np.arange(K1 - K0)
     e[K0 - 1] = e[K1] = 0.05
@@ -45,10 +52,11 @@ def _steps(ref, e, nu, **kw):
     return synthetic_rollout(T, ref, cop=cop, nu=nu, **kw)
 
 
-def test_critical_window_is_the_push_onset_plus_the_window_in_mjx_metrics():
+@pytest.mark.parametrize("push", PUSHES)
+def test_critical_window_is_the_push_onset_plus_the_window_in_mjx_metrics(push):
     ref = gait.sample(WalkPlan(), np.arange(T) * DT)
-    e, nu, rms, mx = _error_profile()
-    m = closed_loop_metrics(_steps(ref, e, nu), ref.zmp, ref, DT, [PUSH], 0.5)
+    e, nu, rms, mx = _error_profile(push)
+    m = closed_loop_metrics(_steps(ref, e, nu), ref.zmp, ref, DT, [push], 0.5)
     # rel 1e-9: float64 sums of 300 samples; a one-step shift moves the RMS by > 1e-3 relative
     assert m["cop_rms_critical"] == pytest.approx(rms, rel=1e-9)
     assert m["cop_max_critical"] == pytest.approx(mx, rel=1e-9)
@@ -56,9 +64,10 @@ def test_critical_window_is_the_push_onset_plus_the_window_in_mjx_metrics():
     assert m["nu_max"] == pytest.approx(0.45)  # the whole walk sees the samples outside
 
 
-def test_critical_window_is_the_push_onset_plus_the_window_in_reduced_metrics():
+@pytest.mark.parametrize("push", PUSHES)
+def test_critical_window_is_the_push_onset_plus_the_window_in_reduced_metrics(push):
     ref = gait.sample(WalkPlan(), np.arange(T) * DT)
-    e, nu, rms, mx = _error_profile()
+    e, nu, rms, mx = _error_profile(push)
     rec = SimpleNamespace(
         cop=ref.zmp + np.stack([e, np.zeros(T)], axis=-1),
         zmp_ref=ref.zmp,
@@ -67,13 +76,19 @@ def test_critical_window_is_the_push_onset_plus_the_window_in_reduced_metrics():
         flags=np.ones((T, 5), bool) * np.array([1, 0, 0, 0, 0], bool),
         iterations=np.full(T, 7),
     )
-    m = rollout_metrics(rec, ref, DT, [PUSH], mu_true=0.35)
+    # three steps whose DMPC did not converge, one of them without an iteration (no solve:
+    # not counted), and one non-finite solve
+    rec.flags[[5, 6, 7], 0] = False
+    rec.iterations[7] = 0
+    rec.flags[9, 2] = True
+    m = rollout_metrics(rec, ref, DT, [push], mu_true=0.35)
     assert m["cop_rms_critical"] == pytest.approx(rms, rel=1e-9)
     assert m["cop_max_critical"] == pytest.approx(mx, rel=1e-9)
     assert m["nu_max_critical"] == pytest.approx(0.3)
     # the reduced model's slip: nu above the true friction, here the two samples at 0.45
     assert m["slip_time"] == pytest.approx(2 * DT)
-    assert m["solver_not_converged_steps"] == 0 and m["solver_iterations_max"] == 7
+    assert m["solver_not_converged_steps"] == 2 and m["solver_iterations_max"] == 7
+    assert m["solver_nonfinite_steps"] == 1
     unpushed = rollout_metrics(rec, ref, DT, [], mu_true=0.35)
     assert unpushed["cop_rms_critical"] is None and unpushed["nu_max_critical"] is None
 
@@ -142,3 +157,35 @@ def test_support_distance_is_the_distance_to_the_soles_convex_hull():
     corners = np.array([[x, y] for x in (lo[0, 0], hi[0, 0]) for y in (lo[0, 1], hi[0, 1])])
     d = support_distance(ref, np.repeat(k, 4), corners)
     assert np.sum(d < 1e-12) == 2 and d.max() > 0.02  # two corners on the hull, two open
+
+
+def test_slip_is_the_loaded_saturated_soles_travel_after_the_settle():
+    """foot_travel: a loaded sole's horizontal path; foot_slip: the part of it with friction
+    saturated; slip_time: the time any loaded sole slides; none of it in the first 0.1 s,
+    and an unloaded (swinging) sole's motion is not the contact's."""
+    ref = gait.sample(WalkPlan(), np.arange(T) * DT)
+    force = np.zeros((T, 2, 3))
+    force[..., 2] = 50.0
+    force[:, 1, 2] = 0.5 * LOADED_FORCE  # the right sole swings all along
+    vel = np.zeros((T, 2, 3))
+    vel[:, :, :2] = (0.06, 0.08)  # 0.1 m/s along the floor, both soles
+    vel[:, :, 2] = 1.0  # vertical speed is not travel along the floor
+    use = np.full((T, 2), 0.5)
+    use[10:30, 0] = 1.0  # saturated within the settle (0.02-0.06 s): not counted
+    use[300:320, 0] = 1.0  # 20 steps, 40 ms, of sliding
+    use[400:410, :] = 1.0  # 10 steps with both saturated: only the loaded left one slides
+    roll = synthetic_rollout(T, ref, foot_force=force, foot_vel=vel, friction_use=use)
+    m = closed_loop_metrics(roll, ref.zmp, ref, DT, [], 0.5)
+    settled = T - round(0.1 / DT)
+    # rel 1e-9: float64 sums of at most 950 equal terms
+    assert m["foot_travel_left"] == pytest.approx(0.1 * settled * DT, rel=1e-9)
+    assert m["foot_slip_left"] == pytest.approx(0.1 * 30 * DT, rel=1e-9)
+    assert m["foot_travel_right"] == 0.0 and m["foot_slip_right"] == 0.0
+    assert m["slip_time"] == pytest.approx(30 * DT, rel=1e-9)
+    # a use just below FRICTION_SATURATED is a sticking contact
+    use[300:320, 0] = FRICTION_SATURATED - 1e-4
+    m = closed_loop_metrics(
+        synthetic_rollout(T, ref, foot_force=force, foot_vel=vel, friction_use=use),
+        ref.zmp, ref, DT, [], 0.5,
+    )  # fmt: skip
+    assert m["foot_slip_left"] == pytest.approx(0.1 * 10 * DT, rel=1e-9)

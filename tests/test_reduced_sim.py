@@ -8,6 +8,7 @@ import pytest
 
 from jaxdmpc import reduced_sim
 from jaxdmpc.baselines import constrained_mpc, zmp_preview
+from jaxdmpc.errors import ConfigError, StateError
 from jaxdmpc.problem import DMPCConfig, default_weights
 
 Z_C = 0.53  # m, the iCub's CoM height (configs/default.toml)
@@ -22,7 +23,9 @@ def test_nonfinite_baseline_command_is_flagged_and_kept_out(planner):
     zmp_ref[:, 1] = 0.02
     P = 20 if planner == "zmp_preview" else N  # the planner's preview length
     bad = zmp_ref.copy()
-    bad[P + BAD] = np.nan  # first previewed at step BAD (give or take the current sample)
+    # first previewed at step BAD: the windows are rows k + 1 ... k + P (zmp_preview's also
+    # row k: P + 1 rows, gait.preview_window(include_current=True))
+    bad[P + BAD] = np.nan
     gains = zmp_preview.design(cfg.dt, Z_C, P, 1.0, 1e-6) if planner == "zmp_preview" else None
 
     # double support, feet 0.136 m apart (constrained_mpc)
@@ -41,7 +44,7 @@ def test_nonfinite_baseline_command_is_flagged_and_kept_out(planner):
     assert not clean.flags[:, 2].any()
     hit = rec.flags[:, 2]
     first = int(np.argmax(hit))
-    assert hit.any() and BAD - 1 <= first <= BAD, hit  # flagged where the NaN is previewed
+    assert hit.any() and first == BAD, hit  # flagged where the NaN is first previewed
     for x in (rec.c, rec.z, rec.cop, rec.nu):  # nothing non-finite reached the plant
         assert np.isfinite(x).all()
     # until then, the run is the clean one
@@ -81,3 +84,26 @@ def test_a_planner_recovers_once_the_nan_has_left_its_preview(planner):
     if planner == "constrained_mpc":
         conv = rec.flags[:, 0]
         assert conv[:BAD].all() and conv[BAD + N :].all() and not conv[BAD : BAD + N].any()
+
+
+def test_bad_inputs_name_the_argument_before_tracing():
+    """A reference shorter than T + n_preview rows would be read clamped (its last row) and a
+    planner's missing parameters would fail deep in the trace: both are refused up front."""
+    cfg = DMPCConfig()
+    N, w = cfg.n_preview, default_weights(jnp.float32)
+    forces, c0 = jnp.zeros((T, 3), jnp.float32), jnp.zeros((3, 2), jnp.float32)
+    ok = jnp.zeros((T + N, 2), jnp.float32)
+    with pytest.raises(StateError, match=rf"reduced_sim.zmp_ref = \({T + N - 1}, 2\)") as info:
+        reduced_sim.rollout("linear_mpc", cfg, w, ok[1:], forces, c0, Z_C)
+    assert f"({T + N}, 2) or longer" in info.value.allowed
+    with pytest.raises(StateError, match="reduced_sim.forces"):
+        reduced_sim.rollout("linear_mpc", cfg, w, ok, forces[:, :2], c0, Z_C)
+    with pytest.raises(StateError, match="reduced_sim.support.d"):
+        reduced_sim.rollout("constrained_mpc", cfg, w, ok, forces, c0, Z_C, support=(ok, ok[2:]),
+                            cmpc=constrained_mpc.ConstrainedMPCConfig())  # fmt: skip
+    with pytest.raises(ConfigError, match="reduced_sim.zmp_gains"):
+        reduced_sim.rollout("zmp_preview", cfg, w, ok, forces, c0, Z_C)
+    with pytest.raises(ConfigError, match="reduced_sim.cmpc"):
+        reduced_sim.rollout("constrained_mpc", cfg, w, ok, forces, c0, Z_C, support=(ok, ok))
+    # the shortest accepted reference runs
+    assert reduced_sim.rollout("linear_mpc", cfg, w, ok, forces, c0, Z_C).cop.shape == (T, 2)

@@ -197,13 +197,8 @@ class Schedule(NamedTuple):
     support_d: jnp.ndarray
 
 
-def push_profile(t: np.ndarray, pushes, amplitude: float) -> np.ndarray:
-    """Rectangular pushes (t, duration, force) sampled at t, shape=(T, 3), N."""
-    F = np.zeros((len(t), 3))
-    for p in pushes:
-        on = (t >= p.t - 1e-9) & (t < p.t + p.duration - 1e-9)
-        F[on] += amplitude * np.asarray(p.force, float)
-    return F
+push_profile = gait.push_profile
+"""Rectangular pushes sampled at t, shape=(T, 3), N: :func:`jaxdmpc.gait.push_profile`."""
 
 
 def make_schedule(

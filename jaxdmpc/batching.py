@@ -14,6 +14,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from .errors import ConfigError
 
 CPU_CHUNK = 16  # largest vmap width seen to complete every time on the 2-core CPU
 # The MJX closed loop factorises with LAPACK (mass matrix, MuJoCo's Newton solver, the
@@ -33,6 +36,10 @@ def chunked_vmap(fun, chunk: int | None):
     padding is dropped from the result. ``chunk=None`` is a plain ``vmap``; ``chunk=1`` is
     ``lax.map`` of ``fun`` itself (no batching rule is applied).
     """
+    if chunk is not None and not (
+        isinstance(chunk, int | np.integer) and not isinstance(chunk, bool) and chunk >= 1
+    ):
+        raise ConfigError("chunk", chunk, "None (one vmap) or an integer >= 1")
     vfun = jax.vmap(fun)
     if chunk is None:
         return vfun

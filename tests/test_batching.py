@@ -8,6 +8,7 @@ import pytest
 import jaxdmpc as jd
 from jaxdmpc.batching import CPU_CHUNK, chunked_vmap
 from jaxdmpc.benchmarks.states import random_pushed_problems
+from jaxdmpc.errors import ConfigError
 
 
 def test_chunked_vmap_pads_and_matches_vmap():
@@ -15,6 +16,17 @@ def test_chunked_vmap_pads_and_matches_vmap():
     xs = jnp.asarray(np.random.default_rng(0).normal(size=(21, 3, 3)), jnp.float32)
     # the same program on each chunk: bitwise equal (measured), not merely close
     np.testing.assert_array_equal(jax.jit(chunked_vmap(f, 8))(xs), jax.vmap(f)(xs))
+    # chunk 1 (the MJX closed loop's on the CPU): lax.map of f itself, no batching rule
+    # (bitwise here too, measured); a batch no larger than the chunk: one vmap
+    np.testing.assert_array_equal(jax.jit(chunked_vmap(f, 1))(xs), jax.vmap(f)(xs))
+    np.testing.assert_array_equal(jax.jit(chunked_vmap(f, 32))(xs), jax.vmap(f)(xs))
+
+
+@pytest.mark.parametrize("chunk", [0, -4, 2.0, True, "16"])
+def test_a_bad_chunk_names_the_field(chunk):
+    with pytest.raises(ConfigError, match="chunk") as info:
+        chunked_vmap(jnp.sin, chunk)
+    assert info.value.value is chunk and "integer >= 1" in info.value.allowed
 
 
 @pytest.mark.timeout(300)

@@ -39,7 +39,8 @@ def test_passes_give_the_uninterrupted_solve(batch):
     for passes in ((12,), (6, 12, 24)):
         got = solve_many(cfg, b, passes=passes)
         # Instances that finish in the first 12 iterations ran the same program on the same
-        # batch: bitwise equal, log and flags included.
+        # batch (on the CPU every pass is chunks of 16, one vmap width; on a GPU a later
+        # pass's batch is another width): bitwise equal, log and flags included.
         fast = ~slow
         for f in ("U", "V", "W", "cost", "iterations"):
             np.testing.assert_array_equal(
@@ -57,6 +58,22 @@ def test_passes_give_the_uninterrupted_solve(batch):
             np.testing.assert_allclose(a, r, rtol=0, atol=2e-4 * np.abs(r).max(), err_msg=f)
         np.testing.assert_allclose(got.cost, ref.cost, rtol=2e-6)
         assert np.all(np.asarray(got.iterations)[slow] > FIRST_PASS)
+        # Every instance's first pass is the uninterrupted solve's first 12 iterations (same
+        # program, same batch), and the passes are stitched where they ran: the log moves at
+        # each executed iteration and repeats its last entry after the instance stopped, as
+        # one solve's does (an offset in the merge, of the log or of the iteration count,
+        # breaks one or the other).
+        np.testing.assert_array_equal(
+            got.log.res_u[:, :FIRST_PASS], ref.log.res_u[:, :FIRST_PASS], "first pass's log"
+        )
+        for sol in (ref, got):
+            log, n = np.asarray(sol.log.res_u), np.asarray(sol.iterations)
+            for i in range(n.size):
+                assert np.all(log[i, n[i] - 1 :] == log[i, n[i] - 1]), (passes, i, n[i])
+                assert log[i, n[i] - 2] != log[i, n[i] - 1], (passes, i, n[i])
+        # one straggler either way: rounding can carry one that ran out of iterations in
+        # ``ref`` (at 50) to convergence in the continued batch, or the other way round
+        # (measured: 24 against 23 with passes (12,), 23 against 23 with (6, 12, 24))
         assert int(np.sum(got.flags.converged)) >= int(np.sum(ref.flags.converged)) - 1
 
 

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 
 from . import dual_decomposition as dd
+from . import objectives as obj
 from . import preconditioning as pc
 from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
@@ -551,10 +552,7 @@ def _iterate(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, mt: _Metrics, s: _State):
         A = jnp.sum(dc * dc, -1) - m2 * dz * dz
         B = jnp.sum(c_now * dc, -1) - m2 * s_ * dz
         C = jnp.sum(c_now * c_now, -1) - m2 * s_ * s_
-        disc = B * B - A * C
-        den = B + jnp.sqrt(jnp.maximum(disc, 0.0))
-        ok = (disc >= 0) & (den > 0) & ms
-        alpha = jnp.where(ok, -C / jnp.where(ok, den, 1.0), jnp.inf)
+        alpha = jnp.where(ms, obj.cone_exit(A, B, C), jnp.inf)
         return dd.CONE_STEP_FRACTION * jnp.min(alpha)
 
     dir_s = lambda gP, gV: _slippage_direction(ctx, mt, q, s.V, gP, gV, lb)  # noqa: E731

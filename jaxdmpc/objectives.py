@@ -81,24 +81,40 @@ def h_slippage(c_acc: jnp.ndarray, z_acc: jnp.ndarray, mu, g) -> jnp.ndarray:
     return jnp.where(inside, -jnp.log1p(-r), jnp.inf)
 
 
+def cone_exit(A, B, C) -> jnp.ndarray:
+    """Smallest alpha > 0 with ``A alpha^2 + 2 B alpha + C = 0``, elementwise; +inf where none.
+
+    The crossing of a ray with the friction cone: C <= 0 (the start inside; a rounding
+    above 0 is taken as 0, on the surface). Each case in the form without cancellation:
+    B > 0 (the ray moves outward) -C / (B + sqrt(B^2 - A C)); B <= 0 (it moves inward first,
+    and leaves through the far side only if A > 0) (sqrt(B^2 - A C) - B) / A. The single
+    form -C / (B + sqrt(...)) of both loses every digit for B < 0 in float32 near the
+    surface (its denominator a difference of near-equal numbers): +inf, "never leaves", for
+    rays that do (tests/test_objectives.py).
+    """
+    C = jnp.minimum(C, 0.0)
+    disc = B * B - A * C
+    root = jnp.sqrt(jnp.maximum(disc, 0.0))
+    outward = B > 0
+    leaves = jnp.where(outward, disc >= 0, A > 0)
+    den = jnp.where(outward, B + root, jnp.where(A > 0, A, 1.0))
+    num = jnp.where(outward, -C, root - B)
+    return jnp.where(leaves, num / jnp.where(leaves, den, 1.0), jnp.inf)
+
+
 def cone_step_limit(c_acc, dc_acc, z_acc, dz_acc, mu, g) -> jnp.ndarray:
     """Largest alpha >= 0 with (c'' + alpha dc'', z'' + alpha dz'') inside the cone, shape=().
 
     Solves ||a + alpha b||^2 = mu^2 (s + alpha e)^2 at each step (s = g + z'') for its
-    smallest positive root, in the cancellation-free form -C / (B + sqrt(B^2 - A C)).
-    Returns +inf when the whole ray stays inside. Assumes the start point is inside.
+    smallest positive root (:func:`cone_exit`). Returns +inf when the whole ray stays
+    inside. Assumes the start point is inside.
     """
     s = g + z_acc
     m2 = mu * mu
     A = jnp.sum(dc_acc**2, -1) - m2 * dz_acc**2
     B = jnp.sum(c_acc * dc_acc, -1) - m2 * s * dz_acc
     C = jnp.sum(c_acc**2, -1) - m2 * s * s
-    disc = B * B - A * C
-    root = jnp.sqrt(jnp.maximum(disc, 0.0))
-    den = B + root
-    ok = (disc >= 0) & (den > 0)
-    alpha = jnp.where(ok, -C / jnp.where(ok, den, 1.0), jnp.inf)
-    return jnp.min(alpha)
+    return jnp.min(cone_exit(A, B, C))
 
 
 def H_u(U: jnp.ndarray, w: Weights) -> jnp.ndarray:

@@ -142,3 +142,38 @@ def test_cone_step_limit_is_the_boundary():
                 assert not bool(
                     jnp.all(obj.in_cone(a + 1.001 * alpha * b, s + 1.001 * alpha * e, 0.5, 9.81))
                 )
+
+
+CONE_EXIT_RTOL = 1e-5
+"""Relative error of cone_step_limit in float32 near the cone's surface: the measured error is
+1.9e-7 (a few ulps of the sums of squares it solves from); 50x that."""
+
+
+def test_cone_step_limit_keeps_its_digits_for_a_ray_that_moves_inward_first():
+    """float32 starts within 1-40 ulps inside the cone's surface, each ray through the axis
+    (b = -a): it leaves through the far side at alpha = 1 + mu s / ||a|| (about 2). The form
+    -C / (B + sqrt(B^2 - AC)) cancels there (B < 0) and gave +inf, "never leaves", for 29 of
+    these 4096 rays."""
+    rng = np.random.default_rng(5)
+    mu, g, n = 0.5, 9.81, 4096
+    z = rng.uniform(-2, 2, n).astype(np.float32)
+    th = rng.uniform(0, 2 * np.pi, n)
+    r = mu * (g + z.astype(np.float64)) * (1 - rng.integers(1, 40, n) * 2.0**-24)
+    a = np.stack([r * np.cos(th), r * np.sin(th)], -1).astype(np.float32)
+    inside = np.asarray(obj.in_cone(jnp.asarray(a), jnp.asarray(z), mu, g))
+    assert inside.sum() > 4000
+    a, z = jnp.asarray(a[inside]), jnp.asarray(z[inside])
+    zero = jnp.zeros((1,), jnp.float32)
+    limit = jax.jit(
+        jax.vmap(lambda a, z: obj.cone_step_limit(a[None], -a[None], z[None], zero, mu, g))
+    )
+    alpha = np.asarray(limit(a, z))
+    exact = 1 + mu * (g + np.asarray(z, np.float64)) / np.linalg.norm(
+        np.asarray(a, np.float64), axis=-1
+    )
+    assert np.all(np.isfinite(alpha))
+    np.testing.assert_allclose(alpha, exact, rtol=CONE_EXIT_RTOL)
+    # on the ray's far side: inside just before the limit, outside just after
+    for f, want in ((0.999, True), (1.001, False)):
+        got = obj.in_cone(a * (1 - f * alpha[:, None]), z, mu, g)
+        assert bool(jnp.all(got == want)), f

@@ -57,7 +57,9 @@ class ADMMResult(NamedTuple):
     """x: (n,) primal solution; z: constraint values C x projected on [l, u], one per row of
     C in C's order (:func:`solve_eq_box`, :func:`solve_qp`: (p,), the reduced problem's,
     C x - C x_p; :func:`solve_stacked`: (m + p,), equalities first); y: the multipliers,
-    alike; r_prim: () max |C x - z| (reduced: max |C x - C x_p - z|); r_dual: ()
+    alike; r_prim: () max |C x - z| (reduced: max |C x - C x_p - z|), or the bounds' own
+    violation by C x where larger (contradictory bounds lo > hi: z is clipped to hi, so
+    |C x - z| alone read 1e-13 on a QP without solution, its lo broken by 1.0); r_dual: ()
     max |Q x + c + C^T y| (:func:`solve_eq_box`: its projection on the null space of A).
     ``(z, y)`` is the warm start of the next solve."""
 
@@ -104,7 +106,10 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
 
     z, y, wbar = jax.lax.fori_loop(0, iters, body, (z, y, r * z - y))
     x = a + P @ wbar
-    r_prim = jnp.max(jnp.abs(C @ x - z))
+    Cx = C @ x
+    # no larger than |Cx - z| where lo <= hi (z lies in the box): the same residual there
+    broken = jnp.maximum(jnp.maximum(lo - Cx, Cx - hi), 0.0)
+    r_prim = jnp.maximum(jnp.max(jnp.abs(Cx - z)), jnp.max(broken))
     r_dual = jnp.max(jnp.abs(Q @ x + c + C.T @ y))
     return ADMMResult(x, z, y, r_prim, r_dual)
 

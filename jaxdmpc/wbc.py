@@ -204,8 +204,11 @@ class WBCResult(NamedTuple):
     """tau: (nu,) torques N·m; qdd: (nv,); force: (2, 4, 3) corner forces N; contact: (2,)
     the contact mask used; converged: () bool; iterations: () int32; finite: () bool;
     warm: the next solve's warm start (``solver="admm"``: (z, y), one entry per row of
-    :func:`admm_form`, shape (:func:`n_admm_rows`,) each, zeros after a non-finite solve;
-    None for the other solvers)."""
+    :func:`admm_form`, shape (:func:`n_admm_rows`,) each; after a non-finite solve the warm
+    start that solve was given, handed on; None for the other solvers). An infeasible QP
+    (no motion meets the stance, torque and friction rows at once) is not detected as such:
+    it reads as not converged (its primal residual stays large), and the ADMM's multipliers,
+    which grow by about rho times that residual an iteration, are handed on as they are."""
 
     tau: jnp.ndarray
     qdd: jnp.ndarray

@@ -87,6 +87,23 @@ def test_two_sided_rows_equal_their_one_sided_pairs():
     assert np.max(np.abs(G[cut] @ np.asarray(box.x) - lo[cut])) < 1e-6  # the lower bounds bind
 
 
+def test_contradictory_bounds_do_not_read_as_converged():
+    """A row with lo > hi has no solution; z is clipped to hi there, so |Cx - z| alone read
+    1e-13 while Cx broke lo by 1.0: r_prim is also the bounds' own violation."""
+    Q, c, A, b, G, h = random_qp(0, 20, 5, 30)
+    x_ref = wbc.solve_reference(wbc.QP(Q, c, A, b, G, h))
+    lo = np.full(30, -np.inf)
+    hi = np.asarray(h, float).copy()
+    gx = G[0] @ x_ref
+    lo[0], hi[0] = gx + 0.5, gx - 0.5
+    with jax.enable_x64(True):
+        r = jax.jit(admmqp.solve_eq_box, static_argnames="iters")(
+            *(jnp.asarray(a, jnp.float64) for a in (Q, c, A, b, G, lo, hi)), iters=2000
+        )
+    broken = max(lo[0] - G[0] @ np.asarray(r.x), G[0] @ np.asarray(r.x) - hi[0])
+    assert broken > 0.4 and float(r.r_prim) >= broken - 1e-12
+
+
 def test_warm_start_from_the_solution_stays_there_and_saves_iterations():
     qp = wbc.QP(*(jnp.asarray(a, jnp.float32) for a in random_qp(3, *SIZES[1])))
     x_ref = wbc.solve_reference(qp)

@@ -149,7 +149,30 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _check_distributed(args) -> None:
+    """The multi-process flags: only with --distributed, and a count and an id that fit."""
+    from .errors import ConfigError
+
+    given = [f for f, v in (("--coordinator", args.coordinator),
+                            ("--num-processes", args.num_processes),
+                            ("--process-id", args.process_id)) if v is not None]  # fmt: skip
+    if given and not args.distributed:
+        raise ConfigError(given[0], getattr(args, given[0][2:].replace("-", "_")),
+                          "only with --distributed (a multi-process sweep)")  # fmt: skip
+    n, i = args.num_processes, args.process_id
+    if n is not None and n < 1:
+        raise ConfigError("--num-processes", n, "an integer >= 1")
+    if i is not None and (i < 0 or (n is not None and i >= n)):
+        bound = f" and < --num-processes = {n}" if n is not None else ""
+        raise ConfigError("--process-id", i, f"an integer >= 0{bound}")
+
+
 def _cmd_sweep(args) -> int:
+    _check_distributed(args)
+    if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
+        from .errors import ConfigError
+
+        raise ConfigError("--out", args.out, "a folder (new or a sweep's); this is a file")
     # jax.distributed first: before anything (a config's arrays) starts JAX's backends.
     if args.distributed:
         import jax
@@ -181,12 +204,15 @@ def _cmd_sweep(args) -> int:
 
 def _cmd_plot(args) -> int:
     if args.what != "convergence":
+        from .errors import ConfigError
         from .sweep_report import plot
 
-        if not os.path.isfile(os.path.join(args.what, "results.csv")):
-            from .errors import ConfigError
-
-            raise ConfigError("plot", args.what, "'convergence' or a sweep folder with results.csv")
+        for need in ("results.csv", "summary.json"):
+            if not os.path.isfile(os.path.join(args.what, need)):
+                raise ConfigError(
+                    "plot", args.what, f"'convergence' or a sweep folder (it has no {need}: "
+                    "a sweep writes both when it finishes)",
+                )  # fmt: skip
         for path in plot(args.what):
             print(f"wrote {path}")
         return 0

@@ -43,8 +43,9 @@ the numbers depend on besides the file (:func:`environment`: float32 product pre
 backend, device kind, versions): ``--resume`` continues from the last complete chunk (a chunk
 killed midway is recomputed, so a resumed sweep equals an uninterrupted one), refuses a
 checkpoint of another sweep (saying which keys differ), of another precision or backend
-(:data:`ENV_REFUSED`; another device kind or version: a warning) or of a custom planner
-whose source file has changed (:func:`jaxdmpc.planners.source_digest`), and skips a corrupt or
+(:data:`ENV_REFUSED`; another device kind or version: a warning), of other library code
+(:func:`library_digest`) or of a custom planner whose source file has changed
+(:func:`jaxdmpc.planners.source_digest`), and skips a corrupt or
 partial checkpoint for the newest usable one, with a warning. Results: ``DIR/results.csv`` (one row
 per rollout, every parameter and metric; ``results.parquet`` too if pyarrow is importable),
 ``summary.json``, figures and ``report.md`` (:mod:`jaxdmpc.sweep_report`).
@@ -55,6 +56,7 @@ from __future__ import annotations
 import collections
 import csv
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -195,6 +197,8 @@ def _values(name: str, spec: Any, rng: np.random.Generator, base: Config, field:
             if n > 1 and not b > a:
                 raise ConfigError(f"{field}.stop", b, f"> start = {a} (an empty range)")
             vals = tuple(float(v) for v in np.linspace(a, b, n))
+            if name in HORIZON_AXES and all(float(v).is_integer() for v in vals):
+                vals = tuple(int(v) for v in vals)  # a range of whole steps: horizons
     else:
         raise ConfigError(field, spec, "a non-empty list, a range or a distribution")
     return vals
@@ -234,18 +238,21 @@ def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
     return vals
 
 
-def _check_distinct(field: str, vals: tuple) -> None:
-    """A value listed twice would run the same rollouts twice and weight the success rates."""
+def _check_distinct(field: str, vals: tuple, name: str = "") -> None:
+    """A value listed twice would run the same rollouts twice and weight the success rates;
+    push directions are compared modulo 360 deg (0 and 360 are one push)."""
     seen = set()
     for v in vals:
-        if v in seen:
+        key = round(v % 360.0, 9) % 360.0 if name == "push_direction" else v
+        if key in seen:
             raise ConfigError(
                 field,
                 v,
                 f"distinct values (it is repeated in {list(vals)}: each repeat runs "
-                "the same rollouts again and weights the rates)",
+                "the same rollouts again and weights the rates"
+                + (", directions modulo 360 deg)" if name == "push_direction" else ")"),
             )
-        seen.add(v)
+        seen.add(key)
 
 
 def _check_groups(axes: dict, base: Config) -> None:
@@ -336,8 +343,9 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
         if name in raw_axes:
             vals = _values(name, raw_axes[name], rng, base, fields[name])
             axes[name] = _check_axis(name, vals, base, fields[name])
-            if isinstance(raw_axes[name], list):
-                _check_distinct(fields[name], axes[name])
+            # lists, and directions of any form (a range 0 to 360 holds its first push twice)
+            if isinstance(raw_axes[name], list) or name == "push_direction":
+                _check_distinct(fields[name], axes[name], name)
     for name in raw_axes:
         if name not in AXES:
             raise ConfigError(f"axes.{name}", raw_axes[name], f"one of {list(AXES)}")
@@ -652,8 +660,15 @@ def _digest(arr: np.ndarray) -> str:
 
 
 def _diff_text(old: str, new: str) -> str:
-    o = [ln for ln in old.splitlines() if ln.strip() and not ln.startswith("#")]
-    n = [ln for ln in new.splitlines() if ln.strip() and not ln.startswith("#")]
+    """The lines of a sweep's canonical text that differ: the base config's keys, the axes
+    and the chunk ("# chunk N" marks it; "# axes" marks where the axes start)."""
+
+    def lines(text):
+        kept = [ln.removeprefix("# ") if ln.startswith("# chunk") else ln
+                for ln in text.splitlines()]  # fmt: skip
+        return [ln for ln in kept if ln.strip() and not ln.startswith("#")]
+
+    o, n = lines(old), lines(new)
     gone = [ln for ln in o if ln not in n]
     added = [ln for ln in n if ln not in o]
     return "; ".join([f"was '{a}'" for a in gone[:5]] + [f"now '{b}'" for b in added[:5]])
@@ -695,6 +710,31 @@ def environment(devices=None) -> dict:
         "mujoco": mujoco.__version__,
         "jaxdmpc": __version__,
     }
+
+
+# The package's modules that decide a sweep's numbers (all but the command line, the report
+# and figures, and the benchmarks), digested at a resume: a change of the library's code
+# between a sweep's runs is refused, as a custom planner's is (a version number stays the
+# same across a development tree's edits; the table would mix two codes).
+_NOT_RESULTS = ("cli.py", "sweep_report.py", "plotting.py", "benchmarks")
+
+
+@functools.cache
+def library_digest() -> str:
+    """sha256 of the result-deciding sources of the installed jaxdmpc (its ``.py`` modules
+    and packaged configs, less :data:`_NOT_RESULTS`), names and contents."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if d not in _NOT_RESULTS and d != "__pycache__")
+        for f in sorted(filenames):
+            if f in _NOT_RESULTS or not f.endswith((".py", ".toml")):
+                continue
+            path = os.path.join(dirpath, f)
+            h.update(os.path.relpath(path, root).encode() + b"\0")
+            with open(path, "rb") as fh:
+                h.update(fh.read() + b"\0")
+    return h.hexdigest()
 
 
 class _Unusable(Exception):
@@ -752,6 +792,17 @@ def _check_environment(meta: dict, env: dict, step: int, where: str) -> None:
                 f"run has {k} = {env[k]!r}: a resume would mix the two in one table; resume "
                 f"with the checkpoint's {k}, or use a new --out"
             )
+    if (
+        "library_code" in meta
+        and "library_code" in env
+        and meta["library_code"] != env["library_code"]
+    ):
+        raise SweepError(
+            f"checkpoint {step} in {where} was computed by jaxdmpc code of digest "
+            f"{meta['library_code'][:12]}, this run's is {env['library_code'][:12]} "
+            f"(jaxdmpc.sweep.library_digest): a resume would mix two versions of the library "
+            f"in one table; resume with the checkpoint's code, or use a new --out"
+        )
     code, was = env.get("planner_code", {}), meta.get("planner_code", {})
     for p in sorted(set(code) | set(was)):
         if code.get(p) != was.get(p):
@@ -882,8 +933,16 @@ def run_sweep(
     env["planner_code"] = {
         p: planners.source_digest(p) for p in sw.axes["planner"] if p not in PLANNERS
     }
+    env["library_code"] = library_digest()
     since = {"environment_since_step": 0}  # the first step that recorded env
     ckpts = os.path.join(out_dir, "checkpoints")
+    if resume and mgr.latest_step() is None:
+        warnings.warn(
+            f"--resume: {ckpts} holds no checkpoint, so there is nothing to resume: starting "
+            f"the sweep from its first rollout (is --out the interrupted sweep's folder?)",
+            SweepWarning,
+            stacklevel=2,
+        )
     if mgr.latest_step() is not None:
         if not resume:
             raise SweepError(f"{ckpts} holds a checkpoint: pass --resume, or use a new --out")

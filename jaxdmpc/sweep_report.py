@@ -128,11 +128,18 @@ def _cell(r) -> tuple:
 
 
 def _stood(r) -> bool:
-    return float(r["fallen"]) < 0.5 and float(r.get("stopped", 0) or 0) < 0.5
+    """Neither fell nor stopped, and its controllers held (:func:`jaxdmpc.sweep.
+    controller_failed`): a walk whose planner returned NaN stands because the loop held the
+    robot in place, and its tracking and nu are the hold's, not the controller's."""
+    from .sweep import controller_failed
+
+    stood = float(r["fallen"]) < 0.5 and float(r.get("stopped", 0) or 0) < 0.5
+    return stood and not controller_failed(r)
 
 
 def stood_cells(rows) -> set:
-    """The cells (:func:`_cell`) where every one of ``rows`` neither fell nor stopped.
+    """The cells (:func:`_cell`) where every one of ``rows`` neither fell nor stopped and
+    had no controller failure (:func:`_stood`).
 
     A figure compared between controllers is taken over these only: over each controller's
     own standing walks, one that falls on the hardest pushes would drop its worst cases and
@@ -387,8 +394,9 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
     lines += [
         "",
         "Both medians are over the walks of the pushes (a floor and a push) that every "
-        "planner and horizon of the sweep withstood, so that a planner falling on the "
-        "hardest pushes does not drop its worst cases. Max nu: those walks at the grid's "
+        "planner and horizon of the sweep withstood (stood with no controller failure: a "
+        "walk held in place after a failed plan is not counted), so that a planner falling "
+        "on the hardest pushes does not drop its worst cases. Max nu: those walks at the grid's "
         "highest floor friction (in brackets, that friction and the share of them at the "
         "friction cone's cap, where the measured nu says mu, not the demand). Critical CoP "
         "RMS: in brackets, how many walks.",

@@ -120,6 +120,26 @@ def test_help(args):
         (["bench", "rollout", "--planner", "no/such/file.py:P"], "--planner"),
         (["plot", "convergence", "--time", "-1"], "--time"),
         (["plot", "convergence", "--time", "1e3"], "--time"),
+        (["sweep", "configs/sweeps/tiny.toml", "--out", "README.md"], "--out"),  # a file
+        (["sweep", "configs/sweeps/tiny.toml", "--num-processes", "2"], "--num-processes"),
+        (["sweep", "configs/sweeps/tiny.toml", "--coordinator", "h:1"], "--coordinator"),
+        (
+            ["sweep", "configs/sweeps/tiny.toml", "--distributed", "--num-processes", "0"],
+            "--num-processes",
+        ),  # fmt: skip
+        (
+            [
+                "sweep",
+                "configs/sweeps/tiny.toml",
+                "--distributed",
+                "--num-processes",
+                "1",
+                "--process-id",
+                "5",
+            ],
+            "--process-id",
+        ),  # fmt: skip
+        (["plot", "jaxdmpc"], "results.csv"),  # a folder, not a sweep's
     ],
 )
 def test_bad_flag_is_named(argv, flag, capsys):
@@ -127,6 +147,14 @@ def test_bad_flag_is_named(argv, flag, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert flag in err and "is invalid" in err, err
+
+
+def test_plot_of_a_sweep_folder_without_its_summary_is_named(tmp_path, capsys):
+    """A results.csv without the summary.json a finished sweep writes beside it."""
+    (tmp_path / "results.csv").write_text("planner,mu\ndmpc,0.5\n")
+    assert main(["plot", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "plot = " in err and "no summary.json" in err, err
 
 
 def test_bench_rollout_takes_a_plug_in(monkeypatch):

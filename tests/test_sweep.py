@@ -97,6 +97,15 @@ def test_axes_that_would_only_repeat_rollouts_are_refused():
     with pytest.raises(ConfigError) as e:  # a repeated value, named
         loads_sweep(_tiny().replace("mu = [0.1, 0.5]", "mu = [0.3, 0.3]"))
     assert (e.value.field, e.value.value) == ("axes.mu", 0.3), str(e.value)
+    # push directions modulo 360 deg, in a range too: 0 and 360 are one push
+    for axis in ("push_direction = {start = 0, stop = 360, num = 5}\n",
+                 "push_direction = [-90.0, 270.0]\n"):  # fmt: skip
+        with pytest.raises(ConfigError, match="modulo 360") as e:
+            loads_sweep(_tiny(axis))
+        assert e.value.field == "axes.push_direction"
+    assert loads_sweep(_tiny("push_direction = {start = 0, stop = 270, num = 4}\n")).axes[
+        "push_direction"
+    ] == (0.0, 90.0, 180.0, 270.0)
     # a horizon axis with baselines only (tiny: zmp_preview): they do not read it
     for axis in ("n_b = [40]\n", "n_s = [5, 40]\n", "n_t = [10, 20]\n"):
         with pytest.raises(ConfigError) as e:
@@ -132,6 +141,13 @@ def test_baselines_run_once_whatever_the_horizon_axes():
     cfg, planner = sweep_module._group_config(sw, zmp[0])
     assert planner == "zmp_preview" and cfg.dmpc == sw.base.dmpc
     assert sweep_module._group_config(sw, dmpc[0])[0].dmpc.n_s == 5
+    # a range of whole steps is a horizon axis (np.linspace's floats were refused as not
+    # integers); one that falls between steps is still refused
+    dm = _tiny("n_t = {start = 2, stop = 6, num = 3}\n").replace('["zmp_preview"]', '["dmpc"]')
+    assert loads_sweep(dm).axes["n_t"] == (2, 4, 6)
+    assert all(type(v) is int for v in loads_sweep(dm).axes["n_t"])
+    with pytest.raises(ConfigError, match="integers"):
+        loads_sweep(dm.replace("num = 3", "num = 4"))
 
 
 def test_planners_and_name_are_reported_under_the_key_written():
@@ -317,6 +333,17 @@ def test_resume_after_sigkill_equals_uninterrupted(uninterrupted, tmp_path, monk
     other = loads_sweep(open(TINY).read().replace("mu = [0.1, 0.5]", "mu = [0.2, 0.5]"))
     with pytest.raises(SweepError, match="another sweep"):
         run_sweep(other, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    # another chunk is another sweep, and the refusal says so (its line was dropped as a
+    # comment: the message ended in nothing)
+    rechunked = loads_sweep(open(TINY).read().replace("chunk = 1", "chunk = 2"))
+    with pytest.raises(SweepError, match="was 'chunk 1'; now 'chunk 2'"):
+        run_sweep(rechunked, str(out), resume=True, progress=False, devices=jax.devices()[:1])
+    # the library's code changed between the runs (a development tree's edit: the version
+    # number is the same): refused, the table would mix two codes
+    with monkeypatch.context() as mp:
+        mp.setattr(sweep_module, "library_digest", lambda: "0" * 64)
+        with pytest.raises(SweepError, match="jaxdmpc code of digest"):
+            run_sweep(sw, str(out), resume=True, progress=False, devices=jax.devices()[:1])
     with pytest.raises(SweepError, match="--resume"):
         run_sweep(sw, str(out), progress=False, devices=jax.devices()[:1])
     with monkeypatch.context() as mp:  # a checkpoint whose metrics meant something else
@@ -379,6 +406,23 @@ def _restore(out, sw, env=None):
         return sweep_module._restore(mgr, sw, len(grid(sw)), env)
     finally:
         mgr.close()
+
+
+def test_resume_without_a_checkpoint_says_so(tmp_path, monkeypatch):
+    """--resume into a folder with no checkpoint (a mistyped --out, or a run killed before
+    its first save) starts from the first rollout, with a warning naming the folder."""
+    import jaxdmpc.sweep as sweep_module
+
+    class Stop(Exception):
+        pass
+
+    def stop(*_):
+        raise Stop
+
+    monkeypatch.setattr(sweep_module, "walk_setup", stop)  # no rollout: stop at the setup
+    sw = loads_sweep(open(TINY).read())
+    with pytest.warns(SweepWarning, match=r"checkpoints holds no checkpoint"), pytest.raises(Stop):
+        run_sweep(sw, str(tmp_path / "new"), resume=True, progress=False)
 
 
 def test_resume_refuses_another_matmul_precision_or_backend(tmp_path):
@@ -541,6 +585,12 @@ def test_report_compares_planners_on_the_walks_all_kept_and_nu_where_uncapped(tm
                "mu_min": None}  # fmt: skip
     text = write_report(str(tmp_path), summary, table)
     assert "| b | 9 |" in text and "0.340 (0.5; 0%) | 17.0 (6) |" in text
+    # a walk that stood because the loop held the robot after its planner failed (NaN plan)
+    # is not a push withstood: its cell leaves the medians, as a fall's does
+    held = [r | {"planner_failed_calls": 40.0} if (r["planner"], r["push_amplitude"]) == ("b", 2)
+            else r for r in table]  # fmt: skip
+    assert stood_cells(held) == {(mu, None, 1, None, None) for mu in (0.2, 0.3, 0.5)}
+    assert per_planner(held)["a"]["cop_rms_critical_median"] == pytest.approx(0.010)
 
 
 def test_report_warns_when_the_whole_body_qp_did_not_converge(tmp_path):

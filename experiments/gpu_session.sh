@@ -5,9 +5,13 @@
 # steps: solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
-# clean tree, or in snap/ (git archive of HEAD; snap/ must not be git-ignored, or the device
-# tool does not send it) after linking them there, e.g. cd snap && ln -sfn ../.whl .whl &&
-# ln -sfn ../.wa .wa && ln -sfn ../.wb .wb && bash experiments/gpu_session.sh STEP...
+# clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
+# MiB on 2026-12-21, untracked files that are not ignored, and the carried paths: .whl is
+# 53.8 MiB): 1.4 MiB are left, which a copy of the tree beside it (snap/, 1.1 MiB) and a
+# stray untracked folder (.hypothesis/, 0.3 MiB, which only its own nested .gitignore
+# ignores) together exceeded. With uncommitted changes, a snap/ (git archive of HEAD, not
+# git-ignored; nothing else untracked) is the alternative:
+#   cd snap && ln -sfn ../.whl .whl && bash experiments/gpu_session.sh STEP...
 set -u
 if ls .whl/*.whl > /dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \

@@ -51,6 +51,7 @@ from . import ipqp
 from .linalg import true_float32
 
 EQ_SCALE = 1e3  # rho on equality rows relative to inequality rows (OSQP's choice)
+INFEASIBLE_EPS = 1e-4  # primal_infeasible's relative tolerance (OSQP's eps_pinf default)
 
 
 class ADMMResult(NamedTuple):
@@ -60,14 +61,17 @@ class ADMMResult(NamedTuple):
     alike; r_prim: () max |C x - z| (reduced: max |C x - C x_p - z|), or the bounds' own
     violation by C x where larger (contradictory bounds lo > hi: z is clipped to hi, so
     |C x - z| alone read 1e-13 on a QP without solution, its lo broken by 1.0); r_dual: ()
-    max |Q x + c + C^T y| (:func:`solve_eq_box`: its projection on the null space of A).
-    ``(z, y)`` is the warm start of the next solve."""
+    max |Q x + c + C^T y| (:func:`solve_eq_box`: its projection on the null space of A);
+    infeasible: () bool, :func:`primal_infeasible`'s certificate from the last iteration
+    (the constraints have no common point; r_prim then stays large however many
+    iterations). ``(z, y)`` is the warm start of the next solve."""
 
     x: jnp.ndarray
     z: jnp.ndarray
     y: jnp.ndarray
     r_prim: jnp.ndarray
     r_dual: jnp.ndarray
+    infeasible: jnp.ndarray
 
 
 def cold_start(m: int, p: int = 0, dtype=jnp.float32):
@@ -96,22 +100,48 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
     ca = C @ a
     z, y = cold_start(nc, dtype=dtype) if warm is None else warm
 
-    def body(_, st):
-        z, y, wbar = st
+    def body(_, st):  # y_prev: the multipliers before the step, for primal_infeasible
+        z, y, wbar, _ = st
         w = r * z - y
         zt = ca + M @ w  # C x~ with x~ = K^-1 (-c + C^T w)
         zr = alpha * zt + (1 - alpha) * z
         zn = jnp.clip(zr + y / r, lo, hi)
-        return zn, y + r * (zr - zn), alpha * w + (1 - alpha) * wbar
+        return zn, y + r * (zr - zn), alpha * w + (1 - alpha) * wbar, y
 
-    z, y, wbar = jax.lax.fori_loop(0, iters, body, (z, y, r * z - y))
+    z, y, wbar, y_prev = jax.lax.fori_loop(0, iters, body, (z, y, r * z - y, y))
     x = a + P @ wbar
     Cx = C @ x
     # no larger than |Cx - z| where lo <= hi (z lies in the box): the same residual there
     broken = jnp.maximum(jnp.maximum(lo - Cx, Cx - hi), 0.0)
     r_prim = jnp.maximum(jnp.max(jnp.abs(Cx - z)), jnp.max(broken))
     r_dual = jnp.max(jnp.abs(Q @ x + c + C.T @ y))
-    return ADMMResult(x, z, y, r_prim, r_dual)
+    return ADMMResult(x, z, y, r_prim, r_dual, primal_infeasible(C, lo, hi, y - y_prev))
+
+
+def primal_infeasible(C, lo, hi, dy, eps: float = INFEASIBLE_EPS) -> jnp.ndarray:
+    """OSQP's certificate that ``lo <= Cx <= hi`` has no solution (Stellato et al. 2020,
+    section 3.4), from the last iteration's change of the multipliers ``dy``: where the set
+    is empty, dy converges to a direction with ``C^T dy = 0`` and ``hi^T max(dy, 0) +
+    lo^T min(dy, 0) < 0`` (a combination of rows whose bounds contradict each other); where
+    it is not empty, dy goes to 0. The direction takes iterations to settle: on random QPs
+    of 20 variables and 30 rows made infeasible by two contradicting rows, 40 cold
+    iterations certified none of 8, 2000 all 8, float32 as float64 (tests/test_admmqp.py);
+    the closed loop's warm starts carry the iterations on from step to step. Both tests are
+    relative to ``|dy|_inf``, the first also to the rows' size ``|C|_inf`` (OSQP scales C
+    first; this solver does not). As OSQP does, dy's entries that push an absent bound
+    (``±inf``: a row's multiplier is >= 0 on its upper bound, <= 0 on its lower) are set to
+    0 first: they are rounding, and would make the sum +inf. Returns () bool."""
+    dy = jnp.where(jnp.isinf(hi) & (dy > 0), 0.0, dy)
+    dy = jnp.where(jnp.isinf(lo) & (dy < 0), 0.0, dy)
+    n_dy = jnp.max(jnp.abs(dy))
+    c_norm = jnp.max(jnp.sum(jnp.abs(C), 1))
+    up = jnp.where(dy > 0, jnp.where(dy > 0, hi, 0.0) * dy, 0.0)
+    down = jnp.where(dy < 0, jnp.where(dy < 0, lo, 0.0) * dy, 0.0)
+    support = jnp.sum(up + down)
+    flat = jnp.max(jnp.abs(C.T @ dy)) <= eps * c_norm * n_dy
+    # a row whose own bounds contradict (lo > hi) needs no certificate: z is clipped to hi
+    # there, and the iterations run as if lo were absent
+    return ((n_dy > 0) & flat & (support < -eps * n_dy)) | jnp.any(lo > hi)
 
 
 @true_float32

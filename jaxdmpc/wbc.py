@@ -205,10 +205,13 @@ class WBCResult(NamedTuple):
     the contact mask used; converged: () bool; iterations: () int32; finite: () bool;
     warm: the next solve's warm start (``solver="admm"``: (z, y), one entry per row of
     :func:`admm_form`, shape (:func:`n_admm_rows`,) each; after a non-finite solve the warm
-    start that solve was given, handed on; None for the other solvers). An infeasible QP
-    (no motion meets the stance, torque and friction rows at once) is not detected as such:
-    it reads as not converged (its primal residual stays large), and the ADMM's multipliers,
-    which grow by about rho times that residual an iteration, are handed on as they are."""
+    start that solve was given, handed on; None for the other solvers). The QP leaves the
+    joint accelerations free, so it has had a solution wherever checked: the standing QP
+    with every torque limit cut to 1 % still has one (HiGHS, 2026-12-21), where the ADMM
+    reads not converged (r_prim 0.2 after 4000 iterations, slow, not stuck) and its
+    infeasibility certificate (:func:`jaxdmpc.admmqp.primal_infeasible`) does not fire. A
+    QP without solution would read as not converged, its multipliers handed on as they
+    are."""
 
     tau: jnp.ndarray
     qdd: jnp.ndarray

@@ -102,6 +102,37 @@ def test_contradictory_bounds_do_not_read_as_converged():
         )
     broken = max(lo[0] - G[0] @ np.asarray(r.x), G[0] @ np.asarray(r.x) - hi[0])
     assert broken > 0.4 and float(r.r_prim) >= broken - 1e-12
+    assert bool(r.infeasible)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_primal_infeasibility_certificate(dtype):
+    """OSQP's certificate (admmqp.primal_infeasible): random QPs whose rows 0 and 1 say
+    ``g x <= g x* - 0.5`` and ``g x >= g x* + 0.5`` (x* the QP's solution without them) have
+    no solution; after 2000 iterations every one of 8 is certified, and the same QPs with
+    their rows as drawn (feasible) never are, neither after 40 iterations nor after 2000.
+    40 cold iterations certify none: the multipliers' direction has not settled (measured
+    2026-12-21: |C^T dy| 1.1e-3 of |C| |dy| at 40, 5e-6 at 160, 9e-11 at 400 on seed 0)."""
+    solve = jax.jit(admmqp.solve_eq_box, static_argnames="iters")
+    found = []
+    with jax.enable_x64(dtype == jnp.float64):
+        for seed in range(8):
+            Q, c, A, b, G, h = random_qp(seed, 20, 5, 30)
+            lo, hi = np.full(30, -np.inf), np.asarray(h, float).copy()
+            feasible = [jnp.asarray(a, dtype) for a in (Q, c, A, b, G, lo, hi)]
+            for iters in (40, 2000):
+                r = solve(*feasible, iters=iters)
+                assert not bool(r.infeasible), (seed, iters)
+            gx = G[0] @ wbc.solve_reference(wbc.QP(Q, c, A, b, G, h))
+            G2, hi2 = G.copy(), hi.copy()
+            G2[1] = -G[0]
+            hi2[0], hi2[1] = gx - 0.5, -(gx + 0.5)
+            bad = [jnp.asarray(a, dtype) for a in (Q, c, A, b, G2, lo, hi2)]
+            found.append(
+                (bool(solve(*bad, iters=40).infeasible), bool(solve(*bad, iters=2000).infeasible))
+            )
+            assert float(solve(*bad, iters=2000).r_prim) > 0.4  # the gap's half: no solution
+    assert found == [(False, True)] * 8
 
 
 def test_warm_start_from_the_solution_stays_there_and_saves_iterations():

@@ -67,13 +67,15 @@ _FAILURE_COUNTS = (
     ("solver_nonfinite_steps", "non-finite plans"),
     ("planner_failed_calls", "failed planner calls"),
     ("wbc_failed_steps", "failed whole-body QP steps"),
+    ("contact_lost_steps", "steps without ground contact (reduced model)"),
 )
 
 
 def _alarms(m: dict) -> str:
     """What the console line of a run must not hide: a fall, a rollout stopped by
     non-finite physics, non-finite metrics (a '-' in the columns means not measured, not
-    NaN), and controller failures (the counts in summary.json)."""
+    NaN), controller failures and the reduced model's lost contact (the counts in
+    summary.json)."""
     out = []
     if m.get("fallen"):
         out.append(f"FELL at {m['fall_time']:.2f} s")

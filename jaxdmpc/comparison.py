@@ -202,7 +202,7 @@ def report(summary: dict) -> str:
         "cop_rms", "cop_rms_critical", "cop_max_critical", "nu_max", "nu_max_critical",
         "slip_time", "com_height_range", "cop_outside_support_max", "cop_outside_support_time",
         "solver_iterations_mean", "solver_iterations_max", "solver_not_converged_steps",
-        "finite",
+        "contact_lost_steps", "finite",
     )  # fmt: skip
     lines = [
         "# DMPC against the baselines: pushed walk (reduced model)",

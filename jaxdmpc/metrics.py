@@ -30,6 +30,10 @@ r"""Figures of merit of a rollout (the paper's section V.B), computed with numpy
   footholds or their timing differ from the plan (a swing foot still loaded, a foot that
   moved or turned).
 * Solver health: DMPC iterations, non-converged steps, NaN flags.
+* Lost contact, in the reduced simulation: ``contact_lost_steps``, the steps whose motion
+  needs the ground to pull (normal force at or below CONTACT_FLOOR); their CoP and nu are
+  the floored quotients of :func:`jaxdmpc.reduced_sim.contact`, kept in the figures (in the
+  thousands: they stand out) and counted here so that a table need not be read for them.
 """
 
 from __future__ import annotations
@@ -56,6 +60,10 @@ FRICTION_SATURATED = 0.999
 # 1 mm counts a real departure from the plan, not the contact's spread.
 OUTSIDE_SUPPORT_REDUCED = 1e-4  # m
 OUTSIDE_SUPPORT_MJX = 1e-3  # m
+# N: the reduced model's normal force is floored here (jaxdmpc.reduced_sim.contact): a
+# positive floor keeps the CoP and nu finite, and at or below it the contact is lost (any
+# real ground reaction of the 33 kg model is hundreds of newtons: M g = 324 N)
+CONTACT_FLOOR = 1e-6
 
 
 def fmt(value, spec: str = ".1f", scale: float = 1.0) -> str:
@@ -111,6 +119,7 @@ def rollout_metrics(rec, ref: ZMPReference, dt: float, push_times, mu_true: floa
         "solver_iterations_max": int(np.max(iters)),
         "solver_not_converged_steps": int(np.sum((iters > 0) & ~flags[:, 0])),
         "solver_nonfinite_steps": int(np.sum(flags[:, 2])),
+        "contact_lost_steps": int(np.sum(np.asarray(rec.normal, float) <= CONTACT_FLOOR)),
     }
     return m
 

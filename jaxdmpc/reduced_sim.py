@@ -45,6 +45,7 @@ from .baselines import constrained_mpc, linear_mpc, zmp_preview
 from .errors import ConfigError, StateError
 from .gait import preview_window, push_profile
 from .linalg import true_float32
+from .metrics import CONTACT_FLOOR
 from .preview import integrator
 from .problem import DMPCConfig, PreviewProblem, Weights
 
@@ -66,7 +67,9 @@ class StepRecord(NamedTuple):
     """Per control step, each with leading shape (T,).
 
     c: (T, 3, 2) measured CoM state; z: (T, 3); a: (T, 3, 2); cop: (T, 2); zmp_ref: (T, 2);
-    nu: (T,) required friction; force: (T, 3) push; iterations: (T,) DMPC iterations (0 for
+    nu: (T,) required friction; force: (T, 3) push; normal: (T,) the ground's normal force
+    M (z'' + g) - F_z, N, unfloored (at or below :data:`CONTACT_FLOOR` the contact is lost,
+    and cop and nu are :func:`contact`'s floored quotients); iterations: (T,) DMPC iterations (0 for
     the baselines); flags: (T, 5) DMPC flags (converged, measured_outside_cone, nonfinite,
     line_search_failed, outside_cone; for ``constrained_mpc`` column 4 is "plan outside the
     support", :func:`jaxdmpc.baselines.constrained_mpc.flags`); log: DMPC IterationLog per
@@ -80,6 +83,7 @@ class StepRecord(NamedTuple):
     zmp_ref: jnp.ndarray
     nu: jnp.ndarray
     force: jnp.ndarray
+    normal: jnp.ndarray
     iterations: jnp.ndarray
     flags: jnp.ndarray
     log: dd.IterationLog | None
@@ -92,18 +96,26 @@ def measured(s: PlantState, force: jnp.ndarray, mass) -> tuple[jnp.ndarray, jnp.
     return c, z
 
 
+def normal_force(z, force, w: Weights):
+    """The ground's normal force M (z'' + g) - F_z, N, shape=(): z the measured (3,) height
+    state, force the (3,) push."""
+    return w.mass * (z[2] + w.gravity) - force[2]
+
+
 def contact(c, z, a, force, w: Weights):
     """(CoP (2,), nu ()) from the measured state and the push, see the module docstring.
 
-    The normal force is floored at 1e-6 N. A motion that would need the floor to pull
-    (M (z'' + g) at or below the push's upward force; constraint (2) rules it out for the
-    DMPC, and the baselines' stiff height PD keeps z'' near 0) therefore reads a CoP and a
-    nu divided by 1e-6 N, metres and ratios in the thousands and beyond, rather than NaNs
-    that would void the walk's metrics: in a table they stand out as a lost contact.
+    The normal force is floored at :data:`CONTACT_FLOOR`. A motion that would need the
+    floor to pull (M (z'' + g) at or below the push's upward force; constraint (2) rules it
+    out for the DMPC, and the baselines' stiff height PD keeps z'' near 0) therefore reads a
+    CoP and a nu divided by 1e-6 N, metres and ratios in the thousands and beyond, rather
+    than NaNs that would void the walk's metrics; :class:`StepRecord` keeps the unfloored
+    force (``normal``), :func:`jaxdmpc.metrics.rollout_metrics` counts those steps
+    (``contact_lost_steps``) and ``jaxdmpc run`` names them on its console line.
     """
     F = w.mass * jnp.concatenate([c[2], (z[2] + w.gravity)[None]]) - force
     hx, hy = w.inertia[0] * a[2, 0], w.inertia[1] * a[2, 1]
-    Fz = jnp.maximum(F[2], 1e-6)
+    Fz = jnp.maximum(F[2], CONTACT_FLOOR)
     px = c[0, 0] - (z[0] * F[0] + hy) / Fz
     py = c[0, 1] - (z[0] * F[1] - hx) / Fz
     nu = jnp.linalg.norm(F[:2]) / Fz
@@ -276,7 +288,8 @@ def rollout(
             _integrate(plant.z, v, fm[2], dt),
             _integrate(plant.a, wj, jnp.zeros((2,), dtype), dt),
         )
-        rec = StepRecord(c_m, z_m, plant.a, cop, zmp_ref[k], nu, f, iters, flags, log)
+        normal = normal_force(z_m, f, w)
+        rec = StepRecord(c_m, z_m, plant.a, cop, zmp_ref[k], nu, f, normal, iters, flags, log)
         return (new, ctrl), rec
 
     _, recs = jax.lax.scan(body, (plant0, ctrl0), jnp.arange(T))

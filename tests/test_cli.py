@@ -63,6 +63,8 @@ def test_run_reduced_writes_summary_report_and_figures(tmp_path):
     assert set(s["metrics"]) == set(PLANNERS) == set(config.PLANNERS)
     for m in s["metrics"].values():
         assert m["finite"] and m["cop_rms"] > 0 and m["nu_max"] > 0
+        assert m["contact_lost_steps"] == 0
+    assert "| contact_lost_steps |" in (out / "report.md").read_text()
     # the push is seen: against the same walk unpushed (a few seconds, the planners being
     # compiled by now) every planner's largest CoP error grows more than 5 times. Measured,
     # pushed / unpushed: dmpc 105.6 / 7.2 mm, zmp_preview 117.8 / 4.9, linear_mpc 106.2 / 7.6
@@ -202,7 +204,8 @@ def test_console_line_names_failures():
     assert _alarms({"fallen": False, "finite": True, "wbc_failed_steps": 0}) == ""
     line = _alarms({"fallen": True, "fall_time": 2.5, "stopped": True, "finite": False,
                     "solver_nonfinite_steps": 3, "planner_failed_calls": 2,
-                    "wbc_failed_steps": 7})  # fmt: skip
+                    "wbc_failed_steps": 7, "contact_lost_steps": 4})  # fmt: skip
     for part in ("FELL at 2.50 s", "STOPPED", "NON-FINITE", "3 non-finite plans",
-                 "2 failed planner calls", "7 failed whole-body QP steps"):  # fmt: skip
+                 "2 failed planner calls", "7 failed whole-body QP steps",
+                 "4 steps without ground contact"):  # fmt: skip
         assert part in line, (part, line)

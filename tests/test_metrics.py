@@ -75,6 +75,7 @@ def test_critical_window_is_the_push_onset_plus_the_window_in_reduced_metrics(pu
         z=np.full((T, 3), 0.5),
         flags=np.ones((T, 5), bool) * np.array([1, 0, 0, 0, 0], bool),
         iterations=np.full(T, 7),
+        normal=np.full(T, 324.0),
     )
     # three steps whose DMPC did not converge, one of them without an iteration (no solve:
     # not counted), and one non-finite solve
@@ -89,6 +90,10 @@ def test_critical_window_is_the_push_onset_plus_the_window_in_reduced_metrics(pu
     assert m["slip_time"] == pytest.approx(2 * DT)
     assert m["solver_not_converged_steps"] == 2 and m["solver_iterations_max"] == 7
     assert m["solver_nonfinite_steps"] == 1
+    assert m["contact_lost_steps"] == 0
+    rec.normal[[3, 4]] = [0.0, -5.0]  # lost: the floor (1e-6 N) itself and a pull
+    rec.normal[5] = 2e-6  # above the floor: a contact, however light
+    assert rollout_metrics(rec, ref, DT, [push], mu_true=0.35)["contact_lost_steps"] == 2
     unpushed = rollout_metrics(rec, ref, DT, [], mu_true=0.35)
     assert unpushed["cop_rms_critical"] is None and unpushed["nu_max_critical"] is None
 

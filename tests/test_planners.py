@@ -180,6 +180,37 @@ def test_a_planner_that_plans_height_or_torso_drives_it(registered, height, tors
         assert abs(rec.z[-1, 0] - Z_C) < 1e-6 and abs(rec.z[-1, 2]) < 1e-6
 
 
+def test_a_planned_fall_faster_than_gravity_is_counted_as_lost_contact(registered):
+    """A planner whose height jerk drives z'' below -g asks the ground to pull: the record
+    keeps the unfloored normal force M (z'' + g) (the push is on the CoM, and the measured
+    z'' includes it, so it cancels), the CoP and nu stay finite (the floored quotients),
+    and rollout_metrics counts exactly the steps at or below metrics.CONTACT_FLOOR."""
+    from jaxdmpc import gait, metrics
+
+    jerk = -150.0  # m/s^3: z'' = k dt jerk = -3.75 k m/s^2 (dt 0.025 s), below -g from step 3
+
+    def step(ctx, s, inp):
+        return s, Command(u=jnp.zeros(2), v=jnp.float32(jerk))
+
+    walk = _walk(12)
+    rec = _reduced(registered("dive", Planner(lambda c, i: (), step, height=True)), walk)
+    w, dt = default_weights(jnp.float32), DMPCConfig().dt
+    want = float(w.mass) * (rec.z[:, 2] + float(w.gravity)) - rec.force[:, 2]
+    np.testing.assert_allclose(rec.normal, want, rtol=1e-6, atol=1e-3)
+    lost = rec.normal <= metrics.CONTACT_FLOOR
+    np.testing.assert_array_equal(np.flatnonzero(lost), np.arange(3, 12))
+    assert np.isfinite(rec.cop).all() and np.isfinite(rec.nu).all()
+    ref = gait.sample(gait.WalkPlan(), np.arange(12) * dt)
+    m = metrics.rollout_metrics(rec, ref, dt, [], mu_true=0.5)
+    assert m["contact_lost_steps"] == 9
+    assert (
+        metrics.rollout_metrics(_reduced("linear_mpc", walk), ref, dt, [], 0.5)[
+            "contact_lost_steps"
+        ]
+        == 0
+    )
+
+
 def test_a_non_finite_carried_state_is_rolled_back(registered):
     """A state that turns NaN at call 40 (its command finite): that call is flagged and its
     command not applied (zero jerk), the state kept, so the next call is clean again."""

@@ -139,9 +139,10 @@ def height_pd(z, z_ref, dt):
     return -(k[0] * (z[0] - z_ref) + k[1] * z[1] + k[2] * z[2])
 
 
-def _check_inputs(planner, zmp_ref, forces, rows, support, zmp_gains, cmpc):
+def _check_inputs(planner, zmp_ref, forces, rows, support, zmp_gains, cmpc, plant):
     """StateError/ConfigError naming the argument, before anything is traced: a short
-    reference would be read clamped (``zmp_ref[k]`` past its end is its last row)."""
+    reference would be read clamped (``zmp_ref[k]`` past its end is its last row).
+    ``plant``: (dt, z_ref, gravity), which the preview gains must match."""
     if forces.ndim != 2 or forces.shape[1] != 3:
         raise StateError("reduced_sim.forces", tuple(forces.shape), "shape (T, 3), N")
     want = f"shape (T + n_preview, 2) = ({rows}, 2) or longer (T = {forces.shape[0]} steps)"
@@ -155,6 +156,16 @@ def _check_inputs(planner, zmp_ref, forces, rows, support, zmp_gains, cmpc):
         raise ConfigError(
             "reduced_sim.zmp_gains", None, "preview-control gains (zmp_preview.design)"
         )
+    if planner == "zmp_preview":
+        zmp_preview.check_gains(zmp_gains, *plant, prefix="reduced_sim.zmp_gains")
+        # its window is rows k .. k + n_preview, which may reach further than the DMPC's N
+        need = forces.shape[0] + max(rows - forces.shape[0], zmp_gains.n_preview)
+        if zmp_ref.shape[0] < need:
+            raise StateError(
+                "reduced_sim.zmp_ref", tuple(zmp_ref.shape),
+                f"shape ({need}, 2) or longer: T + the preview gains' n_preview "
+                f"{zmp_gains.n_preview}",
+            )  # fmt: skip
     if planner == "constrained_mpc" and (support is None or cmpc is None):
         field = "reduced_sim.support" if support is None else "reduced_sim.cmpc"
         raise ConfigError(field, None, "the support (a, d) and a ConstrainedMPCConfig")
@@ -196,8 +207,9 @@ def rollout(
     dt, N = cfg.dt, cfg.n_preview
     dtype = zmp_ref.dtype
     T = forces.shape[0]
-    _check_inputs(planner, zmp_ref, forces, T + N, support, zmp_gains, cmpc)
     w = weights
+    plant = (dt, z_ref, w.gravity)
+    _check_inputs(planner, zmp_ref, forces, T + N, support, zmp_gains, cmpc, plant)
     z0 = jnp.asarray([z_ref, 0.0, 0.0], dtype)
     plant0 = PlantState(jnp.asarray(c0, dtype), z0, jnp.zeros((3, 2), dtype))
     a_ref = jnp.zeros((N, 3, 2), dtype)

@@ -210,6 +210,14 @@ def test_bad_settings_and_shapes_name_the_field():
         cm.solve(cfg, op, c0, zr, a[:-1], d)
     with pytest.raises(StateError, match="constrained_mpc.c0"):
         cm.solve(cfg, op, c0[:2], zr, a, d)
+    # the operator's own inputs (dt 0 and a NaN height gave a non-finite M without a word)
+    for args, field in (((0.0, N, Z_C, G), "dt"), ((-DT, N, Z_C, G), "dt"),
+                        ((DT, 0, Z_C, G), "n"), ((DT, N, float("nan"), G), "z_c"),
+                        ((DT, N, -Z_C, G), "z_c"), ((DT, N, Z_C, 0.0), "g")):  # fmt: skip
+        with pytest.raises(ConfigError) as info:
+            cm.operator(*args, cfg)
+        assert info.value.field == f"constrained_mpc.{field}"
+    jax.jit(lambda z: cm.operator(DT, N, z, G, cfg).M)(jnp.float32(Z_C))  # traced: not read
 
 
 def test_reduced_model_walk_keeps_the_plan_in_the_support():

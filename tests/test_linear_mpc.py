@@ -248,3 +248,23 @@ def test_bad_input_names_the_field(kw, field):
     with pytest.raises(StateError, match=field.replace(".", r"\.")):
         lm.solve(DT, **(args | kw))
     assert np.isfinite(np.asarray(lm.solve(DT, **(args | {"r": 0.0})).U)).all()
+
+
+def test_bad_period_and_an_integer_reference():
+    """dt <= 0 or NaN is a ConfigError naming linear_mpc.dt (0 gave zero jerks, NaN NaN
+    jerks, without a word); an integer reference is designed in float32 (an int32 one cast
+    z_c and the maps to integers: NaN jerks), a list like an array."""
+    from jaxdmpc.errors import ConfigError
+
+    c0 = np.array([[0.0, 0.0], [0.1, 0.05], [0.0, 0.0]], np.float32)
+    for dt in (0.0, -DT, float("nan")):
+        with pytest.raises(ConfigError, match=r"linear_mpc\.dt =") as info:
+            lm.solve(dt, c0, np.zeros((N, 2), np.float32), Z_C, R, G)
+        assert info.value.field == "linear_mpc.dt"
+    ref = np.zeros((N, 2), np.int32)
+    ref[N // 2 :, 1] = 1  # a step of 1 m: integers
+    want = lm.solve(DT, c0, ref.astype(np.float32), Z_C, R, G).U
+    got = lm.solve(DT, c0, jnp.asarray(ref), Z_C, R, G).U
+    assert got.dtype == jnp.float32 and np.isfinite(np.asarray(got)).all()
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    np.testing.assert_array_equal(np.asarray(lm.solve(DT, c0, ref.tolist(), Z_C, R, G).U), want)

@@ -105,5 +105,21 @@ def test_bad_inputs_name_the_argument_before_tracing():
         reduced_sim.rollout("zmp_preview", cfg, w, ok, forces, c0, Z_C)
     with pytest.raises(ConfigError, match="reduced_sim.cmpc"):
         reduced_sim.rollout("constrained_mpc", cfg, w, ok, forces, c0, Z_C, support=(ok, ok))
+    # the preview gains must be the loop's: its period, CoM height and gravity (gains of 10
+    # ms on this 25 ms loop made a walk diverge to 1e20 mm, every value finite) ...
+    for kw, name in (({"dt": 0.01}, "dt"), ({"z_c": 0.8}, "z_c"), ({"g": 1.62}, "g")):
+        a = {"dt": cfg.dt, "z_c": Z_C, "g": 9.81} | kw
+        gains = zmp_preview.design(a["dt"], a["z_c"], 20, g=a["g"])
+        with pytest.raises(ConfigError) as info:
+            reduced_sim.rollout("zmp_preview", cfg, w, ok, forces, c0, Z_C, gains)
+        assert info.value.field == f"reduced_sim.zmp_gains.{name}"
+    # ... and its window, rows k .. k + n_preview, inside the reference
+    long = zmp_preview.design(cfg.dt, Z_C, N + 5)
+    with pytest.raises(StateError, match=rf"\({T + N + 5}, 2\) or longer"):
+        reduced_sim.rollout("zmp_preview", cfg, w, ok, forces, c0, Z_C, long)
+    ref = jnp.zeros((T + N + 5, 2), jnp.float32)
+    assert reduced_sim.rollout("zmp_preview", cfg, w, ref, forces, c0, Z_C, long).cop.shape == (
+        T, 2,
+    )  # fmt: skip
     # the shortest accepted reference runs
     assert reduced_sim.rollout("linear_mpc", cfg, w, ok, forces, c0, Z_C).cop.shape == (T, 2)

@@ -39,8 +39,9 @@ LOOP_TOL = 1e-9
 """m (and relative for the jerk): jax float64 scan vs numpy loop, same arithmetic up to
 summation order amplified by gains of ~3e4."""
 STEADY_TOL = 1e-6
-"""m: ZMP error 6 s after a reference step; the slowest closed-loop pole (~0.96 per sample)
-shrinks it by ~1e-100, so 1e-6 is only rounding."""
+"""m: ZMP error 6 s after a reference step; the slowest closed-loop poles (|lambda| 0.958 per
+sample, the others 0.589) shrink it by 0.958^600 = 6e-12 over the samples checked, so 1e-6 is
+only rounding."""
 WALK_RMS_TOL = 2e-3
 """m: RMS ZMP error while walking with Kajita's law (measured 1.38 mm; the brief asks for
 < 1 cm, we hold 2 mm so that a regression shows)."""
@@ -386,3 +387,19 @@ def test_bad_shapes_raise_state_error():
         zp.track(g, jnp.zeros((3, 2)), jnp.zeros((10, 2)))
     with pytest.raises(StateError, match="c0_state"):
         zp.init(jnp.zeros((3, 3)))
+
+
+def test_gains_of_another_loop_are_refused_naming_the_field():
+    """check_gains: gains designed for another period, CoM height or gravity than the loop's
+    are a ConfigError naming the field (at dt 10 ms on a 25 ms loop the reduced model's
+    walk diverged to a 1e20 mm CoP error with every value finite); a traced value is not
+    compared (a sweep may trace the height)."""
+    g = zp.design(0.025, 0.53, 40)
+    zp.check_gains(g, 0.025, 0.53, 9.81)
+    zp.check_gains(g, 0.025, np.float32(0.53), np.float32(9.81))  # float32 rounding is no error
+    for args, name in (((0.01, 0.53, 9.81), "dt"), ((0.025, 0.8, 9.81), "z_c"),
+                       ((0.025, 0.53, 1.62), "g")):  # fmt: skip
+        with pytest.raises(ConfigError, match=rf"loop\.zmp_gains\.{name} =") as info:
+            zp.check_gains(g, *args, prefix="loop.zmp_gains")
+        assert info.value.field == f"loop.zmp_gains.{name}"
+    jax.jit(lambda z: zp.check_gains(g, 0.025, z, 9.81) or z)(jnp.float32(0.8))

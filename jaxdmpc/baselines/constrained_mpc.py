@@ -68,6 +68,7 @@ from .. import support
 from ..errors import ConfigError, StateError, check_real
 from ..linalg import spd_inverse, tril_inverse, true_float32
 from ..preview import condensed_maps
+from ..problem import _concrete
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,6 +169,13 @@ def operator(dt: float, n: int, z_c, g, cfg: ConstrainedMPCConfig, dtype=jnp.flo
     condition 2.1 at the defaults, and G = K^-1 P^T = B M: in float32 both within 6e-7 of the
     float64 matrices.
     """
+    check_real("constrained_mpc.dt", dt, 0.0, unit="s")
+    if not (isinstance(n, Integral) and not isinstance(n, bool) and n >= 1):
+        raise ConfigError("constrained_mpc.n", n, "an integer >= 1, preview steps")
+    for name, v in (("z_c", z_c), ("g", g)):  # where concrete (a sweep may trace them)
+        a = _concrete(v)
+        if a is not None and not (a.shape == () and np.isfinite(a) and a > 0):
+            raise ConfigError(f"constrained_mpc.{name}", v, "a finite scalar > 0")
     m = condensed_maps(float(dt), int(n))
     k = jnp.asarray(z_c, dtype) / jnp.asarray(g, dtype)
     Px = jnp.asarray(m.x_pos, dtype) - k * jnp.asarray(m.x_acc, dtype)

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import StateError
+from ..errors import StateError, check_real
 from ..linalg import spd_solve
 from ..preview import condensed_maps, integrator
 from ..problem import _concrete
@@ -53,8 +53,10 @@ def zmp_maps(dt: float, n: int, z_c, g, dtype=jnp.float32):
     return Px, Pu
 
 
-def _check(c0, zmp_ref, z_c, r, g) -> None:
-    """Shapes always; z_c, r, g only where concrete (under jit they are traced)."""
+def _check(dt, c0, zmp_ref, z_c, r, g) -> None:
+    """dt (static) and shapes always; z_c, r, g only where concrete (under jit they are
+    traced)."""
+    check_real("linear_mpc.dt", dt, 0.0, unit="s")
     if np.shape(c0) != (3, 2):
         raise StateError("linear_mpc.c0", np.shape(c0), "shape (3, 2): (pos, vel, acc) x axes")
     if np.ndim(zmp_ref) != 2 or np.shape(zmp_ref)[1] != 2 or np.shape(zmp_ref)[0] < 1:
@@ -80,9 +82,13 @@ def solve(dt: float, c0: jnp.ndarray, zmp_ref: jnp.ndarray, z_c, r, g=9.81) -> L
       z_c: CoM height, m (> 0). r: jerk weight relative to the ZMP error weight (>= 0). g:
         gravity (> 0). Bad shapes, and bad values where concrete: :class:`StateError`.
     """
-    _check(c0, zmp_ref, z_c, r, g)
+    _check(dt, c0, zmp_ref, z_c, r, g)
+    zmp_ref = jnp.asarray(zmp_ref)
     n = zmp_ref.shape[0]
-    dtype = zmp_ref.dtype
+    # never an integer design (an int32 reference cast z_c and the maps to integers: NaN
+    # jerks): the reference's float type, float32 at the least
+    dtype = jnp.result_type(zmp_ref.dtype, jnp.float32)
+    zmp_ref = zmp_ref.astype(dtype)
     Px, P = zmp_maps(dt, n, z_c, g, dtype)
     hi = "highest"
     free = jnp.dot(Px, jnp.asarray(c0, dtype), precision=hi)  # (n, 2)

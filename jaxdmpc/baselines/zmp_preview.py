@@ -199,6 +199,23 @@ def augmented_system(
     return At, Bt, C
 
 
+def check_gains(gains: ZMPPreviewGains, dt, z_c, g, prefix: str = "zmp_gains") -> None:
+    """ConfigError unless ``gains`` were designed for the loop they drive: its period ``dt``
+    (s), CoM height ``z_c`` (m) and gravity ``g``, each compared where concrete (a sweep may
+    trace the height or gravity). Gains of another period are no error the loop would see:
+    designed at dt 10 ms and run every 25 ms, the reduced model's walk grew a CoP error of
+    1e20 mm with every value finite (review, 2026-12-21)."""
+    for name, designed, actual in zip(("dt", "z_c", "g"), (gains.dt, gains.z_c, gains.g),
+                                      (dt, z_c, g), strict=True):  # fmt: skip
+        a = None if isinstance(actual, jax.core.Tracer) else np.asarray(actual, float)
+        if a is not None and a.shape == () and not np.isclose(designed, float(a), rtol=1e-6):
+            raise ConfigError(
+                f"{prefix}.{name}", designed,
+                f"the loop's {float(a):g} (zmp_preview.design for its period, CoM height and "
+                "gravity)",
+            )  # fmt: skip
+
+
 def design(
     dt: float,
     z_c: float,

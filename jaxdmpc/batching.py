@@ -29,6 +29,13 @@ def default_chunk(backend: str | None = None, cpu_chunk: int = CPU_CHUNK) -> int
     return cpu_chunk if (backend or jax.default_backend()) == "cpu" else None
 
 
+def counted_width(n: int, chunk: int | None) -> int:
+    """The instances that XLA's cost analysis counts in :func:`chunked_vmap` ``(fun, chunk)``
+    of a batch of ``n``: ``lax.map`` is a loop, whose body (one chunk) is counted once, so a
+    per-instance figure divides by this, not by ``n``."""
+    return n if chunk is None else min(n, chunk)
+
+
 def chunked_vmap(fun, chunk: int | None):
     """``vmap(fun)`` over the leading axis, run as ``lax.map`` over chunks of ``chunk``.
 

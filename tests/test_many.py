@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxdmpc as jd
+from jaxdmpc import dual_decomposition as dd
 from jaxdmpc.batching import chunked_vmap, default_chunk
 from jaxdmpc.benchmarks.states import random_pushed_problems
 from jaxdmpc.errors import ConfigError
@@ -119,3 +122,55 @@ def test_bench_refuses_passes_that_do_not_fit_a_metric_period_before_compiling()
     with pytest.raises(ConfigError, match="metric_period = 6") as info:
         throughput(jd.DMPCConfig(), [4], ["dense"], 1, {}, pass_sets=[(9,)], metric_periods=[3, 6])
     assert "passes = 9" in str(info.value)
+
+
+def test_xla_counts_are_per_instance_of_one_chunk_and_the_estimate_adds_the_loops():
+    """XLA counts a loop's body once: ``lax.map`` over chunks too, so a chunked_vmap program's
+    count is one chunk's (batching.counted_width), and the DMPC solve's count does not grow
+    with its iteration limit. The benchmark's per-solve figures divide by the chunk's width
+    (before 2026-12-21 by the batch: a batch of 32 in chunks of 16 read half the count of a
+    batch of 8), and its estimate adds the executed blocks' metric refreshes and iterations
+    to the solve's count (before: the count times the mean iterations, set-up included)."""
+    from jaxdmpc.batching import counted_width
+    from jaxdmpc.benchmarks import roofline
+    from jaxdmpc.benchmarks.solver import estimate_per_solve, piece_costs, throughput
+
+    def f(x):
+        return jnp.sum(jnp.tanh(x @ x.T))
+
+    def flops(fn, n):
+        return roofline.xla_cost(jax.jit(fn).lower(jnp.ones((n, 8, 8))).compile())["flops"]
+
+    one = flops(jax.vmap(f), 4) / 4
+    for chunk, n in ((1, 6), (4, 4), (4, 12), (None, 12)):
+        per = flops(chunked_vmap(f, chunk), n) / counted_width(n, chunk)
+        # (rel 1e-2: lax.map's own counter and index arithmetic add a few FLOPs, 2 of 1087)
+        assert per == pytest.approx(one, rel=1e-2), (chunk, n)
+
+    cfg = jd.DMPCConfig()
+    p = random_pushed_problems(cfg, 1, seed=0)
+    counts = []
+    for max_iter in (30, 60):
+        c = dataclasses.replace(cfg, max_iter=max_iter)
+        solve = jax.vmap(lambda q, c=c: dd.solve(c, q).U)
+        counts.append(roofline.xla_cost(jax.jit(solve).lower(p).compile())["flops"])
+    assert counts[0] == pytest.approx(counts[1], rel=0.02)  # the loop's body once
+    refresh, iteration = piece_costs(cfg, p)
+    assert refresh["flops"] > 0 and iteration["flops"] > 0
+    assert counts[0] > refresh["flops"] + iteration["flops"]  # set-up and end besides
+    est = estimate_per_solve(100.0, 10.0, 1.0, executed=12, period=3)
+    assert est == 100.0 + 3 * 10.0 + 11 * 1.0
+    assert estimate_per_solve(100.0, 10.0, 1.0, executed=0, period=3) == 100.0
+
+    ceil = {"f32_flops_per_s": 1e12, "bandwidth_bytes_per_s": 1e11}  # any: not read here
+    rows = throughput(cfg, [8, 32], ["cumsum"], 1, ceil)
+    small, large = rows
+    for key in ("xla_flops_per_solve_loop_body_once", "xla_bytes_per_solve_loop_body_once"):
+        assert large[key] == pytest.approx(small[key], rel=0.05), key
+    for r in rows:
+        want = estimate_per_solve(
+            r["xla_flops_per_solve_loop_body_once"], r["xla_flops_per_metric_refresh"],
+            r["xla_flops_per_iteration"], r["executed_iterations_per_solve"], 3,
+        )  # fmt: skip
+        assert r["est_flops_per_solve"] == pytest.approx(want)
+        assert r["est_flops_per_solve"] > r["xla_flops_per_solve_loop_body_once"]

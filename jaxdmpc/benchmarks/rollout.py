@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 from .. import gait, planners, wbc
 from ..baselines import zmp_preview
+from ..batching import MJX_CPU_CHUNK, counted_width, default_chunk
 from ..errors import ConfigError
 from ..linalg import matmul_precision, true_float32
 from ..problem import DMPCConfig, default_weights
@@ -149,9 +150,12 @@ def run(
             )
         # XLA's count of ONE physics step (no scan around it; the constraint solver's loop
         # body counted once), per environment.
+        # Per environment: over the environments one chunk holds (on the CPU, one: the
+        # chunks' loop is counted once, batching.counted_width)
+        width = counted_width(B, default_chunk(cpu_chunk=MJX_CPU_CHUNK))
         step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()
         step_cost = roofline.xla_cost(step_c)
-        fl_step, by_step = step_cost["flops"] / B, step_cost["bytes"] / B
+        fl_step, by_step = step_cost["flops"] / width, step_cost["bytes"] / width
         for (solver, wcfg), (kern, dmk) in itertools.product(wcfgs.items(), dms.items()):
             fn = cl.rollout_batch(closed_with(wcfg, dmk))
             t_cl, c_cl, cost_cl = roofline.compile_and_time(fn, (batch,), repeats)
@@ -171,8 +175,8 @@ def run(
                 # XLA counts of the whole closed-loop program per environment: its loops'
                 # bodies once, i.e. about one planner period with one physics step, one QP
                 # iteration, one DMPC iteration: a lower bound on a planner period's work.
-                "closed_loop_xla_flops_per_env_loop_bodies_once": cost_cl["flops"] / B,
-                "closed_loop_xla_bytes_per_env_loop_bodies_once": cost_cl["bytes"] / B,
+                "closed_loop_xla_flops_per_env_loop_bodies_once": cost_cl["flops"] / width,
+                "closed_loop_xla_bytes_per_env_loop_bodies_once": cost_cl["bytes"] / width,
                 "physics_xla_flops_per_env_step": fl_step,
                 "physics_xla_bytes_per_env_step": by_step,
                 "data_bytes_per_env": data_bytes,

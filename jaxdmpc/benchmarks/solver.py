@@ -33,7 +33,7 @@ import numpy as np
 from .. import dual_decomposition as dd
 from .. import fused
 from .. import objectives as obj
-from ..batching import chunked_vmap, default_chunk
+from ..batching import chunked_vmap, counted_width, default_chunk
 from ..errors import ConfigError
 from ..linalg import matmul_precision
 from ..many import pad_to_bucket, pass_bounds, solve_many
@@ -239,11 +239,13 @@ def fused_throughput(
     """Rows of :func:`throughput` for :func:`jaxdmpc.fused.solve_batch` (its Pallas kernel on
     a GPU, the same per-instance code vmapped by XLA elsewhere: ``kernel`` says which).
 
-    Each program stops at its own count, in whole metric blocks: executed iterations per
-    solve are the mean of ``metric_period * ceil(k / metric_period)``. XLA's count covers
-    the first guess and the end of the solve, with the kernel as a custom call (its own
-    traffic, about 2.5 KB of inputs and outputs per solve, is not in it); the fractions of
-    the ceilings are those of that count, so read the solves per second. ``dot``: the
+    On the GPU each program stops at its own count, in whole metric blocks: executed
+    iterations per solve are the mean of ``metric_period * ceil(k / metric_period)``; off
+    it the vmapped chunks run as long as their slowest (:func:`executed_iterations`).
+    XLA's count covers the first guess and the end of the solve, with the kernel as a
+    custom call (its own traffic, about 2.5 KB of inputs and outputs per solve, is not in
+    it); the fractions of the ceilings are those of that count, so read the solves per
+    second. ``dot``: the
     kernel's matrix-product precision (:data:`jaxdmpc.fused.DOT_PRECISIONS`); ``num_warps``
     its Triton warps per program.
     """
@@ -259,7 +261,14 @@ def fused_throughput(
         cost = roofline.xla_cost(f)
         _, it = (np.asarray(x) for x in f(batch))
         t = _median_time(f, batch, repeats=max(3, repeats // 4))
-        fl, by = cost["flops"] / b, cost["bytes"] / b
+        # off the GPU the kernel's code runs as chunked_vmap: a chunk's count, and each chunk
+        # as long as its slowest instance; on the GPU each program stops at its own count
+        width = b if on_gpu else counted_width(b, default_chunk())
+        fl, by = cost["flops"] / width, cost["bytes"] / width
+        if on_gpu:
+            executed = float(np.mean(-(-it // period) * period))
+        else:
+            executed = executed_iterations(cfg, it, (), default_chunk())
         rows.append(
             {
                 "method": fused_kernel_name(dot, num_warps),
@@ -268,7 +277,7 @@ def fused_throughput(
                 "line_search": cfg.line_search,
                 "metric_period": period,
                 "passes": [],
-                "executed_iterations_per_solve": float(np.mean(-(-it // period) * period)),
+                "executed_iterations_per_solve": executed,
                 **_timing_fields(b, t, it),
                 "mean_line_search_evals_per_iteration": float("nan"),
                 "max_line_search_evals_in_one_iteration": -1,
@@ -297,11 +306,16 @@ def throughput(
     kernels=("xla",),
 ) -> list[dict]:
     """Solves per second per batch size, preview method, line search and passes
-    (:func:`jaxdmpc.many.solve_many`; ``()`` is one vmapped solve), with XLA's count per
-    solve (the iteration loop's body once, so about one iteration plus the set-up) times the
-    batch's mean iteration count as the estimate of the work per solve, against the
+    (:func:`jaxdmpc.many.solve_many`; ``()`` is one vmapped solve), with the estimate of the
+    work per solve (:data:`EST_BASIS`, :func:`estimate_per_solve`: XLA counts each loop's
+    body once, so the solve's count is completed with its metric refreshes and iterations
+    counted apart, times the blocks and iterations the batch executed) against the
     ceilings; ``executed_iterations_per_solve`` is what the batch ran (a vmapped loop runs
-    every instance as long as the pass's slowest). ``metric_periods`` (default: the
+    every instance as long as the pass's slowest). Until 2026-12-21 the estimate was the
+    solve's count times the mean iteration count, which multiplied the set-up and the
+    metric refresh by it too (on the CPU the refresh is 1.8 of the solve's 2.7 MFLOP and an
+    iteration 0.16): the fractions of BENCHMARKS.md's H100 tables of that date and before
+    are over-estimates. ``metric_periods`` (default: the
     config's) are the ``dmpc.metric_period`` values to compare; every pass end must be a
     multiple of each (:func:`jaxdmpc.many.pass_bounds` says which is not). ``kernels``:
     ``"xla"`` (those solves) and/or ``"fused"`` (:func:`fused_throughput`, once per metric
@@ -325,38 +339,84 @@ def throughput(
     return rows
 
 
+EST_BASIS = (
+    "the solve's XLA count (loop bodies once: set-up, end, one metric refresh, one iteration) "
+    "+ (executed blocks - 1) x one metric refresh + (executed iterations - 1) x one iteration, "
+    "each line search's loop counted once (one trial)"
+)
+
+
+def piece_costs(c: DMPCConfig, batch) -> tuple[dict, dict]:
+    """XLA's count per instance of one metric refresh (:func:`dual_decomposition._metrics_at`,
+    the height-tracking Hessian given) and of one iteration (``_iterate``, each line search's
+    loop body once), vmapped over ``batch`` (one chunk's width: vmapping more on the CPU is
+    the batched-LAPACK deadlock of :mod:`jaxdmpc.batching`)."""
+    from .. import preconditioning as pc
+
+    n = jax.tree.leaves(batch)[0].shape[0]
+    s0 = jax.vmap(lambda p: dd.init_state(c, p))(batch)
+    Hz = jax.vmap(lambda p: pc.height_tracking_hessian(c, p))(batch)
+    refresh = jax.vmap(lambda p, s, h: dd._metrics_at(c, p, s, h))
+    mt = refresh(batch, s0, Hz)
+    step = jax.vmap(lambda p, m, s: dd._iterate(c, p, m, s)[0])
+    out = []
+    for f, args in ((refresh, (batch, s0, Hz)), (step, (batch, mt, s0))):
+        cost = roofline.xla_cost(jax.jit(f).lower(*args).compile())
+        out.append({k: v / n for k, v in cost.items()})
+    return out[0], out[1]
+
+
+def estimate_per_solve(whole, refresh, iteration, executed, period) -> float:
+    """:data:`EST_BASIS`: XLA counts a loop's body once, so the solve's own count is its
+    set-up and end with one block's metric refresh and one iteration; the rest of the work
+    is the further blocks' refreshes and iterations a batch executed (a vmapped loop runs
+    every instance as long as its slowest: ``executed`` iterations a solve, in whole
+    blocks of ``period``)."""
+    blocks = executed / period
+    return whole + max(blocks - 1.0, 0.0) * refresh + max(executed - 1.0, 0.0) * iteration
+
+
 def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
     """:func:`throughput`'s rows of the vmapped solves, one per (metric period, preview
     method, line search, passes) of ``combos`` and batch size."""
     for mp, method, ls, passes in combos:
         c = dataclasses.replace(cfg, preview_method=method, line_search=ls, metric_period=mp)
-        fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), default_chunk())
+        chunk = default_chunk()
+        fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), chunk)
         for b in batch_sizes:
             batch = random_pushed_problems(c, b, seed=b)
             f = jax.jit(fn).lower(batch).compile()
-            cost = roofline.xla_cost(f)
+            width = counted_width(b, chunk)
+            cost = {k: v / width for k, v in roofline.xla_cost(f).items()}
             _, it, ev, ev_max = (np.asarray(x) for x in f(batch))
             if passes:
                 many = functools.partial(_many_u, c, passes=tuple(passes))
                 t = _median_time(many, batch, repeats=max(3, repeats // 4))
             else:
                 t = _median_time(f, batch, repeats=max(3, repeats // 4))
-            iters = float(np.mean(it))
-            fl, by = cost["flops"] / b * iters, cost["bytes"] / b * iters
+            executed = executed_iterations(c, it, passes, chunk)
+            refresh, iteration = piece_costs(c, jax.tree.map(lambda x, w=width: x[:w], batch))
+            fl, by = (
+                estimate_per_solve(cost[k], refresh[k], iteration[k], executed, mp)
+                for k in ("flops", "bytes")
+            )
             rows.append(
                 {
                     "method": method,
                     "line_search": ls,
                     "metric_period": mp,
                     "passes": list(passes),
-                    "executed_iterations_per_solve": executed_iterations(
-                        c, it, passes, default_chunk()
-                    ),
+                    "executed_iterations_per_solve": executed,
                     **_timing_fields(b, t, it),
                     "mean_line_search_evals_per_iteration": float(np.sum(ev) / max(np.sum(it), 1)),
                     "max_line_search_evals_in_one_iteration": int(np.max(ev_max)),
-                    "xla_flops_per_solve_loop_body_once": cost["flops"] / b,
-                    "xla_bytes_per_solve_loop_body_once": cost["bytes"] / b,
+                    "xla_flops_per_solve_loop_body_once": cost["flops"],
+                    "xla_bytes_per_solve_loop_body_once": cost["bytes"],
+                    "xla_flops_per_metric_refresh": refresh["flops"],
+                    "xla_bytes_per_metric_refresh": refresh["bytes"],
+                    "xla_flops_per_iteration": iteration["flops"],
+                    "xla_bytes_per_iteration": iteration["bytes"],
+                    "est_basis": EST_BASIS,
                     "est_flops_per_solve": fl,
                     "est_bytes_per_solve": by,
                     **roofline.fractions(fl, by, b / t, ceil),

@@ -185,8 +185,11 @@ def closed_loop_metrics(
     finite = bool(np.isfinite(cop).all() and np.isfinite(nu).all() and np.isfinite(z).all())
     # a window the fall (or stop) cut short is not measured: its few samples before the fall
     # would be compared with another walk's whole window (and flatter it)
-    end = n_alive * dt
-    cut = n_alive < T and any(tp + CRITICAL_WINDOW > end and tp < T * dt for tp in push_times)
+    # (in_window's slack: 1.1 + 0.6 s is 1.7000000000000002 > 850 * 0.002, which voided a
+    # window measured in full before a fall at its first step after)
+    cut = n_alive < T and any(
+        in_window(t, tp, CRITICAL_WINDOW)[n_alive:].any() for tp in push_times
+    )
     crit_any = bool(crit.any()) and not cut
     return {
         "fallen": bool(fallen.any()),

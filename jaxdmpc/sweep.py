@@ -129,8 +129,12 @@ METRICS = (
 # travel of saturated soles, foot_travel_* added, slip_time the time with one saturated;
 # 4: the rows of the grid, a walk of push amplitude 0 once, not once per push direction and
 # time; no critical-window figures for a walk that fell inside a window; the CoP's distance
-# to the double support taken to the soles' convex hull, not their bounding box).
-RESULTS_FORMAT = 4
+# to the double support taken to the soles' convex hull, not their bounding box; 5: the CoP
+# from each contact's force at the point its solve used, not at the slot's point after the
+# step (up to 79 mm apart at a toe-off, measure.solved_contacts), ``fallen`` judged on the
+# state recorded at its step, not the next one (falls 2 ms later), a window measured in full
+# before a fall no longer voided by a rounding of its end).
+RESULTS_FORMAT = 5
 
 
 class SweepError(JaxdmpcError):

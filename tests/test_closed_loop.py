@@ -157,10 +157,17 @@ def test_measurement_matches_mujoco_c(robot):
 # input: the same soft-contact problem (Newton converges in 1-3 iterations here), float32
 # against float64 on corner forces of ~80 N: measured 3.5e-3 N at most (1.1e-5 Mg); 1e-4 Mg.
 CONTACT_TOL = 1e-4
-# CoP, m: the record pairs a step's forces with the contacts found one step later (the force
-# sensor's one-sample delay, closed_loop's module note); a loaded sole moves micrometres in
-# 2 ms: measured 7e-6 m at most (1e-7 with C's contacts of the next step); 5e-5 m.
-COP_TOL = 5e-5
+# CoP, m: the record at step k + 1 carries step k's solve, its forces at the contact points
+# that solve used (measure.solved_contacts; the force sensor's one-sample delay, closed_loop's
+# module note), so it is C's CoP of step k up to float32: the corner forces' 3.5e-3 N error
+# over the ~324 N load, on levers of ~0.1 m, 1e-6 m; 1e-5 m.
+COP_TOL = 1e-5
+# ... except where a corner is about to lift off: at 9 of the two-step walk's 240 loaded
+# planner instants MJX's float32 solve and C's split the last newtons between the corners
+# differently (at 1.18 s, corners of 0.4 and 1.9 N in C: 0.6 N of F_z apart, 0.44 mm of CoP,
+# the most measured). Read with the next step's contacts instead, 39 of the 240 were off by
+# more than 1 mm, up to 79 mm (2026-12-21). At most 5 % beyond COP_TOL, none beyond 1 mm.
+COP_TOL_LIFTOFF = 1e-3
 
 
 def test_measured_contact_forces_match_mujoco_c(robot, zmp_walk):
@@ -212,6 +219,45 @@ def test_measured_contact_forces_match_mujoco_c(robot, zmp_walk):
         assert np.all(s.friction_use[k + 1][on] < 0.999)  # none of them slides here
         loaded.add(tuple(sole[:, 2] > measure.CONTACT_FORCE_MIN))
     assert loaded >= {(True, True), (True, False), (False, True)}, loaded
+
+
+def _c_cop(m, d):
+    """CoP of MuJoCo C's contact forces of ``d`` (after mj_forward), and their total F_z."""
+    fz, moment = 0.0, np.zeros(2)
+    for i in range(d.ncon):
+        f = np.zeros(6)
+        mujoco.mj_contactForce(m, d, i, f)
+        w = d.contact[i].frame.reshape(3, 3).T @ f[:3]
+        fz += w[2]
+        moment += w[2] * d.contact[i].pos[:2]
+    return moment / max(fz, 1e-9), fz
+
+
+def test_recorded_cop_is_the_solve_s_own_at_every_planner_instant(robot, zmp_walk):
+    """The CoP recorded at step k + 1 against C's CoP of step k's state and input, at every
+    planner instant with the robot loaded (not only the five steady ones above): heel
+    strikes and toe-offs tilt a sole, and MJX's box-plane collision then may put its
+    corners in other contact slots; the record pairs each slot's force with the point the
+    solve used (measure.solved_contacts), to float32 but near a lift-off (COP_TOL_LIFTOFF)."""
+    sch, roll, _ = zmp_walk
+    m, idx, s = robot.model, robot.idx, roll.steps
+    n_sub = cl.SimConfig().substeps
+    err = []
+    for j in range(roll.plans.qpos.shape[0]):
+        k = j * n_sub
+        if k + 1 >= s.cop.shape[0] or s.fallen[k]:
+            break
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:], d.ctrl[:] = roll.plans.qpos[j], roll.plans.qvel[j], s.tau[k]
+        d.xfrc_applied[idx.waist_body, :3] = s.push[k]
+        mujoco.mj_forward(m, d)
+        cop, fz = _c_cop(m, d)
+        if fz > 0.1 * idx.total_mass * 9.81:  # loaded: the CoP is a figure the metrics read
+            err.append(np.max(np.abs(s.cop[k + 1] - cop)))
+    err = np.asarray(err)
+    assert err.size > 0.9 * roll.plans.qpos.shape[0], err.size
+    assert np.mean(err > COP_TOL) <= 0.05, np.sort(err)[-20:]
+    assert err.max() < COP_TOL_LIFTOFF, (err.max(), int(np.argmax(err)))
 
 
 # Friction use of a box sticking under a horizontal push p m g at its CoM on a floor of

@@ -98,17 +98,22 @@ def test_critical_window_is_the_push_onset_plus_the_window_in_reduced_metrics(pu
     assert unpushed["cop_rms_critical"] is None and unpushed["nu_max_critical"] is None
 
 
+@pytest.mark.parametrize("push", PUSHES)
 @pytest.mark.parametrize(
-    ("fall_step", "measured"),
-    [(K0 + 50, False), (K1 - 1, False), (K1, True), (K1 + 200, True), (K0 - 100, False)],
+    ("after_end", "measured"), [(-250, False), (-1, False), (0, True), (100, True), (-400, False)]
 )
-def test_a_fall_before_the_end_of_a_critical_window_voids_it(fall_step, measured):
+def test_a_fall_before_the_end_of_a_critical_window_voids_it(push, after_end, measured):
     """A window cut short by the fall is not measured (its few samples before the fall would
-    be compared with other walks' whole windows); one that ended before the fall is."""
+    be compared with other walks' whole windows); one that ended before the fall is, at
+    every onset of PUSHES: the cut is judged with in_window's slack (compared exactly, the
+    window of 1.1 s ended at 1.7000000000000002 s > 850 * 0.002 and a fall at step 850,
+    the first after the window, voided it). ``after_end``: the fall's step after the
+    window's last + 1 (-400: before the push)."""
     ref = gait.sample(WalkPlan(), np.arange(T) * DT)
-    e, nu, rms, _ = _error_profile()
+    e, nu, rms, _ = _error_profile(push)
+    fall_step = round((push + CRITICAL_WINDOW) / DT) + after_end
     roll = _steps(ref, e, nu, fallen=np.arange(T) >= fall_step)
-    m = closed_loop_metrics(roll, ref.zmp, ref, DT, [PUSH], 0.5)
+    m = closed_loop_metrics(roll, ref.zmp, ref, DT, [push], 0.5)
     assert m["fallen"] and m["survival_time"] == pytest.approx(fall_step * DT)
     if measured:
         assert m["cop_rms_critical"] == pytest.approx(rms, rel=1e-9)

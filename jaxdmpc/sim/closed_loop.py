@@ -11,7 +11,10 @@ One physics step is ``mjx.step`` cut in two at the control input (same calls, sa
 contacts), then the measurement and the controller, then ``fwd_actuation`` +
 ``fwd_acceleration`` + the constraint solver + ``euler`` with the controller's torques and the
 push on the waist (``xfrc_applied``). The contact forces measured at a step are those the
-constraint solver applied in the previous one (a force sensor's one-sample delay).
+constraint solver applied in the previous one (a force sensor's one-sample delay), at the
+contact points that solve used (:func:`jaxdmpc.sim.measure.solved_contacts`, taken before
+``euler``: the next ``fwd_position`` rebuilds the contacts, and may put a sole's corners in
+other slots).
 
 Planners (Fig. 7), each giving over the coming period a CoM and torso reference as a cubic in
 the time since the planner ran, :math:`x(\tau) = x_0 + \dot x_0\tau + \ddot x_0\tau^2/2 +
@@ -258,7 +261,9 @@ class StepRecord(NamedTuple):
     cop (T, 2); nu (T,); fz (T,); foot_force (T, 2, 3); contact (T, 2) contact mask of the
     QP; foot_vel (T, 2, 3); friction_use (T, 2) each sole's friction use in [0, 1] (1: it
     slides; :mod:`jaxdmpc.sim.measure`); tau (T, nu); wbc_converged, wbc_failed (T,) bool;
-    wbc_iterations (T,) int; push (T, 3); fallen, stopped (T,) bool (sticky)."""
+    wbc_iterations (T,) int; push (T, 3); fallen, stopped (T,) bool (sticky): fallen[k]
+    judges the state recorded at k (its com, torso); stopped[k] says that the step from k
+    gave a non-finite state (frozen at k's from then on)."""
 
     com: jnp.ndarray
     torso: jnp.ndarray
@@ -335,20 +340,23 @@ def _with_rank_promotion(fn):
     return wrapped
 
 
-def _finish_step(m, d, tau, push, waist):
-    """Second half of mjx.step with the controller's torques and the push applied."""
+def _finish_step(m, d, tau, push, idx):
+    """Second half of mjx.step with the controller's torques and the push applied: (the
+    next data, :func:`measure.solved_contacts` of this step's solve, for the measurement of
+    the next data)."""
     from mujoco import mjx
     from mujoco.mjx._src import solver as mjx_solver
 
-    xfrc = jnp.zeros_like(d.xfrc_applied).at[waist, :3].set(push)
+    xfrc = jnp.zeros_like(d.xfrc_applied).at[idx.waist_body, :3].set(push)
     d = d.replace(ctrl=tau.astype(d.ctrl.dtype), xfrc_applied=xfrc)
     d = mjx.fwd_actuation(m, d)
     d = mjx.fwd_acceleration(m, d)
     d = mjx_solver.solve(m, d)
+    contacts = measure.solved_contacts(idx, d)
     d = mjx.euler(m, d)
     d = mjx.fwd_position(m, d)
     d = mjx.fwd_velocity(m, d)
-    return d
+    return d, contacts
 
 
 @true_float32
@@ -406,11 +414,39 @@ def rollout(
     planners.check("planner", planner)
     if planner == "zmp_preview" and zmp_gains is None:
         raise ConfigError("zmp_gains", None, "preview gains for planner 'zmp_preview'")
+    if planner == "zmp_preview":
+        zmp_preview.check_gains(zmp_gains, sim.planner_period, z_ref, weights.gravity)
+    _check_schedule(schedule, sim, dmpc_cfg)
     cmpc = constrained_mpc.ConstrainedMPCConfig() if cmpc is None else cmpc
     return _with_rank_promotion(_rollout)(
         planner, robot, sim, wbc_cfg, dmpc_cfg, weights, schedule, z_ref, mjx_model,
         zmp_gains, lmpc_r, keep_log, keep_frames, progress, cmpc,
     )  # fmt: skip
+
+
+def _check_schedule(schedule: Schedule, sim: SimConfig, dmpc_cfg: DMPCConfig) -> None:
+    """ConfigError unless the schedule's arrays fit the settings it runs under: J planner
+    periods of ``sim.substeps`` physics steps each and the DMPC's preview. A schedule of
+    another physics or planner period would be read clamped (an index past an array's end
+    reads its last row) and run with the wrong timing, without an error."""
+    J = schedule.preview.shape[0]
+    T = J * sim.substeps
+    for name in ("stance", "swing", "zmp", "push"):
+        n = getattr(schedule, name).shape[0]
+        if n != T:
+            raise ConfigError(
+                f"schedule.{name}", f"{n} rows",
+                f"{T}: {J} planner periods of {sim.substeps} physics steps (make_schedule with "
+                "the same SimConfig)",
+            )  # fmt: skip
+    N = dmpc_cfg.n_preview
+    for name in ("preview", "support_a", "support_d"):
+        shape = tuple(getattr(schedule, name).shape)
+        if shape != (J, N, 2):
+            raise ConfigError(
+                f"schedule.{name}", f"shape {shape}",
+                f"({J}, {N}, 2): the DMPC's n_preview (make_schedule with the same DMPCConfig)",
+            )  # fmt: skip
 
 
 def _rollout(
@@ -565,6 +601,7 @@ def _rollout(
     def physics(carry, i):
         d, meas, seg, status, warm = carry
         fallen, stopped = status
+        fallen_here = fallen  # the state recorded at this step (meas), judged one step ago
         k = i  # global physics step
         tau_p = (k % n_sub).astype(f32) * sim.physics_dt
         com_ref = jnp.concatenate(
@@ -591,11 +628,11 @@ def _rollout(
         )
         wbc_failed = ~res.finite
         tau = jnp.where(wbc_failed, safe_tau, res.tau)
-        d_new = _finish_step(m, d, tau, schedule.push[k], idx.waist_body)
+        d_new, solved = _finish_step(m, d, tau, schedule.push[k], idx)
         ok = dd._finite((d_new.qpos, d_new.qvel, d_new.qacc)) & ~stopped
         d_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), d_new, d)
         stopped = stopped | ~ok
-        meas_new = measure.measure(idx, d_new, d_new.qacc)
+        meas_new = measure.measure(idx, d_new, d_new.qacc, solved)
         meas_new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), meas_new, meas)
         tilt = torso_tilt(torso_nom, meas_new, d_new.qacc)[0]
         fell = (meas_new.com[0, 2] < sim.fall_height_ratio * z_ref) | (
@@ -617,7 +654,7 @@ def _rollout(
             wbc_failed=wbc_failed,
             wbc_iterations=res.iterations,
             push=schedule.push[k],
-            fallen=fallen,
+            fallen=fallen_here,
             stopped=stopped,
         )
         return (d_new, meas_new, seg, (fallen, stopped), res.warm), rec

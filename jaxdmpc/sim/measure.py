@@ -298,12 +298,27 @@ def friction_use(idx: RobotIndex, d) -> jnp.ndarray:
     return _contacts(idx, d)[3]
 
 
+def solved_contacts(idx: RobotIndex, d):
+    """The contact forces of ``d``'s constraint solve with the contacts it solved on, taken
+    right after ``mjx.solver.solve``: what :func:`measure` must be given (``contacts``) once
+    the step has moved on (:func:`measure`'s note)."""
+    return _contacts(idx, d)
+
+
 @true_float32
-def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
+def measure(idx: RobotIndex, d, qacc_prev, contacts=None) -> Measurement:
     r"""The :class:`Measurement` of ``d`` (after ``fwd_position`` and ``fwd_velocity``).
 
     ``qacc_prev`` (nv,) is the last physics step's joint acceleration, from which the CoM
-    acceleration :math:`J_c\ddot q + \dot J_c\dot q` is estimated.
+    acceleration :math:`J_c\ddot q + \dot J_c\dot q` is estimated. ``contacts``: the
+    :func:`solved_contacts` of the solve that gave ``d``'s forces; default ``d``'s own, which
+    is right only where its contacts and forces come from one solve (after ``mjx.forward``).
+    After a step (``euler`` then ``fwd_position``) they do not: ``d``'s contacts are rebuilt
+    for the new pose while its forces are the last solve's, and MJX's box-plane collision
+    may put the sole's corners in other contact slots after a tilt (its manifold starts
+    from the first corner inside the skin), so a slot's force would be read at another
+    corner: the CoP then jumped by up to 46 mm in one step under a push (review,
+    2026-12-21). Sums per sole (foot forces, nu, friction use) are the same either way.
     """
     nb = idx.body_mass.shape[0]
     bodies = np.arange(1, nb)
@@ -331,7 +346,7 @@ def measure(idx: RobotIndex, d, qacc_prev) -> Measurement:
     M = M + jnp.diag(jnp.asarray(idx.implicit_damping, M.dtype))
     h = d.qfrc_bias - d.qfrc_passive
 
-    force, pos, foot, use = _contacts(idx, d)
+    force, pos, foot, use = _contacts(idx, d) if contacts is None else contacts
     foot_force = jnp.stack([jnp.sum(force * (foot == i)[:, None], 0) for i in range(2)])
     fz_c = force[:, 2]
     fz = jnp.sum(fz_c)

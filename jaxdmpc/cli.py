@@ -104,6 +104,8 @@ def _passes(text: str) -> tuple[int, ...]:
 def _cmd_bench(args) -> int:
     from .errors import ConfigError
 
+    if args.repeats is None:  # each benchmark's own default: a rollout call takes seconds
+        args.repeats = 5 if args.what == "rollout" else 20
     if args.repeats < 1:
         raise ConfigError("--repeats", args.repeats, "an integer >= 1")
     for b in args.batch_sizes or ():
@@ -123,7 +125,7 @@ def _cmd_bench(args) -> int:
                 batch_sizes=args.batch_sizes or (1, 4),
                 planner=args.planner,
                 duration=args.duration,
-                repeats=min(args.repeats, 5),
+                repeats=args.repeats,
                 out=args.out or "bench_rollout.json",
                 wbc_solvers=tuple(args.wbc_solvers),
                 physics_impls=tuple(args.physics_impls),
@@ -294,7 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dmpc-kernels", nargs="+", default=["xla"], metavar="KERNEL",
                    help="rollout: dmpc.kernel values of the DMPC closed loop to time (xla: "
                    "dual_decomposition.solve; fused: jaxdmpc.fused)")  # fmt: skip
-    b.add_argument("--repeats", type=int, default=20, help="timed repetitions per state")
+    b.add_argument(
+        "--repeats", type=int, default=None,
+        help="timed repetitions per state (solver, default 20) or per batch (rollout, default 5)",
+    )  # fmt: skip
     b.add_argument("--no-ipopt", action="store_true", help="skip the CasADi + IPOPT reference")
     b.add_argument(
         "--methods",

@@ -174,6 +174,11 @@ def test_bench_rollout_takes_a_plug_in(monkeypatch):
     assert seen["planner"] == spec and seen["batch_sizes"] == [1]
     assert isinstance(planners.get(spec), planners.Planner)
     assert planners.source_digest(spec) is not None  # what the JSON records
+    # --repeats reaches the benchmark as given (it was capped at 5 without a word); without
+    # it each benchmark has its own default
+    assert seen["repeats"] == 5
+    assert main(["bench", "rollout", "--planner", spec, "--repeats", "12"]) == 0
+    assert seen["repeats"] == 12
 
 
 def test_sweep_console_prints_mu_min_as_the_report_does(monkeypatch, capsys):

@@ -7,7 +7,9 @@ For each batch size B, in the same process and on the same device:
   of :mod:`jaxdmpc.sim.closed_loop` (whole-body QP every physics step, planner every planner
   period), ``T`` physics steps;
 * **plain physics**: the same model, the same B, ``T`` calls of ``mjx.step`` in a
-  ``lax.scan`` with the standing pose's torques held (no controller).
+  ``lax.scan`` from the standing pose with zero controls held (no controller: the iCub's
+  motors are torque motors, so the unactuated robot slumps onto its soles, the only bodies
+  that collide with the floor; the same contacts and constraint solver as the walk's).
 
 Both batches go through :func:`jaxdmpc.sim.closed_loop.rollout_batch` (one ``vmap`` on an
 accelerator; one environment after another on the CPU, the deadlock guard). With
@@ -91,7 +93,7 @@ def run(
         return closed
 
     d0 = cl.initial_data(robot)
-    hold = jnp.zeros((robot.model.nu,), jnp.float32)
+    hold = jnp.zeros((robot.model.nu,), jnp.float32)  # zero torques (the module note)
     step = held_step(robot, hold)
     plain = held_physics(robot, d0, hold, T)
 
@@ -110,6 +112,7 @@ def run(
     rows: list[dict] = []
     result = {
         "benchmark": "rollout",
+        "repeats": repeats,  # each time is the best of this many calls
         "planner": planner,
         # a plug-in's code (None for a built-in): the numbers are that code's
         "planner_source_digest": planners.source_digest(planner),

@@ -445,6 +445,9 @@ def main(
         batch_sizes = [1024, 8192, 65536, 262144] if gpu else [1, 16, 64, 256, 1024]
     result = {
         "benchmark": "solver",
+        # IPOPT's and one solve's timings are medians of this many calls, the batches' of
+        # max(3, repeats // 4)
+        "repeats": repeats,
         "date": datetime.date.today().isoformat(),
         "machine": machine(),
         "config": dataclasses.asdict(cfg),
@@ -527,7 +530,9 @@ def main(
         )
     if ipopt:
         best = min(r["us_per_solve"] for r in rows) * 1e-3
-        ip = float(np.median([r["ipopt_ms"] for r in result["ipopt"]]))
+        # IPOPT's median over the states it solved (a failed solve's time is no reference)
+        ok = [r["ipopt_ms"] for r in result["ipopt"] if r["ipopt_succeeded"]]
+        ip = float(np.median(ok)) if ok else float("nan")
         result["batched_speedup_vs_ipopt"] = ip / best
         print(f"\nbest batched time per solve {best:.4f} ms: {ip / best:.0f}x IPOPT's median")
     with open(out, "w") as f:

@@ -30,6 +30,13 @@ TRAJECTORY_RTOL = 1e-3
 SOLVE_RTOL = 1e-3
 # ... which can move a stopping test by an iteration, or a metric block at most
 ITERATION_SLACK = 3
+# ... except where either side's line search gave up (a step at float32 resolution: the
+# iterate stops where it is, the other side goes on or stops elsewhere). On an AMD EPYC host
+# (2026-12-21) 12 of the 72 states had a failed line search on one side or both: there the
+# iterations differed by up to 18 (28 against 10) and V by 1.1e-3; on the 60 others by 2 and
+# 4.5e-4. (The Intel hosts of earlier runs had none beyond ITERATION_SLACK.)
+LS_FAILED_RTOL = 3e-3
+CLEAN_SHARE = 0.75  # at least this share of the states without a failed line search
 # mean iterations over a batch: the library's solve moves by 0.13 between a vmap of 256
 # and chunks of 16 (rounding alone); the miscomputed vmap of the kernel's code had +3.3
 MEAN_ITERATION_SLACK = 0.5
@@ -89,12 +96,16 @@ def test_fused_matches_the_library_solve(cfg, fused_xla):
     ref = jax.jit(chunked_vmap(lambda p: dd.solve(cfg, p), CPU_CHUNK))(batch)
     got = fused_xla(batch)
     it_r, it_g = np.asarray(ref.iterations), np.asarray(got.iterations)
-    assert np.max(np.abs(it_r - it_g)) <= ITERATION_SLACK, (it_r, it_g)
+    gave_up = np.asarray(ref.flags.line_search_failed) | np.asarray(got.flags.line_search_failed)
+    clean = ~gave_up
+    assert np.mean(clean) >= CLEAN_SHARE, gave_up
+    assert np.max(np.abs(it_r - it_g)[clean]) <= ITERATION_SLACK, (it_r, it_g, gave_up)
     assert np.mean(it_r == it_g) >= 0.5, (it_r, it_g)
     assert abs(np.mean(it_r) - np.mean(it_g)) <= MEAN_ITERATION_SLACK, (it_r.mean(), it_g.mean())
     for f in ("U", "V", "W"):
         rel = _rel_rows(getattr(got, f), getattr(ref, f))
-        assert np.max(rel) <= SOLVE_RTOL, (f, rel)
+        assert np.max(rel[clean]) <= SOLVE_RTOL, (f, rel, gave_up)
+        assert np.max(rel) <= LS_FAILED_RTOL, (f, rel, gave_up)
     # the iterations did something: the first guess is far from the solution
     s0 = jax.vmap(lambda p: dd.init_state(cfg, p))(batch)
     U0 = jax.vmap(lambda p, s: dd.assemble(cfg, p, s)[0])(batch, s0)

@@ -152,11 +152,11 @@ def _check_inputs(planner, zmp_ref, forces, rows, support, zmp_gains, cmpc, plan
     for name, x in named:
         if x.ndim != 2 or x.shape[1] != 2 or x.shape[0] < rows:
             raise StateError(f"reduced_sim.{name}", tuple(x.shape), want)
-    if planner == "zmp_preview" and zmp_gains is None:
-        raise ConfigError(
-            "reduced_sim.zmp_gains", None, "preview-control gains (zmp_preview.design)"
-        )
     if planner == "zmp_preview":
+        if zmp_gains is None:
+            raise ConfigError(
+                "reduced_sim.zmp_gains", None, "preview-control gains (zmp_preview.design)"
+            )
         zmp_preview.check_gains(zmp_gains, *plant, prefix="reduced_sim.zmp_gains")
         # its window is rows k .. k + n_preview, which may reach further than the DMPC's N
         need = forces.shape[0] + max(rows - forces.shape[0], zmp_gains.n_preview)

@@ -82,6 +82,7 @@ import numpy as np
 
 from jaxdmpc.errors import ConfigError, SolverError, StateError, check_real
 from jaxdmpc.preview import integrator
+from jaxdmpc.problem import _concrete
 
 DARE_TOL = 1e-12
 """Relative change of the doubling iterate at which (Z4) is taken as solved."""
@@ -207,7 +208,7 @@ def check_gains(gains: ZMPPreviewGains, dt, z_c, g, prefix: str = "zmp_gains") -
     1e20 mm with every value finite (review, 2026-12-21)."""
     for name, designed, actual in zip(("dt", "z_c", "g"), (gains.dt, gains.z_c, gains.g),
                                       (dt, z_c, g), strict=True):  # fmt: skip
-        a = None if isinstance(actual, jax.core.Tracer) else np.asarray(actual, float)
+        a = _concrete(actual)
         if a is not None and a.shape == () and not np.isclose(designed, float(a), rtol=1e-6):
             raise ConfigError(
                 f"{prefix}.{name}", designed,

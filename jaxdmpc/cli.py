@@ -197,12 +197,15 @@ def _cmd_sweep(args) -> int:
     print(f"wrote {out}/results.csv, summary.json, report.md: {summary['rollouts']} rollouts, "
           f"{summary['rollouts_per_s'] or 0:.3g} rollouts/s")  # fmt: skip
     if summary.get("mu_min"):
-        from .sweep_report import format_mu_min
+        from .sweep_report import format_mu_min, format_spread
 
         lowest = min(summary["axes"]["mu"])  # the grid's frictions, as the report reads them
         for planner, d in summary["mu_min"].items():
             cells = (f"amp {a}: {format_mu_min(v, lowest)}" for a, v in d.items())
             print(f"  mu_min {planner:12s} " + "  ".join(cells))
+        for planner, d in (summary.get("mu_min_spread") or {}).items():
+            cells = (f"amp {a}: {format_spread(c, lowest)}" for a, c in d.items())
+            print(f"  mu_min of each push_jitter replicate, {planner}: " + "  ".join(cells))
     return 0
 
 

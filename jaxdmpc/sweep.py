@@ -17,9 +17,12 @@ A sweep file (TOML, ``configs/sweeps/``) has two tables::
 Axes (``AXES``): array axes are ``vmap``-ed inside one compiled rollout, the true floor
 friction ``mu``, the controller's estimate ``mu_hat``, ``push_amplitude`` (factor on every
 push), ``push_direction`` (deg, rotates every push's horizontal force), ``push_time`` (s,
-added to every push's start); static axes form groups that each compile once: ``planner``
-(a built-in or a planner of your own, :mod:`jaxdmpc.planners`) and the horizons ``n_b``,
-``n_s``, ``n_t`` (steps; max(n_b, n_s) of every group must be the base's
+added to every push's start), ``push_jitter`` (a relative change of every push's force, at
+most :data:`JITTER_MAX` in size: replicates of one walk a hair apart, whose spread of mu_min,
+``summary.json``'s ``mu_min_spread``, is the error bar of the grid's mu_min: a walk on the
+edge of sliding flips with float-level changes); static axes form groups that each
+compile once: ``planner`` (a built-in or a planner of your own, :mod:`jaxdmpc.planners`)
+and the horizons ``n_b``, ``n_s``, ``n_t`` (steps; max(n_b, n_s) of every group must be the base's
 ``dmpc.n_preview``, the schedule's preview length, checked when the file is read). The
 grid is the Cartesian product of all axes; a random axis contributes its ``samples`` draws
 (``numpy.random.default_rng(run.seed)``: other draws come from another ``run.seed``, more
@@ -78,7 +81,13 @@ from .config import PLANNERS, Config, dump_toml, load_config
 from .errors import ConfigError, JaxdmpcError, check_real, is_real
 from .metrics import closed_loop_metrics
 
-ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time")
+ARRAY_AXES = ("mu", "mu_hat", "push_amplitude", "push_direction", "push_time", "push_jitter")
+# The largest |push_jitter|: a relative change of the push to probe how sensitive a walk on
+# the edge of sliding is (two float-level program changes flipped 4 of 42 walks of
+# paper_mu_push_cpu at mu 0.30-0.35, 2026-12-21), not another push: push_amplitude is that.
+JITTER_MAX = 0.01
+# not read by a walk of push amplitude 0
+PUSH_SHAPE_AXES = ("push_direction", "push_time", "push_jitter")
 HORIZON_AXES = ("n_b", "n_s", "n_t")  # the DMPC's; the baselines do not read them
 STATIC_AXES = ("planner", *HORIZON_AXES)
 AXES = STATIC_AXES + ARRAY_AXES
@@ -227,6 +236,14 @@ def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
         raise ConfigError(field, min(vals), "friction coefficients > 0")
     if name == "push_amplitude" and min(vals) < 0:
         raise ConfigError(field, min(vals), "amplitudes >= 0")
+    if name == "push_jitter" and max(abs(v) for v in vals) > JITTER_MAX:
+        bad = max(vals, key=abs)
+        raise ConfigError(
+            field,
+            bad,
+            f"relative changes of the push in [-{JITTER_MAX}, {JITTER_MAX}] (replicates a hair "
+            "apart; a larger change is another push: use push_amplitude)",
+        )
     if name == "push_time" and base.scenario.pushes:
         first = min(p.t for p in base.scenario.pushes)
         duration = base.scenario.resolved_duration(base.walk)
@@ -364,7 +381,7 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
                     "would repeat the same walks",
                 )
     _check_groups(axes, base)
-    for name in ("push_amplitude", "push_direction", "push_time"):
+    for name in ("push_amplitude", *PUSH_SHAPE_AXES):
         if name in axes and not base.scenario.pushes:
             raise ConfigError(
                 f"axes.{name}",
@@ -373,7 +390,7 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
                 "the same walk)",
             )
     amps = axes.get("push_amplitude", (base.scenario.push_amplitude,))
-    for name in ("push_direction", "push_time"):
+    for name in PUSH_SHAPE_AXES:
         if name in axes and max(amps) == 0:
             source = (
                 f"axes.push_amplitude = {list(amps)}"
@@ -405,14 +422,11 @@ def load_sweep(path: str, overrides=()) -> Sweep:
     return loads_sweep(text, source=path, overrides=overrides, base_dir=os.path.dirname(path))
 
 
-PUSH_SHAPE_AXES = ("push_direction", "push_time")  # not read by a walk of push amplitude 0
-
-
 def grid(sw: Sweep) -> list[dict]:
     """Every rollout's parameters (the Cartesian product, static axes outermost). An axis a
     rollout does not read holds None in its row, and the row comes once, not once per value
     of that axis (the same walk again, weighting its rates): the DMPC's horizons in a
-    baseline's rows, the push direction and time in the rows of push amplitude 0."""
+    baseline's rows, the push direction, time and jitter in the rows of push amplitude 0."""
     names = list(sw.axes)
     base_amp = sw.base.scenario.push_amplitude
     rows, seen = [], set()
@@ -441,6 +455,7 @@ def _push_forces(cfg: Config, t: np.ndarray, row: dict) -> np.ndarray:
     from .sim.closed_loop import push_profile
 
     amp = row.get("push_amplitude", cfg.scenario.push_amplitude)
+    amp *= 1.0 + (row.get("push_jitter") or 0.0)  # None: a walk of amplitude 0
     ang = math.radians(row.get("push_direction") or 0.0)  # None: a walk of amplitude 0
     shift = row.get("push_time") or 0.0
     rot = np.array(

@@ -87,6 +87,52 @@ def mu_min(table, random_axes=()) -> dict:
     return res
 
 
+def mu_min_spread(table, random_axes=()) -> dict | None:
+    """{planner: {amplitude: {"min", "max", "replicates", "none"}}}: mu_min of each
+    ``push_jitter`` replicate (:func:`mu_min` over that replicate's rows; a replicate that no
+    friction of the grid holds counts in ``none``, and "min" / "max" are over the others,
+    None if none has one); None when the table has no push_jitter axis.
+
+    The grid's mu_min (:func:`mu_min`, every replicate together) is the conservative figure:
+    the lowest friction from which every replicate succeeds, the spread's "max" whenever no
+    replicate has ``none``. The spread is its error bar: one grid step or more says the
+    figure rests on walks on the edge of sliding, which float-level changes flip."""
+    # binned over the whole table first: every replicate's amplitudes fall in the same bins
+    table = binned(table, "push_amplitude", random_axes)
+    jit = [r for r in table if r.get("push_jitter") not in (None, "")]
+    if not jit:
+        return None
+    per: dict = {}
+    for (_j,), rows in _by(jit, "push_jitter").items():
+        for p, d in mu_min(rows).items():
+            for a, v in d.items():
+                per.setdefault(p, {}).setdefault(a, []).append(v)
+    out: dict = {}
+    for p, d in per.items():
+        for a, vals in d.items():
+            got = [v for v in vals if v is not None]
+            out.setdefault(p, {})[a] = {
+                "min": min(got) if got else None,
+                "max": max(got) if got else None,
+                "replicates": len(vals),
+                "none": len(vals) - len(got),
+            }
+    return out
+
+
+def format_spread(s: dict, lowest=None) -> str:
+    """A :func:`mu_min_spread` cell: "0.300-0.350 (5)", "0.300 (5)" when every replicate
+    agrees, with "+k none" for replicates that no friction of the grid holds."""
+    if s["min"] is None:
+        text = "none"
+    elif s["min"] == s["max"]:
+        text = format_mu_min(s["min"], lowest)
+    else:
+        text = f"{format_mu_min(s['min'], lowest)}-{s['max']:.3f}"
+    none = f" +{s['none']} none" if s["none"] and s["min"] is not None else ""
+    return f"{text}{none} ({s['replicates']})"
+
+
 def format_mu_min(v, lowest=None) -> str:
     """A mu_min cell as the report (and ``jaxdmpc sweep``'s console line) prints it: "none",
     or three decimals (a linspace friction reads 0.400, not 0.39999999999999997), with "<= "
@@ -242,6 +288,7 @@ def summarise(sw, table, wall: float, n_dev: int, chunk: int, ledger=None, resum
         "control_steps": round(duration / sw.base.sim.physics_dt),
         "per_planner": per,
         "mu_min": mu_min(table, sw.random_axes) if "mu" in sw.axes else None,
+        "mu_min_spread": mu_min_spread(table, sw.random_axes) if "mu" in sw.axes else None,
         "random_axes": list(sw.random_axes),
         "paper": PAPER,
     }
@@ -280,11 +327,21 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
             fig.colorbar(im, ax=ax)
             paths.append(save(fig, os.path.join(out_dir, f"success_{file_stem(p)}.png")))
         mm = mu_min(table, random_axes)
+        spread = mu_min_spread(table, random_axes) or {}
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for p in planners:
             xs = [float(a) for a in mm.get(p, {})]
             ys = [np.nan if v is None else v for v in mm.get(p, {}).values()]
-            ax.plot(xs, ys, "o-", label=p)
+            (line,) = ax.plot(xs, ys, "o-", label=p)
+            cells = spread.get(p, {})
+            bars = [
+                (float(a), c["min"], c["max"]) for a, c in cells.items() if c["min"] is not None
+            ]
+            if bars:  # the replicates' range: the error bar of the conservative figure
+                ax.vlines(*zip(*bars, strict=True), color=line.get_color(), lw=4, alpha=0.35)
+        if spread:
+            ax.text(0.01, 0.02, "bars: mu_min of each push_jitter replicate", fontsize=7,
+                    transform=ax.transAxes)  # fmt: skip
         ax.set_xlabel("push amplitude")
         ax.set_ylabel("mu_min")
         ax.legend(fontsize=8)
@@ -432,6 +489,21 @@ def write_report(out_dir: str, summary: dict, table, figs=None) -> str:
             paper = PAPER["mu_min"].get(p, "-")
             cells = " | ".join(format_mu_min(v, lowest) for v in d.values())
             lines.append(f"| {p} | {cells} | {paper} |")
+        spread = summary.get("mu_min_spread")
+        if spread:
+            lines += [
+                "",
+                "mu_min of each `push_jitter` replicate (the same walks with every push "
+                "changed by a hair), lowest to highest (replicates): the error bar of the "
+                "figures above, which are the replicates' conservative value",
+                "",
+                "| planner | " + " | ".join(f"amp {a}" for a in next(iter(spread.values()))) + " |",
+                "|---|" + "---|" * len(next(iter(spread.values()))),
+            ]
+            for p, d in spread.items():
+                lines.append(
+                    f"| {p} | " + " | ".join(format_spread(c, lowest) for c in d.values()) + " |"
+                )
         lines += [
             "",
             "mu_min is taken over every other axis of the sweep together (a friction counts "
@@ -482,6 +554,7 @@ def plot(out_dir: str) -> list[str]:
     summary["per_planner"] = per_planner(table, summary.get("random_axes", ()))
     if summary.get("mu_min") is not None:
         summary["mu_min"] = mu_min(table, summary.get("random_axes", ()))
+        summary["mu_min_spread"] = mu_min_spread(table, summary.get("random_axes", ()))
     try:  # atomic; a read-only results folder keeps its summary
         with open(path + ".tmp", "w") as f:
             json.dump(summary, f, indent=2)

@@ -199,6 +199,12 @@ def test_sweep_console_prints_mu_min_as_the_report_does(monkeypatch, capsys):
     line = [ln for ln in capsys.readouterr().out.splitlines() if "mu_min dmpc" in ln]
     assert line and line[0].split() == ["mu_min", "dmpc", "amp", "1.0:", "0.400", "amp", "2.0:",
                                         "none", "amp", "3.0:", "<=", "0.150"], line  # fmt: skip
+    # with a push_jitter axis, each replicate's range beside it (the error bar)
+    summary["mu_min_spread"] = {"dmpc": {"1.0": {"min": grid[4], "max": grid[5],
+                                                 "replicates": 5, "none": 1}}}  # fmt: skip
+    assert main(["sweep", "configs/sweeps/tiny.toml", "--out", "unused", "--no-progress"]) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if "replicate, dmpc" in ln]
+    assert line and line[0].endswith("amp 1.0: 0.350-0.400 +1 none (5)"), line
 
 
 def test_console_line_names_failures():

@@ -72,6 +72,12 @@ def _tiny(extra_axes: str = "", sets: str = "") -> str:
         ),
         ("push_direction = {start = [0], stop = 1, num = 2}\n", "axes.push_direction.start"),
         ("push_direction = {start = 0, stop = 1, num = true}\n", "axes.push_direction.num"),
+        ("push_jitter = [0.0, 0.02]\n", "axes.push_jitter"),  # another push, not a replicate
+        (
+            "push_jitter = {distribution = 'uniform', low = -0.5, high = 1e-4, samples = 3}\n",
+            "axes.push_jitter.low",
+        ),
+        ("push_jitter = [1e-4, 1e-4]\n", "axes.push_jitter"),
     ],
 )
 def test_bad_sweep_files_name_the_field(axes, field):
@@ -113,7 +119,8 @@ def test_axes_that_would_only_repeat_rollouts_are_refused():
         assert e.value.field == f"axes.{axis[:3]}" and "no planner is 'dmpc'" in str(e.value)
     # push axes when every push amplitude is 0
     unpushed = _tiny().replace("push_amplitude = [0.0, 1.0]\n", "")
-    for axis in ("push_direction = [0.0, 90.0]\n", "push_time = [0.0, 0.1]\n"):
+    for axis in ("push_direction = [0.0, 90.0]\n", "push_time = [0.0, 0.1]\n",
+                 "push_jitter = [0.0, 1e-4]\n"):  # fmt: skip
         with pytest.raises(ConfigError) as e:
             loads_sweep(unpushed + axis, overrides=["scenario.push_amplitude=0"])
         assert e.value.field == f"axes.{axis.split()[0]}", str(e.value)
@@ -221,6 +228,26 @@ def test_an_unpushed_walk_runs_once_whatever_the_push_shape_axes():
     f0 = sweep_module._push_forces(cfg, t, {**r, "push_direction": 0.0, "push_time": 0.0})
     k = np.flatnonzero(np.abs(f0).sum(axis=-1) > 0)
     assert k.size and np.allclose(f[k + 10, 1], f0[k, 0]) and np.allclose(f[k + 10, 0], -f0[k, 1])
+
+
+def test_a_jitter_replicate_scales_every_push_and_skips_the_unpushed_walk():
+    """push_jitter j multiplies every push's force by 1 + j; a walk of amplitude 0 comes
+    once (None in its jitter column), as for the other push-shape axes."""
+    import jaxdmpc.sweep as sweep_module
+
+    sw = loads_sweep(_tiny("push_jitter = [-1e-4, 0.0, 1e-4]\n"))
+    rows = grid(sw)
+    unpushed = [r for r in rows if r["push_amplitude"] == 0]
+    assert len(unpushed) == 2 and all(r["push_jitter"] is None for r in unpushed)
+    assert len(rows) == 2 * (1 + 3)
+    cfg, _ = sweep_module._group_config(sw, rows[0])
+    t = np.arange(0.0, 0.6, 0.01)
+    r = next(r for r in rows if r["push_jitter"] == 1e-4)
+    f = sweep_module._push_forces(cfg, t, r)
+    f0 = sweep_module._push_forces(cfg, t, {**r, "push_jitter": 0.0})
+    assert np.abs(f0).max() > 0 and np.allclose(f, (1 + 1e-4) * f0, rtol=1e-12, atol=0)
+    assert not np.array_equal(f, f0)  # a hair apart, not equal
+    assert not np.any(sweep_module._push_forces(cfg, t, unpushed[0]))
 
 
 def _csv(path):
@@ -547,6 +574,40 @@ def test_mu_min_of_a_grid_and_of_random_draws():
     assert list(got.values())[0] is None and list(got.values())[-1] == pytest.approx(0.56)
 
 
+def test_mu_min_spread_over_jitter_replicates(tmp_path):
+    """Each replicate's mu_min, lowest to highest (the error bar), beside the grid's mu_min
+    over every replicate together (the conservative figure, the spread's top)."""
+    from jaxdmpc.sweep_report import figures, format_spread, mu_min, mu_min_spread, write_report
+
+    # replicate j holds from mu_lo[j] up at amplitude 1; at amplitude 2 only replicate 0.0
+    # holds, from mu 0.5; the unpushed walk (jitter None) is no replicate
+    mu_lo = {-1e-4: 0.3, 0.0: 0.4, 1e-4: 0.3}
+    table = [_row("dmpc", m, 1, m >= mu_lo[j]) | {"push_jitter": j}
+             for m in (0.2, 0.3, 0.4, 0.5) for j in mu_lo]  # fmt: skip
+    table += [_row("dmpc", m, 2, j == 0.0 and m >= 0.5) | {"push_jitter": j}
+              for m in (0.2, 0.3, 0.4, 0.5) for j in mu_lo]  # fmt: skip
+    table += [_row("dmpc", m, 0, True) | {"push_jitter": None} for m in (0.2, 0.3, 0.4, 0.5)]
+    spread = mu_min_spread(table)
+    assert spread == {"dmpc": {
+        "1": {"min": 0.3, "max": 0.4, "replicates": 3, "none": 0},
+        "2": {"min": 0.5, "max": 0.5, "replicates": 3, "none": 2},
+    }}  # fmt: skip
+    # the conservative figure is the top of the spread where every replicate has one
+    assert mu_min(table)["dmpc"] == {"0": 0.2, "1": 0.4, "2": None}
+    assert format_spread(spread["dmpc"]["1"]) == "0.300-0.400 (3)"
+    assert format_spread(spread["dmpc"]["2"]) == "0.500 +2 none (3)"
+    assert format_spread({"min": None, "max": None, "replicates": 2, "none": 2}) == "none (2)"
+    assert mu_min_spread([r | {"push_jitter": None} for r in table]) is None  # no jitter axis
+    summary = {"name": "t", "rollouts": len(table), "duration_s": 1.0, "devices": 1,
+               "device_kind": "cpu", "wall_time_s": 1.0, "rollouts_per_s": 2.0, "chunk": 2,
+               "hash": "x", "axes": {"mu": [0.2, 0.3, 0.4, 0.5]},
+               "per_planner": {}, "mu_min": mu_min(table), "mu_min_spread": spread}  # fmt: skip
+    text = write_report(str(tmp_path), summary, table, figs=[])
+    assert "| dmpc | 0.300-0.400 (3) | 0.500 +2 none (3) |" in text
+    paths = figures(str(tmp_path), table)
+    assert any(p.endswith("mu_min.png") for p in paths)
+
+
 def test_report_compares_planners_on_the_walks_all_kept_and_nu_where_uncapped(tmp_path):
     """The critical CoP median is over the pushes every planner withstood (a planner falling on
     the hardest push does not drop its worst case), max nu's at the highest floor friction
@@ -563,7 +624,7 @@ def test_report_compares_planners_on_the_walks_all_kept_and_nu_where_uncapped(tm
                   row("a", mu, 3, 0.005, fallen=True, demand=0.25),
                   row("b", mu, 1, 0.012, demand=0.34), row("b", mu, 2, 0.022, demand=0.34),
                   row("b", mu, 3, 0.030, demand=0.34)]  # fmt: skip
-    assert stood_cells(table) == {(mu, None, a, None, None) for mu in (0.2, 0.3, 0.5)
+    assert stood_cells(table) == {(mu, None, a, None, None, None) for mu in (0.2, 0.3, 0.5)
                                   for a in (1, 2)}  # fmt: skip
     per = per_planner(table)
     # b over amplitudes 1 and 2 only (a fell at 3): 0.012 / 0.022 at every mu
@@ -589,7 +650,7 @@ def test_report_compares_planners_on_the_walks_all_kept_and_nu_where_uncapped(tm
     # is not a push withstood: its cell leaves the medians, as a fall's does
     held = [r | {"planner_failed_calls": 40.0} if (r["planner"], r["push_amplitude"]) == ("b", 2)
             else r for r in table]  # fmt: skip
-    assert stood_cells(held) == {(mu, None, 1, None, None) for mu in (0.2, 0.3, 0.5)}
+    assert stood_cells(held) == {(mu, None, 1, None, None, None) for mu in (0.2, 0.3, 0.5)}
     assert per_planner(held)["a"]["cop_rms_critical_median"] == pytest.approx(0.010)
 
 

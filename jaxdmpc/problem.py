@@ -316,6 +316,24 @@ def _concrete(value) -> np.ndarray | None:
     return None if isinstance(value, jax.core.Tracer) else np.asarray(value)
 
 
+def check_concrete_scalar(field: str, value, low: float, *, strict: bool = True,
+                          error=ConfigError, allowed: str = "") -> None:  # fmt: skip
+    """Raise ``error(field, value, ...)`` unless ``value`` is a finite scalar above ``low``
+    (at or above it when not ``strict``); checked only where it is concrete (a sweep may
+    trace a CoM height or gravity). ``allowed``: what the message says is allowed."""
+    a = _concrete(value)
+    if a is None:
+        return
+    try:
+        a = a.astype(float)
+    except (TypeError, ValueError):  # a string, None: no number at all
+        a = np.asarray(np.nan)
+    ok = a.shape == () and np.isfinite(a) and (a > low if strict else a >= low)
+    if not ok:
+        op = ">" if strict else ">="
+        raise error(field, value, allowed or f"a finite scalar {op} {low:g}")
+
+
 def check_weight_shape(name: str, value) -> None:
     """Raise :class:`ConfigError` unless ``value`` has weight ``name``'s shape; traceable."""
     got = jnp.shape(value)

@@ -68,7 +68,7 @@ from .. import support
 from ..errors import ConfigError, StateError, check_real
 from ..linalg import spd_inverse, tril_inverse, true_float32
 from ..preview import condensed_maps
-from ..problem import _concrete
+from ..problem import check_concrete_scalar
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,9 +173,7 @@ def operator(dt: float, n: int, z_c, g, cfg: ConstrainedMPCConfig, dtype=jnp.flo
     if not (isinstance(n, Integral) and not isinstance(n, bool) and n >= 1):
         raise ConfigError("constrained_mpc.n", n, "an integer >= 1, preview steps")
     for name, v in (("z_c", z_c), ("g", g)):  # where concrete (a sweep may trace them)
-        a = _concrete(v)
-        if a is not None and not (a.shape == () and np.isfinite(a) and a > 0):
-            raise ConfigError(f"constrained_mpc.{name}", v, "a finite scalar > 0")
+        check_concrete_scalar(f"constrained_mpc.{name}", v, 0.0, allowed="a finite scalar > 0")
     m = condensed_maps(float(dt), int(n))
     k = jnp.asarray(z_c, dtype) / jnp.asarray(g, dtype)
     Px = jnp.asarray(m.x_pos, dtype) - k * jnp.asarray(m.x_acc, dtype)

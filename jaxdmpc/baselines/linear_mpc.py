@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import StateError, check_real
 from ..linalg import spd_solve
 from ..preview import condensed_maps, integrator
-from ..problem import _concrete
+from ..problem import check_concrete_scalar
 
 
 class LinearMPCSolution(NamedTuple):
@@ -61,15 +61,10 @@ def _check(dt, c0, zmp_ref, z_c, r, g) -> None:
         raise StateError("linear_mpc.c0", np.shape(c0), "shape (3, 2): (pos, vel, acc) x axes")
     if np.ndim(zmp_ref) != 2 or np.shape(zmp_ref)[1] != 2 or np.shape(zmp_ref)[0] < 1:
         raise StateError("linear_mpc.zmp_ref", np.shape(zmp_ref), "shape (N, 2), N >= 1")
-    for name, v, lo, allowed in (("z_c", z_c, 0.0, "> 0, m"), ("r", r, None, ">= 0"),
-                                 ("g", g, 0.0, "> 0, m/s^2")):  # fmt: skip
-        a = _concrete(v)
-        if a is None:
-            continue
-        a = a.astype(float)
-        bad = a.shape != () or not np.isfinite(a) or (a <= lo if lo is not None else a < 0)
-        if bad:
-            raise StateError(f"linear_mpc.{name}", v, f"a finite scalar {allowed}")
+    for name, v, strict, allowed in (("z_c", z_c, True, "> 0, m"), ("r", r, False, ">= 0"),
+                                     ("g", g, True, "> 0, m/s^2")):  # fmt: skip
+        check_concrete_scalar(f"linear_mpc.{name}", v, 0.0, strict=strict, error=StateError,
+                              allowed=f"a finite scalar {allowed}")  # fmt: skip
 
 
 def solve(dt: float, c0: jnp.ndarray, zmp_ref: jnp.ndarray, z_c, r, g=9.81) -> LinearMPCSolution:

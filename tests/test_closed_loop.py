@@ -56,6 +56,13 @@ ADMM_WALK_TOL = 2e-4
 FUSED_WALK_TOL = 1e-4
 
 
+# m: the CoP's distance outside the plan's support (the soles' convex hull) on the two-step
+# walk. The CoP of contact forces is inside the hull of the loaded contact points; only a
+# sole standing off its planned place moves it outside. Measured 2e-17 m for every planner
+# (2026-12-21); 1 mm would be a sole slid or landed off plan by that much.
+SUPPORT_TOL = 1e-3
+
+
 @pytest.fixture(scope="module")
 def robot():
     return cl.make_robot(cl.SimConfig(), Z_C)
@@ -93,12 +100,14 @@ def _rollout_fn(robot, planner, wbc_solver="nullspace", plan_after_fall=False, k
 
 def _run(
     robot, planner, schedule, weights=None, wbc_solver="nullspace", plan_after_fall=False,
-    kernel="xla",
+    kernel="xla", plan=None,
 ):  # fmt: skip
+    """``plan``: the walk plan ``schedule`` was made from (STAND when None), whose support
+    reference the metrics read (cop_outside_support_*)."""
     w = default_weights(jnp.float32) if weights is None else weights
     fn = _rollout_fn(robot, planner, wbc_solver, plan_after_fall, kernel)
     roll = jax.tree.map(np.asarray, fn(w, schedule))
-    ref = gait.sample(STAND, np.arange(schedule.zmp.shape[0]) * 0.002)
+    ref = gait.sample(STAND if plan is None else plan, np.arange(schedule.zmp.shape[0]) * 0.002)
     m = closed_loop_metrics(roll, np.asarray(schedule.zmp), ref, 0.002, [], Z_C)
     return roll, m
 
@@ -108,7 +117,7 @@ def zmp_walk(robot):
     """(schedule, rollout, metrics) of the two-step walk under ZMP preview control, the
     nullspace QP: run once for the tests that read it."""
     sch = _schedule(robot, WALK)
-    return (sch, *_run(robot, "zmp_preview", sch))
+    return (sch, *_run(robot, "zmp_preview", sch, plan=WALK))
 
 
 # ----------------------------------------------------------------------------- measurement
@@ -398,8 +407,12 @@ def test_rejects_a_small_push(robot, planner):
 @pytest.mark.parametrize("planner", PLANNERS)
 def test_walks_two_steps(robot, planner):
     sch = _schedule(robot, WALK)
-    roll, m = _run(robot, planner, sch)
+    roll, m = _run(robot, planner, sch, plan=WALK)
+    print(f"{planner}: CoP outside the support {m['cop_outside_support_max']:.2e} m max, "
+          f"{m['cop_outside_support_time']:.3f} s")  # fmt: skip
     assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
+    # the CoP stays over the walk plan's support (its soles where they stand)
+    assert m["cop_outside_support_max"] < SUPPORT_TOL
     com = roll.steps.com[:, 0]
     assert com[-1, 0] > 0.6 * WALK.step_length  # it went forward
     feet = np.asarray(roll.steps.contact)
@@ -412,7 +425,7 @@ def test_walks_two_steps_with_the_warm_started_admm_qp(robot, zmp_walk):
     (measured 2026-12-17: every one of the 1200 here), and its CoM stays on the interior
     point's walk (measured: within 1.4e-5 m)."""
     sch, ip, _ = zmp_walk
-    roll, m = _run(robot, "zmp_preview", sch, wbc_solver="admm")
+    roll, m = _run(robot, "zmp_preview", sch, wbc_solver="admm", plan=WALK)
     np.testing.assert_allclose(roll.steps.com[:, 0], ip.steps.com[:, 0], atol=ADMM_WALK_TOL)
     assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
     # measured 0 of 1200; 2 leave room for a step whose residual sits at admm_tol and
@@ -428,8 +441,8 @@ def test_walks_two_steps_with_the_fused_dmpc_kernel(robot):
     """``dmpc.kernel = "fused"`` (jaxdmpc.fused, here its code vmapped by XLA): the same walk
     as the library's solve, to the closed loop's float32 rounding."""
     sch = _schedule(robot, WALK)
-    ref, _ = _run(robot, "dmpc", sch)
-    roll, m = _run(robot, "dmpc", sch, kernel="fused")
+    ref, _ = _run(robot, "dmpc", sch, plan=WALK)
+    roll, m = _run(robot, "dmpc", sch, kernel="fused", plan=WALK)
     assert not m["fallen"] and m["finite"] and m["wbc_failed_steps"] == 0
     err = np.max(np.abs(roll.steps.com[:, 0] - ref.steps.com[:, 0]))
     print(f"max |CoM fused - CoM xla| = {err:.2e} m")

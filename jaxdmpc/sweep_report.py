@@ -329,23 +329,25 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
         mm = mu_min(table, random_axes)
         spread = mu_min_spread(table, random_axes) or {}
         fig, ax = plt.subplots(figsize=(6, 3.4))
-        for p in planners:
-            xs = [float(a) for a in mm.get(p, {})]
+        # with replicates, each planner's points set a little apart, so that bars do not hide
+        # one another
+        span = (max(amps) - min(amps)) or 1.0
+        for i, p in enumerate(planners):
+            dx = 0.015 * span * (i - (len(planners) - 1) / 2) if spread else 0.0
+            xs = [float(a) + dx for a in mm.get(p, {})]
             ys = [np.nan if v is None else v for v in mm.get(p, {}).values()]
             (line,) = ax.plot(xs, ys, "o-", label=p)
             cells = spread.get(p, {})
-            bars = [
-                (float(a), c["min"], c["max"]) for a, c in cells.items() if c["min"] is not None
-            ]
+            bars = [(float(a) + dx, c["min"], c["max"]) for a, c in cells.items() if c["min"]]
             if bars:  # the replicates' range: the error bar of the conservative figure
                 ax.vlines(*zip(*bars, strict=True), color=line.get_color(), lw=4, alpha=0.35)
-        if spread:
-            ax.text(0.01, 0.02, "bars: mu_min of each push_jitter replicate", fontsize=7,
-                    transform=ax.transAxes)  # fmt: skip
         ax.set_xlabel("push amplitude")
         ax.set_ylabel("mu_min")
         ax.legend(fontsize=8)
-        ax.set_title("lowest floor friction from which the walk succeeds")
+        title = "lowest floor friction from which the walk succeeds"
+        if spread:
+            title += "\n(bars: the range of each push_jitter replicate's mu_min)"
+        ax.set_title(title, fontsize=10 if spread else None)
         paths.append(save(fig, os.path.join(out_dir, "mu_min.png")))
     fig, ax = plt.subplots(figsize=(6, 3.4))
     nu_table, nu_mu = nu_rows(table, random_axes)

@@ -324,10 +324,8 @@ def check_concrete_scalar(field: str, value, low: float, *, strict: bool = True,
     a = _concrete(value)
     if a is None:
         return
-    try:
-        a = a.astype(float)
-    except (TypeError, ValueError):  # a string, None: no number at all
-        a = np.asarray(np.nan)
+    # a real number only: "0.8" or True would convert to one, a complex or None to none
+    a = a.astype(float) if a.dtype.kind in "iuf" else np.asarray(np.nan)
     ok = a.shape == () and np.isfinite(a) and (a > low if strict else a >= low)
     if not ok:
         op = ">" if strict else ">="

@@ -20,9 +20,11 @@ push), ``push_direction`` (deg, rotates every push's horizontal force), ``push_t
 added to every push's start), ``push_jitter`` (a relative change of every push's force, at
 most :data:`JITTER_MAX` in size: replicates of one walk a hair apart, whose spread of mu_min,
 ``summary.json``'s ``mu_min_spread``, is the error bar of the grid's mu_min: a walk on the
-edge of sliding flips with float-level changes); static axes form groups that each
-compile once: ``planner`` (a built-in or a planner of your own, :mod:`jaxdmpc.planners`)
-and the horizons ``n_b``, ``n_s``, ``n_t`` (steps; max(n_b, n_s) of every group must be the base's
+edge of sliding flips with float-level changes; a replicate is the walk of push amplitude
+``a * (1 + j)``, ``jaxdmpc run --set scenario.push_amplitude=...`` reruns one); static
+axes form groups that each compile once: ``planner`` (a built-in or a planner of your own,
+:mod:`jaxdmpc.planners`) and the horizons ``n_b``, ``n_s``, ``n_t`` (steps; max(n_b, n_s) of
+every group must be the base's
 ``dmpc.n_preview``, the schedule's preview length, checked when the file is read). The
 grid is the Cartesian product of all axes; a random axis contributes its ``samples`` draws
 (``numpy.random.default_rng(run.seed)``: other draws come from another ``run.seed``, more
@@ -30,7 +32,7 @@ from more ``samples``; the rollouts themselves are deterministic, so there is no
 Refused, since they would only repeat rollouts: a value listed twice, a horizon axis without
 the DMPC among the planners, a push axis whose every push amplitude is 0. With the DMPC and a
 baseline, a horizon axis multiplies the DMPC's rollouts only, and a walk of push amplitude 0
-comes once whatever the push direction and time axes (:func:`grid`: None in those columns).
+comes once whatever the push direction, time and jitter axes (:func:`grid`: None in those columns).
 A random axis's ``low`` and ``high`` are checked against the axis's range, not only its draws.
 
 Execution (:func:`run_sweep`): per group, chunks of rollouts split over every local device
@@ -236,14 +238,28 @@ def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
         raise ConfigError(field, min(vals), "friction coefficients > 0")
     if name == "push_amplitude" and min(vals) < 0:
         raise ConfigError(field, min(vals), "amplitudes >= 0")
-    if name == "push_jitter" and max(abs(v) for v in vals) > JITTER_MAX:
-        bad = max(vals, key=abs)
-        raise ConfigError(
-            field,
-            bad,
-            f"relative changes of the push in [-{JITTER_MAX}, {JITTER_MAX}] (replicates a hair "
-            "apart; a larger change is another push: use push_amplitude)",
-        )
+    if name == "push_jitter":
+        if max(abs(v) for v in vals) > JITTER_MAX:
+            bad = max(vals, key=abs)
+            raise ConfigError(
+                field,
+                bad,
+                f"relative changes of the push in [-{JITTER_MAX}, {JITTER_MAX}] (replicates a "
+                "hair apart; a larger change is another push: use push_amplitude)",
+            )
+        # the pushes reach the rollout in float32: replicates closer than its spacing at 1
+        # (1.2e-7) would be one walk run twice, weighting the rates and shrinking the spread
+        seen: dict = {}
+        for v in vals:
+            key = float(np.float32(1.0 + v))
+            if key in seen:
+                raise ConfigError(
+                    field,
+                    v,
+                    f"replicates apart in float32 (1 + {v!r} rounds to 1 + {seen[key]!r}: the "
+                    "same push; keep them 2e-7 or more apart)",
+                )
+            seen[key] = v
     if name == "push_time" and base.scenario.pushes:
         first = min(p.t for p in base.scenario.pushes)
         duration = base.scenario.resolved_duration(base.walk)

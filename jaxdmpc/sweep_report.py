@@ -121,14 +121,16 @@ def mu_min_spread(table, random_axes=()) -> dict | None:
 
 
 def format_spread(s: dict, lowest=None) -> str:
-    """A :func:`mu_min_spread` cell: "0.300-0.350 (5)", "0.300 (5)" when every replicate
-    agrees, with "+k none" for replicates that no friction of the grid holds."""
+    """A :func:`mu_min_spread` cell: "0.300 to 0.350 (5)", "0.300 (5)" when every replicate
+    agrees, "<= 0.250 to 0.300 (5)" where the lowest replicate's is the grid's lowest friction
+    (an upper bound, :func:`format_mu_min`), with "+k none" for replicates that no friction of
+    the grid holds."""
     if s["min"] is None:
         text = "none"
     elif s["min"] == s["max"]:
         text = format_mu_min(s["min"], lowest)
     else:
-        text = f"{format_mu_min(s['min'], lowest)}-{s['max']:.3f}"
+        text = f"{format_mu_min(s['min'], lowest)} to {s['max']:.3f}"
     none = f" +{s['none']} none" if s["none"] and s["min"] is not None else ""
     return f"{text}{none} ({s['replicates']})"
 
@@ -341,12 +343,17 @@ def figures(out_dir: str, table, random_axes=()) -> list[str]:
             bars = [(float(a) + dx, c["min"], c["max"]) for a, c in cells.items() if c["min"]]
             if bars:  # the replicates' range: the error bar of the conservative figure
                 ax.vlines(*zip(*bars, strict=True), color=line.get_color(), lw=4, alpha=0.35)
+            # replicates that no friction holds: the conservative figure is none (no point);
+            # an open triangle on the bar's top says the bar leaves them out
+            tops = [(float(a) + dx, c["max"]) for a, c in cells.items() if c["min"] and c["none"]]
+            if tops:
+                ax.plot(*zip(*tops, strict=True), "^", mfc="none", color=line.get_color(), ms=8)
         ax.set_xlabel("push amplitude")
         ax.set_ylabel("mu_min")
         ax.legend(fontsize=8)
         title = "lowest floor friction from which the walk succeeds"
         if spread:
-            title += "\n(bars: the range of each push_jitter replicate's mu_min)"
+            title += "\n(bars: push_jitter replicates' mu_min; open triangle: some hold on none)"
         ax.set_title(title, fontsize=10 if spread else None)
         paths.append(save(fig, os.path.join(out_dir, "mu_min.png")))
     fig, ax = plt.subplots(figsize=(6, 3.4))

@@ -204,7 +204,7 @@ def test_sweep_console_prints_mu_min_as_the_report_does(monkeypatch, capsys):
                                                  "replicates": 5, "none": 1}}}  # fmt: skip
     assert main(["sweep", "configs/sweeps/tiny.toml", "--out", "unused", "--no-progress"]) == 0
     line = [ln for ln in capsys.readouterr().out.splitlines() if "replicate, dmpc" in ln]
-    assert line and line[0].endswith("amp 1.0: 0.350-0.400 +1 none (5)"), line
+    assert line and line[0].endswith("amp 1.0: 0.350 to 0.400 +1 none (5)"), line
 
 
 def test_console_line_names_failures():

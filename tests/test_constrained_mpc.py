@@ -213,7 +213,9 @@ def test_bad_settings_and_shapes_name_the_field():
     # the operator's own inputs (dt 0 and a NaN height gave a non-finite M without a word)
     for args, field in (((0.0, N, Z_C, G), "dt"), ((-DT, N, Z_C, G), "dt"),
                         ((DT, 0, Z_C, G), "n"), ((DT, N, float("nan"), G), "z_c"),
-                        ((DT, N, -Z_C, G), "z_c"), ((DT, N, Z_C, 0.0), "g")):  # fmt: skip
+                        ((DT, N, -Z_C, G), "z_c"), ((DT, N, Z_C, 0.0), "g"),
+                        ((DT, N, "0.8", G), "z_c"), ((DT, N, True, G), "z_c"),
+                        ((DT, N, Z_C, 9.81 + 1j), "g")):  # fmt: skip
         with pytest.raises(ConfigError) as info:
             cm.operator(*args, cfg)
         assert info.value.field == f"constrained_mpc.{field}"

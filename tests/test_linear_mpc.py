@@ -235,6 +235,11 @@ def test_receding_horizon_steps_match_numpy_loop():
         ({"r": float("nan")}, "linear_mpc.r"),
         ({"z_c": 0.0}, "linear_mpc.z_c"),
         ({"g": 0.0}, "linear_mpc.g"),
+        # real numbers only: a numeric string or a bool would convert to one, a complex not
+        ({"z_c": "0.8"}, "linear_mpc.z_c"),
+        ({"z_c": True}, "linear_mpc.z_c"),
+        ({"g": 9.81 + 1j}, "linear_mpc.g"),
+        ({"r": None}, "linear_mpc.r"),
     ],
 )
 def test_bad_input_names_the_field(kw, field):

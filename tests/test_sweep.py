@@ -78,6 +78,9 @@ def _tiny(extra_axes: str = "", sets: str = "") -> str:
             "axes.push_jitter.low",
         ),
         ("push_jitter = [1e-4, 1e-4]\n", "axes.push_jitter"),
+        # one walk twice: 1 + 1e-8 is 1 in float32, the precision the pushes reach the rollout
+        ("push_jitter = [0.0, 1e-8]\n", "axes.push_jitter"),
+        ("push_jitter = {start = -1e-9, stop = 1e-9, num = 3}\n", "axes.push_jitter"),
     ],
 )
 def test_bad_sweep_files_name_the_field(axes, field):
@@ -246,7 +249,8 @@ def test_a_jitter_replicate_scales_every_push_and_skips_the_unpushed_walk():
     f = sweep_module._push_forces(cfg, t, r)
     f0 = sweep_module._push_forces(cfg, t, {**r, "push_jitter": 0.0})
     assert np.abs(f0).max() > 0 and np.allclose(f, (1 + 1e-4) * f0, rtol=1e-12, atol=0)
-    assert not np.array_equal(f, f0)  # a hair apart, not equal
+    # a hair apart, and still apart in the float32 the rollout receives
+    assert not np.array_equal(f.astype(np.float32), f0.astype(np.float32))
     assert not np.any(sweep_module._push_forces(cfg, t, unpushed[0]))
 
 
@@ -574,7 +578,7 @@ def test_mu_min_of_a_grid_and_of_random_draws():
     assert list(got.values())[0] is None and list(got.values())[-1] == pytest.approx(0.56)
 
 
-def test_mu_min_spread_over_jitter_replicates(tmp_path):
+def test_mu_min_spread_over_jitter_replicates(tmp_path, monkeypatch):
     """Each replicate's mu_min, lowest to highest (the error bar), beside the grid's mu_min
     over every replicate together (the conservative figure, the spread's top)."""
     from jaxdmpc.sweep_report import figures, format_spread, mu_min, mu_min_spread, write_report
@@ -594,7 +598,8 @@ def test_mu_min_spread_over_jitter_replicates(tmp_path):
     }}  # fmt: skip
     # the conservative figure is the top of the spread where every replicate has one
     assert mu_min(table)["dmpc"] == {"0": 0.2, "1": 0.4, "2": None}
-    assert format_spread(spread["dmpc"]["1"]) == "0.300-0.400 (3)"
+    assert format_spread(spread["dmpc"]["1"]) == "0.300 to 0.400 (3)"
+    assert format_spread(spread["dmpc"]["1"], lowest=0.3) == "<= 0.300 to 0.400 (3)"
     assert format_spread(spread["dmpc"]["2"]) == "0.500 +2 none (3)"
     assert format_spread({"min": None, "max": None, "replicates": 2, "none": 2}) == "none (2)"
     assert mu_min_spread([r | {"push_jitter": None} for r in table]) is None  # no jitter axis
@@ -603,9 +608,46 @@ def test_mu_min_spread_over_jitter_replicates(tmp_path):
                "hash": "x", "axes": {"mu": [0.2, 0.3, 0.4, 0.5]},
                "per_planner": {}, "mu_min": mu_min(table), "mu_min_spread": spread}  # fmt: skip
     text = write_report(str(tmp_path), summary, table, figs=[])
-    assert "| dmpc | 0.300-0.400 (3) | 0.500 +2 none (3) |" in text
-    paths = figures(str(tmp_path), table)
-    assert any(p.endswith("mu_min.png") for p in paths)
+    assert "| dmpc | 0.300 to 0.400 (3) | 0.500 +2 none (3) |" in text
+    # the figure: one bar per amplitude with a replicate's mu_min, the open triangle where
+    # some replicates hold on no floor (amplitude 2: the conservative point is none)
+    import jaxdmpc.sweep_report as report
+
+    drawn = {}
+    monkeypatch.setattr(report, "save", lambda fig, path: drawn.setdefault(
+        os.path.basename(path), fig) and path)  # fmt: skip
+    figures(str(tmp_path), table)
+    ax = drawn["mu_min.png"].axes[0]
+    (bars,) = ax.collections
+    segs = sorted((round(float(x0), 3), y0, y1) for (x0, y0), (_, y1) in bars.get_segments())
+    assert segs == [(1.0, 0.3, 0.4), (2.0, 0.5, 0.5)]
+    tri = [ln for ln in ax.lines if ln.get_marker() == "^"]
+    assert len(tri) == 1 and list(tri[0].get_xdata()) == [2.0]
+    # read back from results.csv (None as "", numbers as floats): the same spread
+    from jaxdmpc.sweep import read_results, write_results
+
+    cols = ("planner", "mu", "push_amplitude", "push_jitter", "success", "fallen")
+    write_results(str(tmp_path), [{k: r[k] for k in cols} for r in table])
+    back = mu_min_spread(read_results(str(tmp_path)))  # the amplitudes now floats: "1.0"
+    assert list(back["dmpc"]) == ["1.0", "2.0"]
+    assert list(back["dmpc"].values()) == list(spread["dmpc"].values())
+
+
+def test_mu_min_spread_bins_a_random_amplitude_as_mu_min_does():
+    """Every replicate's amplitudes fall in the bins of the whole table: the spread's columns
+    are mu_min's (bins taken per replicate would differ with its draws)."""
+    from jaxdmpc.sweep_report import MAX_LEVELS, mu_min, mu_min_spread
+
+    rng = np.random.default_rng(0)
+    amps = rng.uniform(0.5, 3.0, 30)
+    table = [_row("dmpc", m, float(a), m >= 0.2 * a) | {"push_jitter": j}
+             for m in (0.2, 0.4, 0.6) for a in amps for j in (-1e-4, 1e-4)]  # fmt: skip
+    random = ("push_amplitude",)
+    spread, grid_min = mu_min_spread(table, random), mu_min(table, random)
+    assert list(spread["dmpc"]) == list(grid_min["dmpc"]) and len(spread["dmpc"]) == MAX_LEVELS
+    # with both replicates alike, the spread is one value, the grid's
+    for a, c in spread["dmpc"].items():
+        assert c["min"] == c["max"] == grid_min["dmpc"][a] and c["replicates"] == 2
 
 
 def test_report_compares_planners_on_the_walks_all_kept_and_nu_where_uncapped(tmp_path):

@@ -132,7 +132,10 @@ def run(
     for B in batch_sizes:
         amp = jnp.linspace(0.0, 20.0, B, dtype=jnp.float32)
         batch = jax.tree.map(lambda x, B=B: jnp.broadcast_to(x, (B,) + x.shape), sched)
-        batch = batch._replace(push=amp[:, None, None] * jnp.asarray([0.0, 1.0, 0.0])[None, None])
+        # each environment pushed sideways by its own constant force, every physics step (the
+        # schedule's (B, T, 3) rows; one row broadcast over the steps is refused by rollout)
+        side = amp[:, None, None] * jnp.asarray([0.0, 1.0, 0.0], jnp.float32)[None, None]
+        batch = batch._replace(push=jnp.broadcast_to(side, batch.push.shape))
         qpos = jnp.broadcast_to(d0.qpos, (B,) + d0.qpos.shape)
         plain_c, c_ph = roofline.compile_only(cl.rollout_batch(plain), (qpos,))
         t_ph = roofline.best_time(plain_c, (qpos,), repeats)

@@ -112,7 +112,9 @@ for step in "$@"; do
     solver_fq) # solver_fused's shortest form, for a call with little time left: the XLA
                # reference, then the fused kernel at 8 warps with three-TF32-pass products
                # (its refresh does not spill from its products: experiments/aot_pieces.py),
-               # then with true float32 ones; 2 timed calls each
+               # then with true float32 ones; 2 timed calls each. On an H100 (2026-12-21) the
+               # XLA row finished within 180 s and the first fused variant did not (nothing
+               # printed, its compile the likely cost): give it 420 s, or run solver_fused
                timeout "$limit" $J bench solver --no-ipopt --repeats 2 --methods dense \
                --kernels xla fused:tf32x3 fused --passes 9,12,15 --batch-sizes 524288 \
                --out "$OUT/bench_solver_gpu_fq.json" ;;

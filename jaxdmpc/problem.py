@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ConfigError, StateError, check_real
+from .errors import ConfigError, StateError, check_real, is_real
 
 Scheme = Literal["dual", "admm"]
 Preconditioner = Literal["gauss_newton", "none"]
@@ -324,9 +324,9 @@ def check_concrete_scalar(field: str, value, low: float, *, strict: bool = True,
     a = _concrete(value)
     if a is None:
         return
-    # a real number only: "0.8" or True would convert to one, a complex or None to none
-    a = a.astype(float) if a.dtype.kind in "iuf" else np.asarray(np.nan)
-    ok = a.shape == () and np.isfinite(a) and (a > low if strict else a >= low)
+    # a real number only (errors.is_real: "0.8" or True would convert to one, not pass)
+    v = a.item() if a.shape == () else None
+    ok = is_real(v) and (v > low if strict else v >= low)
     if not ok:
         op = ">" if strict else ">="
         raise error(field, value, allowed or f"a finite scalar {op} {low:g}")

@@ -247,19 +247,6 @@ def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
                 f"relative changes of the push in [-{JITTER_MAX}, {JITTER_MAX}] (replicates a "
                 "hair apart; a larger change is another push: use push_amplitude)",
             )
-        # the pushes reach the rollout in float32: replicates closer than its spacing at 1
-        # (1.2e-7) would be one walk run twice, weighting the rates and shrinking the spread
-        seen: dict = {}
-        for v in vals:
-            key = float(np.float32(1.0 + v))
-            if key in seen:
-                raise ConfigError(
-                    field,
-                    v,
-                    f"replicates apart in float32 (1 + {v!r} rounds to 1 + {seen[key]!r}: the "
-                    "same push; keep them 2e-7 or more apart)",
-                )
-            seen[key] = v
     if name == "push_time" and base.scenario.pushes:
         first = min(p.t for p in base.scenario.pushes)
         duration = base.scenario.resolved_duration(base.walk)
@@ -277,19 +264,31 @@ def _check_axis(name: str, vals: tuple, base: Config, field: str = "") -> tuple:
 
 def _check_distinct(field: str, vals: tuple, name: str = "") -> None:
     """A value listed twice would run the same rollouts twice and weight the success rates;
-    push directions are compared modulo 360 deg (0 and 360 are one push)."""
-    seen = set()
+    push directions are compared modulo 360 deg (0 and 360 are one push), push jitters as
+    the float32 factor 1 + j the pushes reach the rollout in (replicates closer than its
+    spacing at 1, 1.2e-7, are one walk twice, and would also shrink the spread)."""
+    seen: dict = {}
     for v in vals:
-        key = round(v % 360.0, 9) % 360.0 if name == "push_direction" else v
+        if name == "push_direction":
+            key = round(v % 360.0, 9) % 360.0
+        elif name == "push_jitter":
+            key = float(np.float32(1.0 + v))
+        else:
+            key = v
         if key in seen:
-            raise ConfigError(
-                field,
-                v,
-                f"distinct values (it is repeated in {list(vals)}: each repeat runs "
-                "the same rollouts again and weights the rates"
-                + (", directions modulo 360 deg)" if name == "push_direction" else ")"),
-            )
-        seen.add(key)
+            if name == "push_jitter":
+                allowed = (
+                    f"replicates apart in float32 (1 + {v!r} rounds to 1 + {seen[key]!r}: the "
+                    "same push; keep them 2e-7 or more apart)"
+                )
+            else:
+                allowed = (
+                    f"distinct values (it is repeated in {list(vals)}: each repeat runs the "
+                    "same rollouts again and weights the rates"
+                    + (", directions modulo 360 deg)" if name == "push_direction" else ")")
+                )
+            raise ConfigError(field, v, allowed)
+        seen[key] = v
 
 
 def _check_groups(axes: dict, base: Config) -> None:
@@ -380,8 +379,9 @@ def loads_sweep(text: str, *, source: str = "sweep", overrides=(), base_dir: str
         if name in raw_axes:
             vals = _values(name, raw_axes[name], rng, base, fields[name])
             axes[name] = _check_axis(name, vals, base, fields[name])
-            # lists, and directions of any form (a range 0 to 360 holds its first push twice)
-            if isinstance(raw_axes[name], list) or name == "push_direction":
+            # lists, directions of any form (a range 0 to 360 holds its first push twice),
+            # and jitters of any form (a range or draws closer than float32 resolves)
+            if isinstance(raw_axes[name], list) or name in ("push_direction", "push_jitter"):
                 _check_distinct(fields[name], axes[name], name)
     for name in raw_axes:
         if name not in AXES:

@@ -146,7 +146,7 @@ def primal_infeasible(C, lo, hi, dy, eps: float = INFEASIBLE_EPS) -> jnp.ndarray
 
 @true_float32
 def solve_eq_box(Q, c, A, b, C, lo, hi, iters: int = 40, rho: float = 0.03, alpha: float = 1.6,
-                 warm=None) -> ADMMResult:  # fmt: skip
+                 warm=None, qr=None) -> ADMMResult:  # fmt: skip
     """``iters`` ADMM iterations on ``min ½xᵀQx + cᵀx  s.t.  Ax = b, lo <= Cx <= hi`` with
     the equalities eliminated first (the module docstring's null-space form): A (m, n) of
     full row rank, C (p, n), ``lo``/``hi`` (p,) with ``±inf`` for absent bounds.
@@ -159,8 +159,9 @@ def solve_eq_box(Q, c, A, b, C, lo, hi, iters: int = 40, rho: float = 0.03, alph
     ``r_prim`` as :func:`solve_box`'s. Why reduced values: between consecutive walking QPs
     (10 ms apart) they moved less than ``C x`` did at 7 of 9 instants (max change 1.4e-2
     against 2.6e-2 in double support), and warm 40 iterations from them reached qdd 6.5e-5
-    of quadprog's, from ``C x`` 1.6e-4 (``experiments/wbc_admm_accuracy.py``, 2026-12-17)."""
-    ns = ipqp.null_space(Q, c, A, b)
+    of quadprog's, from ``C x`` 1.6e-4 (``experiments/wbc_admm_accuracy.py``, 2026-12-17).
+    ``qr``: :func:`jaxdmpc.ipqp.null_space`'s."""
+    ns = ipqp.null_space(Q, c, A, b, qr=qr)
     shift = C @ ns.xp
     r = solve_box(ns.H, ns.g, C @ ns.Z, lo - shift, hi - shift, iters=iters, rho=rho,
                   alpha=alpha, warm=warm)  # fmt: skip

@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from .linalg import true_float32
+from .linalg import householder_qr, true_float32
 
 FLOOR = 3.5e-4  # sqrt(float32 eps): slacks and duals floored at each iteration
 
@@ -84,13 +84,21 @@ class NullSpace(NamedTuple):
     Q: jnp.ndarray
 
 
+def lapack_qr(M):
+    """``jnp.linalg.qr(M, mode="complete")``: LAPACK's geqrf and orgqr on the CPU, cuSOLVER's on
+    a GPU (:func:`null_space`'s ``qr`` before 2026-12-21, now its reference)."""
+    return jnp.linalg.qr(M, mode="complete")
+
+
 @true_float32
-def null_space(Q, c, A, b) -> NullSpace:
+def null_space(Q, c, A, b, qr=None) -> NullSpace:
     """Eliminate ``Ax = b`` (A (m, n) of full row rank) from ``min ½xᵀQx + cᵀx``: the
     quadratic in u of ``x = xp + Z u`` (the module docstring's first step; shared by this
-    solver and the null-space ADMM, :func:`jaxdmpc.admmqp.solve_eq_box`)."""
+    solver and the null-space ADMM, :func:`jaxdmpc.admmqp.solve_eq_box`). ``qr``: the
+    complete QR of ``Aᵀ``, a function of it returning (Q (n, n), R (n, m)); default
+    :func:`jaxdmpc.linalg.householder_qr` (:func:`lapack_qr` is the reference)."""
     m = A.shape[0]
-    Qf, R = jnp.linalg.qr(A.T, mode="complete")
+    Qf, R = (qr or householder_qr)(A.T)
     Y, Z, R1 = Qf[:, :m], Qf[:, m:], R[:m]
     xp = Y @ jsl.solve_triangular(R1.T, b, lower=True)
     Q = 0.5 * (Q + Q.T)

@@ -191,3 +191,30 @@ def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:
         return B.at[i].set((eye[i] - jnp.dot(L[i], B, precision="highest")) / L[i, i])
 
     return jax.lax.fori_loop(0, n, row, jnp.zeros_like(L))
+
+
+def householder_qr(A: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Complete QR of a tall matrix, shape=(n, m) with n >= m, by m Householder reflections in
+    a ``lax.fori_loop``: ``A = Q R`` with Q (n, n) orthogonal and R (n, m) upper triangular
+    (rows m and below zero). Plain XLA operations, so a ``vmap`` of it is a batched
+    elementwise loop, not a batched LAPACK call (the CPU deadlock of the module note; on a
+    GPU, ``jnp.linalg.qr`` of a batch is cuSOLVER's geqrf and orgqr). Signs may differ from
+    LAPACK's: R's diagonal is not made positive. A zero column k (rank deficiency) gives the
+    identity as its reflection."""
+    n, m = A.shape
+    rows = jnp.arange(n)
+
+    def reflect(k, st):
+        R, Q = st
+        x = jnp.where(rows >= k, R[:, k], 0.0)
+        xk = R[k, k]
+        alpha = -jnp.where(xk >= 0, 1.0, -1.0) * jnp.sqrt(jnp.dot(x, x))
+        v = x - alpha * (rows == k)
+        vv = jnp.dot(v, v)
+        tau = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        R = R - jnp.outer(tau * v, jnp.dot(v, R, precision="highest"))
+        Q = Q - jnp.outer(jnp.dot(Q, v, precision="highest"), tau * v)
+        return R, Q
+
+    R, Q = jax.lax.fori_loop(0, m, reflect, (A, jnp.eye(n, dtype=A.dtype)))
+    return Q, jnp.where(rows[:, None] <= jnp.arange(m)[None, :], R, 0.0)

@@ -61,6 +61,64 @@ def test_null_space_parametrises_the_equalities_and_keeps_the_cost():
     np.testing.assert_allclose(cost - reduced, cost[0] - reduced[0], atol=1e-10)
 
 
+# householder_qr in float64 against A itself and orthogonality: rounding of m reflections of
+# n-vectors, measured 5.6e-15 (74 x 18); float32: 2.1e-6 (A = QR) and 3.0e-7 (QᵀQ = I) on
+# the same matrix, bounded by 1e-5 (about 100 ulp at |A| ~ 1).
+QR_F64_TOL = 1e-12
+QR_F32_TOL = 1e-5
+
+
+@pytest.mark.parametrize("shape", [(74, 18), (6, 6), (5, 1)])
+def test_householder_qr_is_a_complete_qr(shape):
+    """linalg.householder_qr: A = QR with Q orthogonal, R upper triangular, in float64 and
+    float32, vmapped as alone; R's diagonal equals LAPACK's up to sign."""
+    from jaxdmpc.linalg import householder_qr
+
+    A = np.random.default_rng(shape[0]).standard_normal(shape)
+    n, m = shape
+    with jax.enable_x64(True):
+        Q, R = (np.asarray(a) for a in householder_qr(jnp.asarray(A)))
+    np.testing.assert_allclose(Q @ R, A, atol=QR_F64_TOL)
+    np.testing.assert_allclose(Q.T @ Q, np.eye(n), atol=QR_F64_TOL)
+    assert R.shape == (n, m) and np.all(np.tril(R, -1) == 0.0)
+    np.testing.assert_allclose(np.abs(np.diag(R)), np.abs(np.diag(np.linalg.qr(A)[1])),
+                               rtol=QR_F64_TOL)  # fmt: skip
+    A32 = jnp.asarray(np.stack([A, 2.0 * A]), jnp.float32)
+    Qb, Rb = jax.vmap(householder_qr)(A32)
+    for k in range(2):
+        np.testing.assert_allclose(
+            np.asarray(Qb[k] @ Rb[k]), np.asarray(A32[k]), atol=2 * QR_F32_TOL
+        )
+        np.testing.assert_allclose(np.asarray(Qb[k].T @ Qb[k]), np.eye(n), atol=QR_F32_TOL)
+
+
+def test_householder_qr_passes_a_zero_column():
+    """A zero column (rank deficiency) reflects by the identity: no NaN, A = QR still."""
+    from jaxdmpc.linalg import householder_qr
+
+    A = np.random.default_rng(1).standard_normal((8, 3))
+    A[:, 1] = 0.0
+    with jax.enable_x64(True):
+        Q, R = (np.asarray(a) for a in householder_qr(jnp.asarray(A)))
+    assert np.all(np.isfinite(Q)) and np.all(np.isfinite(R))
+    np.testing.assert_allclose(Q @ R, A, atol=QR_F64_TOL)
+
+
+def test_null_space_is_the_same_with_either_qr():
+    """ipqp.null_space by householder_qr (the default) and by LAPACK (lapack_qr): the same
+    particular solution (the least-norm one), the same projector on the null space Z Zᵀ and
+    the same reduced problem up to the basis: Zᵀ H Z and Z g agree."""
+    qp = random_qp(3, 74, 18, 92)
+    with jax.enable_x64(True):
+        args = [jnp.asarray(a, jnp.float64) for a in qp[:4]]
+        a, b = ipqp.null_space(*args), ipqp.null_space(*args, qr=ipqp.lapack_qr)
+        a, b = (jax.tree.map(np.asarray, ns) for ns in (a, b))
+    np.testing.assert_allclose(a.xp, b.xp, atol=1e-12)
+    np.testing.assert_allclose(a.Z @ a.Z.T, b.Z @ b.Z.T, atol=1e-12)
+    np.testing.assert_allclose(a.Z @ a.H @ a.Z.T, b.Z @ b.H @ b.Z.T, atol=1e-9)
+    np.testing.assert_allclose(a.Z @ a.g, b.Z @ b.g, atol=1e-9)
+
+
 def test_two_sided_rows_equal_their_one_sided_pairs():
     """solve_eq_box's ``lo <= Cx <= hi`` (the whole-body QP's torque limits, one row each)
     against solve_qp on the same set written as ``Cx <= hi, -Cx <= -lo`` (float64, 4000

@@ -1,0 +1,129 @@
+"""Where the whole-body ADMM's setup goes: its parts timed alone, batched, on the default device.
+
+Reproduces no paper figure; it is issue 5's profile, one level below
+``experiments/profile_closed_loop.py``. That profile (H100, 2026-12-21, batch 8192) gave the
+null-space ADMM (``admmqp.solve_eq_box``, 40 iterations) 24.5 ms per batched call, of which
+21.1 ms at 0 iterations: the setup (elimination of the equalities, the reduced problem's
+factorisation and iteration matrix, the recovery of x), not the loop. Here each part of that
+setup is jitted alone over ``--batch`` copies of the standing whole-body QP and timed (best
+of ``--repeats`` after a warm-up), with the candidates that replace its QR:
+
+* the QR of the equality rows' transpose (74 x 18, complete) by ``jnp.linalg.qr`` (LAPACK on
+  the CPU, cuSOLVER on a GPU) and by ``linalg.householder_qr`` (plain XLA reflections);
+* ``ipqp.null_space`` with either QR (the QR plus xp, Z^T Q Z, Z^T(Q xp + c));
+* ``admmqp.solve_box``'s setup on the reduced QP (Cholesky of 56 rows, K^-1 C^T, C K^-1 C^T);
+* the Cholesky and the 72-column triangular solves alone;
+* ``admmqp.solve_eq_box`` at 0 and 40 iterations with either QR.
+
+Prints a table, writes JSON (``--out``).
+
+    python experiments/profile_admm_setup.py --batch 8192 --out profile_admm_setup.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from jaxdmpc import admmqp, ipqp, linalg, wbc
+from jaxdmpc.benchmarks import roofline
+from jaxdmpc.benchmarks.states import standing_wbc_inputs
+from jaxdmpc.sim import closed_loop as cl
+
+
+def _bcast(tree, B):
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), tree)
+
+
+def main(batch: int, repeats: int, out: str | None) -> dict:
+    wcfg = wbc.WBCConfig()
+    robot, _, meas0, tgt, q_post = standing_wbc_inputs(wcfg)
+    f32 = jnp.float32
+    with jax.numpy_rank_promotion("allow"):
+        qp0 = wbc.build_qp(wcfg, robot.idx, meas0, tgt, q_post, jnp.asarray(0.5, f32))[0]
+    form = wbc.admm_form(qp0, robot.idx.nu)  # (Q, c, A, b, C, lo, hi)
+    Q, c, A, b, C, lo, hi = form
+    qrs = {"jnp.linalg.qr": ipqp.lapack_qr, "householder_qr": linalg.householder_qr}
+    ns0 = ipqp.null_space(Q, c, A, b)
+    Cz = C @ ns0.Z
+    r = jnp.full((C.shape[0],), wcfg.admm_rho, f32)
+    K0 = ns0.H + Cz.T @ (r[:, None] * Cz)
+
+    def setup_box(H, Cz):  # solve_box's work before its loop
+        K = 0.5 * (H + H.T) + Cz.T @ (r[:, None] * Cz)
+        Lk = jsl.cho_factor(K)
+        P = jsl.cho_solve(Lk, Cz.T)
+        return Cz @ P
+
+    stages = {}
+    for name, qr in qrs.items():
+        stages[f"QR of A^T {A.shape[1]}x{A.shape[0]}, {name}"] = (
+            linalg.true_float32(lambda A, f=qr: f(A.T)),
+            (A,),
+        )
+        stages[f"ipqp.null_space, {name}"] = (
+            functools.partial(ipqp.null_space, qr=qr),
+            (Q, c, A, b),
+        )
+    stages[f"solve_box setup (Cholesky {K0.shape[0]}, K^-1 C^T, C K^-1 C^T)"] = (
+        linalg.true_float32(setup_box),
+        (ns0.H, Cz),
+    )
+    stages[f"linalg.sweep_inverse {K0.shape[0]}x{K0.shape[0]} (plain XLA)"] = (
+        linalg.sweep_inverse,
+        (K0,),
+    )
+    stages[f"Cholesky {K0.shape[0]}x{K0.shape[0]}"] = (lambda K: jsl.cho_factor(K)[0], (K0,))
+    L0 = jsl.cho_factor(K0)[0]
+    stages[f"cho_solve {K0.shape[0]} rows, {Cz.shape[0]} columns"] = (
+        lambda L, B: jsl.cho_solve((L, False), B),
+        (L0, Cz.T),
+    )
+    for name, qr in qrs.items():
+        for iters in (0, wcfg.admm_iter):
+            stages[f"solve_eq_box, {iters} iterations, {name}"] = (
+                lambda *f, it=iters, q=qr: (
+                    admmqp.solve_eq_box(*f, iters=it, rho=wcfg.admm_rho, qr=q).x
+                ),
+                form,
+            )
+    rows = {}
+    for name, (fn, x) in stages.items():
+        t, t_c, cost = roofline.compile_and_time(
+            cl.rollout_batch(fn), tuple(_bcast(x, batch)), repeats
+        )
+        rows[name] = {"seconds": t, "compile_seconds": t_c,
+                      "flops_per_env": cost["flops"] / batch,
+                      "bytes_per_env": cost["bytes"] / batch}  # fmt: skip
+        print(f"{name}: {1e3 * t:.3f} ms (compile {t_c:.1f} s)", flush=True)
+        if out:  # after every stage: a run cut short keeps what it measured
+            with open(out, "w") as f:
+                json.dump({"batch": batch, "stages": rows}, f, indent=2)
+    dev = jax.devices()[0]
+    print(f"# {getattr(dev, 'device_kind', dev)}, batch {batch}")
+    print("| part | ms per batched call | XLA MFLOP / env | XLA MB / env |")
+    print("|---|---|---|---|")
+    for k, v in rows.items():
+        print(f"| {k} | {1e3 * v['seconds']:.3f} | {v['flops_per_env'] / 1e6:.3f} | "
+              f"{v['bytes_per_env'] / 1e6:.3f} |")  # fmt: skip
+    result = {"device": getattr(dev, "device_kind", str(dev)), "jax": jax.__version__,
+              "batch": batch, "stages": rows, "date": time.strftime("%Y-%m-%d")}  # fmt: skip
+    if out:
+        with open(out, "w") as f:
+            json.dump(result, f, indent=2)
+    return result
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    main(a.batch, a.repeats, a.out)

@@ -9,7 +9,8 @@ Solves
 (qpax's form, :class:`jaxdmpc.wbc.QP`), with :math:`A \in \mathbb R^{m\times n}` of full row
 rank and :math:`Q` positive definite on the null space of :math:`A`.
 
-Method. The equalities are eliminated once per QP: a QR factorisation
+Method. The equalities are eliminated once per QP: a QR factorisation (Householder
+reflections in plain XLA, :func:`jaxdmpc.linalg.householder_qr`)
 :math:`A^\top = [Y\; Z]\,[R_1; 0]` gives a particular solution
 :math:`x_p = Y R_1^{-\top} b` and a basis :math:`Z` of the null space, so that
 :math:`x = x_p + Zu` and the QP becomes the inequality-only one

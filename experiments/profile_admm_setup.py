@@ -11,7 +11,8 @@ of ``--repeats`` after a warm-up), with the candidates that replace its QR:
 * the QR of the equality rows' transpose (74 x 18, complete) by ``jnp.linalg.qr`` (LAPACK on
   the CPU, cuSOLVER on a GPU) and by ``linalg.householder_qr`` (plain XLA reflections);
 * ``ipqp.null_space`` with either QR (the QR plus xp, Z^T Q Z, Z^T(Q xp + c));
-* ``admmqp.solve_box``'s setup on the reduced QP (Cholesky of 56 rows, K^-1 C^T, C K^-1 C^T);
+* ``admmqp.solve_box``'s setup on the reduced QP (Cholesky of 56 rows, the inverse of its
+  factor, products; before 2026-12-21 two triangular solves of 72 columns, timed beside it);
 * the Cholesky and the 72-column triangular solves alone;
 * ``admmqp.solve_eq_box`` at 0 and 40 iterations with either QR.
 
@@ -55,7 +56,13 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
     r = jnp.full((C.shape[0],), wcfg.admm_rho, f32)
     K0 = ns0.H + Cz.T @ (r[:, None] * Cz)
 
-    def setup_box(H, Cz):  # solve_box's work before its loop
+    shift = C @ ns0.xp
+    lo_r, hi_r = lo - shift, hi - shift
+
+    def setup_box(H, g, Cz, lo, hi):  # solve_box at 0 iterations: its setup and x
+        return admmqp.solve_box(H, g, Cz, lo, hi, iters=0, rho=wcfg.admm_rho).x
+
+    def setup_box_cho(H, Cz):  # solve_box's setup before 2026-12-21: two 72-column solves
         K = 0.5 * (H + H.T) + Cz.T @ (r[:, None] * Cz)
         Lk = jsl.cho_factor(K)
         P = jsl.cho_solve(Lk, Cz.T)
@@ -71,8 +78,12 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
             functools.partial(ipqp.null_space, qr=qr),
             (Q, c, A, b),
         )
-    stages[f"solve_box setup (Cholesky {K0.shape[0]}, K^-1 C^T, C K^-1 C^T)"] = (
-        linalg.true_float32(setup_box),
+    stages[f"admmqp.solve_box, 0 iterations (Cholesky {K0.shape[0]}, L^-1, products)"] = (
+        setup_box,
+        (ns0.H, ns0.g, Cz, lo_r, hi_r),
+    )
+    stages[f"the same by cho_solve (Cholesky {K0.shape[0]}, two {Cz.shape[0]}-column solves)"] = (
+        linalg.true_float32(setup_box_cho),
         (ns0.H, Cz),
     )
     stages[f"linalg.sweep_inverse {K0.shape[0]}x{K0.shape[0]} (plain XLA)"] = (

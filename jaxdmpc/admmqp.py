@@ -45,7 +45,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 
 from . import ipqp
 from .linalg import true_float32
@@ -93,10 +92,17 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
     nc = C.shape[0]
     r = jnp.where(lo == hi, EQ_SCALE * rho, rho).astype(dtype)
     K = 0.5 * (Q + Q.T) + C.T @ (r[:, None] * C)
-    Lk = jsl.cho_factor(K)
-    P = jsl.cho_solve(Lk, C.T)  # K^-1 C^T, (n, nc)
-    a = -jsl.cho_solve(Lk, c)  # K^-1 (-c)
-    M = C @ P
+    # K = L Lᵀ; with Li = L^-1 (one triangular solve of n columns) the rest are products:
+    # M = C K^-1 Cᵀ = (Li Cᵀ)ᵀ (Li Cᵀ), P = K^-1 Cᵀ = Liᵀ (Li Cᵀ). Why not cho_solve(K, Cᵀ):
+    # two triangular solves of nc columns cost 2.2 ms at batch 8192 on an H100 where one
+    # Cholesky is 0.9 ms (BENCHMARKS.md, 2026-12-21); the products are cheap there.
+    L = jax.lax.linalg.cholesky(K, symmetrize_input=False)
+    Li = jax.lax.linalg.triangular_solve(L, jnp.eye(K.shape[0], dtype=dtype), left_side=True,
+                                         lower=True)  # fmt: skip
+    Wt = Li @ C.T  # (n, nc)
+    P = Li.T @ Wt  # K^-1 C^T
+    a = -(Li.T @ (Li @ c))  # K^-1 (-c)
+    M = Wt.T @ Wt
     ca = C @ a
     z, y = cold_start(nc, dtype=dtype) if warm is None else warm
 

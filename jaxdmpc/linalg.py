@@ -194,27 +194,43 @@ def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:
 
 
 def householder_qr(A: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Complete QR of a tall matrix, shape=(n, m) with n >= m, by m Householder reflections in
-    a ``lax.fori_loop``: ``A = Q R`` with Q (n, n) orthogonal and R (n, m) upper triangular
-    (rows m and below zero). Plain XLA operations, so a ``vmap`` of it is a batched
-    elementwise loop, not a batched LAPACK call (the CPU deadlock of the module note; on a
-    GPU, ``jnp.linalg.qr`` of a batch is cuSOLVER's geqrf and orgqr). Signs may differ from
-    LAPACK's: R's diagonal is not made positive. A zero column k (rank deficiency) gives the
-    identity as its reflection."""
+    """Complete QR of a tall matrix, shape=(n, m) with n >= m: ``A = Q R`` with Q (n, n)
+    orthogonal and R (n, m) upper triangular (rows m and below zero), by m Householder
+    reflections in plain XLA operations, so that a ``vmap`` of it is batched elementwise
+    work and products, not a batched LAPACK call (the CPU deadlock of the module note).
+
+    The reflections run on the n x m matrix alone (a ``lax.fori_loop`` of m rank-one
+    updates); Q is formed at the end from them in the compact WY form ``Q = I - V T Vᵀ``
+    (Schreiber and Van Loan 1989; LAPACK's larft: T upper triangular, m x m, by a loop of
+    m small steps): one product of n x m by m x n instead of m rank-one updates of an n x n
+    matrix. Why: on an H100 at batch 8192 the 74 x 18 QR of the whole-body QP's equalities
+    took 16.4 ms by ``jnp.linalg.qr`` (cuSOLVER's geqrf and orgqr), 5.5 ms by reflections
+    accumulated into Q step by step (BENCHMARKS.md, 2026-12-21). Signs may differ from
+    LAPACK's: R's diagonal is not made positive. A zero column (rank deficiency) gives the
+    identity as its reflection (tau = 0)."""
     n, m = A.shape
     rows = jnp.arange(n)
 
     def reflect(k, st):
-        R, Q = st
+        R, V, tau = st
         x = jnp.where(rows >= k, R[:, k], 0.0)
-        xk = R[k, k]
-        alpha = -jnp.where(xk >= 0, 1.0, -1.0) * jnp.sqrt(jnp.dot(x, x))
+        alpha = -jnp.where(R[k, k] >= 0, 1.0, -1.0) * jnp.sqrt(jnp.dot(x, x))
         v = x - alpha * (rows == k)
         vv = jnp.dot(v, v)
-        tau = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
-        R = R - jnp.outer(tau * v, jnp.dot(v, R, precision="highest"))
-        Q = Q - jnp.outer(jnp.dot(Q, v, precision="highest"), tau * v)
-        return R, Q
+        t = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        R = R - jnp.outer(t * v, jnp.dot(v, R, precision="highest"))
+        return R, V.at[:, k].set(v), tau.at[k].set(t)
 
-    R, Q = jax.lax.fori_loop(0, m, reflect, (A, jnp.eye(n, dtype=A.dtype)))
-    return Q, jnp.where(rows[:, None] <= jnp.arange(m)[None, :], R, 0.0)
+    zeros = jnp.zeros((n, m), A.dtype)
+    R, V, tau = jax.lax.fori_loop(0, m, reflect, (A, zeros, jnp.zeros((m,), A.dtype)))
+    W = jnp.dot(V.T, V, precision="highest")  # (m, m): v_j . v_i
+    cols = jnp.arange(m)
+
+    def larft(i, T):  # column i of T: -tau_i T[:, :i] (V[:, :i]ᵀ v_i), then tau_i on the diagonal
+        w = jnp.where(cols < i, W[:, i], 0.0)
+        return T.at[:, i].set(-tau[i] * jnp.dot(T, w, precision="highest") + tau[i] * (cols == i))
+
+    T = jax.lax.fori_loop(0, m, larft, jnp.zeros((m, m), A.dtype))
+    VT = jnp.dot(V, T, precision="highest")
+    Q = jnp.eye(n, dtype=A.dtype) - jnp.dot(VT, V.T, precision="highest")
+    return Q, jnp.where(rows[:, None] <= cols[None, :], R, 0.0)

@@ -32,7 +32,9 @@ closed-loop period and a batched Cholesky per interior-point iteration is its co
 (BENCHMARKS.md, profile of 2026-12-16: 42.4 ms per batched call at batch 8192; 50 ADMM
 iterations 17.9 ms). ADMM converges slowly from a cold start, but the closed loop's QPs
 change little between 2 ms steps: it is started from the previous step's constraint values
-and multipliers (``warm``). ``WBCConfig(solver="admm")``; not the default.
+and multipliers (``warm``). ``WBCConfig(solver="admm")``; not the default. On an H100
+(2026-12-21, batch 8192) the QP takes 10.5 ms per batched call, 3.6 ms of it the 40
+iterations, and the closed loop runs at 0.30 of plain MJX's steps per second (BENCHMARKS.md).
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
 batched Cholesky is the deadlock of :mod:`jaxdmpc.batching`, as for the other solvers

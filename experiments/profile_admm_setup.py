@@ -25,21 +25,15 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import stage_timing
 
 from jaxdmpc import admmqp, ipqp, linalg, wbc
-from jaxdmpc.benchmarks import roofline
 from jaxdmpc.benchmarks.states import standing_wbc_inputs
-from jaxdmpc.sim import closed_loop as cl
-
-
-def _bcast(tree, B):
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), tree)
 
 
 def main(batch: int, repeats: int, out: str | None) -> dict:
@@ -104,18 +98,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
                 ),
                 form,
             )
-    rows = {}
-    for name, (fn, x) in stages.items():
-        t, t_c, cost = roofline.compile_and_time(
-            cl.rollout_batch(fn), tuple(_bcast(x, batch)), repeats
-        )
-        rows[name] = {"seconds": t, "compile_seconds": t_c,
-                      "flops_per_env": cost["flops"] / batch,
-                      "bytes_per_env": cost["bytes"] / batch}  # fmt: skip
-        print(f"{name}: {1e3 * t:.3f} ms (compile {t_c:.1f} s)", flush=True)
-        if out:  # after every stage: a run cut short keeps what it measured
-            with open(out, "w") as f:
-                json.dump({"batch": batch, "stages": rows}, f, indent=2)
+    rows = stage_timing.time_stages(stages, batch, repeats, out)
     dev = jax.devices()[0]
     print(f"# {getattr(dev, 'device_kind', dev)}, batch {batch}")
     print("| part | ms per batched call | XLA MFLOP / env | XLA MB / env |")
@@ -125,9 +108,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
               f"{v['bytes_per_env'] / 1e6:.3f} |")  # fmt: skip
     result = {"device": getattr(dev, "device_kind", str(dev)), "jax": jax.__version__,
               "batch": batch, "stages": rows, "date": time.strftime("%Y-%m-%d")}  # fmt: skip
-    if out:
-        with open(out, "w") as f:
-            json.dump(result, f, indent=2)
+    stage_timing.write_json(out, result)
     return result
 
 

@@ -32,26 +32,21 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 import qp_variants
 import qpax
+import stage_timing
 from mujoco import mjx
 
 from jaxdmpc import admmqp, wbc
 from jaxdmpc import dual_decomposition as dd
-from jaxdmpc.benchmarks import roofline
 from jaxdmpc.benchmarks.states import PUSHES, standing_wbc_inputs, walking_problem
 from jaxdmpc.problem import DMPCConfig
 from jaxdmpc.sim import closed_loop as cl
 from jaxdmpc.sim import measure
-
-
-def _bcast(tree, B):
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), tree)
 
 
 def main(batch: int, repeats: int, out: str | None) -> dict:
@@ -123,15 +118,8 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         ),
     }
     in_period = ("mjx.step", "measure", "wbc.solve", "dd.solve")
-    rows = {}
-    for name, (fn, x) in stages.items():
-        t, _, cost = roofline.compile_and_time(cl.rollout_batch(fn), (_bcast(x, batch),), repeats)
-        rows[name] = {"seconds": t, "flops_per_env": cost["flops"] / batch,
-                      "bytes_per_env": cost["bytes"] / batch}  # fmt: skip
-        print(f"{name}: {1e3 * t:.3f} ms", flush=True)
-        if out:  # after every stage: a run cut short keeps what it measured
-            with open(out, "w") as f:
-                json.dump({"batch": batch, "stages": rows}, f, indent=2)
+    rows = stage_timing.time_stages({k: (f, (x,)) for k, (f, x) in stages.items()}, batch,
+                                    repeats, out)  # fmt: skip
     n_sub = sim.substeps
     per = {k: v["seconds"] * (1 if k == "dd.solve" else n_sub) for k, v in rows.items()}
     total = sum(per[k] for k in in_period)
@@ -161,9 +149,7 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         "stage_sum_steps_per_s_admm": admm_steps_per_s,
         "date": time.strftime("%Y-%m-%d"),
     }
-    if out:
-        with open(out, "w") as f:
-            json.dump(result, f, indent=2)
+    stage_timing.write_json(out, result)
     return result
 
 

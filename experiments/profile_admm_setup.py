@@ -9,7 +9,8 @@ setup is jitted alone over ``--batch`` copies of the standing whole-body QP and 
 of ``--repeats`` after a warm-up), with the candidates that replace its QR:
 
 * the QR of the equality rows' transpose (74 x 18, complete) by ``jnp.linalg.qr`` (LAPACK on
-  the CPU, cuSOLVER on a GPU) and by ``linalg.householder_qr`` (plain XLA reflections);
+  the CPU, cuSOLVER on a GPU) and by ``linalg.householder_qr`` (plain XLA reflections, the
+  library's since 2026-12-21), its loops as while loops and unrolled;
 * ``ipqp.null_space`` with either QR (the QR plus xp, Z^T Q Z, Z^T(Q xp + c));
 * ``admmqp.solve_box``'s setup on the reduced QP (Cholesky of 56 rows, the inverse of its
   factor, products; before 2026-12-21 two triangular solves of 72 columns, timed beside it);
@@ -44,7 +45,9 @@ def main(batch: int, repeats: int, out: str | None) -> dict:
         qp0 = wbc.build_qp(wcfg, robot.idx, meas0, tgt, q_post, jnp.asarray(0.5, f32))[0]
     form = wbc.admm_form(qp0, robot.idx.nu)  # (Q, c, A, b, C, lo, hi)
     Q, c, A, b, C, lo, hi = form
-    qrs = {"jnp.linalg.qr": ipqp.lapack_qr, "householder_qr": linalg.householder_qr}
+    unrolled = functools.partial(linalg.householder_qr, unroll=True)
+    qrs = {"jnp.linalg.qr": ipqp.lapack_qr, "householder_qr": linalg.householder_qr,
+           "householder_qr unrolled": unrolled}  # fmt: skip
     ns0 = ipqp.null_space(Q, c, A, b)
     Cz = C @ ns0.Z
     r = jnp.full((C.shape[0],), wcfg.admm_rho, f32)

@@ -193,7 +193,7 @@ def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:
     return jax.lax.fori_loop(0, n, row, jnp.zeros_like(L))
 
 
-def householder_qr(A: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+def householder_qr(A: jnp.ndarray, unroll: bool = False) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Complete QR of a tall matrix, shape=(n, m) with n >= m: ``A = Q R`` with Q (n, n)
     orthogonal and R (n, m) upper triangular (rows m and below zero), by m Householder
     reflections in plain XLA operations, so that a ``vmap`` of it is batched elementwise
@@ -207,7 +207,10 @@ def householder_qr(A: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     took 16.4 ms by ``jnp.linalg.qr`` (cuSOLVER's geqrf and orgqr), 5.5 ms by reflections
     accumulated into Q step by step (BENCHMARKS.md, 2026-12-21). Signs may differ from
     LAPACK's: R's diagonal is not made positive. A zero column (rank deficiency) gives the
-    identity as its reflection (tau = 0)."""
+    identity as its reflection (tau = 0). ``unroll``: both loops unrolled (m steps each in
+    the program, no while loop; same result), a candidate for the GPU, where a while loop's
+    iteration may cost a kernel launch and a test of its condition (not measured yet:
+    ``experiments/profile_admm_setup.py``)."""
     n, m = A.shape
     rows = jnp.arange(n)
 
@@ -222,7 +225,9 @@ def householder_qr(A: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         return R, V.at[:, k].set(v), tau.at[k].set(t)
 
     zeros = jnp.zeros((n, m), A.dtype)
-    R, V, tau = jax.lax.fori_loop(0, m, reflect, (A, zeros, jnp.zeros((m,), A.dtype)))
+    R, V, tau = jax.lax.fori_loop(
+        0, m, reflect, (A, zeros, jnp.zeros((m,), A.dtype)), unroll=m if unroll else None
+    )
     W = jnp.dot(V.T, V, precision="highest")  # (m, m): v_j . v_i
     cols = jnp.arange(m)
 
@@ -230,7 +235,7 @@ def householder_qr(A: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
         w = jnp.where(cols < i, W[:, i], 0.0)
         return T.at[:, i].set(-tau[i] * jnp.dot(T, w, precision="highest") + tau[i] * (cols == i))
 
-    T = jax.lax.fori_loop(0, m, larft, jnp.zeros((m, m), A.dtype))
+    T = jax.lax.fori_loop(0, m, larft, jnp.zeros((m, m), A.dtype), unroll=m if unroll else None)
     VT = jnp.dot(V, T, precision="highest")
     Q = jnp.eye(n, dtype=A.dtype) - jnp.dot(VT, V.T, precision="highest")
     return Q, jnp.where(rows[:, None] <= cols[None, :], R, 0.0)

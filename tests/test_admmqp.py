@@ -83,6 +83,10 @@ def test_householder_qr_is_a_complete_qr(shape):
     assert R.shape == (n, m) and np.all(np.tril(R, -1) == 0.0)
     np.testing.assert_allclose(np.abs(np.diag(R)), np.abs(np.diag(np.linalg.qr(A)[1])),
                                rtol=QR_F64_TOL)  # fmt: skip
+    with jax.enable_x64(True):
+        Qu, Ru = householder_qr(jnp.asarray(A), unroll=True)
+    np.testing.assert_allclose(np.asarray(Qu), Q, atol=QR_F64_TOL)  # the same arithmetic
+    np.testing.assert_allclose(np.asarray(Ru), R, atol=QR_F64_TOL)
     A32 = jnp.asarray(np.stack([A, 2.0 * A]), jnp.float32)
     Qb, Rb = jax.vmap(householder_qr)(A32)
     for k in range(2):

@@ -96,6 +96,17 @@ def test_householder_qr_is_a_complete_qr(shape):
         np.testing.assert_allclose(np.asarray(Qb[k].T @ Qb[k]), np.eye(n), atol=QR_F32_TOL)
 
 
+def test_householder_qr_has_no_lapack_call_under_vmap():
+    """The null space's QR is plain XLA (no custom call: neither the CPU's batched-LAPACK
+    deadlock of jaxdmpc.batching nor cuSOLVER's batched geqrf/orgqr, 16.4 ms at batch 8192
+    on an H100 against 3.2 ms for this), with either loop form."""
+    from jaxdmpc.linalg import householder_qr
+
+    for unroll in (False, True):
+        f = jax.vmap(lambda A, u=unroll: householder_qr(A, unroll=u))
+        assert "custom_call" not in jax.jit(f).lower(jnp.zeros((4, 74, 18))).as_text()
+
+
 def test_householder_qr_passes_a_zero_column():
     """A zero column (rank deficiency) reflects by the identity: no NaN, A = QR still."""
     from jaxdmpc.linalg import householder_qr

@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 
 from . import ipqp
-from .linalg import true_float32
+from .linalg import cholesky_factor_inverse, true_float32
 
 EQ_SCALE = 1e3  # rho on equality rows relative to inequality rows (OSQP's choice)
 INFEASIBLE_EPS = 1e-4  # primal_infeasible's relative tolerance (OSQP's eps_pinf default)
@@ -98,9 +98,7 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
     # M = C K^-1 Cᵀ = (Li Cᵀ)ᵀ (Li Cᵀ), P = K^-1 Cᵀ = Liᵀ (Li Cᵀ). Why not cho_solve(K, Cᵀ):
     # two triangular solves of nc columns cost 2.2 ms at batch 8192 on an H100 where one
     # Cholesky is 0.9 ms (BENCHMARKS.md, 2026-12-21); the products are cheap there.
-    L = jax.lax.linalg.cholesky(K, symmetrize_input=False)
-    Li = jax.lax.linalg.triangular_solve(L, jnp.eye(K.shape[0], dtype=dtype), left_side=True,
-                                         lower=True)  # fmt: skip
+    Li = cholesky_factor_inverse(K)
     Wt = Li @ C.T  # (n, nc)
     P = Li.T @ Wt  # K^-1 C^T
     a = -(Li.T @ (Li @ c))  # K^-1 (-c)

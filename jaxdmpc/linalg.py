@@ -92,11 +92,18 @@ def sweep_pivot(A: jnp.ndarray, k, p) -> jnp.ndarray:
     return A.at[k, k].set(-1.0 / p)
 
 
+def cholesky_factor_inverse(K: jnp.ndarray) -> jnp.ndarray:
+    """``L^-1`` for the Cholesky factor ``K = L Lᵀ`` of an SPD matrix, shape=(n, n) (K read
+    as given, no symmetrisation): LAPACK's (cuSOLVER's) Cholesky and one triangular solve of
+    the identity. Batched on the CPU it is the deadlock of the module note."""
+    L = jax.lax.linalg.cholesky(K, symmetrize_input=False)
+    eye = jnp.eye(K.shape[-1], dtype=K.dtype)
+    return jax.lax.linalg.triangular_solve(L, eye, left_side=True, lower=True)
+
+
 def cholesky_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     """The same inverse through LAPACK's Cholesky (unbatched use only: see the module note)."""
-    n = M.shape[-1]
-    L = jax.lax.linalg.cholesky(_regularise(M, jitter), symmetrize_input=False)
-    Li = jax.lax.linalg.triangular_solve(L, jnp.eye(n, dtype=M.dtype), left_side=True, lower=True)
+    Li = cholesky_factor_inverse(_regularise(M, jitter))
     return jnp.dot(Li.T, Li, precision="highest")
 
 

@@ -14,6 +14,7 @@ from known_problems import random_qp
 
 from jaxdmpc import admmqp, ipqp, wbc
 from jaxdmpc.errors import ConfigError
+from jaxdmpc.linalg import householder_qr
 
 # Random strictly convex QPs in float64, 4000 iterations, error relative to max(1,
 # |x_ref|_inf). ADMM converges linearly (the rate of its slowest mode), so the iteration
@@ -72,8 +73,6 @@ QR_F32_TOL = 1e-5
 def test_householder_qr_is_a_complete_qr(shape):
     """linalg.householder_qr: A = QR with Q orthogonal, R upper triangular, in float64 and
     float32, vmapped as alone; R's diagonal equals LAPACK's up to sign."""
-    from jaxdmpc.linalg import householder_qr
-
     A = np.random.default_rng(shape[0]).standard_normal(shape)
     n, m = shape
     with jax.enable_x64(True):
@@ -100,8 +99,6 @@ def test_householder_qr_has_no_lapack_call_under_vmap():
     """The null space's QR is plain XLA (no custom call: neither the CPU's batched-LAPACK
     deadlock of jaxdmpc.batching nor cuSOLVER's batched geqrf/orgqr, 16.4 ms at batch 8192
     on an H100 against 3.2 ms for this), with either loop form."""
-    from jaxdmpc.linalg import householder_qr
-
     for unroll in (False, True):
         f = jax.vmap(lambda A, u=unroll: householder_qr(A, unroll=u))
         assert "custom_call" not in jax.jit(f).lower(jnp.zeros((4, 74, 18))).as_text()
@@ -109,8 +106,6 @@ def test_householder_qr_has_no_lapack_call_under_vmap():
 
 def test_householder_qr_passes_a_zero_column():
     """A zero column (rank deficiency) reflects by the identity: no NaN, A = QR still."""
-    from jaxdmpc.linalg import householder_qr
-
     A = np.random.default_rng(1).standard_normal((8, 3))
     A[:, 1] = 0.0
     with jax.enable_x64(True):

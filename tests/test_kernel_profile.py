@@ -1,0 +1,65 @@
+"""experiments/kernel_profile.py: the trace reader behind the GPU kernel profiles of issue 5.
+
+Its numbers come from the GPU; here (CPU) the parts it is built from are checked against what
+they must give by construction: interval unions, the bytes of HLO types, the buffer bytes of
+a compiled product, and one traced program whose thunks are found and summed."""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+_PATH = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "kernel_profile.py"
+_spec = importlib.util.spec_from_file_location("kernel_profile", _PATH)
+kp = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(kp)
+
+
+def test_union_length_merges_overlaps_and_keeps_gaps():
+    assert kp.union_length([]) == 0.0
+    assert kp.union_length([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0)]) == 4.0
+    assert kp.union_length([(5.0, 6.0), (0.0, 10.0)]) == 10.0  # one contains the other
+
+
+def test_shape_bytes_reads_array_and_tuple_types():
+    assert kp.shape_bytes("f32[8192,74]{1,0}") == 8192 * 74 * 4
+    assert kp.shape_bytes("(s32[], f64[3,2]{1,0}, pred[5])") == 4 + 48 + 5
+    assert kp.shape_bytes("token[]") == 0
+
+
+def test_buffer_bytes_of_a_compiled_product_are_its_operands_and_result():
+    a = jnp.ones((64, 32), jnp.float32)
+    b = jnp.ones((32, 16), jnp.float32)
+    text = jax.jit(lambda a, b: a @ b).lower(a, b).compile().as_text()
+    table = kp.hlo_buffer_bytes(text)
+    # whatever XLA names the product, one instruction reads both operands and writes the result
+    want = (64 * 32 + 32 * 16 + 64 * 16) * 4
+    assert any(r["bytes"] == want for r in table.values()), table
+
+
+def test_trace_of_a_program_is_read_and_summed(tmp_path):
+    def f(x):
+        def body(c, _):
+            return jnp.tanh(c @ x) + 1.0, None
+
+        return jax.lax.scan(body, x, None, length=4)[0].sum()
+
+    kernels, source, table = kp.profile(f, (jnp.ones((128, 128), jnp.float32),), str(tmp_path))
+    assert kernels, source
+    s = kp.summarise(kernels, table, bandwidth=1e10, top=5)
+    assert 0.0 < s["busy_us"] <= s["span_us"] + 1e-6
+    assert s["idle_us"] == pytest.approx(s["span_us"] - s["busy_us"])
+    bands = s["kernel_time_share_by_bandwidth_band"]
+    assert sum(bands.values()) == pytest.approx(1.0)
+    assert sum(r["share_of_kernel_time"] for r in s["rows"]) <= 1.0 + 1e-9
+    # control-flow thunks (the scan's while) are counted through their bodies only
+    assert all(r["opcode"] not in kp.CONTAINERS for r in s["rows"])
+
+
+def test_summarise_refuses_an_empty_trace():
+    with pytest.raises(ValueError, match="kernels: empty"):
+        kp.summarise([], {}, bandwidth=1e10)

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: kernels admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -138,6 +138,11 @@ for step in "$@"; do
                  f=$(find /tmp/kp_$w -name "*.trace.json.gz" ! -name "perfetto*" | head -1)
                  [ -n "$f" ] && cp "$f" "$OUT/kernel_trace_$w.json.gz"
                done ;;
+    kernels_tg) # plain MJX's kernels again with XLA's Triton GEMM emitter for every GEMM (the
+               # flag of rollout_tg): what it changes, kernel by kernel, beside kernels' run
+               XLA_FLAGS="--xla_gpu_triton_gemm_any=true" timeout "$limit" python3 \
+                 experiments/kernel_profile.py --what physics --batch 8192 --steps 20 \
+                 --logdir /tmp/kp_physics_tg --out "$OUT/kernel_profile_physics_tg_gpu.json" ;;
     profile) timeout "$limit" python3 experiments/profile_closed_loop.py --batch 8192 \
                --out "$OUT/profile_closed_loop_gpu.json" ;;
     solver) timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \

@@ -131,10 +131,15 @@ def test_measurement_matches_mujoco_c(robot):
     d.qpos[7:] += 0.1 * rng.standard_normal(m.nq - 7)
     d.qvel[:] = 0.5 * rng.standard_normal(m.nv)
     mujoco.mj_forward(m, d)
+
+    @jax.jit  # one compile, not MJX's kernels dispatched op by op (98 s of the suite's time)
+    def measured(dx):
+        with jax.numpy_rank_promotion("allow"):
+            dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
+            return measure.measure(robot.idx, dx, dx.qacc)
+
     with jax.numpy_rank_promotion("allow"):
-        dx = mjx.put_data(m, d)
-        dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
-        meas = measure.measure(robot.idx, dx, dx.qacc)
+        meas = measured(mjx.put_data(m, d))
     jc = np.zeros((3, m.nv))
     mujoco.mj_jacSubtreeCom(m, d, jc, 0)
     np.testing.assert_allclose(meas.com[0], d.subtree_com[0], atol=JAC_TOL)
@@ -361,9 +366,14 @@ def test_wbc_joint_accelerations_are_what_the_euler_step_realises():
     bare = dataclasses.replace(idx, implicit_damping=np.zeros(idx.nv))
     worst = {}
     for name, ix in (("integrator", idx), ("bare", bare)):
-        with jax.numpy_rank_promotion("allow"):
-            meas = measure.measure(ix, d0, d0.qacc)
-        res = wbc.solve(cfg, ix, meas, tgt, posture + 0.2, 0.5)  # every joint accelerates
+
+        @jax.jit  # one compile, not the op-by-op dispatch of the whole QP (3 minutes on CI)
+        def planned(d0, tgt, posture, ix=ix):
+            with jax.numpy_rank_promotion("allow"):
+                meas = measure.measure(ix, d0, d0.qacc)
+            return wbc.solve(cfg, ix, meas, tgt, posture + 0.2, 0.5)  # every joint accelerates
+
+        res = planned(d0, tgt, posture)
         assert bool(res.converged)
         d = mujoco.MjData(m)
         d.qpos[:] = robot.qpos0

@@ -88,8 +88,8 @@ def standing_wbc_inputs(wcfg, com_height: float = 0.53):
     plan = gait.WalkPlan(step_width=0.15, n_steps=2, initial_double_support=0.1)
     sched = cl.make_schedule(plan, sim, DMPCConfig(), robot, 0.2, (), 1.0)
     d0 = cl.initial_data(robot)
-    with jax.numpy_rank_promotion("allow"):
-        meas = measure.measure(robot.idx, d0, d0.qacc)
+    with jax.numpy_rank_promotion("allow"):  # jitted: op by op it took 5 s (2-core CPU)
+        meas = jax.jit(lambda d: measure.measure(robot.idx, d, d.qacc))(d0)
     f32 = jnp.float32
     tgt = wbc.Targets(
         com=jnp.stack([meas.com[0], jnp.zeros(3, f32), jnp.zeros(3, f32)]),

@@ -361,14 +361,18 @@ def _finish_step(m, d, tau, push, idx):
 
 @true_float32
 def initial_data(robot: Robot, mjx_model=None):
-    """mjx.Data at the standing pose after a full forward (contacts and forces present)."""
+    """mjx.Data at the standing pose after a full forward (contacts and forces present).
+
+    The forward is jitted: called outside a trace (the benchmarks, the tests' standing
+    inputs), MJX's forward dispatched op by op took 45 s on a 2-core CPU, against 10 s to
+    compile it; inside the closed loop's trace it is inlined as before."""
     from mujoco import mjx
 
     m = robot.mjx_model if mjx_model is None else mjx_model
     with jax.numpy_rank_promotion("allow"):
         d = mjx.make_data(robot.model, device=jax.local_devices()[0])
         d = d.replace(qpos=jnp.asarray(robot.qpos0, jnp.float32))
-        d = mjx.forward(m, d)
+        d = jax.jit(mjx.forward)(m, d)
     return d
 
 

@@ -1,0 +1,180 @@
+"""The kernels XLA compiles for an H100, counted without a GPU: the DMPC iteration, its metric
+refresh and the whole solve (and plain MJX's step), vmapped over a batch.
+
+Reproduces no paper figure; issue 5's static half of ``kernel_profile.py`` (which times the
+kernels on a GPU). XLA compiles for a card it does not have (``aot_h100.compile_for_h100``:
+jax's compile-only CUDA devices, the real ptxas), so the program the H100 runs can be read
+here: for each computation that launches kernels (the entry and every while loop's body and
+condition; not fused computations, not reducers), the instructions that launch one (fusions,
+custom calls, copies, ...; not parameters, tuples, bitcasts, control flow) and their buffer
+bytes per instance (``kernel_profile.hlo_buffer_bytes``: result plus operands, an upper bound
+of the traffic). A loop body's kernels run once per trip; the line searches' bodies are
+loops inside the iteration.
+
+Needs the GPU machine's jax with its CUDA plugin in a venv of its own (``aot_h100.py``'s
+note); for ``--what physics`` also the mujoco and mujoco-mjx wheels of ``.whl``::
+
+    PYTHONPATH=$PWD:$PWD/experiments /tmp/v11/bin/python experiments/aot_kernels.py \\
+        --what solver --batch 65536 --out experiments/results/aot_kernels_h100_solver.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import aot_h100  # noqa: E402
+import kernel_profile  # noqa: E402
+
+# opcodes that launch no kernel of their own on a GPU
+NO_KERNEL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while",
+             "conditional", "call", "after-all", "partition-id", "replica-id", "opt-barrier",
+             "add-dependency", "copy-start", "copy-done"}  # fmt: skip
+_HEADER = re.compile(r"^(ENTRY\s+)?%([\w.\-]+)\s.*\{\s*$")
+_NOT_LAUNCHING = re.compile(r"(?:calls|to_apply)=%([\w.\-]+)")
+_FUSION_CALL = re.compile(r"\bfusion\(.*calls=%([\w.\-]+)")
+
+
+def computations(hlo_text: str) -> dict[str, list[str]]:
+    """Computation name -> its instruction lines (the entry's name prefixed ``ENTRY ``)."""
+    comps, cur = {}, None
+    for line in hlo_text.splitlines():
+        m = _HEADER.match(line)
+        if m:
+            cur = ("ENTRY " if m[1] else "") + m[2]
+            comps[cur] = []
+        elif cur is not None and line.strip() == "}":
+            cur = None
+        elif cur is not None and line.strip():
+            comps[cur].append(line)
+    return comps
+
+
+def launching_kernels(hlo_text: str, batch: int) -> dict[str, dict]:
+    """Per computation that launches kernels: the kernel-launching instructions, their
+    opcodes and buffer bytes per instance (see the module note)."""
+    comps = computations(hlo_text)
+    table = kernel_profile.hlo_buffer_bytes(hlo_text)
+    inner = set()  # fused computations and reducers: run inside another kernel
+    for lines in comps.values():
+        for line in lines:
+            inner.update(_NOT_LAUNCHING.findall(line) if " fusion(" in line or "to_apply" in line
+                         else [])  # fmt: skip
+    out = {}
+    for name, lines in comps.items():
+        if name.removeprefix("ENTRY ") in inner:
+            continue
+        ops = []
+        for line in lines:
+            m = kernel_profile._INSTR.match(line)
+            if m and m[3] not in NO_KERNEL:
+                ops.append((m[1], m[3], table[m[1]]["bytes"] / batch))
+        if ops:
+            by_op = {}
+            for _, op, _b in ops:
+                by_op[op] = by_op.get(op, 0) + 1
+            out[name] = {"kernels": len(ops), "bytes_per_instance": sum(b for *_, b in ops),
+                         "by_opcode": dict(sorted(by_op.items(), key=lambda kv: -kv[1])),
+                         "largest": sorted(({"hlo_op": n, "opcode": o, "bytes_per_instance": b}
+                                            for n, o, b in ops),
+                                           key=lambda r: -r["bytes_per_instance"])[:5]}  # fmt: skip
+    return out
+
+
+def compile_text_for_h100(fn, *args) -> str:
+    """The optimized HLO text of ``fn`` compiled for a compile-only H100."""
+    from jax.sharding import AbstractDevice, AbstractMesh, use_abstract_mesh
+
+    h100 = AbstractMesh((), (), abstract_device=AbstractDevice(aot_h100.H100_NAME, None, "cuda"))
+    with use_abstract_mesh(h100):
+        lowered = fn.trace(*args).lower(lowering_platforms=("cuda",))
+    return lowered.compile().as_text()
+
+
+def _programs(what: str, batch: int):
+    """name -> (jitted fn, ShapeDtypeStruct args) of ``--what``."""
+    import jax
+    import jax.numpy as jnp
+
+    shard = aot_h100.h100_sharding()
+
+    def sds(tree):
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct((batch,) + jnp.shape(x), x.dtype,
+                                                           sharding=shard), tree)  # fmt: skip
+
+    cpu = jax.devices("cpu")[0]
+    if what == "solver":
+        from jaxdmpc import dual_decomposition as dd
+        from jaxdmpc import preconditioning as pc
+        from jaxdmpc.benchmarks.solver import _solve_u_it
+        from jaxdmpc.benchmarks.states import random_pushed_problems
+        from jaxdmpc.problem import DMPCConfig
+
+        c = DMPCConfig()
+        with jax.default_device(cpu):
+            p = jax.tree.map(lambda x: x[0], random_pushed_problems(c, 1, seed=1))
+            s0 = dd.init_state(c, p)
+            hz = pc.height_tracking_hessian(c, p)
+            mt = dd._metrics_at(c, p, s0, hz)
+        return {
+            "one iteration (dd._iterate)": (
+                jax.jit(jax.vmap(lambda p, m, s: dd._iterate(c, p, m, s)[0])), (p, mt, s0)),
+            "one metric refresh (dd._metrics_at)": (
+                jax.jit(jax.vmap(lambda p, s, h: dd._metrics_at(c, p, s, h))), (p, s0, hz)),
+            "the whole solve (bench solver's, passes none)": (jax.jit(jax.vmap(
+                lambda p: _solve_u_it(c, p))), (p,)),
+        }, sds  # fmt: skip
+    from mujoco import mjx
+
+    from jaxdmpc.benchmarks.rollout import held_step
+    from jaxdmpc.sim import closed_loop as cl
+
+    with jax.default_device(cpu):
+        robot = cl.make_robot(cl.SimConfig(), 0.53)
+        d0 = cl.initial_data(robot)
+    step = held_step(robot, jnp.zeros((robot.model.nu,), jnp.float32))
+    del mjx
+    return {"one plain MJX step (bench rollout's)": (
+        jax.jit(jax.vmap(lambda q: step(d0.replace(qpos=q)).qpos)), (d0.qpos,))}, sds  # fmt: skip
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--what", choices=("solver", "physics"), default="solver")
+    ap.add_argument("--batch", type=int, default=65536)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    for k, v in aot_h100._ENV.items():
+        if k.startswith(("CUDA", "JAX")):
+            os.environ.setdefault(k, v)
+    import jax
+
+    progs, sds = _programs(a.what, a.batch)
+    result = {"target": f"{aot_h100.H100_NAME} (compile-only)", "jax": jax.__version__,
+              "batch": a.batch, "date": time.strftime("%Y-%m-%d"), "programs": {}}  # fmt: skip
+    for name, (fn, args) in progs.items():
+        t0 = time.perf_counter()
+        text = compile_text_for_h100(fn, *sds(args))
+        comps = launching_kernels(text, a.batch)
+        total = sum(r["kernels"] for r in comps.values())
+        result["programs"][name] = {"compile_s": time.perf_counter() - t0,
+                                    "kernels_listed": total, "computations": comps}  # fmt: skip
+        print(f"## {name}: {total} kernel-launching instructions in {len(comps)} computations "
+              f"(compile {time.perf_counter() - t0:.0f} s)")  # fmt: skip
+        for cname, r in sorted(comps.items(), key=lambda kv: -kv[1]["kernels"]):
+            print(f"  {cname}: {r['kernels']} kernels, {r['bytes_per_instance'] / 1e3:.1f} KB "
+                  f"per instance; {r['by_opcode']}")  # fmt: skip
+        if a.out:
+            with open(a.out, "w") as f:
+                json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -63,3 +63,28 @@ def test_trace_of_a_program_is_read_and_summed(tmp_path):
 def test_summarise_refuses_an_empty_trace():
     with pytest.raises(ValueError, match="kernels: empty"):
         kp.summarise([], {}, bandwidth=1e10)
+
+
+def test_aot_kernel_listing_counts_loop_bodies_and_skips_fused_computations():
+    """experiments/aot_kernels.py's listing (its numbers come from an H100 compile; the
+    reading is checked on this CPU's): a scan's body is a computation of its own, fused
+    computations and reducers launch nothing, control flow is no kernel."""
+    spec = importlib.util.spec_from_file_location("aot_kernels", _PATH.parent / "aot_kernels.py")
+    ak = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ak)
+
+    def f(x):
+        def body(c, _):
+            return jnp.tanh(c @ x) + 1.0, None
+
+        return jax.lax.scan(body, x, None, length=4)[0].sum()
+
+    text = jax.jit(f).lower(jnp.ones((64, 64), jnp.float32)).compile().as_text()
+    listed = ak.launching_kernels(text, batch=1)
+    assert any(name.startswith("ENTRY ") for name in listed), listed
+    assert len(listed) >= 2, listed  # the entry and the loop's body at least
+    fused = set(ak._NOT_LAUNCHING.findall(text))
+    assert fused and not fused & {n.removeprefix("ENTRY ") for n in listed}
+    for r in listed.values():
+        assert r["kernels"] == sum(r["by_opcode"].values()) > 0
+        assert not set(r["by_opcode"]) & ak.NO_KERNEL

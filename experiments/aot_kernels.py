@@ -130,8 +130,6 @@ def _programs(what: str, batch: int):
             "the whole solve (bench solver's, passes none)": (jax.jit(jax.vmap(
                 lambda p: _solve_u_it(c, p))), (p,)),
         }, sds  # fmt: skip
-    from mujoco import mjx
-
     from jaxdmpc.benchmarks.rollout import held_step
     from jaxdmpc.sim import closed_loop as cl
 
@@ -139,7 +137,6 @@ def _programs(what: str, batch: int):
         robot = cl.make_robot(cl.SimConfig(), 0.53)
         d0 = cl.initial_data(robot)
     step = held_step(robot, jnp.zeros((robot.model.nu,), jnp.float32))
-    del mjx
     return {"one plain MJX step (bench rollout's)": (
         jax.jit(jax.vmap(lambda q: step(d0.replace(qpos=q)).qpos)), (d0.qpos,))}, sds  # fmt: skip
 

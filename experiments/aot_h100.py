@@ -103,9 +103,10 @@ def h100_sharding():
     return NamedSharding(topologies.make_mesh(topo, (1,), ("d",)), P())
 
 
-def compile_for_h100(fn, *args) -> None:
+def compile_for_h100(fn, *args):
     """Lower the jitted ``fn`` at ``args`` (ShapeDtypeStructs on :func:`h100_sharding`) for
-    CUDA and compile it (ptxas reports on stderr), printing "COMPILED <seconds>"."""
+    CUDA and compile it (ptxas reports on stderr), printing "COMPILED <seconds>". Returns the
+    compiled program (its ``as_text()`` is the HLO the H100 would run)."""
     from jax.sharding import AbstractDevice, AbstractMesh, use_abstract_mesh
 
     # Pallas reads the compute capability from an (abstract) device while lowering
@@ -113,8 +114,9 @@ def compile_for_h100(fn, *args) -> None:
     t0 = time.perf_counter()
     with use_abstract_mesh(h100):
         lowered = fn.trace(*args).lower(lowering_platforms=("cuda",))
-    lowered.compile()
+    compiled = lowered.compile()
     print(f"COMPILED {time.perf_counter() - t0:.1f}", flush=True)
+    return compiled
 
 
 def run_ptxas_report(cmd: list[str], row: dict) -> dict:

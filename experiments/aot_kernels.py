@@ -26,6 +26,7 @@ import os
 import re
 import sys
 import time
+from collections import Counter
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -38,7 +39,6 @@ NO_KERNEL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "
              "add-dependency", "copy-start", "copy-done"}  # fmt: skip
 _HEADER = re.compile(r"^(ENTRY\s+)?%([\w.\-]+)\s.*\{\s*$")
 _NOT_LAUNCHING = re.compile(r"(?:calls|to_apply)=%([\w.\-]+)")
-_FUSION_CALL = re.compile(r"\bfusion\(.*calls=%([\w.\-]+)")
 
 
 def computations(hlo_text: str) -> dict[str, list[str]]:
@@ -76,25 +76,13 @@ def launching_kernels(hlo_text: str, batch: int) -> dict[str, dict]:
             if m and m[3] not in NO_KERNEL:
                 ops.append((m[1], m[3], table[m[1]]["bytes"] / batch))
         if ops:
-            by_op = {}
-            for _, op, _b in ops:
-                by_op[op] = by_op.get(op, 0) + 1
+            by_op = Counter(op for _, op, _ in ops)
             out[name] = {"kernels": len(ops), "bytes_per_instance": sum(b for *_, b in ops),
-                         "by_opcode": dict(sorted(by_op.items(), key=lambda kv: -kv[1])),
+                         "by_opcode": dict(by_op.most_common()),
                          "largest": sorted(({"hlo_op": n, "opcode": o, "bytes_per_instance": b}
                                             for n, o, b in ops),
                                            key=lambda r: -r["bytes_per_instance"])[:5]}  # fmt: skip
     return out
-
-
-def compile_text_for_h100(fn, *args) -> str:
-    """The optimized HLO text of ``fn`` compiled for a compile-only H100."""
-    from jax.sharding import AbstractDevice, AbstractMesh, use_abstract_mesh
-
-    h100 = AbstractMesh((), (), abstract_device=AbstractDevice(aot_h100.H100_NAME, None, "cuda"))
-    with use_abstract_mesh(h100):
-        lowered = fn.trace(*args).lower(lowering_platforms=("cuda",))
-    return lowered.compile().as_text()
 
 
 def _programs(what: str, batch: int):
@@ -157,7 +145,7 @@ def main(argv=None) -> dict:
               "batch": a.batch, "date": time.strftime("%Y-%m-%d"), "programs": {}}  # fmt: skip
     for name, (fn, args) in progs.items():
         t0 = time.perf_counter()
-        text = compile_text_for_h100(fn, *sds(args))
+        text = aot_h100.compile_for_h100(fn, *sds(args)).as_text()
         comps = launching_kernels(text, a.batch)
         total = sum(r["kernels"] for r in comps.values())
         result["programs"][name] = {"compile_s": time.perf_counter() - t0,

@@ -153,16 +153,17 @@ def _hlo_name(e: dict, table: dict) -> str:
 def summarise(kernels: list[dict], table: dict, bandwidth: float, top: int = 25) -> dict:
     """Span, busy and idle time, and the per-instruction rows (see the module note);
     ``bandwidth`` in bytes/s."""
-    kernels = [e for e in kernels
-               if table.get(_hlo_name(e, table), {}).get("opcode") not in CONTAINERS]  # fmt: skip
+    named = [(_hlo_name(e, table), e) for e in kernels]
+    named = [(op, e) for op, e in named if table.get(op, {}).get("opcode") not in CONTAINERS]
+    kernels = [e for _, e in named]
     if not kernels:
         raise ValueError("kernels: empty (the trace holds no kernel event)")
     iv = [(e["ts"], e["ts"] + e["dur"]) for e in kernels]  # microseconds
     span = max(b for _, b in iv) - min(a for a, _ in iv)
     busy = union_length(iv)
     per = defaultdict(lambda: {"launches": 0, "us": 0.0, "kernel_names": set()})
-    for e in kernels:
-        r = per[_hlo_name(e, table)]
+    for op, e in named:
+        r = per[op]
         r["launches"] += 1
         r["us"] += e["dur"]
         r["kernel_names"].add(e["name"])

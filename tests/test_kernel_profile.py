@@ -19,6 +19,15 @@ kp = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(kp)
 
 
+def _scan_program(x):
+    """A product in a loop: a while body of its own, a fused computation, a reducer."""
+
+    def body(c, _):
+        return jnp.tanh(c @ x) + 1.0, None
+
+    return jax.lax.scan(body, x, None, length=4)[0].sum()
+
+
 def test_union_length_merges_overlaps_and_keeps_gaps():
     assert kp.union_length([]) == 0.0
     assert kp.union_length([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0)]) == 4.0
@@ -42,13 +51,9 @@ def test_buffer_bytes_of_a_compiled_product_are_its_operands_and_result():
 
 
 def test_trace_of_a_program_is_read_and_summed(tmp_path):
-    def f(x):
-        def body(c, _):
-            return jnp.tanh(c @ x) + 1.0, None
-
-        return jax.lax.scan(body, x, None, length=4)[0].sum()
-
-    kernels, source, table = kp.profile(f, (jnp.ones((128, 128), jnp.float32),), str(tmp_path))
+    kernels, source, table = kp.profile(
+        _scan_program, (jnp.ones((128, 128), jnp.float32),), str(tmp_path)
+    )
     assert kernels, source
     s = kp.summarise(kernels, table, bandwidth=1e10, top=5)
     assert 0.0 < s["busy_us"] <= s["span_us"] + 1e-6
@@ -73,13 +78,7 @@ def test_aot_kernel_listing_counts_loop_bodies_and_skips_fused_computations():
     ak = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ak)
 
-    def f(x):
-        def body(c, _):
-            return jnp.tanh(c @ x) + 1.0, None
-
-        return jax.lax.scan(body, x, None, length=4)[0].sum()
-
-    text = jax.jit(f).lower(jnp.ones((64, 64), jnp.float32)).compile().as_text()
+    text = jax.jit(_scan_program).lower(jnp.ones((64, 64), jnp.float32)).compile().as_text()
     listed = ak.launching_kernels(text, batch=1)
     assert any(name.startswith("ENTRY ") for name in listed), listed
     assert len(listed) >= 2, listed  # the entry and the loop's body at least

@@ -85,8 +85,9 @@ def launching_kernels(hlo_text: str, batch: int) -> dict[str, dict]:
     return out
 
 
-def _programs(what: str, batch: int):
-    """name -> (jitted fn, ShapeDtypeStruct args) of ``--what``."""
+def _programs(what: str, batch: int, line_search: str = "sequential"):
+    """name -> (jitted fn, ShapeDtypeStruct args) of ``--what`` (the DMPC's line search
+    ``line_search``)."""
     import jax
     import jax.numpy as jnp
 
@@ -104,7 +105,7 @@ def _programs(what: str, batch: int):
         from jaxdmpc.benchmarks.states import random_pushed_problems
         from jaxdmpc.problem import DMPCConfig
 
-        c = DMPCConfig()
+        c = DMPCConfig(line_search=line_search)
         with jax.default_device(cpu):
             p = jax.tree.map(lambda x: x[0], random_pushed_problems(c, 1, seed=1))
             s0 = dd.init_state(c, p)
@@ -133,6 +134,12 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--what", choices=("solver", "physics"), default="solver")
     ap.add_argument("--batch", type=int, default=65536)
+    ap.add_argument(
+        "--line-search",
+        default="sequential",
+        choices=("sequential", "parallel", "ray"),
+        help="solver: dmpc.line_search",
+    )
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     for k, v in aot_h100._ENV.items():
@@ -140,9 +147,9 @@ def main(argv=None) -> dict:
             os.environ.setdefault(k, v)
     import jax
 
-    progs, sds = _programs(a.what, a.batch)
+    progs, sds = _programs(a.what, a.batch, a.line_search)
     result = {"target": f"{aot_h100.H100_NAME} (compile-only)", "jax": jax.__version__,
-              "batch": a.batch, "date": time.strftime("%Y-%m-%d"), "programs": {}}  # fmt: skip
+              "batch": a.batch, "line_search": a.line_search, "date": time.strftime("%Y-%m-%d"), "programs": {}}  # fmt: skip
     for name, (fn, args) in progs.items():
         t0 = time.perf_counter()
         text = aot_h100.compile_for_h100(fn, *sds(args)).as_text()

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -109,6 +109,12 @@ for step in "$@"; do
                --methods dense --kernels xla fused fused:tf32x3 fused:tf32x3:4 fused:4 fused:16 \
                --passes 9,12,15 \
                --batch-sizes 524288 --out "$OUT/bench_solver_gpu_fused.json" ;;
+    solver_ray) # the line search along the ray in closed form (dmpc.line_search="ray") against
+               # the sequential one, same run: a vmapped while loop of trials runs as long as the
+               # batch's worst instance (13 trials from the fourth iteration at batch 4096, CPU)
+               timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
+               --line-searches sequential ray --passes 9,12,15 --batch-sizes 524288 \
+               --out "$OUT/bench_solver_gpu_ray.json" ;;
     solver_fq) # solver_fused's shortest form, for a call with little time left: the XLA
                # reference, then the fused kernel at 8 warps with three-TF32-pass products
                # (its refresh does not spill from its products: experiments/aot_pieces.py),
@@ -137,6 +143,14 @@ for step in "$@"; do
                for w in solver physics; do
                  f=$(find /tmp/kp_$w -name "*.trace.json.gz" ! -name "perfetto*" | head -1)
                  [ -n "$f" ] && cp "$f" "$OUT/kernel_trace_$w.json.gz"
+               done ;;
+    kernels_ray) # the first pass (9 iterations, the whole batch) kernel by kernel, the ray line
+               # search then the sequential one, without XLA's command buffers (CUDA graphs hide
+               # which kernels they run: the kernels step's top rows, 2026-12-23)
+               for ls in ray sequential; do
+                 XLA_FLAGS="--xla_gpu_enable_command_buffer=" timeout "$(left)" python3 \
+                   experiments/kernel_profile.py --what solver --batch 524288 --line-search $ls \
+                   --max-iter 9 --logdir /tmp/kp_$ls --out "$OUT/kernel_profile_solver_${ls}_gpu.json"
                done ;;
     kernels_tg) # plain MJX's kernels again with XLA's Triton GEMM emitter for every GEMM (the
                # flag of rollout_tg): what it changes, kernel by kernel, beside kernels' run

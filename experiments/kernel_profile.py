@@ -32,6 +32,7 @@ writes JSON (``--out``; the trace itself is left in ``--logdir``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import glob
 import gzip
 import json
@@ -217,15 +218,19 @@ def profile(fn, args, logdir: str) -> tuple[list[dict], str, dict]:
     return kernels, source, hlo_buffer_bytes(compiled.as_text())
 
 
-def _program(what: str, batch: int, steps: int):
-    """(fn, args, unit count) of ``--what``."""
+def _program(what: str, batch: int, steps: int, line_search="sequential", max_iter=None):
+    """(fn, args, unit count) of ``--what``; the solver's ``dmpc.line_search`` and
+    ``dmpc.max_iter`` (9: the first pass of ``jaxdmpc.many.solve_many``'s default passes,
+    which the whole batch runs)."""
     from jaxdmpc.batching import chunked_vmap, default_chunk
     from jaxdmpc.benchmarks.solver import _solve_u_it
     from jaxdmpc.benchmarks.states import random_pushed_problems
     from jaxdmpc.problem import DMPCConfig
 
     if what == "solver":
-        c = DMPCConfig()
+        c = DMPCConfig(line_search=line_search)
+        if max_iter is not None:
+            c = dataclasses.replace(c, max_iter=max_iter)
         batch_p = random_pushed_problems(c, batch, seed=batch)
         return chunked_vmap(lambda p: _solve_u_it(c, p), default_chunk()), (batch_p,), batch
     from jaxdmpc.benchmarks.rollout import held_physics
@@ -268,6 +273,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--what", choices=("solver", "physics"), default="solver")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--steps", type=int, default=50, help="physics: held steps per rollout")
+    ap.add_argument(
+        "--line-search",
+        default="sequential",
+        choices=("sequential", "parallel", "ray"),
+        help="solver: dmpc.line_search",
+    )
+    ap.add_argument(
+        "--max-iter",
+        type=int,
+        default=None,
+        help="solver: dmpc.max_iter (default the config's 50; 9 is the first pass)",
+    )
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--logdir", default=None, help="where the trace goes (default: a temp dir)")
     ap.add_argument("--out", default=None)
@@ -275,7 +292,9 @@ def main(argv=None) -> dict:
     if a.batch < 1:
         ap.error(f"--batch: {a.batch}; allowed: an integer >= 1")
     ceil = roofline.ceilings()
-    fn, args, units = _program(a.what, a.batch, a.steps)
+    if a.max_iter is not None and a.max_iter < 1:
+        ap.error(f"--max-iter: {a.max_iter}; allowed: an integer >= 1")
+    fn, args, units = _program(a.what, a.batch, a.steps, a.line_search, a.max_iter)
     logdir = a.logdir or tempfile.mkdtemp(prefix="kernel_profile_")
     kernels, source, table = profile(fn, args, logdir)
     s = summarise(kernels, table, ceil["bandwidth_bytes_per_s"], a.top)
@@ -286,6 +305,8 @@ def main(argv=None) -> dict:
     )
     print_table(s, unit, units)
     result = {"what": a.what, "batch": a.batch, "steps": a.steps if a.what == "physics" else None,
+              "line_search": a.line_search if a.what == "solver" else None,
+              "max_iter": a.max_iter if a.what == "solver" else None,
               "device": ceil["device"], "source": source, "ceilings": ceil, "jax": jax.__version__,
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "logdir": logdir,
               "band_edges": BANDS, "short_kernel_us": SHORT_US, **s}  # fmt: skip

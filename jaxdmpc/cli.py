@@ -315,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--line-searches",
         nargs="+",
         default=["sequential"],
-        choices=["sequential", "parallel"],
+        choices=["sequential", "parallel", "ray"],
         help="solver: the DMPC line searches to compare (dmpc.line_search)",
     )
     b.add_argument(

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from . import objectives as obj
 from . import preconditioning
 from .baselines import linear_mpc
-from .constraints import project_vertical, vertical_violation
+from .constraints import project_vertical, vertical_accelerations, vertical_violation
 from .linalg import spd_inverse_guarded, spd_solve, true_float32
 from .preview import condensed_maps, preview, preview_many
 from .problem import DMPCConfig, PreviewProblem
@@ -169,6 +169,19 @@ def _consensus_terms(cfg: DMPCConfig, U, Theta, Phi, V, phi, theta, rho):
     return terms
 
 
+def _consensus_ray(cfg: DMPCConfig, e_u, e_v, f_u, f_v, phi, theta, rho, alphas):
+    """The change of :func:`_consensus_terms` for each a of ``alphas`` when the differences
+    (Phi - U, Theta - V) on the coupled steps, now (e_u, e_v), move to (e_u + a f_u, e_v + a f_v):
+    affine in a (quadratic with the ADMM penalty), in closed form."""
+    a = jnp.asarray(alphas, e_u.dtype)
+    d = a * (jnp.sum(phi * f_u) + jnp.sum(theta * f_v))
+    if cfg.scheme == "admm":
+        lin = jnp.sum(e_u * f_u) + jnp.sum(e_v * f_v)
+        quad = jnp.sum(f_u * f_u) + jnp.sum(f_v * f_v)
+        d = d + rho * a * (lin + 0.5 * a * quad)
+    return d
+
+
 def J_balance(cfg: DMPCConfig, p: PreviewProblem, U, Theta, phi, theta, Phi, V, rho=None):
     """J^b of (14a) (plus the ADMM penalty), up to a constant in (U, Theta); returns (J, G^b)."""
     G = obj.G_balance(cfg, p, U, Theta)
@@ -197,12 +210,23 @@ def _norm(*xs):
     return jnp.sqrt(sum(jnp.sum(x * x) for x in xs))
 
 
-def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
+def _projected_step(fun, x, direction, project, cfg, cap=None, ray=None, clip_free=None) -> _Step:
     """One scaled projected-gradient step on fun(h, v) -> (J, G), with Armijo backtracking.
 
     x = (h, v): horizontal jerks (m, 2) and vertical jerks (m,); ``direction(gh, gv)`` the
     scaled descent direction; ``project`` applies constraint (2) to v; ``cap(dh, dv)`` an
     upper bound on the step (the friction-cone boundary), or None.
+
+    ``line_search="ray"`` (with ``ray`` and ``clip_free`` given): ``ray(dh, dv, alphas)``
+    returns (J, G) at (h + a dh, v + a dv) minus (J, G) at (h, v), for every trial a at once,
+    in closed form (:func:`objectives.G_balance_ray`, :func:`objectives.G_slippage_ray`);
+    ``clip_free(v, dv, a0)`` is True where the projector moves no point of the segment
+    [v, v + a0 dv] (constraint (2) is linear in v, so both ends suffice). There every trial is
+    the unprojected one and the ray's values are the trials' own; elsewhere the trials are
+    evaluated one after another as ``"sequential"`` does, in a loop that under ``vmap`` runs
+    only as long as its slowest such instance, and not at all where the whole batch is clip
+    free. The accepted step is the sequential search's (the first sufficient trial), up to
+    float32 rounding of the two evaluations.
 
     ``flat`` in the result: the line search found no sufficient decrease, J is finite and
     the direction's first-order decrease -(g . d), non-negative for a descent direction
@@ -239,7 +263,38 @@ def _projected_step(fun, x, direction, project, cfg, cap=None) -> _Step:
         ok = jnp.isfinite(Jt) & (Jt <= J0 + cfg.ls_sigma * decrease)
         return th, tv, Jt, Gt, ok
 
-    if cfg.line_search == "parallel":
+    if cfg.line_search == "ray" and ray is not None:
+        alphas = alpha0 * jnp.asarray(cfg.ls_beta, h.dtype) ** jnp.arange(cfg.ls_max + 1)
+        dJ, dG = ray(dh, dv, alphas)
+        slope = jnp.minimum(alphas * (jnp.sum(gh * dh) + jnp.sum(gv * dv)), 0.0)
+        oks = jnp.isfinite(dJ) & (J0 + dJ <= J0 + cfg.ls_sigma * slope)
+        k_ray = jnp.where(jnp.any(oks), jnp.argmax(oks), cfg.ls_max).astype(jnp.int32)
+        fast = clip_free(v, dv, alpha0)
+
+        # Where the projector acts on the segment, the sequential search (its trials in the
+        # loop, none where the whole batch is clip free).
+        def cond(c):
+            return c[3]
+
+        def body(c):
+            k, alpha, _, _ = c
+            t = trial(alpha)
+            done = t[4] | (k >= cfg.ls_max)
+            return jnp.where(done, k, k + 1), jnp.where(done, alpha, alpha * cfg.ls_beta), t, ~done
+
+        start = (h, v, J0, G0, jnp.asarray(False))
+        k_seq, a_seq, t_seq, _ = jax.lax.while_loop(
+            cond, body, (jnp.int32(0), alpha0, start, ~fast)
+        )
+        a_ray = alphas[k_ray]
+        th = jnp.where(fast, h + a_ray * dh, t_seq[0])
+        tv = jnp.where(fast, project(v + a_ray * dv), t_seq[1])
+        Jt = jnp.where(fast, J0 + dJ[k_ray], t_seq[2])
+        Gt = jnp.where(fast, G0 + dG[k_ray], t_seq[3])
+        ok = jnp.where(fast, oks[k_ray], t_seq[4])
+        k = jnp.where(fast, k_ray, k_seq)
+        alpha = jnp.where(fast, a_ray, a_seq)
+    elif cfg.line_search == "parallel":
         # Every trial step alpha0 beta^k, k = 0..ls_max, at once; the first sufficient one is
         # the step the sequential search accepts, and k its number of halvings.
         alphas = alpha0 * jnp.asarray(cfg.ls_beta, h.dtype) ** jnp.arange(cfg.ls_max + 1)
@@ -461,8 +516,20 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
     dir_b = scaled(pc.balance_direction, pc.balance_two_metric, s.Theta)
     dir_s = scaled(pc.slippage_direction, pc.slippage_two_metric, s.V)
 
+    def clip_free(v, dv, a0):
+        # the segment [v, v + a0 dv] meets (2) nowhere the projector would move it
+        acc = vertical_accelerations(p.z0[2], v, cfg.dt)
+        dacc = vertical_accelerations(jnp.zeros((), v.dtype), dv, cfg.dt)
+        return jnp.all(acc >= lb) & jnp.all(acc + a0 * dacc >= lb)
+
+    def ray_b(dU, dT, alphas):
+        dG = obj.G_balance_ray(cfg, p, s.U, s.Theta, dU, dT, alphas)
+        e_u, e_v = s.Phi[:n] - s.U[:n], s.Theta[:n] - s.V[:n]
+        dC = _consensus_ray(cfg, e_u, e_v, -dU[:n], dT[:n], s.phi, s.theta, s.rho, alphas)
+        return dG + dC, dG
+
     fb = lambda U, T: J_balance(cfg, p, U, T, s.phi, s.theta, s.Phi, s.V, s.rho)  # noqa: E731
-    sb = _projected_step(fb, (s.U, s.Theta), dir_b, proj, cfg)
+    sb = _projected_step(fb, (s.U, s.Theta), dir_b, proj, cfg, ray=ray_b, clip_free=clip_free)
     U, Theta = sb.x
     # ADMM runs the subproblems Gauss-Seidel; the paper's scheme runs them in parallel.
     U_c, T_c = (U, Theta) if cfg.scheme == "admm" else (s.U, s.Theta)
@@ -482,7 +549,13 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
         limit = obj.cone_step_limit(c_now.acc, dc.acc, z_now.acc, dz.acc, w.mu, w.gravity)
         return CONE_STEP_FRACTION * limit
 
-    ss = _projected_step(fs, (s.Phi, s.V), dir_s, proj, cfg, cap)
+    def ray_s(dP, dV, alphas):
+        dG = obj.G_slippage_ray(cfg, p, s.Phi, s.V, dP, dV, alphas)
+        e_u, e_v = s.Phi[:n] - U_c[:n], T_c[:n] - s.V[:n]
+        dC = _consensus_ray(cfg, e_u, e_v, dP[:n], -dV[:n], s.phi, s.theta, s.rho, alphas)
+        return dG + dC, dG
+
+    ss = _projected_step(fs, (s.Phi, s.V), dir_s, proj, cfg, cap, ray=ray_s, clip_free=clip_free)
     Phi, V = ss.x
 
     rho = s.rho

@@ -31,6 +31,7 @@ Every function is written for one instance; batch with ``jax.vmap``.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .preview import Trajectory, preview, preview_many
@@ -148,6 +149,69 @@ def G_balance(cfg: DMPCConfig, p: PreviewProblem, U: jnp.ndarray, V: jnp.ndarray
     c, z = preview_many(((p.c0, U), (p.z0, V)), cfg.dt, cfg.preview_method)
     hb = jnp.sum(h_balance(c, z, p.zmp_ref[:n], w.gravity))
     return w.omega_b * hb + H_u(U, w) + H_z(z, p.z_ref[:n], w)
+
+
+def _ray_previews(cfg: DMPCConfig, p: PreviewProblem, U, V, dU, dV):
+    """Previews of (U, V) from the measured state and of (dU, dV) from rest: along the ray
+    (U + a dU, V + a dV) every previewed quantity is the first plus a times the second."""
+    zero_c, zero_z = jnp.zeros_like(p.c0), jnp.zeros_like(p.z0)
+    pairs = ((p.c0, U), (p.z0, V), (zero_c, dU), (zero_z, dV))
+    return preview_many(pairs, cfg.dt, cfg.preview_method)
+
+
+def G_balance_ray(cfg: DMPCConfig, p: PreviewProblem, U, V, dU, dV, alphas) -> jnp.ndarray:
+    """G^b(U + a dU, V + a dV) - G^b(U, V) for each a of ``alphas`` (shape=(k,)), in closed form.
+
+    Along the ray the previews are affine in a, so the residual of (5) is a quadratic
+    r0 + a r1 + a^2 r2 and G^b a quartic in a; its four coefficients come from one preview of
+    (U, V) and one of (dU, dV), and the difference is formed from them, not by cancelling two
+    evaluations of G^b. Every trial of a backtracking line search then costs a few flops.
+    """
+    n, w = U.shape[0], p.weights
+    c, z, dc, dz = _ray_previews(cfg, p, U, V, dU, dV)
+    s, ds = (w.gravity + z.acc)[:, None], dz.acc[:, None]
+    e = p.zmp_ref[:n] - c.pos
+    r0 = s * e + z.pos[:, None] * c.acc
+    r1 = ds * e - s * dc.pos + dz.pos[:, None] * c.acc + z.pos[:, None] * dc.acc
+    r2 = dz.pos[:, None] * dc.acc - ds * dc.pos
+    ez = w.Omega_z[None] * (_state(z) - p.z_ref[:n])
+    dez = w.Omega_z[None] * _state(dz)
+    a1 = 2 * (w.omega_b * jnp.sum(r0 * r1) + w.omega_u * jnp.sum(U * dU) + jnp.sum(ez * dez))
+    a2 = w.omega_b * jnp.sum(r1 * r1 + 2 * r0 * r2) + w.omega_u * jnp.sum(dU * dU)
+    a2 = a2 + jnp.sum(dez * dez)
+    a3 = 2 * w.omega_b * jnp.sum(r1 * r2)
+    a4 = w.omega_b * jnp.sum(r2 * r2)
+    a = jnp.asarray(alphas, U.dtype)
+    return a * (a1 + a * (a2 + a * (a3 + a * a4)))
+
+
+def G_slippage_ray(cfg: DMPCConfig, p: PreviewProblem, U, V, dU, dV, alphas) -> jnp.ndarray:
+    """G^s(U + a dU, V + a dV) - G^s(U, V) for each a of ``alphas`` (shape=(k,)); +inf where
+    the trial leaves the friction cone. Assumes (U, V) inside.
+
+    Along the ray the accelerations are affine, c'' + a dc'' and s + a ds (s = g + z''). With
+    q = ||c''||^2, h^s = -log(1 - r), r = q / (mu s)^2, each step's change is
+    -log1p((r - r_a) / (1 - r)), and r - r_a = (q (2 a s ds + a^2 ds^2) - (2 a c''.dc'' +
+    a^2 ||dc''||^2) s^2) / (mu^2 s^2 s_a^2) carries no q s^2 - q s^2 cancellation: the
+    difference is resolved where two evaluations of G^s would round to the same float.
+    """
+    w = p.weights
+    c, z, dc, dz = _ray_previews(cfg, p, U, V, dU, dV)
+    a = jnp.asarray(alphas, U.dtype)[:, None]
+    s, ds = (w.gravity + z.acc)[None], dz.acc[None]
+    q = jnp.sum(c.acc**2, axis=-1)[None]
+    q1, q2 = 2 * jnp.sum(c.acc * dc.acc, axis=-1)[None], jnp.sum(dc.acc**2, axis=-1)[None]
+    s_a = s + a * ds
+    q_a = q + a * (q1 + a * q2)
+    m2 = w.mu * w.mu
+    inside = (s_a > 0) & (q_a < m2 * s_a * s_a)
+    num = q * a * (2 * s * ds + a * ds * ds) - a * (q1 + a * q2) * s * s
+    one_m = 1.0 - q / (m2 * s * s)
+    den = jnp.where(inside, m2 * s * s * s_a * s_a * one_m, 1.0)
+    dh = -jnp.log1p(jnp.where(inside, num / den, 0.0))
+    dh = jnp.where(jnp.all(inside, axis=-1), jnp.sum(dh, axis=-1), jnp.inf)
+    dH = w.omega_v * a[:, 0] * (2 * jnp.sum(V * dV) + a[:, 0] * jnp.sum(dV * dV))
+    return w.omega_s * dh + dH
 
 
 def G_slippage(cfg: DMPCConfig, p: PreviewProblem, U: jnp.ndarray, V: jnp.ndarray):

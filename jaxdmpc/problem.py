@@ -123,7 +123,7 @@ class DMPCConfig:
     ls_max: int = 12
     ls_beta: float = 0.5
     ls_sigma: float = 1e-4
-    line_search: Literal["sequential", "parallel"] = "sequential"
+    line_search: Literal["sequential", "parallel", "ray"] = "sequential"
     tol_consensus: float = 1e-3
     tol_stationarity: float = 5e-4
     accel_margin: float = 0.5
@@ -176,10 +176,10 @@ class DMPCConfig:
         )
         check_real("dmpc.admm_relaxation", self.admm_relaxation, 0.0, 2.0, what="a factor")
         _check(
-            self.line_search in ("sequential", "parallel"),
+            self.line_search in ("sequential", "parallel", "ray"),
             "dmpc.line_search",
             self.line_search,
-            "'sequential' or 'parallel'",
+            "'sequential', 'parallel' or 'ray'",
         )
         _check(
             self.bound_step in ("two_metric", "project"),

@@ -149,7 +149,8 @@ def main(argv=None) -> dict:
 
     progs, sds = _programs(a.what, a.batch, a.line_search)
     result = {"target": f"{aot_h100.H100_NAME} (compile-only)", "jax": jax.__version__,
-              "batch": a.batch, "line_search": a.line_search, "date": time.strftime("%Y-%m-%d"), "programs": {}}  # fmt: skip
+              "batch": a.batch, "line_search": a.line_search,
+              "date": time.strftime("%Y-%m-%d"), "programs": {}}  # fmt: skip
     for name, (fn, args) in progs.items():
         t0 = time.perf_counter()
         text = aot_h100.compile_for_h100(fn, *sds(args)).as_text()

@@ -31,7 +31,6 @@ Every function is written for one instance; batch with ``jax.vmap``.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from .preview import Trajectory, preview, preview_many

@@ -50,13 +50,16 @@ INT_BOUNDS = {
 }
 
 
-# The settings the fused kernel (jaxdmpc.fused) implements; any other value of these fields
-# needs dmpc.kernel = "xla".
+# The settings the fused kernel (jaxdmpc.fused) implements, each with its allowed values; any
+# other value of these fields needs dmpc.kernel = "xla". Its line search
+# runs the trials one after another inside one program, where no batch waits for its worst
+# instance; "ray" (the default) and "sequential" both take the first sufficient trial, so it
+# accepts both.
 FUSED_KERNEL_SETTINGS = {
-    "scheme": "admm",
-    "line_search": "sequential",
-    "bound_step": "two_metric",
-    "preconditioner": "gauss_newton",
+    "scheme": ("admm",),
+    "line_search": ("ray", "sequential"),
+    "bound_step": ("two_metric",),
+    "preconditioner": ("gauss_newton",),
 }
 
 
@@ -79,10 +82,16 @@ class DMPCConfig:
       ls_max: maximum number of backtracking halvings per subproblem step.
       ls_beta: backtracking factor.
       ls_sigma: Armijo sufficient-decrease constant.
-      line_search: ``"sequential"`` (one trial after another in a ``while_loop``, stopping at
-        the first sufficient decrease) or ``"parallel"`` (all ls_max + 1 trial steps evaluated
-        at once, the first sufficient one taken: the same accepted step, without a loop
-        whose length a vmapped batch sets by its slowest instance).
+      line_search: ``"ray"`` (the default: J^b and G^s along the search ray in closed form,
+        every trial for the cost of one, the first sufficient taken; the exact trials one
+        after another only where the projector on (2) acts on the ray:
+        :func:`jaxdmpc.dual_decomposition._projected_step`), ``"sequential"`` (one trial
+        after another in a ``while_loop``, stopping at the first sufficient decrease: under
+        ``vmap`` the loop runs as long as the batch's worst instance) or ``"parallel"`` (all
+        ls_max + 1 trial steps evaluated at once, the first sufficient one taken). All three
+        accept the same step up to float32 rounding of the trial costs; ``"ray"`` forms the
+        changes of J^b and G^s without cancelling two evaluations, so it resolves decreases
+        that the others round away (BENCHMARKS.md, "The line search along the ray").
       tol_consensus: stop when both relative consensus residuals are below this.
       tol_stationarity: ... and both relative projected-gradient steps are below this.
       accel_margin: constraint (2) is enforced as ``z'' >= -g + accel_margin`` (m/s^2), the
@@ -123,7 +132,7 @@ class DMPCConfig:
     ls_max: int = 12
     ls_beta: float = 0.5
     ls_sigma: float = 1e-4
-    line_search: Literal["sequential", "parallel", "ray"] = "sequential"
+    line_search: Literal["sequential", "parallel", "ray"] = "ray"
     tol_consensus: float = 1e-3
     tol_stationarity: float = 5e-4
     accel_margin: float = 0.5
@@ -189,10 +198,11 @@ class DMPCConfig:
         )
         _check(self.kernel in ("xla", "fused"), "dmpc.kernel", self.kernel, "'xla' or 'fused'")
         if self.kernel == "fused":
-            for name, value in FUSED_KERNEL_SETTINGS.items():
+            for name, allowed in FUSED_KERNEL_SETTINGS.items():
                 got = getattr(self, name)
-                why = f"{value!r} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
-                _check(got == value, f"dmpc.{name}", got, why)
+                values = " or ".join(repr(v) for v in allowed)
+                why = f"{values} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
+                _check(got in allowed, f"dmpc.{name}", got, why)
         check_real("dmpc.ls_beta", self.ls_beta, 0.0, 1.0, what="a factor")
         check_real("dmpc.ls_sigma", self.ls_sigma, 0.0, 0.5, what="a constant")
         for name in ("tol_consensus", "tol_stationarity"):

@@ -103,23 +103,55 @@ def test_paper_convergence_claim_nominal():
 ITERATION_SLACK = 4
 
 
+@pytest.mark.parametrize("search", ["parallel", "ray"])
 @pytest.mark.parametrize("name", ["nominal", "lateral_0.6"])
-def test_parallel_line_search_takes_the_sequential_step(name):
-    """All trial steps at once, the first sufficient one taken: the sequential search's step.
+def test_line_searches_take_the_sequential_step(name, search):
+    """All trial steps at once (``parallel``: each evaluated; ``ray``: in closed form), the
+    first sufficient one taken: the sequential search's step.
 
     Same iterates up to float32 rounding of alpha0 beta^k against k halvings (exact for
-    beta = 0.5, but the iterates then differ in the last bits through the cone cap), so the
-    solutions agree within the objective tolerance and the halving counts on the first
-    iterations exactly; the iteration counts within ITERATION_SLACK."""
-    cfg = jd.DMPCConfig()
+    beta = 0.5, but the iterates then differ in the last bits through the cone cap) and of
+    the trial costs, so the solutions agree within the objective tolerance and the halving
+    counts on the first iterations exactly; the iteration counts within ITERATION_SLACK."""
+    cfg = jd.DMPCConfig(line_search="sequential")
     p = walking_problem(cfg, PUSHES[name])
     seq = jd.solve_jit(cfg, p)
-    par = jd.solve_jit(dataclasses.replace(cfg, line_search="parallel"), p)
+    par = jd.solve_jit(dataclasses.replace(cfg, line_search=search), p)
     assert bool(par.flags.converged) and not bool(par.flags.line_search_failed)
     assert abs(float(par.cost) - float(seq.cost)) <= OBJECTIVE_RTOL * abs(float(seq.cost))
     np.testing.assert_array_equal(np.asarray(par.log.ls_b[:3]), np.asarray(seq.log.ls_b[:3]))
     np.testing.assert_array_equal(np.asarray(par.log.ls_s[:3]), np.asarray(seq.log.ls_s[:3]))
     assert abs(int(par.iterations) - int(seq.iterations)) <= ITERATION_SLACK
+
+
+@pytest.mark.parametrize("scheme", ["admm", "dual"])
+@pytest.mark.parametrize("name", ["falling", "dropping"])
+def test_ray_line_search_where_constraint_2_binds(name, scheme):
+    """Where (2) binds on the search ray the ray search runs the exact trials one after another
+    (the projector acts there, and the trials are not the ray's): the first iterations take
+    the sequential search's steps, and the solve ends where the sequential one does. The
+    states are unconverged at max_iter except the dual scheme's ``falling`` (the iterates then
+    drift apart by rounding: costs within 1.2e-4 measured, BOUND_COST_RTOL)."""
+    cfg = jd.DMPCConfig(scheme=scheme, line_search="sequential")
+    p = bound_active_problems(cfg)[name]
+    seq = jd.solve_jit(cfg, p)
+    ray = jd.solve_jit(dataclasses.replace(cfg, line_search="ray"), p)
+    np.testing.assert_array_equal(np.asarray(ray.log.ls_b[:3]), np.asarray(seq.log.ls_b[:3]))
+    np.testing.assert_array_equal(np.asarray(ray.log.ls_s[:3]), np.asarray(seq.log.ls_s[:3]))
+    c_seq, c_ray = float(seq.cost), float(ray.cost)
+    if np.isfinite(c_seq):
+        assert abs(c_ray - c_seq) <= BOUND_COST_RTOL * abs(c_seq), (c_ray, c_seq)
+    else:  # dual "dropping": both end outside the cone after 50 iterations
+        assert not np.isfinite(c_ray) and bool(ray.flags.outside_cone)
+    lb = -p.weights.gravity + cfg.accel_margin
+    acc = float(p.z0[2]) + cfg.dt * np.cumsum(np.asarray(ray.V))
+    assert acc.min() >= lb - ACCEL_ATOL
+
+
+# The bound-active states' costs, ray against sequential search (unconverged at max_iter, so
+# the last iterate depends on rounding): 1.2e-4 measured on "dropping" (admm), 2.4e-5 on
+# "falling"; twice the largest.
+BOUND_COST_RTOL = 2.5e-4
 
 
 def test_full_problem_9_is_close_to_sequential_split():

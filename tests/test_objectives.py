@@ -177,3 +177,102 @@ def test_cone_step_limit_keeps_its_digits_for_a_ray_that_moves_inward_first():
     for f, want in ((0.999, True), (1.001, False)):
         got = obj.in_cone(a * (1 - f * alpha[:, None]), z, mu, g)
         assert bool(jnp.all(got == want)), f
+
+
+# Along a ray, the closed forms of G^b's quartic and of G^s's log1p change against the
+# difference of two direct evaluations, both in float64: rounding of the direct difference,
+# ~1e-16 |G| / |dG| relative, and of the quartic's coefficients (sums of 40 products).
+RAY_RTOL = 1e-9
+
+
+def _rays(cfg, p, U, V, seed):
+    rng = np.random.default_rng(seed)
+    dU = jnp.asarray(rng.normal(size=U.shape)) * 0.3
+    dV = jnp.asarray(rng.normal(size=V.shape)) * 0.3
+    return dU, dV
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_balance_ray_is_the_change_of_G_b(seed):
+    with jax.enable_x64(True):
+        cfg, p, U, V = _setup()
+        nb = cfg.n_b
+        U, V = U[:nb], V[:nb]
+        dU, dV = _rays(cfg, p, U, V, seed)
+        alphas = jnp.asarray([1.0, 0.5, 0.125, 1e-3, 0.0, 2.0])
+        got = obj.G_balance_ray(cfg, p, U, V, dU, dV, alphas)
+        G0 = obj.G_balance(cfg, p, U, V)
+        for a, g in zip(alphas, got, strict=True):
+            ref = obj.G_balance(cfg, p, U + a * dU, V + a * dV) - G0
+            assert abs(float(g) - float(ref)) <= RAY_RTOL * (abs(float(ref)) + 1e-12 * abs(G0))
+        assert float(got[4]) == 0.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_slippage_ray_is_the_change_of_G_s_and_inf_outside_the_cone(seed):
+    with jax.enable_x64(True):
+        cfg, p, U, V = _setup()
+        ns = cfg.n_s
+        U, V = U[:ns], V[:ns]
+        dU, dV = _rays(cfg, p, U, V, seed)
+        alphas = jnp.asarray([1e3, 1.0, 0.5, 0.125, 1e-3, 0.0])
+        got = obj.G_slippage_ray(cfg, p, U, V, dU, dV, alphas)
+        G0 = obj.G_slippage(cfg, p, U, V)
+        assert np.isfinite(float(G0))
+        for a, g in zip(alphas, got, strict=True):
+            ref = obj.G_slippage(cfg, p, U + a * dU, V + a * dV) - G0
+            if not np.isfinite(float(ref)):
+                assert float(g) == np.inf, (float(a), float(g))
+                continue
+            assert abs(float(g) - float(ref)) <= RAY_RTOL * (abs(float(ref)) + 1e-12 * abs(G0))
+        assert not np.isfinite(float(got[0]))  # a step of 1e3 leaves the friction cone
+
+
+def test_ray_changes_are_resolved_below_float32_rounding_of_the_costs():
+    """In float32, a step whose change of G^b or G^s is a few ulps of G: the closed forms
+    give the float64 change to 1 %, where two float32 evaluations give it to no digit (the
+    reason the sequential search exhausted its halvings near convergence, BENCHMARKS.md)."""
+    with jax.enable_x64(True):
+        cfg, p64, U, V = _setup()
+        dU, dV = _rays(cfg, p64, U, V, 3)
+        a = 1e-5
+        ref_b = obj.G_balance(cfg, p64, U + a * dU, V + a * dV) - obj.G_balance(cfg, p64, U, V)
+        ns = cfg.n_s
+        ref_s = obj.G_slippage(cfg, p64, U[:ns] + a * dU[:ns], V[:ns] + a * dV[:ns])
+        ref_s = ref_s - obj.G_slippage(cfg, p64, U[:ns], V[:ns])
+        G_b, G_s = (
+            float(obj.G_balance(cfg, p64, U, V)),
+            float(obj.G_slippage(cfg, p64, U[:ns], V[:ns])),
+        )
+    f32 = lambda x: jax.tree.map(lambda y: jnp.asarray(y, jnp.float32), x)  # noqa: E731
+    p, U, V, dU, dV = f32((p64, U, V, dU, dV))
+    al = jnp.asarray([a], jnp.float32)
+    got_b = float(obj.G_balance_ray(cfg, p, U, V, dU, dV, al)[0])
+    got_s = float(obj.G_slippage_ray(cfg, p, U[:ns], V[:ns], dU[:ns], dV[:ns], al)[0])
+    assert abs(float(ref_b)) < 1e3 * np.finfo(np.float32).eps * abs(G_b)  # a few ulps of G^b
+    assert abs(float(ref_s)) < 1e3 * np.finfo(np.float32).eps * abs(G_s)
+    assert abs(got_b - float(ref_b)) <= 1e-2 * abs(float(ref_b)), (got_b, float(ref_b))
+    assert abs(got_s - float(ref_s)) <= 1e-2 * abs(float(ref_s)), (got_s, float(ref_s))
+
+
+@pytest.mark.parametrize("scheme", ["admm", "dual"])
+def test_consensus_ray_is_the_change_of_the_coupling_terms(scheme):
+    with jax.enable_x64(True):
+        cfg = jd.DMPCConfig(scheme=scheme)
+        n = cfg.n_couple
+        rng = np.random.default_rng(5)
+        U, Phi = (jnp.asarray(rng.normal(size=(cfg.n_b, 2))) for _ in range(2))
+        Th, V = (jnp.asarray(rng.normal(size=(cfg.n_b,))) for _ in range(2))
+        phi, theta = jnp.asarray(rng.normal(size=(n, 2))), jnp.asarray(rng.normal(size=(n,)))
+        dU, dT = jnp.asarray(rng.normal(size=U.shape)), jnp.asarray(rng.normal(size=Th.shape))
+        rho = 3.0
+        terms = jd.dual_decomposition._consensus_terms
+        alphas = jnp.asarray([1.0, 0.25, 0.0, 3.0])
+        e_u, e_v = Phi[:n] - U[:n], Th[:n] - V[:n]
+        got = jd.dual_decomposition._consensus_ray(
+            cfg, e_u, e_v, -dU[:n], dT[:n], phi, theta, rho, alphas
+        )
+        t0 = terms(cfg, U, Th, Phi, V, phi, theta, rho)
+        for a, g in zip(alphas, got, strict=True):
+            ref = terms(cfg, U + a * dU, Th + a * dT, Phi, V, phi, theta, rho) - t0
+            assert abs(float(g) - float(ref)) <= RAY_RTOL * (1 + abs(float(ref)))

@@ -314,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--line-searches",
         nargs="+",
-        default=["sequential"],
+        default=["ray"],
         choices=["sequential", "parallel", "ray"],
         help="solver: the DMPC line searches to compare (dmpc.line_search)",
     )

@@ -226,7 +226,10 @@ def _projected_step(fun, x, direction, project, cfg, cap=None, ray=None, clip_fr
     evaluated one after another as ``"sequential"`` does, in a loop that under ``vmap`` runs
     only as long as its slowest such instance, and not at all where the whole batch is clip
     free. The accepted step is the sequential search's (the first sufficient trial), up to
-    float32 rounding of the two evaluations.
+    float32 rounding: Armijo's test compares J0 + dJ with J0 + sigma a g.d, as the sequential
+    search compares its trial's J, so a change below the rounding of J passes as no increase,
+    where two rounded evaluations of J^b differ by a few ulps either way and reject the trial
+    (the sequential search's exhausted halvings near convergence, BENCHMARKS.md).
 
     ``flat`` in the result: the line search found no sufficient decrease, J is finite and
     the direction's first-order decrease -(g . d), non-negative for a descent direction

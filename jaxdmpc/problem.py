@@ -90,8 +90,9 @@ class DMPCConfig:
         ``vmap`` the loop runs as long as the batch's worst instance) or ``"parallel"`` (all
         ls_max + 1 trial steps evaluated at once, the first sufficient one taken). All three
         accept the same step up to float32 rounding of the trial costs; ``"ray"`` forms the
-        changes of J^b and G^s without cancelling two evaluations, so it resolves decreases
-        that the others round away (BENCHMARKS.md, "The line search along the ray").
+        changes of J^b and G^s without cancelling two evaluations, so a change below J's
+        rounding reads as none, not as a few ulps of noise that rejects the trial
+        (BENCHMARKS.md, "The line search along the ray").
       tol_consensus: stop when both relative consensus residuals are below this.
       tol_stationarity: ... and both relative projected-gradient steps are below this.
       accel_margin: constraint (2) is enforced as ``z'' >= -g + accel_margin`` (m/s^2), the

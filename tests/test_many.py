@@ -16,10 +16,11 @@ from jaxdmpc.benchmarks.states import random_pushed_problems
 from jaxdmpc.errors import ConfigError
 from jaxdmpc.many import pass_bounds, solve_many
 
-# The batch: ten states that converge within the first pass (12 iterations) and N_SLOW that
-# need more, found among 2048 random pushed states (seed 2048) by solving them all once (a
-# fixed list of indices went stale whenever the solver's iteration counts moved).
-FIRST_PASS, N_SLOW = 12, 14
+# The batch: ten states that converge within the first pass (9 iterations, the default passes'
+# first) and N_SLOW that need more, found among 2048 random pushed states (seed 2048) by
+# solving them all once (a fixed list of indices went stale whenever the solver's iteration
+# counts moved; with the ray line search no state of the 2048 needs more than 12).
+FIRST_PASS, N_SLOW = 9, 14
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +40,9 @@ def test_passes_give_the_uninterrupted_solve(batch):
     ref = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p), default_chunk()))(b)
     slow = np.asarray(ref.iterations) > FIRST_PASS
     assert slow.sum() >= 10, "the states lost their stragglers"
-    for passes in ((12,), (6, 12, 24)):
+    for passes in ((9,), (6, 9, 24)):
         got = solve_many(cfg, b, passes=passes)
-        # Instances that finish in the first 12 iterations ran the same program on the same
+        # Instances that finish in the first 9 iterations ran the same program on the same
         # batch (on the CPU every pass is chunks of 16, one vmap width; on a GPU a later
         # pass's batch is another width): bitwise equal, log and flags included.
         fast = ~slow
@@ -61,7 +62,7 @@ def test_passes_give_the_uninterrupted_solve(batch):
             np.testing.assert_allclose(a, r, rtol=0, atol=2e-4 * np.abs(r).max(), err_msg=f)
         np.testing.assert_allclose(got.cost, ref.cost, rtol=2e-6)
         assert np.all(np.asarray(got.iterations)[slow] > FIRST_PASS)
-        # Every instance's first pass is the uninterrupted solve's first 12 iterations (same
+        # Every instance's first pass is the uninterrupted solve's first 9 iterations (same
         # program, same batch), and the passes are stitched where they ran: the log moves at
         # each executed iteration and repeats its last entry after the instance stopped, as
         # one solve's does (an offset in the merge, of the log or of the iteration count,
@@ -76,7 +77,7 @@ def test_passes_give_the_uninterrupted_solve(batch):
                 assert log[i, n[i] - 2] != log[i, n[i] - 1], (passes, i, n[i])
         # one straggler either way: rounding can carry one that ran out of iterations in
         # ``ref`` (at 50) to convergence in the continued batch, or the other way round
-        # (measured: 24 against 23 with passes (12,), 23 against 23 with (6, 12, 24))
+        # (measured with the sequential line search and a first pass of 12: 24 against 23)
         assert int(np.sum(got.flags.converged)) >= int(np.sum(ref.flags.converged)) - 1
 
 

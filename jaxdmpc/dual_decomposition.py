@@ -272,7 +272,9 @@ def _projected_step(fun, x, direction, project, cfg, cap=None, ray=None, clip_fr
         slope = jnp.minimum(alphas * (jnp.sum(gh * dh) + jnp.sum(gv * dv)), 0.0)
         oks = jnp.isfinite(dJ) & (J0 + dJ <= J0 + cfg.ls_sigma * slope)
         k_ray = jnp.where(jnp.any(oks), jnp.argmax(oks), cfg.ls_max).astype(jnp.int32)
-        fast = clip_free(v, dv, alpha0)
+        # the ray's closed forms assume a finite J at the iterate (inside the friction cone);
+        # elsewhere the exact trials decide, as in the sequential search
+        fast = clip_free(v, dv, alpha0) & jnp.isfinite(J0)
 
         # Where the projector acts on the segment, the sequential search (its trials in the
         # loop, none where the whole batch is clip free).

@@ -185,20 +185,21 @@ def test_cone_step_limit_keeps_its_digits_for_a_ray_that_moves_inward_first():
 RAY_RTOL = 1e-9
 
 
-def _rays(cfg, p, U, V, seed):
+def _ray_case(horizon: str, seed: int):
+    """(cfg, p, U, V, dU, dV) in float64 (call under x64) over ``cfg.<horizon>`` steps: the
+    moved first guess of :func:`_setup` and a random ray."""
+    cfg, p, U, V = _setup()
+    n = getattr(cfg, horizon)
     rng = np.random.default_rng(seed)
-    dU = jnp.asarray(rng.normal(size=U.shape)) * 0.3
-    dV = jnp.asarray(rng.normal(size=V.shape)) * 0.3
-    return dU, dV
+    dU = jnp.asarray(rng.normal(size=(n, 2))) * 0.3
+    dV = jnp.asarray(rng.normal(size=(n,))) * 0.3
+    return cfg, p, U[:n], V[:n], dU, dV
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_balance_ray_is_the_change_of_G_b(seed):
     with jax.enable_x64(True):
-        cfg, p, U, V = _setup()
-        nb = cfg.n_b
-        U, V = U[:nb], V[:nb]
-        dU, dV = _rays(cfg, p, U, V, seed)
+        cfg, p, U, V, dU, dV = _ray_case("n_b", seed)
         alphas = jnp.asarray([1.0, 0.5, 0.125, 1e-3, 0.0, 2.0])
         got = obj.G_balance_ray(cfg, p, U, V, dU, dV, alphas)
         G0 = obj.G_balance(cfg, p, U, V)
@@ -211,10 +212,7 @@ def test_balance_ray_is_the_change_of_G_b(seed):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_slippage_ray_is_the_change_of_G_s_and_inf_outside_the_cone(seed):
     with jax.enable_x64(True):
-        cfg, p, U, V = _setup()
-        ns = cfg.n_s
-        U, V = U[:ns], V[:ns]
-        dU, dV = _rays(cfg, p, U, V, seed)
+        cfg, p, U, V, dU, dV = _ray_case("n_s", seed)
         alphas = jnp.asarray([1e3, 1.0, 0.5, 0.125, 1e-3, 0.0])
         got = obj.G_slippage_ray(cfg, p, U, V, dU, dV, alphas)
         G0 = obj.G_slippage(cfg, p, U, V)
@@ -234,7 +232,9 @@ def test_ray_changes_are_resolved_below_float32_rounding_of_the_costs():
     reason the sequential search exhausted its halvings near convergence, BENCHMARKS.md)."""
     with jax.enable_x64(True):
         cfg, p64, U, V = _setup()
-        dU, dV = _rays(cfg, p64, U, V, 3)
+        rng = np.random.default_rng(3)
+        dU = jnp.asarray(rng.normal(size=U.shape)) * 0.3
+        dV = jnp.asarray(rng.normal(size=V.shape)) * 0.3
         a = 1e-5
         ref_b = obj.G_balance(cfg, p64, U + a * dU, V + a * dV) - obj.G_balance(cfg, p64, U, V)
         ns = cfg.n_s

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # warp-lang for the device tool, in two carried pieces (its wheel, 149 MB, is over a call's
-# 64 MiB): .wa/ (first half of warp.so, xz) and .wb/ (second half, the rest of the package
+# 64 MiB): .wa/ (the first 50 MiB of warp.so, xz: with the 9.8 MB tree under 64 MiB) and .wb/ (second half, the rest of the package
 # without the CPU backend, warp.so's SHA-256). Carry .wa in one call and .wb in the next on
 # the same warm machine; experiments/gpu_session.sh's warp_install step joins them.
 #   bash experiments/warp_pieces.sh      (from the repository root; needs pip, xz, split)
@@ -11,7 +11,7 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
   --platform manylinux_2_28_x86_64 -d "$tmp" warp-lang==1.18.0
 (cd "$tmp" && python3 -m zipfile -e warp_lang-*.whl x)
 rm -rf .wa .wb && mkdir .wa .wb
-xz -T2 -6 -c "$tmp/x/warp/bin/warp.so" | split -b 55M - "$tmp/wso."
+xz -T2 -6 -c "$tmp/x/warp/bin/warp.so" | split -b 50M - "$tmp/wso."
 mv "$tmp/wso.aa" .wa/ && mv "$tmp"/wso.a[b-z] .wb/
 (cd "$tmp/x/warp/bin" && sha256sum warp.so) > .wb/warp.so.sha256
 rm -rf "$tmp/x/warp/bin/warp.so" "$tmp/x/warp/bin/warp-clang.so" "$tmp/x/warp/examples" "$tmp/x/warp/tests"

@@ -59,7 +59,10 @@ class Metrics(NamedTuple):
     each iteration's directions are matrix-vector products.
 
     Attributes:
-      iA: shape=(n_b, n_b), A^-1. AiB: shape=(2, n_b, n_b), A^-1 B_x and A^-1 B_y.
+      iA: shape=(n_b, n_b), A^-1. AiB: shape=(n_b, 2, n_b), A^-1 [B_x, B_y]: AiB[:, ax] is
+        A^-1 B_ax (rows first: the layout the matrix-vector products of an iteration read,
+        inside the two-metric step's loop too; with the axis first XLA transposed it, 25.6 KB
+        an instance, in every iteration).
       B: shape=(2, n_b, n_b), B_x and B_y. iS: shape=(n_b, n_b), S^-1.
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
@@ -170,15 +173,15 @@ def build(
         A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
     iA = _spd_inverse(A)
-    AiB = jnp.stack([_dot(iA, B[ax]) for ax in range(2)])
-    S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
+    AiB = _dot(iA, jnp.concatenate([B[0], B[1]], axis=1)).reshape(nb, 2, nb)
+    S = C - sum(_dot(B[ax].T, AiB[:, ax]) for ax in range(2))
     iS = spd_inverse_guarded(S)  # S is formed by a subtraction: see the function
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
         S_phi = S_theta = jnp.zeros((n, n), dtype)
     else:
         # n x n blocks of the inverse metrics: the dual step is their harmonic sum's inverse.
-        iU = sum(iA[:n, :n] + _dot(AiB[ax][:n], _dot(iS, AiB[ax][:n].T)) for ax in range(2))
+        iU = sum(iA[:n, :n] + _dot(AiB[:n, ax], _dot(iS, AiB[:n, ax].T)) for ax in range(2))
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
         S_theta = spd_inverse_guarded(iS[:n, :n] + iV[:n, :n])
@@ -266,6 +269,11 @@ def two_metric(Ky, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
     return dh, dv
 
 
+def _coupled(AiB, v):
+    """(A^-1 B_x v, A^-1 B_y v), shape=(n_b, 2)."""
+    return jnp.einsum("iaj,j->ia", AiB, v, precision="highest")
+
+
 def _from_acc(zI, dt):
     """dt T^T zI: an acceleration-coordinate multiplier carried back to jerks."""
     return dt * jnp.cumsum(zI[::-1])[::-1]
@@ -276,7 +284,7 @@ def balance_two_metric(m: Metrics, dU, dT, z_acc0, T, gT, dt, lower_bound):
 
     def couple(dU, zI):
         dTh = _dot(m.iS, _from_acc(zI, dt))  # K_{Theta, I} zI in jerks
-        return dU + jnp.stack([_dot(m.AiB[ax], dTh) for ax in range(2)], axis=-1)
+        return dU + _coupled(m.AiB, dTh)
 
     return two_metric(m.Ky_b, z_acc0, T, gT, dU, dT, dt, lower_bound, couple)
 
@@ -291,7 +299,7 @@ def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):
     a = _dot(m.iA, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y
     rhs = gT - sum(_dot(m.B[ax].T, a[:, ax]) for ax in range(2))
     dT = _dot(m.iS, rhs)
-    dU = a - jnp.stack([_dot(m.AiB[ax], dT) for ax in range(2)], axis=-1)
+    dU = a - _coupled(m.AiB, dT)
     return -dU, -dT
 
 

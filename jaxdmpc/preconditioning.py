@@ -63,7 +63,7 @@ class Metrics(NamedTuple):
         A^-1 B_ax (rows first: the layout the matrix-vector products of an iteration read,
         inside the two-metric step's loop too; with the axis first XLA transposed it, 25.6 KB
         an instance, in every iteration).
-      B: shape=(n_b, 2, n_b), B[:, ax] = B_ax, likewise. iS: shape=(n_b, n_b), S^-1.
+      B: shape=(2, n_b, n_b), B_x and B_y. iS: shape=(n_b, n_b), S^-1.
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
@@ -123,8 +123,7 @@ def height_tracking_hessian(cfg, p) -> jnp.ndarray:
 
 
 def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz):
-    """Gauss-Newton Hessian blocks (A, B, C) of G^b in (U_x, U_y, Theta); B shape=(n_b, 2,
-    n_b), B[:, ax] = B_ax (the layout of :class:`Metrics`).
+    """Gauss-Newton Hessian blocks (A, (B_x, B_y), C) of G^b in (U_x, U_y, Theta).
 
     G^b is a nonlinear least squares: omega_b ||r||^2 + omega_u ||U||^2 + ||Omega_z dz||^2 with
     r_i = (g + z''_i)(p^r_i - c_i) + z_i c''_i. Its Jacobian blocks are
@@ -138,14 +137,13 @@ def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz):
     Pp, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_acc))
     J = -(w.gravity + z.acc)[:, None] * Pp + z.pos[:, None] * Pa
     A = 2 * w.omega_b * _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=dtype)
-    # K[k, ax, i]: both axes' Jacobians side by side, so that B is one product with J and the
-    # axes' Gram sum K_x^T K_x + K_y^T K_y one product over (k, ax)
-    e = p.zmp_ref[:nb] - c.pos
-    K = e[:, :, None] * Pa[:, None, :] + c.acc[:, :, None] * Pp[:, None, :]
-    B = 2 * w.omega_b * _dot(J.T, K.reshape(nb, 2 * nb)).reshape(nb, 2, nb)
-    Kf = K.reshape(2 * nb, nb)
-    C = Hz + 2 * w.omega_b * _dot(Kf.T, Kf)
-    return A, B, C
+    C = Hz
+    Bs = []
+    for ax in range(2):
+        K = (p.zmp_ref[:nb, ax] - c.pos[:, ax])[:, None] * Pa + c.acc[:, ax][:, None] * Pp
+        C = C + 2 * w.omega_b * _dot(K.T, K)
+        Bs.append(2 * w.omega_b * _dot(J.T, K))
+    return A, jnp.stack(Bs), C
 
 
 def slippage_blocks(cfg, p, c: Trajectory, z: Trajectory):
@@ -166,7 +164,7 @@ def build(
     dtype = p.c0.dtype
     nb, ns, n = cfg.n_b, cfg.n_s, cfg.n_couple
     if cfg.preconditioner == "none":
-        A, B, C = jnp.eye(nb, dtype=dtype), jnp.zeros((nb, 2, nb), dtype), jnp.eye(nb, dtype=dtype)
+        A, B, C = jnp.eye(nb, dtype=dtype), jnp.zeros((2, nb, nb), dtype), jnp.eye(nb, dtype=dtype)
         M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
         A, B, C = balance_blocks(cfg, p, c_b, z_b, Hz)
@@ -175,8 +173,8 @@ def build(
         A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
     iA = _spd_inverse(A)
-    AiB = _dot(iA, B.reshape(nb, 2 * nb)).reshape(nb, 2, nb)
-    S = C - _dot(B.reshape(2 * nb, nb).T, AiB.reshape(2 * nb, nb))  # sum_ax B_ax^T A^-1 B_ax
+    AiB = _dot(iA, jnp.concatenate([B[0], B[1]], axis=1)).reshape(nb, 2, nb)
+    S = C - sum(_dot(B[ax].T, AiB[:, ax]) for ax in range(2))
     iS = spd_inverse_guarded(S)  # S is formed by a subtraction: see the function
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
@@ -299,7 +297,7 @@ def slippage_two_metric(m: Metrics, dP, dV, z_acc0, V, gV, dt, lower_bound):
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):
     """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,)."""
     a = _dot(m.iA, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y
-    rhs = gT - sum(_dot(a[:, ax], m.B[:, ax]) for ax in range(2))  # sum_ax B_ax^T a_ax
+    rhs = gT - sum(_dot(m.B[ax].T, a[:, ax]) for ax in range(2))
     dT = _dot(m.iS, rhs)
     dU = a - _coupled(m.AiB, dT)
     return -dU, -dT

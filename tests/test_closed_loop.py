@@ -568,12 +568,16 @@ def test_qp_matches_quadprog_on_rollout_states(robot, zmp_walk):
     sch, roll, _ = zmp_walk
     idx = robot.idx
     cfg = wbc.WBCConfig()
-    checked = 0
-    for j in (10, 60, 100, 140, 200):  # 0.1 s DS, 0.6 s SS (left stance), 1.0, 1.4, 2.0 s
-        meas, tgt, q_post = rollout_wbc_inputs(robot, roll, sch, j)
+
+    @jax.jit  # one compile for the five states, not the QP's op-by-op dispatch five times
+    def qp_and_solution(meas, tgt, q_post):
         with jax.numpy_rank_promotion("allow"):
             qp, mask, _ = wbc.build_qp(cfg, idx, meas, tgt, q_post, 0.5)
-            res = wbc.solve(cfg, idx, meas, tgt, q_post, 0.5)
+            return qp, mask, wbc.solve(cfg, idx, meas, tgt, q_post, 0.5)
+
+    checked = 0
+    for j in (10, 60, 100, 140, 200):  # 0.1 s DS, 0.6 s SS (left stance), 1.0, 1.4, 2.0 s
+        qp, mask, res = qp_and_solution(*rollout_wbc_inputs(robot, roll, sch, j))
         x_ref = wbc.solve_reference(qp)
         x = np.concatenate([np.asarray(res.qdd), np.zeros(qp.Q.shape[0] - idx.nv)])
         assert bool(res.converged) and bool(res.finite)

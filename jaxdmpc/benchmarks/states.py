@@ -7,6 +7,9 @@ A push is a CoM velocity increment in m/s; 0.6 m/s lateral moves the capture poi
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -104,6 +107,19 @@ def standing_wbc_inputs(wcfg, com_height: float = 0.53):
     return robot, d0, meas, tgt, jnp.asarray(robot.q_posture, f32)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _stages_measured(robot, dx):
+    """MJX's position and velocity stages and the measurement, jitted once per robot: called
+    op by op they took about 45 s a state on the 2-core CPU (the tests' QP states)."""
+    from mujoco import mjx
+
+    from ..sim import measure
+
+    with jax.numpy_rank_promotion("allow"):
+        dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
+        return measure.measure(robot.idx, dx, dx.qacc)
+
+
 def rollout_wbc_inputs(robot, rollout, schedule, j: int, com_offset: float = 0.01):
     """Whole-body QP inputs rebuilt at planner instant ``j`` of a rollout kept with
     ``keep_frames=True``: (measurement, targets, posture). The state is the frame's (qpos,
@@ -111,21 +127,17 @@ def rollout_wbc_inputs(robot, rollout, schedule, j: int, com_offset: float = 0.0
     record at that step (forces are not in the rebuilt data); the CoM reference is the
     measured CoM moved by ``com_offset`` (m) forward and sideways, the torso task off, the
     CoM gains the controller's default (kp 50, kd 14), as in the closed-loop QP tests."""
-    import jax
     import mujoco
     from mujoco import mjx
 
     from .. import wbc
     from ..sim import closed_loop as cl
-    from ..sim import measure
 
     k = j * cl.SimConfig().substeps
     d = mujoco.MjData(robot.model)
     d.qpos[:], d.qvel[:] = rollout.plans.qpos[j], rollout.plans.qvel[j]
     with jax.numpy_rank_promotion("allow"):
-        dx = mjx.put_data(robot.model, d)
-        dx = mjx.fwd_velocity(robot.mjx_model, mjx.fwd_position(robot.mjx_model, dx))
-        meas = measure.measure(robot.idx, dx, dx.qacc)
+        meas = _stages_measured(robot, mjx.put_data(robot.model, d))
     meas = meas._replace(in_contact=jnp.asarray(rollout.steps.contact[k] | True))
     com_ref = np.asarray(meas.com).copy()
     com_ref[0, :2] += com_offset

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # warp-lang for the device tool, in two carried pieces (its wheel, 149 MB, is over a call's
-# 64 MiB): .wa/ (the first 50 MiB of warp.so, xz: with the 9.8 MB tree under 64 MiB) and .wb/ (second half, the rest of the package
-# without the CPU backend, warp.so's SHA-256). Carry .wa in one call and .wb in the next on
+# 64 MiB): .wa/ (the first 50 MiB of warp.so's xz, so that .wa and the 9.8 MB tracked tree fit
+# one call) and .wb/ (the rest of it, the rest of the package without the CPU backend,
+# warp.so's SHA-256). Carry .wa in one call and .wb in the next on
 # the same warm machine; experiments/gpu_session.sh's warp_install step joins them.
 #   bash experiments/warp_pieces.sh      (from the repository root; needs pip, xz, split)
 set -euo pipefail

@@ -357,7 +357,6 @@ def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
         free = jnp.dot(X, p.z0, precision="highest") - p.z_ref[:, j]
         rhs = rhs - 2 * wj * jnp.dot(P.T, free, precision="highest")
     K = spd_inverse_guarded(H)  # condition 1.5e8 on a stiff height reference, in float32
-    Ky = preconditioning.in_acceleration_coordinates(K, cfg.dt)
     lb = -w.gravity + cfg.accel_margin
     proj = lambda V: project_vertical(p.z0[2], V, cfg.dt, lb)  # noqa: E731
     none = jnp.zeros((0, 2), dtype)
@@ -371,7 +370,7 @@ def _height_lq(cfg: DMPCConfig, p: PreviewProblem) -> jnp.ndarray:
 
         def direction(gh, gV):
             d0 = -jnp.dot(K, gV, precision="highest")
-            return preconditioning.two_metric(Ky, p.z0[2], V, gV, gh, d0, cfg.dt, lb)
+            return preconditioning.two_metric(K, p.z0[2], V, gV, gh, d0, cfg.dt, lb)
 
         st = _projected_step(f, (none, V), direction, proj, cfg)
         return st.x[1], k + 1, st.stat

@@ -67,9 +67,12 @@ class Metrics(NamedTuple):
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
-      Ky_b: shape=(n_b, n_b), the Theta block of the inverse balance metric in acceleration
-        coordinates, dt^2 T S^-1 T^T (T the lower-triangular ones: z'' = z''_0 + dt T Theta).
-      Ky_s: shape=(n_s, n_s), the same of M_V: dt^2 T M_V^-1 T^T.
+
+    The two-metric step (:func:`two_metric`) reads iS and iV carried to acceleration
+    coordinates, dt^2 T iS T^T (T the lower-triangular ones: z'' = z''_0 + dt T Theta); it
+    forms them itself, only where (2) binds: stored here, their two cumulative sums cost the
+    metric refresh 52 KB an instance of buffer traffic on an H100 (of 643 KB; XLA's listing,
+    ``experiments/aot_kernels.py``) where nothing binds, i.e. almost always.
     """
 
     iA: jnp.ndarray
@@ -80,8 +83,6 @@ class Metrics(NamedTuple):
     iV: jnp.ndarray
     S_phi: jnp.ndarray
     S_theta: jnp.ndarray
-    Ky_b: jnp.ndarray
-    Ky_s: jnp.ndarray
 
 
 # m/s^2: an acceleration within this of the bound of (2), its gradient pushing it out, counts as
@@ -185,18 +186,7 @@ def build(
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
         S_theta = spd_inverse_guarded(iS[:n, :n] + iV[:n, :n])
-    return Metrics(
-        iA,
-        AiB,
-        B,
-        iS,
-        iP,
-        iV,
-        S_phi,
-        S_theta,
-        in_acceleration_coordinates(iS, cfg.dt),
-        in_acceleration_coordinates(iV, cfg.dt),
-    )
+    return Metrics(iA, AiB, B, iS, iP, iV, S_phi, S_theta)
 
 
 def in_acceleration_coordinates(K, dt):
@@ -231,11 +221,12 @@ def _sweep_active(K, b, active):
     return b, swept
 
 
-def two_metric(Ky, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
+def two_metric(K, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
     """The two-metric projection's direction (see the module note).
 
     Args:
-      Ky: shape=(m, m), the inverse metric of v in acceleration coordinates (``Ky_b``, ``Ky_s``).
+      K: shape=(m, m), the inverse metric of v in jerks (``iS``, ``iV``); carried to
+        acceleration coordinates (:func:`in_acceleration_coordinates`) only where (2) binds.
       z_acc0: the measured z''. v, gv, dv: shape=(m,), the jerks, the gradient in them and the
         metric's direction; dh: the metric's direction in the other variables of the step.
       dt: period. lower_bound: the bound of (2) on z''.
@@ -255,6 +246,7 @@ def two_metric(Ky, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
 
     def correct(c):
         dh, dv, _ = c
+        Ky = in_acceleration_coordinates(K, dt)
         b, swept = _sweep_active(Ky, dt * jnp.cumsum(dv), active)
         # the active ones' scaled gradient step, stopped at the bound: at alpha = 1 the
         # unprojected direction then meets (2) on I (a step limit taken along it, the
@@ -286,12 +278,12 @@ def balance_two_metric(m: Metrics, dU, dT, z_acc0, T, gT, dt, lower_bound):
         dTh = _dot(m.iS, _from_acc(zI, dt))  # K_{Theta, I} zI in jerks
         return dU + _coupled(m.AiB, dTh)
 
-    return two_metric(m.Ky_b, z_acc0, T, gT, dU, dT, dt, lower_bound, couple)
+    return two_metric(m.iS, z_acc0, T, gT, dU, dT, dt, lower_bound, couple)
 
 
 def slippage_two_metric(m: Metrics, dP, dV, z_acc0, V, gV, dt, lower_bound):
     """:func:`two_metric` on V (the slippage metric does not couple Phi with V)."""
-    return two_metric(m.Ky_s, z_acc0, V, gV, dP, dV, dt, lower_bound)
+    return two_metric(m.iV, z_acc0, V, gV, dP, dV, dt, lower_bound)
 
 
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_ab solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -28,7 +28,7 @@ if ls .whl/icub_models-*.whl > /dev/null 2>&1; then
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=2
-OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT" && OUT=$(cd "$OUT" && pwd)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax, mujoco, sys; print('python', sys.version.split()[0], 'jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
 J="python3 -m jaxdmpc.cli"
@@ -115,6 +115,17 @@ for step in "$@"; do
                timeout "$limit" $J bench solver --no-ipopt --repeats 4 --methods dense \
                --line-searches sequential ray --passes 9,12,15 --batch-sizes 524288 \
                --out "$OUT/bench_solver_gpu_ray.json" ;;
+    solver_ab) # the ray solve of this tree against a baseline library in the same call (same
+               # card): base.tgz is `git archive REV jaxdmpc | gzip -9 > base.tgz` (189 KB),
+               # carried beside .whl (ignored: .git/info/exclude). Each runs from its own
+               # folder: python -m puts the working directory first on sys.path.
+               mkdir -p /tmp/base && tar -C /tmp/base -xzf base.tgz || exit 1
+               for who in base this; do
+                 dir=$PWD; [ $who = base ] && dir=/tmp/base
+                 (cd "$dir" && timeout "$(left)" $J bench solver --no-ipopt --repeats 3 \
+                   --methods dense --line-searches ray --passes 9,12,15 --batch-sizes 524288 \
+                   --out "$OUT/bench_solver_gpu_ab_$who.json")
+               done ;;
     solver_fq) # solver_fused's shortest form, for a call with little time left: the XLA
                # reference, then the fused kernel at 8 warps with three-TF32-pass products
                # (its refresh does not spill from its products: experiments/aot_pieces.py),

@@ -59,11 +59,13 @@ class Metrics(NamedTuple):
     each iteration's directions are matrix-vector products.
 
     Attributes:
-      iA: shape=(n_b, n_b), A^-1. AiB: shape=(n_b, 2, n_b), A^-1 [B_x, B_y]: AiB[:, ax] is
-        A^-1 B_ax (rows first: the layout the matrix-vector products of an iteration read,
-        inside the two-metric step's loop too; with the axis first XLA transposed it, 25.6 KB
-        an instance, in every iteration).
-      B: shape=(2, n_b, n_b), B_x and B_y. iS: shape=(n_b, n_b), S^-1.
+      iA: shape=(n_b, n_b), A^-1. AiB: (A^-1 B_x, A^-1 B_y), shape=(n_b, n_b) each.
+      B: (B_x, B_y), shape=(n_b, n_b) each. iS: shape=(n_b, n_b), S^-1.
+      The axes' blocks are two arrays, not one stacked array: each is formed, and read by an
+      iteration's matrix-vector products, in its own row-major layout. Stacked (axis first)
+      XLA transposed AiB in every iteration (25.6 KB an instance on an H100, the two-metric
+      step's loop carries it); stacked rows first, the refresh concatenated, sliced and
+      stacked them (90 KB an instance of its 599; ``experiments/aot_kernels.py``).
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
@@ -76,8 +78,8 @@ class Metrics(NamedTuple):
     """
 
     iA: jnp.ndarray
-    AiB: jnp.ndarray
-    B: jnp.ndarray
+    AiB: tuple[jnp.ndarray, jnp.ndarray]
+    B: tuple[jnp.ndarray, jnp.ndarray]
     iS: jnp.ndarray
     iP: jnp.ndarray
     iV: jnp.ndarray
@@ -124,7 +126,8 @@ def height_tracking_hessian(cfg, p) -> jnp.ndarray:
 
 
 def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz):
-    """Gauss-Newton Hessian blocks (A, (B_x, B_y), C) of G^b in (U_x, U_y, Theta).
+    """Gauss-Newton Hessian blocks (A, (B_x, B_y), C) of G^b in (U_x, U_y, Theta), shape=(n_b,
+    n_b) each.
 
     G^b is a nonlinear least squares: omega_b ||r||^2 + omega_u ||U||^2 + ||Omega_z dz||^2 with
     r_i = (g + z''_i)(p^r_i - c_i) + z_i c''_i. Its Jacobian blocks are
@@ -144,7 +147,7 @@ def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz):
         K = (p.zmp_ref[:nb, ax] - c.pos[:, ax])[:, None] * Pa + c.acc[:, ax][:, None] * Pp
         C = C + 2 * w.omega_b * _dot(K.T, K)
         Bs.append(2 * w.omega_b * _dot(J.T, K))
-    return A, jnp.stack(Bs), C
+    return A, tuple(Bs), C
 
 
 def slippage_blocks(cfg, p, c: Trajectory, z: Trajectory):
@@ -165,7 +168,8 @@ def build(
     dtype = p.c0.dtype
     nb, ns, n = cfg.n_b, cfg.n_s, cfg.n_couple
     if cfg.preconditioner == "none":
-        A, B, C = jnp.eye(nb, dtype=dtype), jnp.zeros((2, nb, nb), dtype), jnp.eye(nb, dtype=dtype)
+        A, C = jnp.eye(nb, dtype=dtype), jnp.eye(nb, dtype=dtype)
+        B = (jnp.zeros((nb, nb), dtype),) * 2
         M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
         A, B, C = balance_blocks(cfg, p, c_b, z_b, Hz)
@@ -174,15 +178,15 @@ def build(
         A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
     iA = _spd_inverse(A)
-    AiB = _dot(iA, jnp.concatenate([B[0], B[1]], axis=1)).reshape(nb, 2, nb)
-    S = C - sum(_dot(B[ax].T, AiB[:, ax]) for ax in range(2))
+    AiB = tuple(_dot(iA, B[ax]) for ax in range(2))
+    S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
     iS = spd_inverse_guarded(S)  # S is formed by a subtraction: see the function
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
         S_phi = S_theta = jnp.zeros((n, n), dtype)
     else:
         # n x n blocks of the inverse metrics: the dual step is their harmonic sum's inverse.
-        iU = sum(iA[:n, :n] + _dot(AiB[:n, ax], _dot(iS, AiB[:n, ax].T)) for ax in range(2))
+        iU = sum(iA[:n, :n] + _dot(AiB[ax][:n], _dot(iS, AiB[ax][:n].T)) for ax in range(2))
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
         S_theta = spd_inverse_guarded(iS[:n, :n] + iV[:n, :n])
@@ -263,7 +267,7 @@ def two_metric(K, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
 
 def _coupled(AiB, v):
     """(A^-1 B_x v, A^-1 B_y v), shape=(n_b, 2)."""
-    return jnp.einsum("iaj,j->ia", AiB, v, precision="highest")
+    return jnp.stack([_dot(AiB[ax], v) for ax in range(2)], axis=1)
 
 
 def _from_acc(zI, dt):

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: solver_ab solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_ab warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -43,12 +43,15 @@ for step in "$@"; do
                --repeats 2 --out "$OUT/bench_rollout_gpu.json" ;;
     warp_install) # warp-lang (mujoco-mjx[warp]'s pin, 149 MB) is over one call's 64 MiB: its
                # warp.so comes xz-split in two pieces, .wa/ (carried by an earlier call on this
-               # warm machine, kept there as an ignored path) and .wb/ (with the rest);
+               # warm machine, whose warp_keep step copied it to /tmp/wa: the device tool drops
+               # a carried folder before the next call) and .wb/ (with the rest);
                # experiments/warp_pieces.sh builds them
-               cat .wa/wso.* .wb/wso.* | xz -d > /tmp/warp.so \
+               wa=.wa; [ -d .wa ] || wa=/tmp/wa
+               cat $wa/wso.* .wb/wso.* | xz -d > /tmp/warp.so \
                && echo "$(cut -d' ' -f1 .wb/warp.so.sha256)  /tmp/warp.so" | sha256sum -c \
                && tar -C /tmp/site -xJf .wb/warp_pkg.tar.xz && mkdir -p /tmp/site/warp/bin \
                && mv /tmp/warp.so /tmp/site/warp/bin/ && python3 -c "import warp; warp.init()" ;;
+    warp_keep) mkdir -p /tmp/wa && cp .wa/wso.* /tmp/wa/ && ls -l /tmp/wa ;;
     rollout_warp) timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
                --wbc-solvers nullspace --physics-impls jax warp --repeats 2 \
                --out "$OUT/bench_rollout_gpu_warp.json" ;;

@@ -140,20 +140,6 @@ def run(
         plain_c, c_ph = roofline.compile_only(cl.rollout_batch(plain), (qpos,))
         t_ph = roofline.best_time(plain_c, (qpos,), repeats)
         ph_rate = B * T / t_ph
-        if "warp" in impls:  # (not ``w``: the closed loop's closures read the weights ``w``)
-            wr = _warp_row(robot, hold, T, qpos, plain_c(qpos), repeats)
-            wr["jax_physics_steps_per_s"] = ph_rate
-            wr["ratio_over_jax"] = wr["physics_steps_per_s"] / wr["jax_physics_steps_per_s"]
-            result["physics_impls"].append({"batch": B, **wr})
-            _write(result, out)
-            print(
-                f"B={B:6d}  plain physics, MJX warp {wr['physics_steps_per_s']:10.1f} steps/s "
-                f"({wr['ratio_over_jax']:.2f}x MJX jax's {wr['jax_physics_steps_per_s']:.1f}; "
-                f"compile {wr['compile_s']:.0f} s + first call {wr['first_call_s']:.0f} s; "
-                f"final qpos max |warp - jax| {wr['max_abs_qpos_diff_vs_jax']:.1e}; worlds "
-                f"that overflowed Warp's capacities {wr['overflowed_worlds']})",
-                flush=True,
-            )
         # XLA's count of ONE physics step (no scan around it; the constraint solver's loop
         # body counted once), per environment.
         # Per environment: over the environments one chunk holds (on the CPU, one: the
@@ -162,6 +148,34 @@ def run(
         step_c = jax.jit(cl.rollout_batch(one_step)).lower(qpos).compile()
         step_cost = roofline.xla_cost(step_c)
         fl_step, by_step = step_cost["flops"] / width, step_cost["bytes"] / width
+        if "warp" in impls:  # (not ``w``: the closed loop's closures read the weights ``w``)
+            wr = _warp_row(robot, hold, T, qpos, plain_c(qpos), repeats)
+            wr["jax_physics_steps_per_s"] = ph_rate
+            wr["ratio_over_jax"] = wr["physics_steps_per_s"] / wr["jax_physics_steps_per_s"]
+            # Warp's kernels have no XLA cost analysis: the row's roofline is the JAX
+            # implementation's XLA count of a step done at Warp's rate (the same model, the
+            # same solver options; an estimate of Warp's work, not a count of it), and the
+            # state bytes (Data read and written once a step: the fewest a step can move)
+            wr["physics_at_jax_xla_count"] = roofline.fractions(
+                fl_step, by_step, wr["physics_steps_per_s"], ceil
+            )
+            wr["physics_state_traffic_fraction_of_bandwidth"] = (
+                2 * data_bytes * wr["physics_steps_per_s"] / ceil["bandwidth_bytes_per_s"]
+            )
+            wx = wr["physics_at_jax_xla_count"]
+            result["physics_impls"].append({"batch": B, **wr})
+            _write(result, out)
+            print(
+                f"B={B:6d}  plain physics, MJX warp {wr['physics_steps_per_s']:10.1f} steps/s "
+                f"({wr['ratio_over_jax']:.2f}x MJX jax's {wr['jax_physics_steps_per_s']:.1f}; "
+                f"compile {wr['compile_s']:.0f} s + first call {wr['first_call_s']:.0f} s; "
+                f"final qpos max |warp - jax| {wr['max_abs_qpos_diff_vs_jax']:.1e}; worlds "
+                f"that overflowed Warp's capacities {wr['overflowed_worlds']}; at the JAX "
+                f"implementation's XLA count {100 * wx['fraction_of_f32_rate']:.2f}% of f32 "
+                f"rate, {100 * wx['fraction_of_bandwidth']:.1f}% of bandwidth; state traffic "
+                f"{100 * wr['physics_state_traffic_fraction_of_bandwidth']:.1f}%)",
+                flush=True,
+            )
         for (solver, wcfg), (kern, dmk) in itertools.product(wcfgs.items(), dms.items()):
             fn = cl.rollout_batch(closed_with(wcfg, dmk))
             t_cl, c_cl, cost_cl = roofline.compile_and_time(fn, (batch,), repeats)

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: solver_ab warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_ab solver_split warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -129,6 +129,10 @@ for step in "$@"; do
                    --methods dense --line-searches ray --passes 9,12,15 --batch-sizes 524288 \
                    --out "$OUT/bench_solver_gpu_ab_$who.json")
                done ;;
+    solver_split) # a solve in passes phase by phase (each pass's solve against the gather and
+               # merge between passes), and the whole solve_many of the same run
+               timeout "$(left)" python3 experiments/solver_pass_split.py --batch 524288 \
+                 --repeats 3 --out "$OUT/solver_pass_split_gpu.json" ;;
     solver_fq) # solver_fused's shortest form, for a call with little time left: the XLA
                # reference, then the fused kernel at 8 warps with three-TF32-pass products
                # (its refresh does not spill from its products: experiments/aot_pieces.py),

@@ -74,15 +74,21 @@ def _pass_fn(cfg: DMPCConfig, chunk, warm: bool):
     return jax.jit(chunked_vmap(lambda p: dd.solve(cfg, p), chunk))
 
 
+# The steps between passes are jitted: run op by op they were one dispatch and one copy of a
+# batch-sized array per leaf and per step (measured on the CPU at batch 64: the gather and the
+# merge 33 % of a solve in passes, experiments/solver_pass_split.py).
+@jax.jit
 def _take(tree, idx):
     return jax.tree.map(lambda x: x[idx], tree)
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def _extend(log, n: int):
     """Each log field (B, k) extended to (B, k + n) by repeating its last entry."""
     return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:, -1:], n, 1)], 1), log)
 
 
+@functools.partial(jax.jit, static_argnums=(3, 4))
 def _merge(sol, sub, idx, done_at: int, rest: int):
     """``sol`` with the instances ``idx`` replaced by their continuation ``sub``."""
     log = jax.tree.map(

@@ -26,7 +26,6 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxdmpc import many
 from jaxdmpc.batching import default_chunk
@@ -39,13 +38,6 @@ def _timed(rows, name, fn, **info):
     out = jax.block_until_ready(fn())
     rows.append({"phase": name, "seconds": time.perf_counter() - t0, **info})
     return out
-
-
-def _unconverged(sol) -> np.ndarray:
-    """The instances a later pass continues (solve_many's rule: not converged, finite)."""
-    leaves = map(np.asarray, jax.tree.leaves(sol.state))
-    finite = np.all([np.all(np.isfinite(x), axis=tuple(range(1, x.ndim))) for x in leaves], axis=0)
-    return np.flatnonzero(~np.asarray(sol.flags.converged) & finite)
 
 
 def phases(cfg: DMPCConfig, problems, passes, chunk) -> list[dict]:
@@ -62,7 +54,7 @@ def phases(cfg: DMPCConfig, problems, passes, chunk) -> list[dict]:
     sol = sol._replace(log=log)
     done_at = bounds[0]
     for k, end in enumerate(bounds[1:], start=2):
-        todo = _timed(rows, f"pass {k} (host: find the unconverged)", partial(_unconverged, sol))
+        todo = _timed(rows, f"pass {k} (host: find the unconverged)", partial(many.continued, sol))
         if todo.size == 0:
             break
         idx = jnp.asarray(many.pad_to_bucket(todo))

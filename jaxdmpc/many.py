@@ -74,9 +74,18 @@ def _pass_fn(cfg: DMPCConfig, chunk, warm: bool):
     return jax.jit(chunked_vmap(lambda p: dd.solve(cfg, p), chunk))
 
 
+def continued(sol: dd.DMPCSolution) -> np.ndarray:
+    """Indices of the instances the next pass continues: not converged, with a finite state
+    (on the host). An instance whose state went non-finite is not continued: its result stays
+    the pass's, whose fallback is the first guess (as one uninterrupted solve returns)."""
+    finite = np.all([np.all(np.isfinite(x), axis=tuple(range(1, x.ndim)))
+                     for x in map(np.asarray, jax.tree.leaves(sol.state))], axis=0)  # fmt: skip
+    return np.flatnonzero(~np.asarray(sol.flags.converged) & finite)
+
+
 # The steps between passes are jitted: run op by op they were one dispatch and one copy of a
-# batch-sized array per leaf and per step (measured on the CPU at batch 64: the gather and the
-# merge 33 % of a solve in passes, experiments/solver_pass_split.py).
+# batch-sized array per leaf and per step (measured on the CPU at batch 64: 93-99 ms of a
+# 0.18-0.21 s solve in passes, 2.8 ms jitted; experiments/solver_pass_split.py).
 @jax.jit
 def _take(tree, idx):
     return jax.tree.map(lambda x: x[idx], tree)
@@ -136,11 +145,7 @@ def solve_many(
     sol = sol._replace(log=_extend(sol.log, cfg.max_iter - bounds[0]))
     done_at = bounds[0]
     for end in bounds[1:]:
-        # An instance whose state went non-finite is not continued: its result stays the
-        # pass's, whose fallback is the first guess (as one uninterrupted solve returns).
-        finite = np.all([np.all(np.isfinite(x), axis=tuple(range(1, x.ndim)))
-                         for x in map(np.asarray, jax.tree.leaves(sol.state))], axis=0)  # fmt: skip
-        todo = np.flatnonzero(~np.asarray(sol.flags.converged) & finite)
+        todo = continued(sol)
         if todo.size == 0:
             break
         idx = jnp.asarray(pad_to_bucket(todo))

@@ -74,13 +74,23 @@ def _pass_fn(cfg: DMPCConfig, chunk, warm: bool):
     return jax.jit(chunked_vmap(lambda p: dd.solve(cfg, p), chunk))
 
 
+@jax.jit
+def _to_continue(sol: dd.DMPCSolution) -> jnp.ndarray:
+    """(B,) bool on the device: not converged, with a finite state."""
+    finite = [jnp.all(jnp.isfinite(x).reshape(x.shape[0], -1), axis=1)
+              for x in jax.tree.leaves(sol.state)]  # fmt: skip
+    return ~sol.flags.converged & jnp.all(jnp.stack(finite), axis=0)
+
+
 def continued(sol: dd.DMPCSolution) -> np.ndarray:
-    """Indices of the instances the next pass continues: not converged, with a finite state
-    (on the host). An instance whose state went non-finite is not continued: its result stays
-    the pass's, whose fallback is the first guess (as one uninterrupted solve returns)."""
-    finite = np.all([np.all(np.isfinite(x), axis=tuple(range(1, x.ndim)))
-                     for x in map(np.asarray, jax.tree.leaves(sol.state))], axis=0)  # fmt: skip
-    return np.flatnonzero(~np.asarray(sol.flags.converged) & finite)
+    """Indices of the instances the next pass continues: not converged, with a finite state.
+    An instance whose state went non-finite is not continued: its result stays the pass's,
+    whose fallback is the first guess (as one uninterrupted solve returns).
+
+    The test runs on the device; only its (B,) mask comes to the host. Run on the host it
+    copied the whole state there (724 bytes an instance: 380 MB at batch 524288) and tested
+    it with NumPy, 0.23 s a pass on the 2-core CPU VM for the test alone (2026-12-24)."""
+    return np.flatnonzero(np.asarray(_to_continue(sol)))
 
 
 # The steps between passes are jitted: run op by op they were one dispatch and one copy of a

@@ -6,8 +6,8 @@ instance of the batch has converged: the batch pays the iterations of its slowes
 Measured on an H100 (``jaxdmpc bench solver``, 131072 random pushed states, 2026-12-15): mean
 9.2 iterations, max 50, so every instance ran 50. :func:`solve_many` runs the whole batch up
 to the first bound of ``passes`` (a multiple of ``metric_period``), then only the instances
-that have not converged, gathered into a smaller batch (padded to a power of two, so a few
-shapes compile), from their state, up to the next bound, and so on to ``max_iter``.
+that have not converged, gathered into a smaller batch (padded to :func:`bucket_size`, so a
+few shapes compile), from their state, up to the next bound, and so on to ``max_iter``.
 
 Because a pass ends at a block boundary, where :func:`solve` rebuilds its metrics from the
 state anyway, the continued iterates are those of one uninterrupted solve: same iterations,
@@ -121,11 +121,22 @@ def _merge(sol, sub, idx, done_at: int, rest: int):
     return out._replace(log=log)
 
 
+def bucket_size(n: int) -> int:
+    """A later pass's batch for ``n`` members: ``n`` rounded up to a multiple of a quarter of
+    the largest power of two not above it (at least ``MIN_BUCKET``): at most four shapes
+    compile between two powers of two, and the padding stays under a quarter of the members.
+    (Padded to the next power of two, up to twice the members ran: at batch 524288 the second
+    pass's 173 thousand unconverged instances as 262144.)"""
+    if n <= MIN_BUCKET:
+        return MIN_BUCKET
+    step = max(1, (1 << (n.bit_length() - 1)) // 4)
+    return -(-n // step) * step
+
+
 def pad_to_bucket(x: np.ndarray) -> np.ndarray:
-    """``x`` (a later pass's members) padded with its first element to the pass's batch
-    size: a power of two, at least ``MIN_BUCKET``, so that few shapes compile."""
-    size = max(MIN_BUCKET, 1 << (x.size - 1).bit_length())
-    return np.concatenate([x, np.full(size - x.size, x[0], x.dtype)])
+    """``x`` (a later pass's members) padded with its first element to
+    :func:`bucket_size`."""
+    return np.concatenate([x, np.full(bucket_size(x.size) - x.size, x[0], x.dtype)])
 
 
 def solve_many(

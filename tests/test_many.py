@@ -117,6 +117,20 @@ def test_executed_iterations_count_what_each_pass_runs():
     assert executed_iterations(cfg, it2, (), chunk=16) == (16 * 9 + 16 * 30) / 32
 
 
+def test_buckets_pad_less_than_a_quarter_and_few_shapes_compile():
+    from jaxdmpc.many import MIN_BUCKET, bucket_size, pad_to_bucket
+
+    sizes = np.array([bucket_size(n) for n in range(1, 70000)])
+    n = np.arange(1, 70000)
+    assert np.all(sizes >= np.maximum(n, MIN_BUCKET))
+    assert np.all((sizes - n)[n > MIN_BUCKET] < n[n > MIN_BUCKET] / 4)
+    # at most four shapes between two powers of two (here 2^k, k = 3..16, then 2^16 .. 70000)
+    assert np.unique(sizes).size <= 4 * 14 + 1
+    assert [bucket_size(k) for k in (8, 9, 128, 129, 173000)] == [8, 10, 128, 160, 196608]
+    x = np.array([5, 2, 9])
+    assert pad_to_bucket(x).tolist() == [5, 2, 9] + [5] * (MIN_BUCKET - 3)
+
+
 def test_bench_refuses_passes_that_do_not_fit_a_metric_period_before_compiling():
     from jaxdmpc.benchmarks.solver import throughput
 

@@ -121,26 +121,44 @@ def _merge(sol, sub, idx, done_at: int, rest: int):
     return out._replace(log=log)
 
 
-def bucket_size(n: int) -> int:
-    """A later pass's batch for ``n`` members: ``n`` rounded up to a multiple of a quarter of
-    the largest power of two not above it (at least ``MIN_BUCKET``): at most four shapes
-    compile between two powers of two, and the padding stays under a quarter of the members.
-    (Padded to the next power of two, up to twice the members ran: at batch 524288 the second
-    pass's 173 thousand unconverged instances as 262144.)"""
+BUCKETS_PER_OCTAVE = 4  # later passes' batch sizes between two powers of two (bucket_size)
+
+
+def bucket_size(n: int, per_octave: int = BUCKETS_PER_OCTAVE) -> int:
+    """A later pass's batch for ``n`` members: ``n`` rounded up to a multiple of
+    ``1/per_octave`` of the largest power of two not above it (at least ``MIN_BUCKET``). At
+    most ``per_octave`` shapes compile between two powers of two, and the padding stays under
+    ``1/per_octave`` of the members; ``per_octave=1`` pads to the next power of two (up to
+    twice the members: at batch 524288 the H100 solve's second pass ran its 160 to 173
+    thousand unconverged instances as 262144; with 4, as 163840 to 196608)."""
     if n <= MIN_BUCKET:
         return MIN_BUCKET
-    step = max(1, (1 << (n.bit_length() - 1)) // 4)
+    step = max(1, (1 << (n.bit_length() - 1)) // per_octave)
     return -(-n // step) * step
 
 
-def pad_to_bucket(x: np.ndarray) -> np.ndarray:
+def check_per_octave(per_octave) -> int:
+    """``per_octave`` if it is a power of two from 1 to 64, else a ConfigError."""
+    allowed = [1 << k for k in range(7)]
+    if (isinstance(per_octave, bool) or not isinstance(per_octave, int | np.integer)
+            or int(per_octave) not in allowed):  # fmt: skip
+        raise ConfigError("per_octave", per_octave, f"one of {allowed}")
+    return int(per_octave)
+
+
+def pad_to_bucket(x: np.ndarray, per_octave: int = BUCKETS_PER_OCTAVE) -> np.ndarray:
     """``x`` (a later pass's members) padded with its first element to
     :func:`bucket_size`."""
-    return np.concatenate([x, np.full(bucket_size(x.size) - x.size, x[0], x.dtype)])
+    size = bucket_size(x.size, per_octave)
+    return np.concatenate([x, np.full(size - x.size, x[0], x.dtype)])
 
 
 def solve_many(
-    cfg: DMPCConfig, problems: PreviewProblem, passes=None, chunk="auto"
+    cfg: DMPCConfig,
+    problems: PreviewProblem,
+    passes=None,
+    chunk="auto",
+    per_octave: int = BUCKETS_PER_OCTAVE,
 ) -> dd.DMPCSolution:
     """Solve a batch of problems (leading axis) in passes; the result of ``vmap(solve)``.
 
@@ -152,12 +170,16 @@ def solve_many(
         :func:`default_passes`.
       chunk: vmap chunk (:func:`jaxdmpc.batching.chunked_vmap`); "auto": chunks of 16 on
         the CPU, one vmap elsewhere.
+      per_octave: a later pass's batch sizes between two powers of two
+        (:func:`bucket_size`, a power of two from 1 to 64): more pad less and compile more
+        shapes across calls whose unconverged counts differ.
 
     Returns:
       A batched :class:`jaxdmpc.dual_decomposition.DMPCSolution`; ``iterations`` counts all
       passes, ``log`` spans ``max_iter``.
     """
     bounds = pass_bounds(cfg, default_passes(cfg) if passes is None else passes)
+    per_octave = check_per_octave(per_octave)
     if chunk == "auto":
         chunk = default_chunk()
     first = dataclasses.replace(cfg, max_iter=bounds[0])
@@ -169,7 +191,7 @@ def solve_many(
         todo = continued(sol)
         if todo.size == 0:
             break
-        idx = jnp.asarray(pad_to_bucket(todo))
+        idx = jnp.asarray(pad_to_bucket(todo, per_octave))
         step = dataclasses.replace(cfg, max_iter=end - done_at)
         sub = _pass_fn(step, chunk, True)((_take(problems, idx), _take(sol.state, idx)))
         sol = _merge(sol, sub, idx, done_at, cfg.max_iter - end)

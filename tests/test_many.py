@@ -129,6 +129,17 @@ def test_buckets_pad_less_than_a_quarter_and_few_shapes_compile():
     assert [bucket_size(k) for k in (8, 9, 128, 129, 173000)] == [8, 10, 128, 160, 196608]
     x = np.array([5, 2, 9])
     assert pad_to_bucket(x).tolist() == [5, 2, 9] + [5] * (MIN_BUCKET - 3)
+    # one bucket an octave: the next power of two
+    assert [bucket_size(k, 1) for k in (9, 128, 129, 173000)] == [16, 128, 256, 262144]
+
+
+@pytest.mark.parametrize("bad", [0, 3, 128, 2.0, "4", True])
+def test_solve_many_refuses_a_bucket_count_that_is_not_a_small_power_of_two(bad):
+    from jaxdmpc.many import solve_many
+
+    with pytest.raises(ConfigError, match="per_octave") as info:
+        solve_many(jd.DMPCConfig(), None, per_octave=bad)
+    assert "one of [1, 2, 4" in str(info.value)
 
 
 def test_bench_refuses_passes_that_do_not_fit_a_metric_period_before_compiling():

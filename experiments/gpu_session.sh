@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: solver_ab solver_split solver_period warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_ab solver_split solver_period guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -137,6 +137,10 @@ for step in "$@"; do
                    --line-searches ray --metric-periods "$mp" --passes "$ps" \
                    --batch-sizes 524288 --out "$OUT/bench_solver_gpu_period$mp.json"
                done ;;
+    guard)     # instances whose first inverse of the refresh's Schur complement is bad (under
+               # vmap one of them runs spd_inverse_guarded's retry loop for the whole batch)
+               timeout "$limit" python3 experiments/guard_retries.py --batch 524288 \
+                 --out "$OUT/guard_retries_gpu.json" ;;
     solver_split) # a solve in passes phase by phase (each pass's solve against the gather and
                # merge between passes), and the whole solve_many of the same run
                timeout "$(left)" python3 experiments/solver_pass_split.py --batch 524288 \

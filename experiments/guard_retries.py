@@ -7,8 +7,8 @@ finite with a positive diagonal. Under ``vmap`` that loop runs for the whole bat
 as one instance needs it: each retry costs the batch one more inverse of S (on an H100,
 compiled for batch 65536, the retry body is 134.5 KB an instance against the refresh's
 528.8 KB; ``experiments/aot_kernels.py``). This counts, for random pushed states, the
-instances whose first inverse of S (and of the first guess's height Hessian) is bad: at the
-first guess, and at the states where the solve's first pass stops (its next refresh)::
+instances whose first inverse of S is bad: at the first guess, and at the states where the
+solve's first pass stops (its next refresh)::
 
     python3 experiments/guard_retries.py --batch 4096              # CPU: the sweep inverse
     python3 experiments/guard_retries.py --batch 524288 --out g.json  # GPU: cuSOLVER Cholesky
@@ -30,28 +30,19 @@ import jax.numpy as jnp
 from jaxdmpc import dual_decomposition as dd
 from jaxdmpc import many, preconditioning
 from jaxdmpc.benchmarks.states import random_pushed_problems
-from jaxdmpc.linalg import spd_inverse
+from jaxdmpc.linalg import inverse_is_bad, spd_inverse
 from jaxdmpc.preview import preview_many
 from jaxdmpc.problem import DMPCConfig
 
 
-def _bad(X):
-    return ~(jnp.all(jnp.isfinite(X)) & jnp.all(jnp.diag(X) > 0))
-
-
 def schur_bad(cfg: DMPCConfig, p, s: dd.DMPCState):
-    """True where the first inverse of the refresh's S at state ``s`` is bad (one instance)."""
-    nb, n = cfg.n_b, cfg.n_couple
+    """True where the first inverse of the refresh's S at state ``s`` is bad (one instance):
+    the S of :func:`jaxdmpc.preconditioning.balance_schur`, the test of
+    :func:`jaxdmpc.linalg.inverse_is_bad`."""
     c_b, z_b = preview_many(((p.c0, s.U), (p.z0, s.Theta)), cfg.dt, cfg.preview_method)
     Hz = preconditioning.height_tracking_hessian(cfg, p)
-    A, B, C = preconditioning.balance_blocks(cfg, p, c_b, z_b, Hz)
-    if cfg.scheme == "admm":
-        rho = s.rho * jnp.concatenate([jnp.ones(n), jnp.zeros(nb - n)]).astype(A.dtype)
-        A, C = A + jnp.diag(rho), C + jnp.diag(rho)
-    iA = spd_inverse(A)
-    S = C - sum(jnp.dot(B[ax].T, jnp.dot(iA, B[ax], precision="highest"), precision="highest")
-                for ax in range(2))  # fmt: skip
-    return _bad(spd_inverse(S))
+    S = preconditioning.balance_schur(cfg, p, c_b, z_b, s.rho, Hz)[3]
+    return inverse_is_bad(spd_inverse(S))
 
 
 def main(argv=None) -> dict:

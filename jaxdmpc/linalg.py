@@ -151,6 +151,12 @@ GUARD_FACTOR = 10.0  # each retry of spd_inverse_guarded raises the Tikhonov ter
 GUARD_RETRIES = 4  # ... this many times at most: from JITTER = 1e-7 to 1e-3 of the mean diagonal
 
 
+def inverse_is_bad(X: jnp.ndarray) -> jnp.ndarray:
+    """True unless the computed inverse ``X`` of an SPD matrix is finite with a positive
+    diagonal (what :func:`spd_inverse_guarded` retries on)."""
+    return ~(jnp.all(jnp.isfinite(X)) & jnp.all(jnp.diag(X) > 0))
+
+
 def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     """:func:`spd_inverse`, retried with a Tikhonov term GUARD_FACTOR times larger (at most
     GUARD_RETRIES times) while the inverse is not finite with a positive diagonal: for a
@@ -165,9 +171,6 @@ def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     mean_diag = jnp.trace(M) / n
     eye = jnp.eye(n, dtype=M.dtype)
 
-    def bad(X):
-        return ~(jnp.all(jnp.isfinite(X)) & jnp.all(jnp.diag(X) > 0))
-
     def retry(c):
         _, k = c
         k = k + 1
@@ -176,7 +179,7 @@ def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
 
     X0 = spd_inverse(M, jitter)
     X, _ = jax.lax.while_loop(
-        lambda c: bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (X0, jnp.int32(0))
+        lambda c: inverse_is_bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (X0, jnp.int32(0))
     )
     return X
 

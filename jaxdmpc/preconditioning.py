@@ -161,25 +161,38 @@ def slippage_blocks(cfg, p, c: Trajectory, z: Trajectory):
     return M_P, M_V
 
 
+def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
+    """The balance metric up to its Schur complement, shape=(n_b, n_b) each: (A^-1, (A^-1
+    B_x, A^-1 B_y), (B_x, B_y), S = C - sum B^T A^-1 B), with ``rho`` on the coupled entries
+    for ``scheme="admm"`` (:func:`build` inverts S, guarded)."""
+    dtype = p.c0.dtype
+    nb, n = cfg.n_b, cfg.n_couple
+    if cfg.preconditioner == "none":
+        A, C = jnp.eye(nb, dtype=dtype), jnp.eye(nb, dtype=dtype)
+        B = (jnp.zeros((nb, nb), dtype),) * 2
+    else:
+        A, B, C = balance_blocks(cfg, p, c, z, Hz)
+    if cfg.scheme == "admm":
+        A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
+    iA = _spd_inverse(A)
+    AiB = tuple(_dot(iA, B[ax]) for ax in range(2))
+    S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
+    return iA, AiB, B, S
+
+
 def build(
     cfg, p, c_b: Trajectory, z_b: Trajectory, c_s: Trajectory, z_s: Trajectory, rho, Hz
 ) -> Metrics:
     """Metrics at an iterate: previews of (U, Theta) over n_b and (Phi, V) over n_s."""
     dtype = p.c0.dtype
-    nb, ns, n = cfg.n_b, cfg.n_s, cfg.n_couple
+    ns, n = cfg.n_s, cfg.n_couple
+    iA, AiB, B, S = balance_schur(cfg, p, c_b, z_b, rho, Hz)
     if cfg.preconditioner == "none":
-        A, C = jnp.eye(nb, dtype=dtype), jnp.eye(nb, dtype=dtype)
-        B = (jnp.zeros((nb, nb), dtype),) * 2
         M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
-        A, B, C = balance_blocks(cfg, p, c_b, z_b, Hz)
         M_P, M_V = slippage_blocks(cfg, p, c_s, z_s)
     if cfg.scheme == "admm":
-        A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
-    iA = _spd_inverse(A)
-    AiB = tuple(_dot(iA, B[ax]) for ax in range(2))
-    S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
     iS = spd_inverse_guarded(S)  # S is formed by a subtraction: see the function
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":

@@ -200,3 +200,10 @@ def test_xla_counts_are_per_instance_of_one_chunk_and_the_estimate_adds_the_loop
         )  # fmt: skip
         assert r["est_flops_per_solve"] == pytest.approx(want)
         assert r["est_flops_per_solve"] > r["xla_flops_per_solve_loop_body_once"]
+
+    # the not-converged count is that of the solves' own flags (max_iter 6: most need more)
+    short = dataclasses.replace(cfg, max_iter=6, preview_method="dense", line_search="ray")
+    (row,) = throughput(short, [8], ["dense"], 1, ceil)
+    conv = jax.jit(chunked_vmap(lambda q: dd.solve(short, q).flags.converged, default_chunk()))
+    want = int(np.sum(~np.asarray(conv(random_pushed_problems(short, 8, seed=8)))))
+    assert row["not_converged"] == want > 0

@@ -165,18 +165,19 @@ def executed_iterations(cfg: DMPCConfig, iterations, passes, chunk=None) -> floa
 
 
 def _solve_u_it(c, p):
-    """U, the iterations, and the trials of both line searches over them, in total and in the
+    """U, the iterations, the trials of both line searches over them, in total and in the
     worst iteration (a vmapped loop runs as long as its slowest instance: these say how long
-    that is; dd.IterationLog counts trials up to the accepted step)."""
+    that is; dd.IterationLog counts trials up to the accepted step), and whether it
+    converged within ``max_iter``."""
     sol = dd.solve(c, p)
     ran = jnp.arange(c.max_iter) < sol.iterations
     evals = jnp.where(ran, sol.log.ls_b + sol.log.ls_s, 0)
-    return sol.U, sol.iterations, jnp.sum(evals), jnp.max(evals)
+    return sol.U, sol.iterations, jnp.sum(evals), jnp.max(evals), sol.flags.converged
 
 
 def _fused_u_it(c, batch, dot="highest", num_warps=fused.NUM_WARPS):
     sol = fused.solve_batch(c, batch, dot=dot, num_warps=num_warps)
-    return sol.U, sol.iterations
+    return sol.U, sol.iterations, sol.flags.converged
 
 
 def parse_fused_kernel(spec: str) -> tuple[str, int]:
@@ -259,7 +260,7 @@ def fused_throughput(
             .compile()
         )
         cost = roofline.xla_cost(f)
-        _, it = (np.asarray(x) for x in f(batch))
+        _, it, conv = (np.asarray(x) for x in f(batch))
         t = _median_time(f, batch, repeats=max(3, repeats // 4))
         # off the GPU the kernel's code runs as chunked_vmap: a chunk's count, and each chunk
         # as long as its slowest instance; on the GPU each program stops at its own count
@@ -281,6 +282,7 @@ def fused_throughput(
                 **_timing_fields(b, t, it),
                 "mean_line_search_evals_per_iteration": float("nan"),
                 "max_line_search_evals_in_one_iteration": -1,
+                "not_converged": int(np.sum(~conv)),
                 "xla_flops_per_solve_loop_body_once": fl,
                 "xla_bytes_per_solve_loop_body_once": by,
                 "est_flops_per_solve": fl,
@@ -388,7 +390,7 @@ def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
             f = jax.jit(fn).lower(batch).compile()
             width = counted_width(b, chunk)
             cost = {k: v / width for k, v in roofline.xla_cost(f).items()}
-            _, it, ev, ev_max = (np.asarray(x) for x in f(batch))
+            _, it, ev, ev_max, conv = (np.asarray(x) for x in f(batch))
             if passes:
                 many = functools.partial(_many_u, c, passes=tuple(passes))
                 t = _median_time(many, batch, repeats=max(3, repeats // 4))
@@ -410,6 +412,8 @@ def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
                     **_timing_fields(b, t, it),
                     "mean_line_search_evals_per_iteration": float(np.sum(ev) / max(np.sum(it), 1)),
                     "max_line_search_evals_in_one_iteration": int(np.max(ev_max)),
+                    # solve_many's passes give vmap(solve)'s result (tests/test_many.py)
+                    "not_converged": int(np.sum(~conv)),
                     "xla_flops_per_solve_loop_body_once": cost["flops"],
                     "xla_bytes_per_solve_loop_body_once": cost["bytes"],
                     "xla_flops_per_metric_refresh": refresh["flops"],
@@ -467,7 +471,7 @@ def main(
             "\n| state | DMPC ms | IPOPT ms | speed-up | DMPC it | IPOPT it | gap (rel) "
             f"| IPOPT tol {IPOPT_LOOSE_TOL:g} ms | speed-up | it | its gap |"
         )
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             print(
                 f"| {r['state']} | {r['dmpc_ms']:.3f} | {r['ipopt_ms']:.3f} | "
@@ -512,17 +516,17 @@ def main(
     result["throughput"] = rows
     print(
         "\n| preview | line search | metric period | passes | batch | solves/s | us/solve "
-        "| iterations (mean, max, executed) "
+        "| iterations (mean, max, executed) | not converged "
         "| line-search evals / iteration (mean, max) | % f32 rate | % bandwidth |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['method']} | {r['line_search']} | {r['metric_period']} "
             f"| {r['passes'] or '-'} | {r['batch']} "
             f"| {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} "
             f"| {r['mean_iterations']:.1f}, {r['max_iterations']}, "
-            f"{r['executed_iterations_per_solve']:.1f} "
+            f"{r['executed_iterations_per_solve']:.1f} | {r.get('not_converged', '-')} "
             f"| {r['mean_line_search_evals_per_iteration']:.2f}, "
             f"{r['max_line_search_evals_in_one_iteration']} "
             f"| {100 * r['fraction_of_f32_rate']:.2f} "

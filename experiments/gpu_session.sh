@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: solver_ab solver_split solver_period solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_ab solver_split solver_period solver_first solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -137,6 +137,15 @@ for step in "$@"; do
                    --line-searches ray --metric-periods "$mp" --passes "$ps" \
                    --batch-sizes 524288 --out "$OUT/bench_solver_gpu_period$mp.json"
                done ;;
+    solver_first) # the default metric period 3 (passes 9,12,15) against a first block of 3,
+               # then 6 (dmpc.metric_first_period = 3, metric_period = 6; passes 9,15,21),
+               # batch 524288, one after another on one card
+               timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
+                 --line-searches ray --metric-periods 3 --passes 9,12,15 \
+                 --batch-sizes 524288 --out "$OUT/bench_solver_gpu_p3.json"
+               timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
+                 --line-searches ray --metric-periods 3,6 --passes 9,15,21 \
+                 --batch-sizes 524288 --out "$OUT/bench_solver_gpu_first3p6.json" ;;
     solver_p3) # solver_p6's first run alone (the default metric period 3), for a short call
                timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
                  --line-searches ray --metric-periods 3 --passes 9,12,15 \

@@ -147,7 +147,9 @@ def _cmd_bench(args) -> int:
             methods=args.methods,
             line_searches=args.line_searches,
             pass_sets=[_passes(v) for v in args.passes],
-            metric_periods=args.metric_periods,
+            metric_periods=None
+            if args.metric_periods is None
+            else [solver.parse_metric_period(m) for m in args.metric_periods],
             kernels=tuple(args.kernels),
         )
     return 0
@@ -329,11 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--metric-periods",
         nargs="+",
-        type=int,
         default=None,
         metavar="K",
         help="solver: the dmpc.metric_period values to compare (iterations between metric "
-        "refreshes; default: the config's)",
+        "refreshes; F,K: a first block of F, then K, dmpc.metric_first_period; default: the "
+        "config's)",
     )
     b.add_argument(
         "--kernels",

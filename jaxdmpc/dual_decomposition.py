@@ -626,38 +626,49 @@ def solve(
         k = jnp.where(frozen, k, k + 1)
         return (new, done | (conv & ~frozen), k, failed, it + 1), rec
 
-    def block(carry):
-        # The metrics are refreshed at the start of every block of ``metric_period`` iterations;
-        # blocks stop once every instance (of a vmapped batch too) has converged.
-        inner, logbuf, b = carry
-        metrics = _metrics_at(cfg, p, inner[0], Hz)
-        inner, rec = jax.lax.scan(lambda c, _: body(metrics, c), inner, None, length=period)
-        logbuf = jax.tree.map(
-            lambda buf, r: jax.lax.dynamic_update_slice_in_dim(buf, r, b * period, axis=0),
-            logbuf,
-            rec,
-        )
-        return inner, logbuf, b + 1
+    def block(length):
+        # The metrics are refreshed at the start of every block (the first of
+        # ``metric_first_period`` iterations, the others of ``metric_period``); blocks stop
+        # once every instance (of a vmapped batch too) has converged.
+        def run(carry):
+            inner, logbuf, b = carry
+            metrics = _metrics_at(cfg, p, inner[0], Hz)
+            inner, rec = jax.lax.scan(lambda c, _: body(metrics, c), inner, None, length=length)
+            at = jnp.where(b == 0, 0, first + (b - 1) * period)
+            logbuf = jax.tree.map(
+                lambda buf, r: jax.lax.dynamic_update_slice_in_dim(buf, r, at, axis=0),
+                logbuf,
+                rec,
+            )
+            return inner, logbuf, b + 1
+
+        return run
 
     def more(carry):
         inner, _, b = carry
         return (~inner[1]) & (b < n_blocks)
 
     period = cfg.metric_period
-    n_blocks = -(-cfg.max_iter // period)
+    first = cfg.metric_first_period or period
+    n_blocks = 1 + max(-(-(cfg.max_iter - first) // period), 0)
     Hz = preconditioning.height_tracking_hessian(cfg, p)
     skip = jnp.asarray(False) if active is None else ~jnp.asarray(active, bool)
     carry0 = (s0, skip, jnp.int32(0), jnp.asarray(False), jnp.int32(0))
-    zero = jnp.zeros((n_blocks * period,), dtype)
+    zero = jnp.zeros((first + (n_blocks - 1) * period,), dtype)
     logbuf0 = IterationLog(
         *(
             zero if f not in ("ls_b", "ls_s") else zero.astype(jnp.int32)
             for f in IterationLog._fields
         )
     )
-    (s, done, k, ls_failed, _), log, _ = jax.lax.while_loop(
-        more, block, (carry0, logbuf0, jnp.int32(0))
-    )
+    loop = (carry0, logbuf0, jnp.int32(0))
+    if first != period:
+        # the first block alone (a loop of at most one trip: none where every instance is
+        # skipped), then the others
+        loop = jax.lax.while_loop(lambda c: more(c) & (c[2] < 1), block(first), loop)
+    if first == period or n_blocks > 1:  # (else max_iter <= first: no block after the first)
+        loop = jax.lax.while_loop(more, block(period), loop)
+    (s, done, k, ls_failed, _), log, _ = loop
     log = jax.tree.map(lambda x: x[: cfg.max_iter], log)
     # Freeze the log after convergence so that it reads as the converged iterate.
     idx = jnp.arange(cfg.max_iter)

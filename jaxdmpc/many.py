@@ -5,7 +5,7 @@ A vmapped :func:`jaxdmpc.dual_decomposition.solve` runs its ``while_loop`` until
 instance of the batch has converged: the batch pays the iterations of its slowest instance.
 Measured on an H100 (``jaxdmpc bench solver``, 131072 random pushed states, 2026-12-15): mean
 9.2 iterations, max 50, so every instance ran 50. :func:`solve_many` runs the whole batch up
-to the first bound of ``passes`` (a multiple of ``metric_period``), then only the instances
+to the first bound of ``passes`` (the end of a metric block), then only the instances
 that have not converged, gathered into a smaller batch (padded to :func:`bucket_size`, so a
 few shapes compile), from their state, up to the next bound, and so on to ``max_iter``.
 
@@ -43,23 +43,62 @@ DEFAULT_BLOCKS = (3, 4, 5)
 MIN_BUCKET = 8  # smallest padded batch of a later pass
 
 
+def first_period(cfg: DMPCConfig) -> int:
+    """The first metric block's length (``dmpc.metric_first_period``, 0: the period)."""
+    return cfg.metric_first_period or cfg.metric_period
+
+
+def is_block_end(cfg: DMPCConfig, k: int) -> bool:
+    """Whether an uninterrupted solve rebuilds its metrics after ``k`` iterations (k > 0):
+    k = f + j p, f the first block's length, p the period."""
+    f = first_period(cfg)
+    return k >= f and (k - f) % cfg.metric_period == 0
+
+
+def blocks_for(cfg: DMPCConfig, k):
+    """Metric blocks that ``k`` iterations occupy (numpy, elementwise): 1 up to the first
+    block's length, then one more every ``metric_period``."""
+    f, p = first_period(cfg), cfg.metric_period
+    k = np.asarray(k)
+    return np.where(k <= f, np.minimum(k, 1), 1 + -(-(k - f) // p))
+
+
+def block_end(cfg: DMPCConfig, k):
+    """The first block end at or after ``k`` iterations (numpy, elementwise; 0 for 0)."""
+    f, p = first_period(cfg), cfg.metric_period
+    b = blocks_for(cfg, k)
+    return np.where(b == 0, 0, f + (b - 1) * p)
+
+
 def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
     """Pass boundaries after each of ``DEFAULT_BLOCKS`` metric blocks, those below
-    ``max_iter``."""
-    ends = (b * cfg.metric_period for b in DEFAULT_BLOCKS)
+    ``max_iter``; with a first block of its own (``metric_first_period``), the first three
+    block ends from ``DEFAULT_BLOCKS[0]`` times its length (3 then 6: 9, 15, 21)."""
+    f, p = first_period(cfg), cfg.metric_period
+    if f == p:
+        ends = [b * p for b in DEFAULT_BLOCKS]
+    else:
+        start = int(block_end(cfg, DEFAULT_BLOCKS[0] * f))
+        ends = [start + j * p for j in range(len(DEFAULT_BLOCKS))]
     return tuple(e for e in ends if e < cfg.max_iter)
 
 
 def pass_bounds(cfg: DMPCConfig, passes) -> list[int]:
     """The iteration at which each pass ends, the last ``max_iter``; checked."""
     bounds = []
+    f, p = first_period(cfg), cfg.metric_period
     for b in passes:
         if not (isinstance(b, int | np.integer) and 0 < b < cfg.max_iter):
             raise ConfigError("passes", b, f"integers in (0, dmpc.max_iter = {cfg.max_iter})")
-        if b % cfg.metric_period:
+        if not is_block_end(cfg, int(b)):
+            where = (
+                f"multiples of dmpc.metric_period = {p}"
+                if f == p
+                else f"{f} + a multiple of dmpc.metric_period = {p} (dmpc.metric_first_period "
+                f"= {f})"
+            )
             raise ConfigError(
-                "passes", b, f"multiples of dmpc.metric_period = {cfg.metric_period} (a pass "
-                "must end where the metrics are rebuilt)",
+                "passes", b, f"{where} (a pass must end where the metrics are rebuilt)"
             )  # fmt: skip
         bounds.append(int(b))
     if bounds != sorted(set(bounds)):
@@ -192,7 +231,8 @@ def solve_many(
         if todo.size == 0:
             break
         idx = jnp.asarray(pad_to_bucket(todo, per_octave))
-        step = dataclasses.replace(cfg, max_iter=end - done_at)
+        # past the first block every block is metric_period long, as in one solve
+        step = dataclasses.replace(cfg, max_iter=end - done_at, metric_first_period=0)
         sub = _pass_fn(step, chunk, True)((_take(problems, idx), _take(sol.state, idx)))
         sol = _merge(sol, sub, idx, done_at, cfg.max_iter - end)
         done_at = end

@@ -100,6 +100,12 @@ class DMPCConfig:
       preview_method: ``"cumsum"`` or ``"dense"``, see :mod:`jaxdmpc.preview`.
       metric_period: the scaled-gradient metrics are rebuilt every this many iterations
         (1: every iteration, >= max_iter: once at the first guess).
+      metric_first_period: the first block's length, after which the metrics are rebuilt
+        every ``metric_period`` iterations (rebuilt at 0, f, f + p, f + 2p, ...); 0: the
+        same as ``metric_period``. The balance metric moves most between the first two
+        rebuilds (experiments/metric_drift.py): 3 then 6 rebuilds a third less often in the
+        first 9 iterations than period 3, for 9.16 iterations a solve against 9.09
+        (BENCHMARKS.md, "The first block apart").
       dual_step: factor on the dual Newton step of the paper's scheme (1: the full step).
         The default 0.5 damps the dual ascent: with the full step the iteration can cycle
         (one primal step per dual step on a nonconvex objective) and stop far from the
@@ -139,6 +145,7 @@ class DMPCConfig:
     accel_margin: float = 0.5
     preview_method: Literal["dense", "cumsum"] = "dense"
     metric_period: int = 3
+    metric_first_period: int = 0
     dual_step: float = 0.5
     admm_adaptive: bool = False
     admm_relaxation: float = 1.5
@@ -155,6 +162,14 @@ class DMPCConfig:
                 v,
                 f"an integer in [1, {high}]",
             )
+        v = self.metric_first_period
+        high = INT_BOUNDS["metric_period"]
+        _check(
+            isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= high,
+            "dmpc.metric_first_period",
+            v,
+            f"an integer in [0, {high}] (0: dmpc.metric_period)",
+        )
         N = self.n_preview
         for name in ("n_b", "n_s", "n_t"):
             v = getattr(self, name)
@@ -204,6 +219,14 @@ class DMPCConfig:
                 values = " or ".join(repr(v) for v in allowed)
                 why = f"{values} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
                 _check(got in allowed, f"dmpc.{name}", got, why)
+            first = self.metric_first_period
+            _check(
+                first in (0, self.metric_period),
+                "dmpc.metric_first_period",
+                first,
+                f"0 or dmpc.metric_period = {self.metric_period} (the fused kernel rebuilds "
+                "its metrics every metric_period; otherwise dmpc.kernel = 'xla')",
+            )
         check_real("dmpc.ls_beta", self.ls_beta, 0.0, 1.0, what="a factor")
         check_real("dmpc.ls_sigma", self.ls_sigma, 0.0, 0.5, what="a constant")
         for name in ("tol_consensus", "tol_stationarity"):

@@ -35,12 +35,20 @@ def batch():
     return cfg, jax.tree.map(lambda x: x[jnp.asarray(np.r_[fast, slow])], every)
 
 
-def test_passes_give_the_uninterrupted_solve(batch):
+# the metric schedules: period 3, and a first block of 3 then 6 (dmpc.metric_first_period),
+# whose later passes run blocks of 6 from a block end, as the uninterrupted solve does
+SCHEDULES = {"period 3": ((0, 3), ((9,), (6, 9, 24))), "3 then 6": ((3, 6), ((9,), (3, 9, 21)))}
+
+
+@pytest.mark.parametrize("schedule", list(SCHEDULES))
+def test_passes_give_the_uninterrupted_solve(batch, schedule):
     cfg, b = batch
+    (first, period), pass_sets = SCHEDULES[schedule]
+    cfg = dataclasses.replace(cfg, metric_first_period=first, metric_period=period)
     ref = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p), default_chunk()))(b)
     slow = np.asarray(ref.iterations) > FIRST_PASS
     assert slow.sum() >= 10, "the states lost their stragglers"
-    for passes in ((9,), (6, 9, 24)):
+    for passes in pass_sets:
         got = solve_many(cfg, b, passes=passes)
         # Instances that finish in the first 9 iterations ran the same program on the same
         # batch (on the CPU every pass is chunks of 16, one vmap width; on a GPU a later
@@ -88,6 +96,22 @@ def test_default_passes_fit_the_config():
     assert default_passes(jd.DMPCConfig(metric_period=5)) == (15, 20, 25)
     assert default_passes(jd.DMPCConfig(max_iter=13)) == (9, 12)
     assert default_passes(jd.DMPCConfig(max_iter=9)) == ()
+    # a first block of 3, then 6: the block ends from 9 (3, 9, 15, 21, ...)
+    assert default_passes(jd.DMPCConfig(metric_first_period=3, metric_period=6)) == (9, 15, 21)
+    assert default_passes(jd.DMPCConfig(metric_first_period=3, metric_period=6, max_iter=16)) == (
+        9,
+        15,
+    )
+    # 0 and the period itself both mean no first block of its own
+    assert default_passes(jd.DMPCConfig(metric_first_period=3)) == (9, 12, 15)
+
+
+def test_passes_of_a_first_block_schedule_end_at_its_block_ends():
+    cfg = jd.DMPCConfig(metric_first_period=3, metric_period=6)
+    assert pass_bounds(cfg, (3, 9, 21)) == [3, 9, 21, 50]
+    with pytest.raises(ConfigError, match="passes") as info:
+        pass_bounds(cfg, (12,))
+    assert "metric_first_period = 3" in str(info.value) and "metric_period = 6" in str(info.value)
 
 
 @pytest.mark.parametrize(
@@ -102,7 +126,7 @@ def test_bad_passes_name_the_field(passes, what):
 
 
 def test_executed_iterations_count_what_each_pass_runs():
-    from jaxdmpc.benchmarks.solver import executed_iterations
+    from jaxdmpc.benchmarks.solver import executed_iterations, executed_work
 
     cfg = jd.DMPCConfig()  # metric_period 3, max_iter 50
     it = np.array([8, 9, 13, 30] * 64)  # 256 instances, half still running after 12
@@ -115,6 +139,15 @@ def test_executed_iterations_count_what_each_pass_runs():
     # in chunks of 16 (the CPU) each chunk of [8, 9, 13, 30] x 4 is its own vmap: the same
     it2 = np.array([8] * 16 + [30] * 16)  # here the first chunk stops at 9 (3 blocks)
     assert executed_iterations(cfg, it2, (), chunk=16) == (16 * 9 + 16 * 30) / 32
+
+    # a first block of 3, then 6: the first pass to 9 is 2 blocks; the stragglers' pass
+    # (9 to 50, blocks of 6 from 9) runs their slowest's 21 more as 24, in 4 blocks
+    first = jd.DMPCConfig(metric_first_period=3, metric_period=6)
+    assert executed_work(first, it, (9,)) == ((256 * 9 + 128 * 24) / 256, (256 * 2 + 128 * 4) / 256)
+    # one pass: 30 iterations occupy 3 + 5 x 6 = 33 (6 blocks); 8 occupy 9 (2 blocks)
+    assert executed_work(first, it, ()) == (33, 6)
+    assert executed_work(first, np.array([8] * 4), ()) == (9, 2)
+    assert executed_work(cfg, it, ()) == (30, 10)
 
 
 def test_buckets_pad_less_than_a_quarter_and_few_shapes_compile():
@@ -184,9 +217,9 @@ def test_xla_counts_are_per_instance_of_one_chunk_and_the_estimate_adds_the_loop
     refresh, iteration = piece_costs(cfg, p)
     assert refresh["flops"] > 0 and iteration["flops"] > 0
     assert counts[0] > refresh["flops"] + iteration["flops"]  # set-up and end besides
-    est = estimate_per_solve(100.0, 10.0, 1.0, executed=12, period=3)
+    est = estimate_per_solve(100.0, 10.0, 1.0, executed=12, blocks=4)
     assert est == 100.0 + 3 * 10.0 + 11 * 1.0
-    assert estimate_per_solve(100.0, 10.0, 1.0, executed=0, period=3) == 100.0
+    assert estimate_per_solve(100.0, 10.0, 1.0, executed=0, blocks=0) == 100.0
 
     ceil = {"f32_flops_per_s": 1e12, "bandwidth_bytes_per_s": 1e11}  # any: not read here
     rows = throughput(cfg, [8, 32], ["cumsum"], 1, ceil)
@@ -194,9 +227,14 @@ def test_xla_counts_are_per_instance_of_one_chunk_and_the_estimate_adds_the_loop
     for key in ("xla_flops_per_solve_loop_body_once", "xla_bytes_per_solve_loop_body_once"):
         assert large[key] == pytest.approx(small[key], rel=0.05), key
     for r in rows:
+        # period 3, no first block of its own: every executed block is 3 iterations
+        assert r["executed_blocks_per_solve"] == pytest.approx(
+            r["executed_iterations_per_solve"] / 3
+        )
         want = estimate_per_solve(
             r["xla_flops_per_solve_loop_body_once"], r["xla_flops_per_metric_refresh"],
-            r["xla_flops_per_iteration"], r["executed_iterations_per_solve"], 3,
+            r["xla_flops_per_iteration"], r["executed_iterations_per_solve"],
+            r["executed_blocks_per_solve"],
         )  # fmt: skip
         assert r["est_flops_per_solve"] == pytest.approx(want)
         assert r["est_flops_per_solve"] > r["xla_flops_per_solve_loop_body_once"]

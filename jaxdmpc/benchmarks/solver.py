@@ -36,7 +36,7 @@ from .. import objectives as obj
 from ..batching import chunked_vmap, counted_width, default_chunk
 from ..errors import ConfigError
 from ..linalg import matmul_precision
-from ..many import pad_to_bucket, pass_bounds, solve_many
+from ..many import block_end, blocks_for, first_period, pad_to_bucket, pass_bounds, solve_many
 from ..problem import DMPCConfig
 from . import roofline
 from .states import PUSHES, bound_active_problems, random_pushed_problems, walking_problem
@@ -138,15 +138,17 @@ def _many_u(c, batch, passes):
     return solve_many(c, batch, passes=passes).U
 
 
-def executed_iterations(cfg: DMPCConfig, iterations, passes, chunk=None) -> float:
-    """Iterations a batch runs per instance, from each instance's count. A vmapped loop runs
-    every member of a vmap as long as its slowest (in whole metric blocks, at most the pass's
-    length); ``chunk`` (the CPU's chunks of :func:`jaxdmpc.batching.chunked_vmap`, padded with
-    the last instance) makes each chunk its own vmap. The members of a later pass are those
-    still running, padded as :func:`jaxdmpc.many.solve_many` pads."""
+def executed_work(cfg: DMPCConfig, iterations, passes, chunk=None) -> tuple[float, float]:
+    """Iterations and metric blocks a batch runs per instance, from each instance's count. A
+    vmapped loop runs every member of a vmap as long as its slowest (in whole metric blocks,
+    at most the pass's length); ``chunk`` (the CPU's chunks of
+    :func:`jaxdmpc.batching.chunked_vmap`, padded with the last instance) makes each chunk
+    its own vmap. The members of a later pass are those still running, padded as
+    :func:`jaxdmpc.many.solve_many` pads; its blocks are ``metric_period`` long (the first
+    pass's first block is ``metric_first_period``, as in one solve)."""
     it = np.asarray(iterations)
-    bounds, start, total = pass_bounds(cfg, passes), 0, 0.0
-    period = cfg.metric_period
+    bounds, start, total, blocks = pass_bounds(cfg, passes), 0, 0.0, 0.0
+    later = dataclasses.replace(cfg, metric_first_period=0)
     for k, end in enumerate(bounds):
         left = it[it > start] if k else it
         if left.size == 0:
@@ -158,10 +160,18 @@ def executed_iterations(cfg: DMPCConfig, iterations, passes, chunk=None) -> floa
         left = np.concatenate([left, np.full(n * width - left.size, left[-1])])
         worst = left.reshape(n, width).max(axis=1) - start
         # a pass runs whole blocks: the last one in full, frozen past the pass's end
-        cap = -(-(end - start) // period) * period
-        total += width * np.minimum(cap, -(-worst // period) * period).sum()
+        c = later if k else cfg
+        cap = block_end(c, end - start)
+        ran = np.minimum(block_end(c, worst), cap)
+        total += width * ran.sum()
+        blocks += width * blocks_for(c, ran).sum()
         start = end
-    return float(total / it.size)
+    return float(total / it.size), float(blocks / it.size)
+
+
+def executed_iterations(cfg: DMPCConfig, iterations, passes, chunk=None) -> float:
+    """The iterations of :func:`executed_work`."""
+    return executed_work(cfg, iterations, passes, chunk)[0]
 
 
 def _solve_u_it(c, p):
@@ -318,16 +328,20 @@ def throughput(
     metric refresh by it too (on the CPU the refresh is 1.8 of the solve's 2.7 MFLOP and an
     iteration 0.16): the fractions of BENCHMARKS.md's H100 tables of that date and before
     are over-estimates. ``metric_periods`` (default: the
-    config's) are the ``dmpc.metric_period`` values to compare; every pass end must be a
-    multiple of each (:func:`jaxdmpc.many.pass_bounds` says which is not). ``kernels``:
+    config's) are the ``dmpc.metric_period`` values to compare, each an int (blocks of that
+    length) or a pair (first block, period) (``dmpc.metric_first_period``,
+    :func:`parse_metric_period`); every pass end must be a block end of each
+    (:func:`jaxdmpc.many.pass_bounds` says which is not). ``kernels``:
     ``"xla"`` (those solves) and/or ``"fused"`` (:func:`fused_throughput`, once per metric
     period, with the sequential line search; ``"fused:tf32x3"`` with that product
     precision, ``"fused:highest:4"`` with 4 Triton warps a program:
     :func:`parse_fused_kernel`)."""
     check_kernels(kernels)
-    periods = tuple(metric_periods or (cfg.metric_period,))
+    periods = tuple(
+        _period_pair(m) for m in (metric_periods or ((cfg.metric_first_period, cfg.metric_period),))
+    )
     for mp, passes in itertools.product(periods, pass_sets):
-        pass_bounds(dataclasses.replace(cfg, metric_period=mp), passes)  # before any compile
+        pass_bounds(_with_period(cfg, mp), passes)  # before any compile
     rows = []
     for kern in kernels:  # in the order given: what is cut off by a time limit comes last
         if kern == "xla":
@@ -336,9 +350,40 @@ def throughput(
             continue
         dot, warps = parse_fused_kernel(kern)
         for mp in periods:
-            c = dataclasses.replace(cfg, metric_period=mp, line_search="sequential")
+            c = dataclasses.replace(_with_period(cfg, mp), line_search="sequential")
             fused_throughput(c, batch_sizes, repeats, ceil, rows, on_row, dot, warps)
     return rows
+
+
+def parse_metric_period(spec: str):
+    """``"K"`` -> K (blocks of K iterations); ``"F,K"`` -> (F, K): a first block of F, then
+    K (``dmpc.metric_first_period``, ``dmpc.metric_period``); anything else a ConfigError."""
+    parts = spec.split(",")
+    if 1 <= len(parts) <= 2 and all(x.strip().isdigit() and int(x) > 0 for x in parts):
+        vals = tuple(int(x) for x in parts)
+        return vals[0] if len(vals) == 1 else vals
+    raise ConfigError("--metric-periods", spec, "K or F,K: positive integers (F the first block)")
+
+
+def _period_pair(m) -> tuple[int, int]:
+    """A ``metric_periods`` entry as (first block, period); 0 or the period: no first block."""
+    first, period = (0, m) if isinstance(m, int | np.integer) else m
+    return (0 if first == period else int(first)), int(period)
+
+
+def _period_label(row) -> str:
+    """A row's metric period, ``F,K`` where its first block differs."""
+    first = row.get("metric_first_period", row["metric_period"])
+    return (
+        str(row["metric_period"])
+        if first == row["metric_period"]
+        else f"{first},{row['metric_period']}"
+    )
+
+
+def _with_period(cfg: DMPCConfig, mp) -> DMPCConfig:
+    first, period = _period_pair(mp)
+    return dataclasses.replace(cfg, metric_period=period, metric_first_period=first)
 
 
 EST_BASIS = (
@@ -368,13 +413,12 @@ def piece_costs(c: DMPCConfig, batch) -> tuple[dict, dict]:
     return out[0], out[1]
 
 
-def estimate_per_solve(whole, refresh, iteration, executed, period) -> float:
+def estimate_per_solve(whole, refresh, iteration, executed, blocks) -> float:
     """:data:`EST_BASIS`: XLA counts a loop's body once, so the solve's own count is its
     set-up and end with one block's metric refresh and one iteration; the rest of the work
     is the further blocks' refreshes and iterations a batch executed (a vmapped loop runs
-    every instance as long as its slowest: ``executed`` iterations a solve, in whole
-    blocks of ``period``)."""
-    blocks = executed / period
+    every instance as long as its slowest: ``executed`` iterations and ``blocks`` metric
+    blocks a solve, :func:`executed_work`)."""
     return whole + max(blocks - 1.0, 0.0) * refresh + max(executed - 1.0, 0.0) * iteration
 
 
@@ -382,7 +426,7 @@ def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
     """:func:`throughput`'s rows of the vmapped solves, one per (metric period, preview
     method, line search, passes) of ``combos`` and batch size."""
     for mp, method, ls, passes in combos:
-        c = dataclasses.replace(cfg, preview_method=method, line_search=ls, metric_period=mp)
+        c = dataclasses.replace(_with_period(cfg, mp), preview_method=method, line_search=ls)
         chunk = default_chunk()
         fn = chunked_vmap(lambda p, c=c: _solve_u_it(c, p), chunk)
         for b in batch_sizes:
@@ -396,19 +440,21 @@ def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
                 t = _median_time(many, batch, repeats=max(3, repeats // 4))
             else:
                 t = _median_time(f, batch, repeats=max(3, repeats // 4))
-            executed = executed_iterations(c, it, passes, chunk)
+            executed, blocks = executed_work(c, it, passes, chunk)
             refresh, iteration = piece_costs(c, jax.tree.map(lambda x, w=width: x[:w], batch))
             fl, by = (
-                estimate_per_solve(cost[k], refresh[k], iteration[k], executed, mp)
+                estimate_per_solve(cost[k], refresh[k], iteration[k], executed, blocks)
                 for k in ("flops", "bytes")
             )
             rows.append(
                 {
                     "method": method,
                     "line_search": ls,
-                    "metric_period": mp,
+                    "metric_period": c.metric_period,
+                    "metric_first_period": first_period(c),
                     "passes": list(passes),
                     "executed_iterations_per_solve": executed,
+                    "executed_blocks_per_solve": blocks,
                     **_timing_fields(b, t, it),
                     "mean_line_search_evals_per_iteration": float(np.sum(ev) / max(np.sum(it), 1)),
                     "max_line_search_evals_in_one_iteration": int(np.max(ev_max)),
@@ -522,7 +568,7 @@ def main(
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['method']} | {r['line_search']} | {r['metric_period']} "
+            f"| {r['method']} | {r['line_search']} | {_period_label(r)} "
             f"| {r['passes'] or '-'} | {r['batch']} "
             f"| {r['solves_per_s']:.4g} | {r['us_per_solve']:.2f} "
             f"| {r['mean_iterations']:.1f}, {r['max_iterations']}, "

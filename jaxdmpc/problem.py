@@ -104,8 +104,9 @@ class DMPCConfig:
         every ``metric_period`` iterations (rebuilt at 0, f, f + p, f + 2p, ...); 0: the
         same as ``metric_period``. The balance metric moves most between the first two
         rebuilds (experiments/metric_drift.py): 3 then 6 rebuilds a third less often in the
-        first 9 iterations than period 3, for 9.16 iterations a solve against 9.09
-        (BENCHMARKS.md, "The first block apart").
+        first 9 iterations than period 3, for 9.16 iterations a solve against 9.09. On an
+        H100 (batch 524288) it solved 1.15x faster, but left 1 state of 524288 unconverged
+        in 50 iterations, where period 3 left none (BENCHMARKS.md, "The first block apart").
       dual_step: factor on the dual Newton step of the paper's scheme (1: the full step).
         The default 0.5 damps the dual ascent: with the full step the iteration can cycle
         (one primal step per dual step on a nonconvex objective) and stop far from the

@@ -18,7 +18,8 @@ rho/2 ||Phi - U||^2 + rho/2 ||Theta - V||^2 to both subproblems, runs them Gauss
 (b then s), and uses the dual step rho.
 
 Iterations run in ``lax.scan`` blocks of ``metric_period`` (the metrics are rebuilt at each
-block) inside a ``lax.while_loop`` over at most ``max_iter`` iterations; once the consensus
+block; the first block is ``metric_first_period`` long where that is set) inside a
+``lax.while_loop`` over at most ``max_iter`` iterations; once the consensus
 residuals ||Phi^n - U^n|| / ||U^n|| and ||Theta^n - V^n|| / ||V^n||, both relative
 projected-gradient steps and the relative change of the iterate are below tolerance, the state
 freezes, and the loop ends when every instance of a vmapped batch has (jit- and vmap-friendly

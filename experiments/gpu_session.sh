@@ -34,6 +34,13 @@ python3 -c "import jax, mujoco, sys; print('python', sys.version.split()[0], 'ja
 J="python3 -m jaxdmpc.cli"
 # seconds left of this step's limit (at least 1: timeout 0 would mean none)
 left() { local r=$((limit - $(date +%s) + t0)); echo $((r > 1 ? r : 1)); }
+# bench solver with the ray line search, 3 repeats, within the step's limit: metric period $1
+# (K or F,K), passes $2, JSON $OUT/$3, the batch sizes the rest (default 524288)
+ray_solve() {
+  local mp=$1 ps=$2 out=$3; shift 3
+  timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense --line-searches ray \
+    --metric-periods "$mp" --passes "$ps" --batch-sizes "${@:-524288}" --out "$OUT/$out"
+}
 for step in "$@"; do
   name=${step%%:*}; limit=${step#*:}; [ "$limit" = "$step" ] && limit=300
   echo "=== $name (limit ${limit}s) $(date +%T)"
@@ -133,31 +140,19 @@ for step in "$@"; do
                # its multiples, ray line search, batch 524288, one after another on one card
                for pair in "3 9,12,15" "4 12,16,20" "6 12,18"; do
                  read -r mp ps <<< "$pair"
-                 timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
-                   --line-searches ray --metric-periods "$mp" --passes "$ps" \
-                   --batch-sizes 524288 --out "$OUT/bench_solver_gpu_period$mp.json"
+                 ray_solve "$mp" "$ps" "bench_solver_gpu_period$mp.json"
                done ;;
     solver_first) # the default metric period 3 (passes 9,12,15) against a first block of 3,
                # then 6 (dmpc.metric_first_period = 3, metric_period = 6; passes 9,15,21),
                # batch 524288, one after another on one card
-               timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
-                 --line-searches ray --metric-periods 3 --passes 9,12,15 \
-                 --batch-sizes 524288 --out "$OUT/bench_solver_gpu_p3.json"
-               timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
-                 --line-searches ray --metric-periods 3,6 --passes 9,15,21 \
-                 --batch-sizes 524288 --out "$OUT/bench_solver_gpu_first3p6.json" ;;
+               ray_solve 3 9,12,15 bench_solver_gpu_p3.json
+               ray_solve 3,6 9,15,21 bench_solver_gpu_first3p6.json ;;
     solver_p3) # solver_p6's first run alone (the default metric period 3), for a short call
-               timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
-                 --line-searches ray --metric-periods 3 --passes 9,12,15 \
-                 --batch-sizes 524288 --out "$OUT/bench_solver_gpu_p3.json" ;;
+               ray_solve 3 9,12,15 bench_solver_gpu_p3.json ;;
     solver_p6) # metric period 3 (passes 9,12,15) against 6 (12,18) at batch 524288 and 6 at
                # 1048576 (the best batch size?), each row with its not-converged count
-               timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
-                 --line-searches ray --metric-periods 3 --passes 9,12,15 \
-                 --batch-sizes 524288 --out "$OUT/bench_solver_gpu_p3.json"
-               timeout "$(left)" $J bench solver --no-ipopt --repeats 3 --methods dense \
-                 --line-searches ray --metric-periods 6 --passes 12,18 \
-                 --batch-sizes 524288 1048576 --out "$OUT/bench_solver_gpu_p6.json" ;;
+               ray_solve 3 9,12,15 bench_solver_gpu_p3.json
+               ray_solve 6 12,18 bench_solver_gpu_p6.json 524288 1048576 ;;
     guard)     # instances whose first inverse of the refresh's Schur complement is bad (under
                # vmap one of them runs spd_inverse_guarded's retry loop for the whole batch)
                timeout "$limit" python3 experiments/guard_retries.py --batch 524288 \

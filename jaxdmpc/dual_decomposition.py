@@ -650,7 +650,7 @@ def solve(
         return (~inner[1]) & (b < n_blocks)
 
     period = cfg.metric_period
-    first = cfg.metric_first_period or period
+    first = cfg.metric_first_block
     n_blocks = 1 + max(-(-(cfg.max_iter - first) // period), 0)
     Hz = preconditioning.height_tracking_hessian(cfg, p)
     skip = jnp.asarray(False) if active is None else ~jnp.asarray(active, bool)

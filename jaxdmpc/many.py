@@ -43,50 +43,42 @@ DEFAULT_BLOCKS = (3, 4, 5)
 MIN_BUCKET = 8  # smallest padded batch of a later pass
 
 
-def first_period(cfg: DMPCConfig) -> int:
-    """The first metric block's length (``dmpc.metric_first_period``, 0: the period)."""
-    return cfg.metric_first_period or cfg.metric_period
-
-
-def is_block_end(cfg: DMPCConfig, k: int) -> bool:
-    """Whether an uninterrupted solve rebuilds its metrics after ``k`` iterations (k > 0):
-    k = f + j p, f the first block's length, p the period."""
-    f = first_period(cfg)
-    return k >= f and (k - f) % cfg.metric_period == 0
-
-
 def blocks_for(cfg: DMPCConfig, k):
     """Metric blocks that ``k`` iterations occupy (numpy, elementwise): 1 up to the first
     block's length, then one more every ``metric_period``."""
-    f, p = first_period(cfg), cfg.metric_period
+    f, p = cfg.metric_first_block, cfg.metric_period
     k = np.asarray(k)
     return np.where(k <= f, np.minimum(k, 1), 1 + -(-(k - f) // p))
 
 
 def block_end(cfg: DMPCConfig, k):
     """The first block end at or after ``k`` iterations (numpy, elementwise; 0 for 0)."""
-    f, p = first_period(cfg), cfg.metric_period
+    f, p = cfg.metric_first_block, cfg.metric_period
     b = blocks_for(cfg, k)
     return np.where(b == 0, 0, f + (b - 1) * p)
 
 
+def is_block_end(cfg: DMPCConfig, k: int) -> bool:
+    """Whether an uninterrupted solve rebuilds its metrics after ``k`` iterations (k > 0):
+    k = f + j p, f the first block's length, p the period."""
+    return int(block_end(cfg, k)) == k
+
+
 def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
     """Pass boundaries after each of ``DEFAULT_BLOCKS`` metric blocks, those below
-    ``max_iter``; with a first block of its own (``metric_first_period``), the first three
-    block ends from ``DEFAULT_BLOCKS[0]`` times its length (3 then 6: 9, 15, 21)."""
-    f, p = first_period(cfg), cfg.metric_period
-    if f == p:
-        ends = [b * p for b in DEFAULT_BLOCKS]
-    else:
-        start = int(block_end(cfg, DEFAULT_BLOCKS[0] * f))
-        ends = [start + j * p for j in range(len(DEFAULT_BLOCKS))]
+    ``max_iter``; with a first block of its own (``metric_first_period``), the block end at
+    or after ``DEFAULT_BLOCKS[0]`` times its length, then one period further for each next
+    entry (3 then 6: 9, 15, 21). Without one, that start is ``DEFAULT_BLOCKS[0]`` periods
+    and the ends are b periods."""
+    start = int(block_end(cfg, DEFAULT_BLOCKS[0] * cfg.metric_first_block))
+    ends = [start + (b - DEFAULT_BLOCKS[0]) * cfg.metric_period for b in DEFAULT_BLOCKS]
     return tuple(e for e in ends if e < cfg.max_iter)
 
 
 def pass_bounds(cfg: DMPCConfig, passes) -> list[int]:
     """The iteration at which each pass ends, the last ``max_iter``; checked."""
     bounds = []
-    f, p = first_period(cfg), cfg.metric_period
+    f, p = cfg.metric_first_block, cfg.metric_period
     for b in passes:
         if not (isinstance(b, int | np.integer) and 0 < b < cfg.max_iter):
             raise ConfigError("passes", b, f"integers in (0, dmpc.max_iter = {cfg.max_iter})")

@@ -250,6 +250,12 @@ class DMPCConfig:
         )
 
     @property
+    def metric_first_block(self) -> int:
+        """The first metric block's length: ``metric_first_period``, or ``metric_period``
+        where that is 0."""
+        return self.metric_first_period or self.metric_period
+
+    @property
     def n_couple(self) -> int:
         """n = min(n_b, n_s), the coupled part of the horizon (problem (12))."""
         return min(self.n_b, self.n_s)

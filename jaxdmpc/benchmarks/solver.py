@@ -36,7 +36,7 @@ from .. import objectives as obj
 from ..batching import chunked_vmap, counted_width, default_chunk
 from ..errors import ConfigError
 from ..linalg import matmul_precision
-from ..many import block_end, blocks_for, first_period, pad_to_bucket, pass_bounds, solve_many
+from ..many import block_end, blocks_for, pad_to_bucket, pass_bounds, solve_many
 from ..problem import DMPCConfig
 from . import roofline
 from .states import PUSHES, bound_active_problems, random_pushed_problems, walking_problem
@@ -451,7 +451,7 @@ def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
                     "method": method,
                     "line_search": ls,
                     "metric_period": c.metric_period,
-                    "metric_first_period": first_period(c),
+                    "metric_first_period": c.metric_first_block,
                     "passes": list(passes),
                     "executed_iterations_per_solve": executed,
                     "executed_blocks_per_solve": blocks,

@@ -128,7 +128,9 @@ def test_line_searches_take_the_sequential_step(name, search):
     np.testing.assert_array_equal(np.asarray(par.log.ls_b[:3]), np.asarray(seq.log.ls_b[:3]))
     np.testing.assert_array_equal(np.asarray(par.log.ls_s[:3]), np.asarray(seq.log.ls_s[:3]))
     assert int(par.iterations) <= int(seq.iterations) + ITERATION_SLACK, (
-        int(par.iterations), int(seq.iterations))
+        int(par.iterations),
+        int(seq.iterations),
+    )
 
 
 @pytest.mark.parametrize("scheme", ["admm", "dual"])

@@ -9,7 +9,7 @@ each walk's iterations per planner period, shape (walks, periods), and from them
 of B walks drawn with replacement from the measured ones (the same period of each: the pushes
 come at the same times), the iterations a period executes per walk:
 
-* ``vmap``: the batch's maximum, rounded up to whole metric blocks (``metric_period``);
+* ``vmap``: the batch's maximum, rounded up to whole metric blocks (``many.block_end``);
 * ``compact``: :func:`jaxdmpc.many.solve_compact`'s passes: every walk to the first pass's
   bound, then only the unconverged walks, gathered into a batch of ``capacity(B)``, to the next
   pass's bound, and so on (their maximum within the pass, in whole blocks); a pass whose
@@ -37,9 +37,11 @@ from jaxdmpc import config, many
 from jaxdmpc import sweep as sw_mod
 
 
-def executed(iters: np.ndarray, period: int, max_iter: int, bounds, capacity) -> dict:
-    """Per-walk executed iterations of one batched period, for the batch ``iters`` (B,)."""
-    blocks = lambda n: -(-n // period) * period  # noqa: E731
+def executed(iters: np.ndarray, dm, bounds, capacity) -> dict:
+    """Per-walk executed iterations of one batched period, for the batch ``iters`` (B,), in
+    whole metric blocks of the DMPC config ``dm`` (its first blocks too)."""
+    max_iter = dm.max_iter
+    blocks = lambda n: many.block_end(dm, n)  # noqa: E731
     need = blocks(iters)
     out = {"need": float(np.mean(need)), "vmap": float(blocks(iters.max()))}
     B = iters.size
@@ -50,7 +52,7 @@ def executed(iters: np.ndarray, period: int, max_iter: int, bounds, capacity) ->
             break
         width = B if i == 0 else capacity(B)
         width = B if todo.sum() > width else width
-        ran = min(end, blocks(iters[todo].max())) - start
+        ran = min(end, int(blocks(iters[todo].max()))) - start
         cost += width * ran
         alive, start = todo, end
     out["compact"] = cost / B
@@ -126,7 +128,7 @@ def report(res: dict, args) -> dict:
             pick = rng.integers(0, iters.shape[0], B)
             for j in range(J):
                 for tag, its in (("", iters), ("skip_", skipped)):
-                    e = executed(its[pick, j], dm.metric_period, dm.max_iter, bounds, capacity)
+                    e = executed(its[pick, j], dm, bounds, capacity)
                     for k, v in e.items():
                         acc.setdefault(tag + k, []).append(v)
         row = {"batch": B, **{k: float(np.mean(v)) for k, v in acc.items()}}

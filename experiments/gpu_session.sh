@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: solver_ab solver_split solver_period solver_first solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_ab solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -143,10 +143,15 @@ for step in "$@"; do
                  ray_solve "$mp" "$ps" "bench_solver_gpu_period$mp.json"
                done ;;
     solver_first) # the default metric period 3 (passes 9,12,15) against a first block of 3,
-               # then 6 (dmpc.metric_first_period = 3, metric_period = 6; passes 9,15,21),
+               # then 6 (dmpc.metric_first_blocks = [3], metric_period = 6; passes 9,15,21),
                # batch 524288, one after another on one card
                ray_solve 3 9,12,15 bench_solver_gpu_p3.json
                ray_solve 3,6 9,15,21 bench_solver_gpu_first3p6.json ;;
+    solver_lead) # period 3 against first blocks of 3 and 6, then 3 (dmpc.metric_first_blocks =
+               # [3, 6]; passes 9,12,15: the first pass of "3 then 6", the stragglers at period
+               # 3: none unconverged of 524288 on the CPU, experiments/straggler_period.py)
+               ray_solve 3 9,12,15 bench_solver_gpu_p3.json
+               ray_solve 3,6,3 9,12,15 bench_solver_gpu_first3p6p3.json ;;
     solver_p3) # solver_p6's first run alone (the default metric period 3), for a short call
                ray_solve 3 9,12,15 bench_solver_gpu_p3.json ;;
     solver_p6) # metric period 3 (passes 9,12,15) against 6 (12,18) at batch 524288 and 6 at

@@ -334,7 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="K",
         help="solver: the dmpc.metric_period values to compare (iterations between metric "
-        "refreshes; F,K: a first block of F, then K, dmpc.metric_first_period; default: the "
+        "refreshes; F1,...,Fm,K: first blocks of F1, ..., Fm, then K, "
+        "dmpc.metric_first_blocks; default: the "
         "config's)",
     )
     b.add_argument(

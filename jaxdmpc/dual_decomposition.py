@@ -18,7 +18,7 @@ rho/2 ||Phi - U||^2 + rho/2 ||Theta - V||^2 to both subproblems, runs them Gauss
 (b then s), and uses the dual step rho.
 
 Iterations run in ``lax.scan`` blocks of ``metric_period`` (the metrics are rebuilt at each
-block; the first block is ``metric_first_period`` long where that is set) inside a
+block; the first blocks are ``metric_first_blocks`` long where those are set) inside a
 ``lax.while_loop`` over at most ``max_iter`` iterations; once the consensus
 residuals ||Phi^n - U^n|| / ||U^n|| and ||Theta^n - V^n|| / ||V^n||, both relative
 projected-gradient steps and the relative change of the iterate are below tolerance, the state
@@ -627,17 +627,18 @@ def solve(
         k = jnp.where(frozen, k, k + 1)
         return (new, done | (conv & ~frozen), k, failed, it + 1), rec
 
-    def block(length):
-        # The metrics are refreshed at the start of every block (the first of
-        # ``metric_first_period`` iterations, the others of ``metric_period``); blocks stop
-        # once every instance (of a vmapped batch too) has converged.
+    def block(length, at=None):
+        # The metrics are refreshed at the start of every block (the first ones of
+        # ``metric_first_blocks``' lengths, each starting at its ``at``, the others of
+        # ``metric_period``); blocks stop once every instance (of a vmapped batch too) has
+        # converged.
         def run(carry):
             inner, logbuf, b = carry
             metrics = _metrics_at(cfg, p, inner[0], Hz)
             inner, rec = jax.lax.scan(lambda c, _: body(metrics, c), inner, None, length=length)
-            at = jnp.where(b == 0, 0, first + (b - 1) * period)
+            start = starts[-1] + (b - n_first) * period if at is None else at
             logbuf = jax.tree.map(
-                lambda buf, r: jax.lax.dynamic_update_slice_in_dim(buf, r, at, axis=0),
+                lambda buf, r: jax.lax.dynamic_update_slice_in_dim(buf, r, start, axis=0),
                 logbuf,
                 rec,
             )
@@ -650,12 +651,16 @@ def solve(
         return (~inner[1]) & (b < n_blocks)
 
     period = cfg.metric_period
-    first = cfg.metric_first_block
-    n_blocks = 1 + max(-(-(cfg.max_iter - first) // period), 0)
+    # the first blocks that start before max_iter, then enough of the period to reach it
+    starts = [s for s in cfg.metric_blocks_start[:-1] if s < cfg.max_iter]
+    first = cfg.metric_first_blocks[: len(starts)]
+    n_first = len(first)
+    starts = [*starts, starts[-1] + first[-1] if first else 0]
+    n_blocks = n_first + max(-(-(cfg.max_iter - starts[-1]) // period), 0)
     Hz = preconditioning.height_tracking_hessian(cfg, p)
     skip = jnp.asarray(False) if active is None else ~jnp.asarray(active, bool)
     carry0 = (s0, skip, jnp.int32(0), jnp.asarray(False), jnp.int32(0))
-    zero = jnp.zeros((first + (n_blocks - 1) * period,), dtype)
+    zero = jnp.zeros((starts[-1] + (n_blocks - n_first) * period,), dtype)
     logbuf0 = IterationLog(
         *(
             zero if f not in ("ls_b", "ls_s") else zero.astype(jnp.int32)
@@ -663,11 +668,13 @@ def solve(
         )
     )
     loop = (carry0, logbuf0, jnp.int32(0))
-    if first != period:
-        # the first block alone (a loop of at most one trip: none where every instance is
-        # skipped), then the others
-        loop = jax.lax.while_loop(lambda c: more(c) & (c[2] < 1), block(first), loop)
-    if first == period or n_blocks > 1:  # (else max_iter <= first: no block after the first)
+    for i, length in enumerate(first):
+        # each first block alone (a loop of at most one trip: none where every instance is
+        # skipped or has converged), then the others
+        loop = jax.lax.while_loop(
+            lambda c, i=i: more(c) & (c[2] <= i), block(length, starts[i]), loop
+        )
+    if n_blocks > n_first:  # (else the first blocks reach max_iter)
         loop = jax.lax.while_loop(more, block(period), loop)
     (s, done, k, ls_failed, _), log, _ = loop
     log = jax.tree.map(lambda x: x[: cfg.max_iter], log)

@@ -44,53 +44,63 @@ MIN_BUCKET = 8  # smallest padded batch of a later pass
 
 
 def blocks_for(cfg: DMPCConfig, k):
-    """Metric blocks that ``k`` iterations occupy (numpy, elementwise): 1 up to the first
-    block's length, then one more every ``metric_period``."""
-    f, p = cfg.metric_first_block, cfg.metric_period
+    """Metric blocks that ``k`` iterations occupy (numpy, elementwise): one more at each start
+    of ``cfg.metric_first_blocks`` below ``k``, then one more every ``metric_period``."""
+    starts, p = np.asarray(cfg.metric_blocks_start), cfg.metric_period
     k = np.asarray(k)
-    return np.where(k <= f, np.minimum(k, 1), 1 + -(-(k - f) // p))
+    head = np.searchsorted(starts[:-1], k, side="left")  # first blocks begun before k
+    return np.where(k <= starts[-1], head, len(starts) - 1 + -(-(k - starts[-1]) // p))
 
 
 def block_end(cfg: DMPCConfig, k):
     """The first block end at or after ``k`` iterations (numpy, elementwise; 0 for 0)."""
-    f, p = cfg.metric_first_block, cfg.metric_period
+    starts, p = np.asarray(cfg.metric_blocks_start), cfg.metric_period
     b = blocks_for(cfg, k)
-    return np.where(b == 0, 0, f + (b - 1) * p)
+    n = len(starts) - 1
+    return np.where(b <= n, starts[np.minimum(b, n)], starts[-1] + (b - n) * p)
 
 
 def is_block_end(cfg: DMPCConfig, k: int) -> bool:
     """Whether an uninterrupted solve rebuilds its metrics after ``k`` iterations (k > 0):
-    k = f + j p, f the first block's length, p the period."""
+    k one of the ends of ``metric_first_blocks``, or their sum plus a multiple of the
+    period."""
     return int(block_end(cfg, k)) == k
 
 
 def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
     """Pass boundaries after each of ``DEFAULT_BLOCKS`` metric blocks, those below
-    ``max_iter``; with a first block of its own (``metric_first_period``), the block end at
-    or after ``DEFAULT_BLOCKS[0]`` times its length, then one period further for each next
-    entry (3 then 6: 9, 15, 21). Without one, that start is ``DEFAULT_BLOCKS[0]`` periods
-    and the ends are b periods."""
-    start = int(block_end(cfg, DEFAULT_BLOCKS[0] * cfg.metric_first_block))
+    ``max_iter``; with first blocks of their own (``metric_first_blocks``), the block end at
+    or after ``DEFAULT_BLOCKS[0]`` times the first block's length, then one period further
+    for each next entry (3 then 6: 9, 15, 21; 3, 6 then 3: 9, 12, 15). Without them, that
+    start is ``DEFAULT_BLOCKS[0]`` periods and the ends are b periods."""
+    first = (cfg.metric_first_blocks or (cfg.metric_period,))[0]
+    start = int(block_end(cfg, DEFAULT_BLOCKS[0] * first))
     ends = [start + (b - DEFAULT_BLOCKS[0]) * cfg.metric_period for b in DEFAULT_BLOCKS]
     return tuple(e for e in ends if e < cfg.max_iter)
+
+
+def schedule_text(cfg: DMPCConfig) -> str:
+    """The block ends a pass may stop at, in words (for errors)."""
+    p = cfg.metric_period
+    if not cfg.metric_first_blocks:
+        return f"multiples of dmpc.metric_period = {p}"
+    ends = cfg.metric_blocks_start[1:]
+    return (
+        f"{', '.join(map(str, ends[:-1]))}{', ' if len(ends) > 1 else ''}or {ends[-1]} + a "
+        f"multiple of dmpc.metric_period = {p} (dmpc.metric_first_blocks = "
+        f"{list(cfg.metric_first_blocks)})"
+    )
 
 
 def pass_bounds(cfg: DMPCConfig, passes) -> list[int]:
     """The iteration at which each pass ends, the last ``max_iter``; checked."""
     bounds = []
-    f, p = cfg.metric_first_block, cfg.metric_period
     for b in passes:
         if not (isinstance(b, int | np.integer) and 0 < b < cfg.max_iter):
             raise ConfigError("passes", b, f"integers in (0, dmpc.max_iter = {cfg.max_iter})")
         if not is_block_end(cfg, int(b)):
-            where = (
-                f"multiples of dmpc.metric_period = {p}"
-                if f == p
-                else f"{f} + a multiple of dmpc.metric_period = {p} (dmpc.metric_first_period "
-                f"= {f})"
-            )
             raise ConfigError(
-                "passes", b, f"{where} (a pass must end where the metrics are rebuilt)"
+                "passes", b, f"{schedule_text(cfg)} (a pass must end where the metrics are rebuilt)"
             )  # fmt: skip
         bounds.append(int(b))
     if bounds != sorted(set(bounds)):
@@ -197,7 +207,7 @@ def solve_many(
       cfg: static :class:`DMPCConfig` (its ``max_iter`` ends the last pass).
       problems: a batched :class:`PreviewProblem`.
       passes: iterations at which a pass ends and the unconverged instances are gathered,
-        multiples of ``cfg.metric_period`` below ``cfg.max_iter``; ``()`` is one pass; None:
+        block ends (:func:`is_block_end`) below ``cfg.max_iter``; ``()`` is one pass; None:
         :func:`default_passes`.
       chunk: vmap chunk (:func:`jaxdmpc.batching.chunked_vmap`); "auto": chunks of 16 on
         the CPU, one vmap elsewhere.
@@ -223,8 +233,8 @@ def solve_many(
         if todo.size == 0:
             break
         idx = jnp.asarray(pad_to_bucket(todo, per_octave))
-        # past the first block every block is metric_period long, as in one solve
-        step = dataclasses.replace(cfg, max_iter=end - done_at, metric_first_period=0)
+        # the blocks from done_at on, as in one solve
+        step = dataclasses.replace(cfg.metric_schedule_after(done_at), max_iter=end - done_at)
         sub = _pass_fn(step, chunk, True)((_take(problems, idx), _take(sol.state, idx)))
         sol = _merge(sol, sub, idx, done_at, cfg.max_iter - end)
         done_at = end

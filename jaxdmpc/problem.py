@@ -39,6 +39,8 @@ GRAVITY = 9.81
 # float32 matrix and 250 s of preview at the default dt. ls_max: 1000 halvings shrink the step
 # below float32's range for any ls_beta <= 0.9, and line_search="parallel" evaluates all
 # ls_max + 1 trials at once.
+# dmpc.metric_first_blocks: each is its own loop of at most one trip in the compiled solve.
+MAX_FIRST_BLOCKS = 8
 INT_BOUNDS = {
     "n_preview": 10_000,
     "n_b": 10_000,
@@ -100,13 +102,16 @@ class DMPCConfig:
       preview_method: ``"cumsum"`` or ``"dense"``, see :mod:`jaxdmpc.preview`.
       metric_period: the scaled-gradient metrics are rebuilt every this many iterations
         (1: every iteration, >= max_iter: once at the first guess).
-      metric_first_period: the first block's length, after which the metrics are rebuilt
-        every ``metric_period`` iterations (rebuilt at 0, f, f + p, f + 2p, ...); 0: the
-        same as ``metric_period``. The balance metric moves most between the first two
-        rebuilds (experiments/metric_drift.py): 3 then 6 rebuilds a third less often in the
+      metric_first_blocks: the lengths of the first metric blocks, after which the metrics
+        are rebuilt every ``metric_period`` iterations: (f1, f2) rebuilds at 0, f1, f1 + f2,
+        then every ``metric_period`` (trailing blocks of that length are dropped: they are
+        the period's); () (the default): every ``metric_period`` from 0. The
+        balance metric moves most between the first two rebuilds
+        (experiments/metric_drift.py): (3,) with period 6 rebuilds a third less often in the
         first 9 iterations than period 3, for 9.16 iterations a solve against 9.09. On an
         H100 (batch 524288) it solved 1.15x faster, but left 1 state of 524288 unconverged
         in 50 iterations, where period 3 left none (BENCHMARKS.md, "The first block apart").
+        (3, 6) with period 3 has the same first 9 iterations and then period 3's rebuilds.
       dual_step: factor on the dual Newton step of the paper's scheme (1: the full step).
         The default 0.5 damps the dual ascent: with the full step the iteration can cycle
         (one primal step per dual step on a nonconvex objective) and stop far from the
@@ -146,7 +151,7 @@ class DMPCConfig:
     accel_margin: float = 0.5
     preview_method: Literal["dense", "cumsum"] = "dense"
     metric_period: int = 3
-    metric_first_period: int = 0
+    metric_first_blocks: tuple[int, ...] = ()
     dual_step: float = 0.5
     admm_adaptive: bool = False
     admm_relaxation: float = 1.5
@@ -163,14 +168,21 @@ class DMPCConfig:
                 v,
                 f"an integer in [1, {high}]",
             )
-        v = self.metric_first_period
+        v = self.metric_first_blocks
         high = INT_BOUNDS["metric_period"]
         _check(
-            isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= high,
-            "dmpc.metric_first_period",
+            isinstance(v, tuple | list)
+            and len(v) <= MAX_FIRST_BLOCKS
+            and all(isinstance(b, int) and not isinstance(b, bool) and 1 <= b <= high for b in v),
+            "dmpc.metric_first_blocks",
             v,
-            f"an integer in [0, {high}] (0: dmpc.metric_period)",
+            f"a list of at most {MAX_FIRST_BLOCKS} integers in [1, {high}] ([]: every "
+            "dmpc.metric_period from the start)",
         )
+        v = list(v)
+        while v and v[-1] == self.metric_period:  # (3, 3) then 3 is period 3 from the start
+            v.pop()
+        object.__setattr__(self, "metric_first_blocks", tuple(v))
         N = self.n_preview
         for name in ("n_b", "n_s", "n_t"):
             v = getattr(self, name)
@@ -220,13 +232,12 @@ class DMPCConfig:
                 values = " or ".join(repr(v) for v in allowed)
                 why = f"{values} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
                 _check(got in allowed, f"dmpc.{name}", got, why)
-            first = self.metric_first_period
             _check(
-                first in (0, self.metric_period),
-                "dmpc.metric_first_period",
-                first,
-                f"0 or dmpc.metric_period = {self.metric_period} (the fused kernel rebuilds "
-                "its metrics every metric_period; otherwise dmpc.kernel = 'xla')",
+                not self.metric_first_blocks,
+                "dmpc.metric_first_blocks",
+                self.metric_first_blocks,
+                f"[] or blocks of dmpc.metric_period = {self.metric_period} (the fused kernel "
+                "rebuilds its metrics every metric_period; otherwise dmpc.kernel = 'xla')",
             )
         check_real("dmpc.ls_beta", self.ls_beta, 0.0, 1.0, what="a factor")
         check_real("dmpc.ls_sigma", self.ls_sigma, 0.0, 0.5, what="a constant")
@@ -250,10 +261,18 @@ class DMPCConfig:
         )
 
     @property
-    def metric_first_block(self) -> int:
-        """The first metric block's length: ``metric_first_period``, or ``metric_period``
-        where that is 0."""
-        return self.metric_first_period or self.metric_period
+    def metric_blocks_start(self) -> tuple[int, ...]:
+        """Where each of ``metric_first_blocks`` starts, and after them where the periodic
+        blocks start: (0, f1, f1 + f2, ..., F), F their sum (``(0,)`` for none)."""
+        return tuple(int(x) for x in np.cumsum((0, *self.metric_first_blocks)))
+
+    def metric_schedule_after(self, k: int) -> DMPCConfig:
+        """The config that continues a solve from a block end ``k`` (a later pass of
+        :func:`jaxdmpc.many.solve_many`, ``max_iter`` unchanged): the first blocks not yet
+        run, then ``metric_period``."""
+        starts = self.metric_blocks_start
+        rest = tuple(b for b, s in zip(self.metric_first_blocks, starts, strict=False) if s >= k)
+        return dataclasses.replace(self, metric_first_blocks=rest)
 
     @property
     def n_couple(self) -> int:

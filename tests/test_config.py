@@ -255,11 +255,14 @@ _PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
         (["dmpc.kernel=cuda"], "dmpc.kernel"),
         (["dmpc.kernel=fused", "dmpc.scheme=dual"], "dmpc.scheme"),  # not in the fused kernel
         (["dmpc.kernel=fused", "dmpc.line_search=parallel"], "dmpc.line_search"),
-        (["dmpc.metric_first_period=-1"], "dmpc.metric_first_period"),
-        (["dmpc.metric_first_period=100001"], "dmpc.metric_first_period"),
-        (["dmpc.metric_first_period=true"], "dmpc.metric_first_period"),
+        (["dmpc.metric_first_blocks=[-1]"], "dmpc.metric_first_blocks"),
+        (["dmpc.metric_first_blocks=[3, 0]"], "dmpc.metric_first_blocks"),
+        (["dmpc.metric_first_blocks=[100001]"], "dmpc.metric_first_blocks"),
+        (["dmpc.metric_first_blocks=[true]"], "dmpc.metric_first_blocks"),
+        (["dmpc.metric_first_blocks=3"], "dmpc.metric_first_blocks"),  # a list, not a number
+        (["dmpc.metric_first_blocks=[1, 1, 1, 1, 1, 1, 1, 1, 1]"], "dmpc.metric_first_blocks"),
         # the fused kernel's blocks are all metric_period long
-        (["dmpc.kernel=fused", "dmpc.metric_first_period=2"], "dmpc.metric_first_period"),
+        (["dmpc.kernel=fused", "dmpc.metric_first_blocks=[2]"], "dmpc.metric_first_blocks"),
     ],
 )
 def test_out_of_range(overrides, field):

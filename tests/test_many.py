@@ -35,16 +35,21 @@ def batch():
     return cfg, jax.tree.map(lambda x: x[jnp.asarray(np.r_[fast, slow])], every)
 
 
-# the metric schedules: period 3, and a first block of 3 then 6 (dmpc.metric_first_period),
-# whose later passes run blocks of 6 from a block end, as the uninterrupted solve does
-SCHEDULES = {"period 3": ((0, 3), ((9,), (6, 9, 24))), "3 then 6": ((3, 6), ((9,), (3, 9, 21)))}
+# the metric schedules: period 3; a first block of 3 then 6 (dmpc.metric_first_blocks),
+# whose later passes run blocks of 6 from a block end, as the uninterrupted solve does; first
+# blocks of 3 and 6, then 3 (a pass may end inside the first blocks: 3, then 9 runs the 6)
+SCHEDULES = {
+    "period 3": (((), 3), ((9,), (6, 9, 24))),
+    "3 then 6": (((3,), 6), ((9,), (3, 9, 21))),
+    "3, 6 then 3": (((3, 6), 3), ((9,), (3, 9, 12, 24))),
+}
 
 
 @pytest.mark.parametrize("schedule", list(SCHEDULES))
 def test_passes_give_the_uninterrupted_solve(batch, schedule):
     cfg, b = batch
     (first, period), pass_sets = SCHEDULES[schedule]
-    cfg = dataclasses.replace(cfg, metric_first_period=first, metric_period=period)
+    cfg = dataclasses.replace(cfg, metric_first_blocks=first, metric_period=period)
     ref = jax.jit(chunked_vmap(lambda p: jd.solve(cfg, p), default_chunk()))(b)
     slow = np.asarray(ref.iterations) > FIRST_PASS
     assert slow.sum() >= 10, "the states lost their stragglers"
@@ -97,21 +102,32 @@ def test_default_passes_fit_the_config():
     assert default_passes(jd.DMPCConfig(max_iter=13)) == (9, 12)
     assert default_passes(jd.DMPCConfig(max_iter=9)) == ()
     # a first block of 3, then 6: the block ends from 9 (3, 9, 15, 21, ...)
-    assert default_passes(jd.DMPCConfig(metric_first_period=3, metric_period=6)) == (9, 15, 21)
-    assert default_passes(jd.DMPCConfig(metric_first_period=3, metric_period=6, max_iter=16)) == (
-        9,
-        15,
-    )
-    # 0 and the period itself both mean no first block of its own
-    assert default_passes(jd.DMPCConfig(metric_first_period=3)) == (9, 12, 15)
+    three_six = jd.DMPCConfig(metric_first_blocks=(3,), metric_period=6)
+    assert default_passes(three_six) == (9, 15, 21)
+    assert default_passes(dataclasses.replace(three_six, max_iter=16)) == (9, 15)
+    # 3 and 6, then 3: the block ends 3, 9, 12, 15, ...
+    assert default_passes(jd.DMPCConfig(metric_first_blocks=(3, 6))) == (9, 12, 15)
+    # trailing first blocks of the period's length are the period's: no first block
+    assert jd.DMPCConfig(metric_first_blocks=(3,)).metric_first_blocks == ()
+    assert jd.DMPCConfig(metric_first_blocks=[3, 6, 3, 3]).metric_first_blocks == (3, 6)
 
 
 def test_passes_of_a_first_block_schedule_end_at_its_block_ends():
-    cfg = jd.DMPCConfig(metric_first_period=3, metric_period=6)
+    cfg = jd.DMPCConfig(metric_first_blocks=(3,), metric_period=6)
     assert pass_bounds(cfg, (3, 9, 21)) == [3, 9, 21, 50]
     with pytest.raises(ConfigError, match="passes") as info:
         pass_bounds(cfg, (12,))
-    assert "metric_first_period = 3" in str(info.value) and "metric_period = 6" in str(info.value)
+    assert "metric_first_blocks = [3]" in str(info.value) and "metric_period = 6" in str(info.value)
+    cfg = jd.DMPCConfig(metric_first_blocks=(3, 6))  # block ends 3, 9, 12, 15, ...
+    assert pass_bounds(cfg, (3, 9, 12, 27)) == [3, 9, 12, 27, 50]
+    for bad in (6, 10):
+        with pytest.raises(ConfigError, match="passes") as info:
+            pass_bounds(cfg, (bad,))
+        assert "3, or 9 + a multiple of dmpc.metric_period = 3" in str(info.value)
+    # the blocks after a pass's end: those first blocks not yet run, then the period
+    assert cfg.metric_schedule_after(3).metric_first_blocks == (6,)
+    assert cfg.metric_schedule_after(9).metric_first_blocks == ()
+    assert cfg.metric_schedule_after(0) == cfg
 
 
 @pytest.mark.parametrize(
@@ -142,12 +158,16 @@ def test_executed_iterations_count_what_each_pass_runs():
 
     # a first block of 3, then 6: the first pass to 9 is 2 blocks; the stragglers' pass
     # (9 to 50, blocks of 6 from 9) runs their slowest's 21 more as 24, in 4 blocks
-    first = jd.DMPCConfig(metric_first_period=3, metric_period=6)
+    first = jd.DMPCConfig(metric_first_blocks=(3,), metric_period=6)
     assert executed_work(first, it, (9,)) == ((256 * 9 + 128 * 24) / 256, (256 * 2 + 128 * 4) / 256)
     # one pass: 30 iterations occupy 3 + 5 x 6 = 33 (6 blocks); 8 occupy 9 (2 blocks)
     assert executed_work(first, it, ()) == (33, 6)
     assert executed_work(first, np.array([8] * 4), ()) == (9, 2)
     assert executed_work(cfg, it, ()) == (30, 10)
+    # first blocks of 3 and 6, then 3, passes at 3 and 9: the whole batch runs 3 (a block),
+    # then the 6 (a block), then the 128 past 9 run their slowest's 21 as 7 blocks of 3
+    lead = jd.DMPCConfig(metric_first_blocks=(3, 6))
+    assert executed_work(lead, it, (3, 9)) == (3 + 6 + 21 / 2, 1 + 1 + 7 / 2)
 
 
 def test_buckets_pad_less_than_a_quarter_and_few_shapes_compile():
@@ -181,6 +201,24 @@ def test_bench_refuses_passes_that_do_not_fit_a_metric_period_before_compiling()
     with pytest.raises(ConfigError, match="metric_period = 6") as info:
         throughput(jd.DMPCConfig(), [4], ["dense"], 1, {}, pass_sets=[(9,)], metric_periods=[3, 6])
     assert "passes = 9" in str(info.value)
+
+
+def test_metric_schedule_specs_parse_label_and_configure():
+    from jaxdmpc.benchmarks.solver import _period_label, _with_period, parse_metric_period
+
+    assert parse_metric_period("3") == 3
+    assert parse_metric_period("3,6") == ((3,), 6)
+    assert parse_metric_period("3,6,3") == ((3, 6), 3)
+    for bad in ("3,0", "x", "3,,6", "-3", ",".join(["1"] * 10)):
+        with pytest.raises(ConfigError, match="--metric-periods"):
+            parse_metric_period(bad)
+    cfg = _with_period(jd.DMPCConfig(), parse_metric_period("3,6,3"))
+    assert (cfg.metric_first_blocks, cfg.metric_period) == ((3, 6), 3)
+    assert _period_label({"metric_period": 3, "metric_first_blocks": [3, 6]}) == "3,6,3"
+    assert _period_label({"metric_period": 3, "metric_first_blocks": []}) == "3"
+    # rows written before metric_first_blocks (2026-12-24) name the first block's length
+    assert _period_label({"metric_period": 6, "metric_first_period": 3}) == "3,6"
+    assert _period_label({"metric_period": 3, "metric_first_period": 3}) == "3"
 
 
 def test_xla_counts_are_per_instance_of_one_chunk_and_the_estimate_adds_the_loops():

@@ -37,7 +37,7 @@ from ..batching import chunked_vmap, counted_width, default_chunk
 from ..errors import ConfigError
 from ..linalg import matmul_precision
 from ..many import block_end, blocks_for, pad_to_bucket, pass_bounds, solve_many
-from ..problem import DMPCConfig
+from ..problem import MAX_FIRST_BLOCKS, DMPCConfig
 from . import roofline
 from .states import PUSHES, bound_active_problems, random_pushed_problems, walking_problem
 
@@ -145,10 +145,10 @@ def executed_work(cfg: DMPCConfig, iterations, passes, chunk=None) -> tuple[floa
     :func:`jaxdmpc.batching.chunked_vmap`, padded with the last instance) makes each chunk
     its own vmap. The members of a later pass are those still running, padded as
     :func:`jaxdmpc.many.solve_many` pads; its blocks are ``metric_period`` long (the first
-    pass's first block is ``metric_first_period``, as in one solve)."""
+    pass's first blocks are ``metric_first_blocks``, a later pass's those not yet run, as in
+    one solve)."""
     it = np.asarray(iterations)
     bounds, start, total, blocks = pass_bounds(cfg, passes), 0, 0.0, 0.0
-    later = dataclasses.replace(cfg, metric_first_period=0)
     for k, end in enumerate(bounds):
         left = it[it > start] if k else it
         if left.size == 0:
@@ -160,7 +160,7 @@ def executed_work(cfg: DMPCConfig, iterations, passes, chunk=None) -> tuple[floa
         left = np.concatenate([left, np.full(n * width - left.size, left[-1])])
         worst = left.reshape(n, width).max(axis=1) - start
         # a pass runs whole blocks: the last one in full, frozen past the pass's end
-        c = later if k else cfg
+        c = cfg.metric_schedule_after(start)
         cap = block_end(c, end - start)
         ran = np.minimum(block_end(c, worst), cap)
         total += width * ran.sum()
@@ -329,7 +329,7 @@ def throughput(
     iteration 0.16): the fractions of BENCHMARKS.md's H100 tables of that date and before
     are over-estimates. ``metric_periods`` (default: the
     config's) are the ``dmpc.metric_period`` values to compare, each an int (blocks of that
-    length) or a pair (first block, period) (``dmpc.metric_first_period``,
+    length) or a pair (first blocks, period) (``dmpc.metric_first_blocks``,
     :func:`parse_metric_period`); every pass end must be a block end of each
     (:func:`jaxdmpc.many.pass_bounds` says which is not). ``kernels``:
     ``"xla"`` (those solves) and/or ``"fused"`` (:func:`fused_throughput`, once per metric
@@ -338,7 +338,7 @@ def throughput(
     :func:`parse_fused_kernel`)."""
     check_kernels(kernels)
     periods = tuple(
-        _period_pair(m) for m in (metric_periods or ((cfg.metric_first_period, cfg.metric_period),))
+        _schedule(m) for m in (metric_periods or ((cfg.metric_first_blocks, cfg.metric_period),))
     )
     for mp, passes in itertools.product(periods, pass_sets):
         pass_bounds(_with_period(cfg, mp), passes)  # before any compile
@@ -356,34 +356,44 @@ def throughput(
 
 
 def parse_metric_period(spec: str):
-    """``"K"`` -> K (blocks of K iterations); ``"F,K"`` -> (F, K): a first block of F, then
-    K (``dmpc.metric_first_period``, ``dmpc.metric_period``); anything else a ConfigError."""
+    """``"K"`` -> K (blocks of K iterations); ``"F1,...,Fm,K"`` -> ((F1, ..., Fm), K): first
+    blocks of F1, ..., Fm, then K (``dmpc.metric_first_blocks``, ``dmpc.metric_period``);
+    anything else a ConfigError."""
     parts = spec.split(",")
-    if 1 <= len(parts) <= 2 and all(x.strip().isdigit() and int(x) > 0 for x in parts):
+    if 1 <= len(parts) <= 1 + MAX_FIRST_BLOCKS and all(
+        x.strip().isdigit() and int(x) > 0 for x in parts
+    ):
         vals = tuple(int(x) for x in parts)
-        return vals[0] if len(vals) == 1 else vals
-    raise ConfigError("--metric-periods", spec, "K or F,K: positive integers (F the first block)")
-
-
-def _period_pair(m) -> tuple[int, int]:
-    """A ``metric_periods`` entry as (first block, period); 0 or the period: no first block."""
-    first, period = (0, m) if isinstance(m, int | np.integer) else m
-    return (0 if first == period else int(first)), int(period)
-
-
-def _period_label(row) -> str:
-    """A row's metric period, ``F,K`` where its first block differs."""
-    first = row.get("metric_first_period", row["metric_period"])
-    return (
-        str(row["metric_period"])
-        if first == row["metric_period"]
-        else f"{first},{row['metric_period']}"
+        return vals[0] if len(vals) == 1 else (vals[:-1], vals[-1])
+    raise ConfigError(
+        "--metric-periods",
+        spec,
+        f"K or F1,...,Fm,K: positive integers (the first blocks, at most {MAX_FIRST_BLOCKS}, "
+        "then the period)",
     )
 
 
+def _schedule(m) -> tuple[tuple[int, ...], int]:
+    """A ``metric_periods`` entry as (first blocks, period)."""
+    first, period = ((), m) if isinstance(m, int | np.integer) else m
+    if isinstance(first, int | np.integer):  # (F, K)
+        first = (first,)
+    return tuple(int(b) for b in first), int(period)
+
+
+def _period_label(row) -> str:
+    """A row's metric schedule: the period, ``F1,...,Fm,K`` with first blocks of their own
+    (rows of 2026-12-24 have ``metric_first_period``, the first block's length)."""
+    first = row.get("metric_first_blocks")
+    if first is None:
+        f = row.get("metric_first_period", row["metric_period"])
+        first = [] if f == row["metric_period"] else [f]
+    return ",".join(str(x) for x in (*first, row["metric_period"]))
+
+
 def _with_period(cfg: DMPCConfig, mp) -> DMPCConfig:
-    first, period = _period_pair(mp)
-    return dataclasses.replace(cfg, metric_period=period, metric_first_period=first)
+    first, period = _schedule(mp)
+    return dataclasses.replace(cfg, metric_period=period, metric_first_blocks=first)
 
 
 EST_BASIS = (
@@ -451,7 +461,7 @@ def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
                     "method": method,
                     "line_search": ls,
                     "metric_period": c.metric_period,
-                    "metric_first_period": c.metric_first_block,
+                    "metric_first_blocks": list(c.metric_first_blocks),
                     "passes": list(passes),
                     "executed_iterations_per_solve": executed,
                     "executed_blocks_per_solve": blocks,

@@ -74,8 +74,9 @@ def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
     for each next entry (3 then 6: 9, 15, 21; 3, 6 then 3: 9, 12, 15). Without them, that
     start is ``DEFAULT_BLOCKS[0]`` periods and the ends are b periods."""
     first = (cfg.metric_first_blocks or (cfg.metric_period,))[0]
-    start = int(block_end(cfg, DEFAULT_BLOCKS[0] * first))
-    ends = [start + (b - DEFAULT_BLOCKS[0]) * cfg.metric_period for b in DEFAULT_BLOCKS]
+    ends = [int(block_end(cfg, DEFAULT_BLOCKS[0] * first))]
+    for _ in DEFAULT_BLOCKS[1:]:  # the schedule's next block ends (inside the first blocks too)
+        ends.append(int(block_end(cfg, ends[-1] + 1)))
     return tuple(e for e in ends if e < cfg.max_iter)
 
 
@@ -85,10 +86,10 @@ def schedule_text(cfg: DMPCConfig) -> str:
     if not cfg.metric_first_blocks:
         return f"multiples of dmpc.metric_period = {p}"
     ends = cfg.metric_blocks_start[1:]
+    inside = "".join(f"{e}, " for e in ends[:-1]) + ("or " if len(ends) > 1 else "")
     return (
-        f"{', '.join(map(str, ends[:-1]))}{', ' if len(ends) > 1 else ''}or {ends[-1]} + a "
-        f"multiple of dmpc.metric_period = {p} (dmpc.metric_first_blocks = "
-        f"{list(cfg.metric_first_blocks)})"
+        f"{inside}{ends[-1]} + a multiple of dmpc.metric_period = {p} "
+        f"(dmpc.metric_first_blocks = {list(cfg.metric_first_blocks)})"
     )
 
 

@@ -104,8 +104,7 @@ class DMPCConfig:
         (1: every iteration, >= max_iter: once at the first guess).
       metric_first_blocks: the lengths of the first metric blocks, after which the metrics
         are rebuilt every ``metric_period`` iterations: (f1, f2) rebuilds at 0, f1, f1 + f2,
-        then every ``metric_period`` (trailing blocks of that length are dropped: they are
-        the period's); () (the default): every ``metric_period`` from 0. The
+        then every ``metric_period``; () (the default): every ``metric_period`` from 0. The
         balance metric moves most between the first two rebuilds
         (experiments/metric_drift.py): (3,) with period 6 rebuilds a third less often in the
         first 9 iterations than period 3, for 9.16 iterations a solve against 9.09. On an
@@ -179,9 +178,6 @@ class DMPCConfig:
             f"a list of at most {MAX_FIRST_BLOCKS} integers in [1, {high}] ([]: every "
             "dmpc.metric_period from the start)",
         )
-        v = list(v)
-        while v and v[-1] == self.metric_period:  # (3, 3) then 3 is period 3 from the start
-            v.pop()
         object.__setattr__(self, "metric_first_blocks", tuple(v))
         N = self.n_preview
         for name in ("n_b", "n_s", "n_t"):
@@ -233,7 +229,7 @@ class DMPCConfig:
                 why = f"{values} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
                 _check(got in allowed, f"dmpc.{name}", got, why)
             _check(
-                not self.metric_first_blocks,
+                all(b == self.metric_period for b in self.metric_first_blocks),
                 "dmpc.metric_first_blocks",
                 self.metric_first_blocks,
                 f"[] or blocks of dmpc.metric_period = {self.metric_period} (the fused kernel "

@@ -107,9 +107,15 @@ def test_default_passes_fit_the_config():
     assert default_passes(dataclasses.replace(three_six, max_iter=16)) == (9, 15)
     # 3 and 6, then 3: the block ends 3, 9, 12, 15, ...
     assert default_passes(jd.DMPCConfig(metric_first_blocks=(3, 6))) == (9, 12, 15)
-    # trailing first blocks of the period's length are the period's: no first block
-    assert jd.DMPCConfig(metric_first_blocks=(3,)).metric_first_blocks == ()
-    assert jd.DMPCConfig(metric_first_blocks=[3, 6, 3, 3]).metric_first_blocks == (3, 6)
+    # a first block of the period's length: the period's block ends
+    assert default_passes(jd.DMPCConfig(metric_first_blocks=[3])) == (9, 12, 15)
+    # passes that start inside the first blocks step through their ends (1, 3, 8, 11, ...)
+    odd = jd.DMPCConfig(metric_first_blocks=(1, 2, 5))
+    assert default_passes(odd) == (3, 8, 11)
+    for first in ((1, 2, 5), (2, 4, 5), (1, 1, 1, 5), (3,), (3, 6), (2, 4), (1, 5)):
+        for period in (2, 3, 6):
+            c = jd.DMPCConfig(metric_first_blocks=first, metric_period=period)
+            assert pass_bounds(c, default_passes(c))[-1] == c.max_iter  # every end a block end
 
 
 def test_passes_of_a_first_block_schedule_end_at_its_block_ends():
@@ -117,7 +123,9 @@ def test_passes_of_a_first_block_schedule_end_at_its_block_ends():
     assert pass_bounds(cfg, (3, 9, 21)) == [3, 9, 21, 50]
     with pytest.raises(ConfigError, match="passes") as info:
         pass_bounds(cfg, (12,))
-    assert "metric_first_blocks = [3]" in str(info.value) and "metric_period = 6" in str(info.value)
+    assert "invalid: 3 + a multiple of dmpc.metric_period = 6 (dmpc.metric_first_blocks = [3])" in (
+        str(info.value)
+    )
     cfg = jd.DMPCConfig(metric_first_blocks=(3, 6))  # block ends 3, 9, 12, 15, ...
     assert pass_bounds(cfg, (3, 9, 12, 27)) == [3, 9, 12, 27, 50]
     for bad in (6, 10):

@@ -335,8 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="solver: the dmpc.metric_period values to compare (iterations between metric "
         "refreshes; F1,...,Fm,K: first blocks of F1, ..., Fm, then K, "
-        "dmpc.metric_first_blocks; default: the "
-        "config's)",
+        "dmpc.metric_first_blocks; default: the config's)",
     )
     b.add_argument(
         "--kernels",

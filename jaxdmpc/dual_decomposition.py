@@ -46,7 +46,7 @@ from .baselines import linear_mpc
 from .constraints import project_vertical, vertical_accelerations, vertical_violation
 from .linalg import spd_inverse_guarded, spd_solve, true_float32
 from .preview import condensed_maps, preview, preview_many
-from .problem import DMPCConfig, PreviewProblem
+from .problem import DMPCConfig, PreviewProblem, block_end, blocks_for
 
 CONSENSUS_FLOOR = 1e-3  # m/s^3: below this jerk norm a relative residual is taken absolute.
 ADMM_BALANCE = 10.0  # residual-balancing ratio that triggers a change of rho.
@@ -652,15 +652,14 @@ def solve(
 
     period = cfg.metric_period
     # the first blocks that start before max_iter, then enough of the period to reach it
-    starts = [s for s in cfg.metric_blocks_start[:-1] if s < cfg.max_iter]
-    first = cfg.metric_first_blocks[: len(starts)]
+    starts = cfg.metric_blocks_start
+    n_blocks = int(blocks_for(cfg, cfg.max_iter))
+    first = cfg.metric_first_blocks[:n_blocks]
     n_first = len(first)
-    starts = [*starts, starts[-1] + first[-1] if first else 0]
-    n_blocks = n_first + max(-(-(cfg.max_iter - starts[-1]) // period), 0)
     Hz = preconditioning.height_tracking_hessian(cfg, p)
     skip = jnp.asarray(False) if active is None else ~jnp.asarray(active, bool)
     carry0 = (s0, skip, jnp.int32(0), jnp.asarray(False), jnp.int32(0))
-    zero = jnp.zeros((starts[-1] + (n_blocks - n_first) * period,), dtype)
+    zero = jnp.zeros((int(block_end(cfg, cfg.max_iter)),), dtype)
     logbuf0 = IterationLog(
         *(
             zero if f not in ("ls_b", "ls_s") else zero.astype(jnp.int32)

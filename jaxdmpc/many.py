@@ -33,7 +33,7 @@ import numpy as np
 from . import dual_decomposition as dd
 from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
-from .problem import DMPCConfig, PreviewProblem
+from .problem import DMPCConfig, PreviewProblem, block_end
 
 # Passes end after 3, 4 and 5 metric blocks (9, 12, 15 iterations by default). Of 16384 random
 # pushed states 67 % converge within 9 iterations, 99.2 % within 12: the batch then runs 10.7
@@ -41,23 +41,6 @@ from .problem import DMPCConfig, PreviewProblem
 # jaxdmpc.benchmarks.solver on the counts, no chunks; CPU, 2026-12-17, BENCHMARKS.md)
 DEFAULT_BLOCKS = (3, 4, 5)
 MIN_BUCKET = 8  # smallest padded batch of a later pass
-
-
-def blocks_for(cfg: DMPCConfig, k):
-    """Metric blocks that ``k`` iterations occupy (numpy, elementwise): one more at each start
-    of ``cfg.metric_first_blocks`` below ``k``, then one more every ``metric_period``."""
-    starts, p = np.asarray(cfg.metric_blocks_start), cfg.metric_period
-    k = np.asarray(k)
-    head = np.searchsorted(starts[:-1], k, side="left")  # first blocks begun before k
-    return np.where(k <= starts[-1], head, len(starts) - 1 + -(-(k - starts[-1]) // p))
-
-
-def block_end(cfg: DMPCConfig, k):
-    """The first block end at or after ``k`` iterations (numpy, elementwise; 0 for 0)."""
-    starts, p = np.asarray(cfg.metric_blocks_start), cfg.metric_period
-    b = blocks_for(cfg, k)
-    n = len(starts) - 1
-    return np.where(b <= n, starts[np.minimum(b, n)], starts[-1] + (b - n) * p)
 
 
 def is_block_end(cfg: DMPCConfig, k: int) -> bool:
@@ -70,9 +53,10 @@ def is_block_end(cfg: DMPCConfig, k: int) -> bool:
 def default_passes(cfg: DMPCConfig) -> tuple[int, ...]:
     """Pass boundaries after each of ``DEFAULT_BLOCKS`` metric blocks, those below
     ``max_iter``; with first blocks of their own (``metric_first_blocks``), the block end at
-    or after ``DEFAULT_BLOCKS[0]`` times the first block's length, then one period further
-    for each next entry (3 then 6: 9, 15, 21; 3, 6 then 3: 9, 12, 15). Without them, that
-    start is ``DEFAULT_BLOCKS[0]`` periods and the ends are b periods."""
+    or after ``DEFAULT_BLOCKS[0]`` times the first block's length, then the schedule's next
+    block end for each next entry (3 then 6: 9, 15, 21; 3, 6 then 3: 9, 12, 15; first blocks
+    1, 2, 5 then 3: 3, 8, 11). Without them, that start is ``DEFAULT_BLOCKS[0]`` periods and
+    the ends are b periods."""
     first = (cfg.metric_first_blocks or (cfg.metric_period,))[0]
     ends = [int(block_end(cfg, DEFAULT_BLOCKS[0] * first))]
     for _ in DEFAULT_BLOCKS[1:]:  # the schedule's next block ends (inside the first blocks too)

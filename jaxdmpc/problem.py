@@ -285,6 +285,23 @@ class DMPCConfig:
         return cls(dt=dt, n_preview=max(n_b, n_s), n_b=n_b, n_s=n_s, n_t=n_t, **kw)
 
 
+def blocks_for(cfg: DMPCConfig, k):
+    """Metric blocks that ``k`` iterations occupy (numpy, elementwise): one more at each start
+    of ``cfg.metric_first_blocks`` below ``k``, then one more every ``metric_period``."""
+    starts, p = np.asarray(cfg.metric_blocks_start), cfg.metric_period
+    k = np.asarray(k)
+    head = np.searchsorted(starts[:-1], k, side="left")  # first blocks begun before k
+    return np.where(k <= starts[-1], head, len(starts) - 1 + -(-(k - starts[-1]) // p))
+
+
+def block_end(cfg: DMPCConfig, k):
+    """The first block end at or after ``k`` iterations (numpy, elementwise; 0 for 0)."""
+    starts, p = np.asarray(cfg.metric_blocks_start), cfg.metric_period
+    b = blocks_for(cfg, k)
+    n = len(starts) - 1
+    return np.where(b <= n, starts[np.minimum(b, n)], starts[-1] + (b - n) * p)
+
+
 def _check(ok: bool, field: str, value, allowed: str) -> None:
     if not ok:
         raise ConfigError(field, value, allowed)

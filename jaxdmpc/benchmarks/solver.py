@@ -36,8 +36,8 @@ from .. import objectives as obj
 from ..batching import chunked_vmap, counted_width, default_chunk
 from ..errors import ConfigError
 from ..linalg import matmul_precision
-from ..many import block_end, blocks_for, pad_to_bucket, pass_bounds, solve_many
-from ..problem import MAX_FIRST_BLOCKS, DMPCConfig
+from ..many import pad_to_bucket, pass_bounds, solve_many
+from ..problem import MAX_FIRST_BLOCKS, DMPCConfig, block_end, blocks_for
 from . import roofline
 from .states import PUSHES, bound_active_problems, random_pushed_problems, walking_problem
 

@@ -59,7 +59,8 @@ def main(argv=None):
         "J_s value and gradient": (lambda p, s: grad(lambda F, V: J_s(p, s, F, V), s.Phi, s.V),
                                    (batch, s0)),
         "J_s value (one trial)": (lambda p, s: J_s(p, s, s.Phi, s.V), (batch, s0)),
-        "balance direction": (lambda m, s: preconditioning.balance_direction(m, s.U, s.Theta),
+        "balance direction": (lambda m, s: preconditioning.balance_direction(
+            m, s.U, s.Theta, cfg.dt, 1.0),
                               (met, s0)),
         "slippage direction": (lambda m, s: preconditioning.slippage_direction(m, s.Phi, s.V),
                                (met, s0)),

@@ -518,7 +518,8 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
         return d
 
     pc = preconditioning
-    dir_b = scaled(pc.balance_direction, pc.balance_two_metric, s.Theta)
+    bal = lambda m, gU, gT: pc.balance_direction(m, gU, gT, cfg.dt, w.omega_b)  # noqa: E731
+    dir_b = scaled(bal, pc.balance_two_metric, s.Theta)
     dir_s = scaled(pc.slippage_direction, pc.slippage_two_metric, s.V)
 
     def clip_free(v, dv, a0):

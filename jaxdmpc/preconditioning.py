@@ -36,10 +36,12 @@ where nothing binds in the whole batch).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .constraints import vertical_accelerations
 from .linalg import spd_inverse, spd_inverse_guarded, sweep_pivot
@@ -60,12 +62,15 @@ class Metrics(NamedTuple):
 
     Attributes:
       iA: shape=(n_b, n_b), A^-1. AiB: (A^-1 B_x, A^-1 B_y), shape=(n_b, n_b) each.
-      B: (B_x, B_y), shape=(n_b, n_b) each. iS: shape=(n_b, n_b), S^-1.
       The axes' blocks are two arrays, not one stacked array: each is formed, and read by an
       iteration's matrix-vector products, in its own row-major layout. Stacked (axis first)
       XLA transposed AiB in every iteration (25.6 KB an instance on an H100, the two-metric
       step's loop carries it); stacked rows first, the refresh concatenated, sliced and
       stacked them (90 KB an instance of its 599; ``experiments/aot_kernels.py``).
+      jac: shape=(6, n_b), the diagonals that make B_ax = 2 omega_b J^T K_ax from the
+        condensed maps (:func:`balance_jacobian_diagonals`): an iteration applies B^T
+        matrix-free (:func:`coupling_transpose`), two products with the constant maps in place
+        of reading two n_b x n_b matrices an instance (12.8 KB a float32 instance).
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
@@ -79,7 +84,7 @@ class Metrics(NamedTuple):
 
     iA: jnp.ndarray
     AiB: tuple[jnp.ndarray, jnp.ndarray]
-    B: tuple[jnp.ndarray, jnp.ndarray]
+    jac: jnp.ndarray
     iS: jnp.ndarray
     iP: jnp.ndarray
     iV: jnp.ndarray
@@ -125,26 +130,40 @@ def height_tracking_hessian(cfg, p) -> jnp.ndarray:
     return sum(2 * w.Omega_z[j] ** 2 * _dot(P.T, P) for j, P in enumerate(Ps))
 
 
-def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz):
+def balance_jacobian_diagonals(cfg, p, c: Trajectory, z: Trajectory) -> jnp.ndarray:
+    """The balance residual's Jacobians as diagonals on the condensed maps, shape=(6, n_b).
+
+    Rows (a, b, k_x, k_y, e_x, e_y): J = diag(a) P^pos + diag(b) P^acc (the same for both
+    axes) and K_ax = diag(k_ax) P^acc + diag(e_ax) P^pos (:func:`balance_blocks`).
+    """
+    w = p.weights
+    nb = cfg.n_b
+    k = p.zmp_ref[:nb] - c.pos  # (n_b, 2)
+    return jnp.stack([-(w.gravity + z.acc), z.pos, k[:, 0], k[:, 1], c.acc[:, 0], c.acc[:, 1]])
+
+
+def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz, jac=None):
     """Gauss-Newton Hessian blocks (A, (B_x, B_y), C) of G^b in (U_x, U_y, Theta), shape=(n_b,
     n_b) each.
 
     G^b is a nonlinear least squares: omega_b ||r||^2 + omega_u ||U||^2 + ||Omega_z dz||^2 with
     r_i = (g + z''_i)(p^r_i - c_i) + z_i c''_i. Its Jacobian blocks are
     dr/dU = -(g + z'') P^pos + z P^acc (the same for both axes) and
-    dr_ax/dTheta = (p^r_ax - c_ax) P^acc + c''_ax P^pos.
+    dr_ax/dTheta = (p^r_ax - c_ax) P^acc + c''_ax P^pos (the diagonals ``jac`` of
+    :func:`balance_jacobian_diagonals`, formed here when not given).
     """
     w = p.weights
     dtype = p.c0.dtype
     nb = cfg.n_b
     m = condensed_maps(cfg.dt, nb)
     Pp, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_acc))
-    J = -(w.gravity + z.acc)[:, None] * Pp + z.pos[:, None] * Pa
+    d = balance_jacobian_diagonals(cfg, p, c, z) if jac is None else jac
+    J = d[0][:, None] * Pp + d[1][:, None] * Pa
     A = 2 * w.omega_b * _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=dtype)
     C = Hz
     Bs = []
     for ax in range(2):
-        K = (p.zmp_ref[:nb, ax] - c.pos[:, ax])[:, None] * Pa + c.acc[:, ax][:, None] * Pp
+        K = d[2 + ax][:, None] * Pa + d[4 + ax][:, None] * Pp
         C = C + 2 * w.omega_b * _dot(K.T, K)
         Bs.append(2 * w.omega_b * _dot(J.T, K))
     return A, tuple(Bs), C
@@ -162,22 +181,25 @@ def slippage_blocks(cfg, p, c: Trajectory, z: Trajectory):
 
 
 def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
-    """The balance metric up to its Schur complement, shape=(n_b, n_b) each: (A^-1, (A^-1
-    B_x, A^-1 B_y), (B_x, B_y), S = C - sum B^T A^-1 B), with ``rho`` on the coupled entries
-    for ``scheme="admm"`` (:func:`build` inverts S, guarded)."""
+    """The balance metric up to its Schur complement: (A^-1, (A^-1 B_x, A^-1 B_y), the
+    diagonals of B (:func:`balance_jacobian_diagonals`, zero for ``preconditioner = "none"``),
+    S = C - sum B^T A^-1 B), shape=(n_b, n_b) but the diagonals' (6, n_b), with ``rho`` on the
+    coupled entries for ``scheme="admm"`` (:func:`build` inverts S, guarded)."""
     dtype = p.c0.dtype
     nb, n = cfg.n_b, cfg.n_couple
     if cfg.preconditioner == "none":
         A, C = jnp.eye(nb, dtype=dtype), jnp.eye(nb, dtype=dtype)
         B = (jnp.zeros((nb, nb), dtype),) * 2
+        jac = jnp.zeros((6, nb), dtype)
     else:
-        A, B, C = balance_blocks(cfg, p, c, z, Hz)
+        jac = balance_jacobian_diagonals(cfg, p, c, z)
+        A, B, C = balance_blocks(cfg, p, c, z, Hz, jac)
     if cfg.scheme == "admm":
         A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
     iA = _spd_inverse(A)
     AiB = tuple(_dot(iA, B[ax]) for ax in range(2))
     S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
-    return iA, AiB, B, S
+    return iA, AiB, jac, S
 
 
 def build(
@@ -186,7 +208,7 @@ def build(
     """Metrics at an iterate: previews of (U, Theta) over n_b and (Phi, V) over n_s."""
     dtype = p.c0.dtype
     ns, n = cfg.n_s, cfg.n_couple
-    iA, AiB, B, S = balance_schur(cfg, p, c_b, z_b, rho, Hz)
+    iA, AiB, jac, S = balance_schur(cfg, p, c_b, z_b, rho, Hz)
     if cfg.preconditioner == "none":
         M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
@@ -203,7 +225,7 @@ def build(
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
         S_theta = spd_inverse_guarded(iS[:n, :n] + iV[:n, :n])
-    return Metrics(iA, AiB, B, iS, iP, iV, S_phi, S_theta)
+    return Metrics(iA, AiB, jac, iS, iP, iV, S_phi, S_theta)
 
 
 def in_acceleration_coordinates(K, dt):
@@ -303,10 +325,40 @@ def slippage_two_metric(m: Metrics, dP, dV, z_acc0, V, gV, dt, lower_bound):
     return two_metric(m.iV, z_acc0, V, gV, dP, dV, dt, lower_bound)
 
 
-def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray):
-    """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,)."""
+@functools.lru_cache(maxsize=64)
+def _coupling_maps(dt: float, nb: int) -> tuple[np.ndarray, np.ndarray]:
+    """[P^pos^T, P^acc^T], shape=(n_b, 2 n_b), and [P^acc; P^pos], shape=(2 n_b, n_b)."""
+    m = condensed_maps(dt, nb)
+    out = np.concatenate([m.u_pos.T, m.u_acc.T], axis=1), np.concatenate([m.u_acc, m.u_pos])
+    for x in out:
+        x.setflags(write=False)
+    return out
+
+
+def coupling_transpose(m: Metrics, a: jnp.ndarray, dt: float, omega_b) -> jnp.ndarray:
+    """sum_ax B_ax^T a_ax, shape=(n_b,), from B_ax = 2 omega_b J^T K_ax without B.
+
+    ``a`` shape=(n_b, 2). J a_ax = diag(d_a) P^pos a_ax + diag(d_b) P^acc a_ax and K_ax^T w =
+    P^acc^T (k_ax w) + P^pos^T (e_ax w): two products with constant maps (shared by the
+    batch: under ``vmap`` an instance reads and writes vectors only) and elementwise work.
+    The products are written vector-first (a^T [P^pos^T, P^acc^T]) so that the batch stays
+    the leading dimension of their results (a constant-first product under ``vmap`` gives the
+    batch as the minor dimension, and XLA transposes it back).
+    """
+    nb = a.shape[0]
+    PT, PS = (jnp.asarray(x, a.dtype) for x in _coupling_maps(float(dt), int(nb)))
+    d = m.jac
+    u = _dot(a.T, PT)  # (2, 2 n_b): per axis [P^pos a_ax, P^acc a_ax]
+    w = 2 * omega_b * (d[0][None] * u[:, :nb] + d[1][None] * u[:, nb:])  # 2 omega_b J a_ax
+    s = jnp.concatenate([d[2] * w[0] + d[3] * w[1], d[4] * w[0] + d[5] * w[1]])
+    return _dot(s, PS)
+
+
+def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray, dt: float, omega_b):
+    """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,); ``dt`` (s,
+    static) and ``omega_b`` give B from the metric's diagonals (:func:`coupling_transpose`)."""
     a = _dot(m.iA, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y
-    rhs = gT - sum(_dot(m.B[ax].T, a[:, ax]) for ax in range(2))
+    rhs = gT - coupling_transpose(m, a, dt, omega_b)
     dT = _dot(m.iS, rhs)
     dU = a - _coupled(m.AiB, dT)
     return -dU, -dT

@@ -20,6 +20,7 @@ from jaxdmpc import centralized, preconditioning
 from jaxdmpc import dual_decomposition as dd
 from jaxdmpc.benchmarks.states import bound_active_problems
 from jaxdmpc.errors import ConfigError, StateError
+from jaxdmpc.linalg import JITTER
 
 # float32 DMPC against the float64 optimum: the objective is flat (omega_u-sized curvature)
 # along the divergent mode, so 1e-4 relative is what float32 iterates resolve.
@@ -421,7 +422,8 @@ def test_two_metric_direction_is_the_reduced_newton_step(name):
         lb = float(-p.weights.gravity + cfg.accel_margin)
         za0 = float(p.z0[2])
         blocks = {
-            "balance": (s.U, s.Theta, preconditioning.balance_direction,
+            "balance": (s.U, s.Theta, functools.partial(
+                preconditioning.balance_direction, dt=cfg.dt, omega_b=p.weights.omega_b),
                         preconditioning.balance_two_metric),
             "slippage": (s.Phi, s.V, preconditioning.slippage_direction,
                          preconditioning.slippage_two_metric),
@@ -451,6 +453,60 @@ def test_two_metric_direction_is_the_reduced_newton_step(name):
         assert n_active > 0  # the bound is active at the first guess of these states
 
 
+# float64 against float64: the matrix-free B^T a and the block elimination reach the dense
+# results by other summation orders; the balance metric's condition (up to ~1e6 in U) times
+# eps ~ 2e-10 bounds the direction's difference, B^T a's is a few eps of its largest entry.
+COUPLING_RTOL = 1e-12
+DIRECTION_RTOL = 1e-8
+
+
+@pytest.mark.parametrize("push", ["nominal", "lateral_0.6"])
+def test_balance_direction_solves_the_dense_balance_metric(push):
+    """The iteration's balance direction -M_b^-1 (gU, gT), B applied matrix-free from the
+    Jacobians' diagonals (preconditioning.coupling_transpose), against numpy's solve of the
+    dense metric [[A, 0, B_x], [0, A, B_y], [B_x^T, B_y^T, C]] of balance_blocks (ADMM's rho
+    on the coupled entries, the inverses' Tikhonov terms), at the first guess and at a later
+    iterate."""
+    cfg = jd.DMPCConfig()
+    with jax.enable_x64(True):
+        p = walking_problem(cfg, PUSHES[push], jnp.float64)
+        Hz = preconditioning.height_tracking_hessian(cfg, p)
+        s0 = dd.init_state(cfg, p)
+        s3 = dd.solve_jit(dataclasses.replace(cfg, max_iter=3), p).state
+        nb, n = cfg.n_b, cfg.n_couple
+        rng = np.random.default_rng(1)
+        for s in (s0, s3):
+            m = dd._metrics_at(cfg, p, s, Hz)
+            c_b, z_b = dd.preview_many(((p.c0, s.U), (p.z0, s.Theta)), cfg.dt, cfg.preview_method)
+            A, B, C = (np.asarray(x) for x in _np_blocks(cfg, p, c_b, z_b, Hz))
+            rho = np.diag(float(s.rho) * (np.arange(nb) < n))
+            A, C = A + rho, C + rho
+            # the library's inverses regularise A and S (linalg.JITTER of the mean diagonal):
+            # the same metric here, S's term carried to C
+            A = A + JITTER * np.trace(A) / nb * np.eye(nb)
+            S = C - sum(B[ax].T @ np.linalg.solve(A, B[ax]) for ax in range(2))
+            C = C + JITTER * np.trace(S) / nb * np.eye(nb)
+            a = rng.normal(size=(nb, 2))
+            got = np.asarray(preconditioning.coupling_transpose(
+                m, jnp.asarray(a), cfg.dt, p.weights.omega_b))  # fmt: skip
+            ref = B[0].T @ a[:, 0] + B[1].T @ a[:, 1]
+            np.testing.assert_allclose(got, ref, rtol=0, atol=COUPLING_RTOL * np.abs(ref).max())
+            Z = np.zeros((nb, nb))
+            M = np.block([[A, Z, B[0]], [Z, A, B[1]], [B[0].T, B[1].T, C]])
+            gU, gT = rng.normal(size=(nb, 2)), rng.normal(size=nb)
+            dU, dT = preconditioning.balance_direction(
+                m, jnp.asarray(gU), jnp.asarray(gT), cfg.dt, p.weights.omega_b
+            )
+            ref = -np.linalg.solve(M, np.concatenate([gU[:, 0], gU[:, 1], gT]))
+            got = np.concatenate([np.asarray(dU)[:, 0], np.asarray(dU)[:, 1], np.asarray(dT)])
+            np.testing.assert_allclose(got, ref, rtol=0, atol=DIRECTION_RTOL * np.abs(ref).max())
+
+
+def _np_blocks(cfg, p, c, z, Hz):
+    A, B, C = preconditioning.balance_blocks(cfg, p, c, z, Hz)
+    return A, np.stack([np.asarray(b) for b in B]), C
+
+
 def test_two_metric_changes_nothing_where_the_bound_is_inactive():
     cfg = jd.DMPCConfig()
     p = walking_problem(cfg, PUSHES["lateral_0.6"])
@@ -458,7 +514,7 @@ def test_two_metric_changes_nothing_where_the_bound_is_inactive():
     m = dd._metrics_at(cfg, p, s, preconditioning.height_tracking_hessian(cfg, p))
     lb = -p.weights.gravity + cfg.accel_margin
     gU, gT = jnp.ones_like(s.U), jnp.ones_like(s.Theta)
-    dU, dT = preconditioning.balance_direction(m, gU, gT)
+    dU, dT = preconditioning.balance_direction(m, gU, gT, cfg.dt, p.weights.omega_b)
     dU2, dT2 = preconditioning.balance_two_metric(m, dU, dT, p.z0[2], s.Theta, gT, cfg.dt, lb)
     # the correction is skipped altogether: the same arrays, bit for bit
     np.testing.assert_array_equal(np.asarray(dU2), np.asarray(dU))

@@ -124,7 +124,8 @@ def _preview_dense(x0: jnp.ndarray, jerks: jnp.ndarray, dt: float) -> Trajectory
     n = jerks.shape[0]
     M = jnp.asarray(stacked_map(float(dt), int(n)), jerks.dtype)
     # TF32 on GPUs would cost ~1e-3 relative error in the maps: full precision.
-    out = jnp.dot(M, jnp.concatenate([x0, jerks], axis=0), precision="highest")
+    X = jnp.concatenate([x0, jerks], axis=0)
+    out = jnp.dot(X.T, M.T, precision="highest").T
     return Trajectory(out[:n], out[n : 2 * n], out[2 * n :])
 
 

@@ -42,7 +42,10 @@ from jaxdmpc.benchmarks.states import random_pushed_problems
 from jaxdmpc.many import block_end, default_passes, solve_many
 
 FIRST_PASS = 9  # "running after 9": the first pass of the default schedules here
-LISTING_KB = {"top": 274.0, "block": 506.6, "iteration": 137.5}
+# KB an instance of the whole solve's compile-only H100 listing (experiments/aot_kernels.py):
+# its entry, the loop body with the refresh, the one with the iteration, at ce146ed
+# (the JSONs in experiments/results written before it used 274.0, 506.6 and 137.5)
+LISTING_KB = {"top": 274.0, "block": 506.7, "iteration": 106.4}
 SCHEDULES = ("3", "3,6", "3,6,3")  # bench solver --metric-periods specs
 
 

@@ -59,9 +59,8 @@ def main(argv=None):
         "J_s value and gradient": (lambda p, s: grad(lambda F, V: J_s(p, s, F, V), s.Phi, s.V),
                                    (batch, s0)),
         "J_s value (one trial)": (lambda p, s: J_s(p, s, s.Phi, s.V), (batch, s0)),
-        "balance direction": (lambda m, s: preconditioning.balance_direction(
-            m, s.U, s.Theta, cfg.dt, 1.0),
-                              (met, s0)),
+        "balance direction": (lambda m, s, p: preconditioning.balance_direction(
+            m, s.U, s.Theta, cfg.dt, p.weights.omega_b), (met, s0, batch)),
         "slippage direction": (lambda m, s: preconditioning.slippage_direction(m, s.Phi, s.V),
                                (met, s0)),
         "metrics refresh": (lambda p, s, h: dd._metrics_at(cfg, p, s, h), (batch, s0, Hz)),
@@ -73,7 +72,9 @@ def main(argv=None):
         c = roofline.xla_cost(jax.jit(jax.vmap(fn)).lower(*a).compile())
         rows.append({"part": name, "flops": c["flops"] / B, "bytes": c["bytes"] / B})
         print(f"| {name} | {c['flops'] / B / 1e6:.3f} | {c['bytes'] / B / 1e3:.1f} |")
-    metric_bytes = {k: int(v[0].nbytes) for k, v in met._asdict().items()}
+    # one instance's bytes of each field (AiB is a pair of batched arrays)
+    metric_bytes = {k: sum(int(x[0].nbytes) for x in jax.tree.leaves(v))
+                    for k, v in met._asdict().items()}  # fmt: skip
     print(f"metrics held per instance: {sum(metric_bytes.values()) / 1e3:.1f} KB {metric_bytes}")
     with open(args.out, "w") as f:
         json.dump({"device": jax.devices()[0].device_kind, "batch": B, "rows": rows,

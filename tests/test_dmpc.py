@@ -478,7 +478,8 @@ def test_balance_direction_solves_the_dense_balance_metric(push):
         for s in (s0, s3):
             m = dd._metrics_at(cfg, p, s, Hz)
             c_b, z_b = dd.preview_many(((p.c0, s.U), (p.z0, s.Theta)), cfg.dt, cfg.preview_method)
-            A, B, C = (np.asarray(x) for x in _np_blocks(cfg, p, c_b, z_b, Hz))
+            A, B, C = preconditioning.balance_blocks(cfg, p, c_b, z_b, Hz)
+            A, B, C = np.asarray(A), [np.asarray(b) for b in B], np.asarray(C)
             rho = np.diag(float(s.rho) * (np.arange(nb) < n))
             A, C = A + rho, C + rho
             # the library's inverses regularise A and S (linalg.JITTER of the mean diagonal):
@@ -500,11 +501,6 @@ def test_balance_direction_solves_the_dense_balance_metric(push):
             ref = -np.linalg.solve(M, np.concatenate([gU[:, 0], gU[:, 1], gT]))
             got = np.concatenate([np.asarray(dU)[:, 0], np.asarray(dU)[:, 1], np.asarray(dT)])
             np.testing.assert_allclose(got, ref, rtol=0, atol=DIRECTION_RTOL * np.abs(ref).max())
-
-
-def _np_blocks(cfg, p, c, z, Hz):
-    A, B, C = preconditioning.balance_blocks(cfg, p, c, z, Hz)
-    return A, np.stack([np.asarray(b) for b in B]), C
 
 
 def test_two_metric_changes_nothing_where_the_bound_is_inactive():

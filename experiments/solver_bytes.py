@@ -72,7 +72,7 @@ def main(argv=None):
         c = roofline.xla_cost(jax.jit(jax.vmap(fn)).lower(*a).compile())
         rows.append({"part": name, "flops": c["flops"] / B, "bytes": c["bytes"] / B})
         print(f"| {name} | {c['flops'] / B / 1e6:.3f} | {c['bytes'] / B / 1e3:.1f} |")
-    # one instance's bytes of each field (AiB is a pair of batched arrays)
+    # one instance's bytes of each field (summed over each field's leaves)
     metric_bytes = {k: sum(int(x[0].nbytes) for x in jax.tree.leaves(v))
                     for k, v in met._asdict().items()}  # fmt: skip
     print(f"metrics held per instance: {sum(metric_bytes.values()) / 1e3:.1f} KB {metric_bytes}")

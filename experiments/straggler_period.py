@@ -18,9 +18,9 @@ It prints the iterations, the unconverged states, the work a GPU batch (one vmap
 (:func:`jaxdmpc.benchmarks.solver.executed_work`: iterations and metric blocks a solve) and
 the bytes a solve by the H100 kernel listing's model, ``LISTING_KB``: the top level
 (set-up, end), one block's refresh and one iteration, in KB an instance, from
-``experiments/aot_kernels.py --what solver --batch 65536 --line-search ray`` (library code
-of 0f1da13, BENCHMARKS.md "The first block apart"; loops these states never enter left
-out). On the CPU (chunked vmap); the GPU's rounding differs, so its unconverged states need
+``experiments/aot_kernels.py --what solver --batch 65536 --line-search ray`` (the current
+library's, BENCHMARKS.md "The metric refresh in fewer products"; loops these states never
+enter left out). On the CPU (chunked vmap); the GPU's rounding differs, so its unconverged states need
 not be these. Writes JSON::
 
     python3 experiments/straggler_period.py [--batch 524288] [--schedules 3 3,6 3,6,3]
@@ -43,9 +43,10 @@ from jaxdmpc.many import block_end, default_passes, solve_many
 
 FIRST_PASS = 9  # "running after 9": the first pass of the default schedules here
 # KB an instance of the whole solve's compile-only H100 listing (experiments/aot_kernels.py):
-# its entry, the loop body with the refresh, the one with the iteration, at ce146ed
-# (the JSONs in experiments/results written before it used 274.0, 506.6 and 137.5)
-LISTING_KB = {"top": 274.0, "block": 506.7, "iteration": 106.4}
+# its entry, the loop body with the refresh, the one with the iteration, with the refresh in
+# fewer products (2026-12-24, seventh session; ce146ed: 274.0, 506.7, 106.4; the JSONs in
+# experiments/results written before ce146ed used 274.0, 506.6 and 137.5)
+LISTING_KB = {"top": 279.2, "block": 385.8, "iteration": 106.6}
 SCHEDULES = ("3", "3,6", "3,6,3")  # bench solver --metric-periods specs
 
 

@@ -54,7 +54,7 @@ from . import preconditioning as pc
 from .batching import chunked_vmap, default_chunk
 from .errors import ConfigError
 from .linalg import GUARD_FACTOR, GUARD_RETRIES, JITTER, true_float32
-from .problem import DMPCConfig, PreviewProblem
+from .problem import DMPCConfig, PreviewProblem, blocks_for
 
 N_SCALARS = 32  # packed per-instance scalars (weights, measured state), see _pack
 # slots of the packed scalars
@@ -299,12 +299,14 @@ def _project(ctx: _Ctx, g: _Grid, a0, V, m, lb):
 
 
 # ----------------------------------------------------------------------------- metrics
-def _sym_inverse(g: _Grid, M, n, jitter=JITTER):
-    """spd_inverse of the n x n block of M (padding zero), by sweeping its n pivots."""
+def _sym_inverse(g: _Grid, M, n, jitter=JITTER, mean_diag=None):
+    """spd_inverse of the n x n block of M (padding zero), by sweeping its n pivots
+    (``mean_diag``: the Tikhonov term's scale, as for spd_inverse; M's own by default)."""
     m2 = _mask2(g, n)
     M = 0.5 * (M + M.T)
-    tr = jnp.sum(jnp.where(m2, M * g.eye, 0.0))
-    M = jnp.where(m2, M + jitter * tr / n * g.eye, g.eye)
+    if mean_diag is None:
+        mean_diag = jnp.sum(jnp.where(m2, M * g.eye, 0.0)) / n
+    M = jnp.where(m2, M + jitter * mean_diag * g.eye, g.eye)
 
     def sweep(k, A):
         ek = g.r == k
@@ -320,12 +322,15 @@ def _sym_inverse(g: _Grid, M, n, jitter=JITTER):
     return jnp.where(m2, -jax.lax.fori_loop(0, n, sweep, M), 0.0)
 
 
-def _sym_inverse_guarded(g: _Grid, M, n):
+def _sym_inverse_guarded(g: _Grid, M, n, mean_diag=None):
     """spd_inverse_guarded: retried with a larger Tikhonov term while not finite and positive.
     One sweep in the loop's body serves the first try (k = 0, M itself) and the retries, so
-    the kernel holds one inverse's state, not two."""
+    the kernel holds one inverse's state, not two. ``mean_diag`` as for spd_inverse_guarded
+    (the first try's term and the retries' scale; M's own mean diagonal by default)."""
     diag_mask = _mask2(g, n) & (g.eye > 0)
-    mean_diag = jnp.sum(jnp.where(diag_mask, M, 0.0)) / n
+    given = mean_diag
+    if mean_diag is None:
+        mean_diag = jnp.sum(jnp.where(diag_mask, M, 0.0)) / n
 
     def bad(X):
         finite = _all(jnp.isfinite(X))
@@ -336,7 +341,7 @@ def _sym_inverse_guarded(g: _Grid, M, n):
         _, k = c
         j = JITTER * GUARD_FACTOR ** k.astype(M.dtype)
         Mk = jnp.where(k > 0, M + j * mean_diag * jnp.where(diag_mask, 1.0, 0.0), M)
-        return _sym_inverse(g, Mk, n), k + 1
+        return _sym_inverse(g, Mk, n, mean_diag=given), k + 1
 
     X, _ = jax.lax.while_loop(
         lambda c: (c[1] == 0) | (bad(c[0]) & (c[1] <= GUARD_RETRIES)),
@@ -386,15 +391,18 @@ def _metrics(ctx: _Ctx, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
     c = _preview(ctx, gb, q.c0, U)
     z = _preview(ctx, gb, q.z0, T)
     Pp, Pa = jnp.where(mb2, gb.Pp, 0.0), jnp.where(mb2, gb.Pa, 0.0)
-    J = -(q.g + z.acc)[:, None] * Pp + z.pos[:, None] * Pa
-    A = 2 * q.omega_b * _mm(ctx, J.T, J) + 2 * q.omega_u * jnp.where(mb2, gb.eye, 0.0)
+    # J and K scaled by sqrt(2 omega_b), as preconditioning.balance_schur forms them
+    sb = jnp.sqrt(2 * q.omega_b)
+    J = sb * (-(q.g + z.acc)[:, None] * Pp + z.pos[:, None] * Pa)
+    A = _mm(ctx, J.T, J) + 2 * q.omega_u * jnp.where(mb2, gb.eye, 0.0)
     A = A + rho * Ic_b
     C = Hz + rho * Ic_b
     Bs = []
     for ax in range(2):
         K = (_col(q.zmp, ax) - _col(c.pos, ax))[:, None] * Pa + _col(c.acc, ax)[:, None] * Pp
-        C = C + 2 * q.omega_b * _mm(ctx, K.T, K)
-        Bs.append(2 * q.omega_b * _mm(ctx, J.T, K))
+        K = sb * K
+        C = C + _mm(ctx, K.T, K)
+        Bs.append(_mm(ctx, J.T, K))
     # slippage curvatures (preconditioning.slippage_curvature) on the n_s steps
     cs = _preview(ctx, gs, q.c0, F)
     zs = _preview(ctx, gs, q.z0, V)
@@ -412,7 +420,9 @@ def _metrics(ctx: _Ctx, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
     iA = _sym_inverse(gb, A, ctx.n_b)
     AiB = tuple(_mm(ctx, iA, Bs[ax]) for ax in range(2))
     S = C - sum(_mm(ctx, Bs[ax].T, AiB[ax]) for ax in range(2))
-    iS = _sym_inverse_guarded(gb, S, ctx.n_b)
+    # S's Tikhonov scale is C's mean diagonal (preconditioning.balance_schur: it bounds S's)
+    c_mean = jnp.sum(jnp.where(mb2, C * gb.eye, 0.0)) / ctx.n_b
+    iS = _sym_inverse_guarded(gb, S, ctx.n_b, mean_diag=c_mean)
     iP, iV = _sym_inverse(gs, M_P, ctx.n_s), _sym_inverse(gs, M_V, ctx.n_s)
     return _Metrics(iA, AiB, tuple(Bs), iS, iP, iV)
 
@@ -583,7 +593,14 @@ def _solve_tiles(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, s0: _State, skip, gram
     ``grams``: :func:`_height_grams`."""
     Hz = _height_hessian(q, grams)
     period = cfg.metric_period
-    n_blocks = -(-cfg.max_iter // period)
+    first = cfg.metric_first_blocks
+    n_blocks = int(blocks_for(cfg, cfg.max_iter))
+
+    def length(b):  # block b's iterations: the first blocks', then the period
+        n = jnp.int32(period)
+        for i, f in enumerate(first):
+            n = jnp.where(b == i, jnp.int32(f), n)
+        return n
 
     def body(mt, c):
         s, done, k, failed, it = c
@@ -608,7 +625,8 @@ def _solve_tiles(cfg: DMPCConfig, ctx: _Ctx, q: _Problem, s0: _State, skip, gram
         inner, b = c
         s = inner[0]
         mt = _metrics(ctx, q, Hz, s.U, s.T, s.F, s.V, s.rho)
-        inner = jax.lax.fori_loop(0, period, lambda _, x: body(mt, x), inner)
+        n = length(b) if first else period  # no first blocks: the loop of a static length
+        inner = jax.lax.fori_loop(0, n, lambda _, x: body(mt, x), inner)
         return inner, b + 1
 
     carry0 = (s0, skip, jnp.int32(0), jnp.asarray(False), jnp.int32(0))

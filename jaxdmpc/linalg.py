@@ -107,9 +107,19 @@ def cholesky_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     return jnp.dot(Li.T, Li, precision="highest")
 
 
-def spd_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
-    """Inverse of an SPD matrix, shape=(n, n): Cholesky when unbatched, the sweep under vmap."""
-    return _spd_inverse(jitter)(M)
+def spd_inverse(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) -> jnp.ndarray:
+    """Inverse of an SPD matrix, shape=(n, n): Cholesky when unbatched, the sweep under vmap.
+
+    ``mean_diag``: M's mean diagonal (or a bound of it: the jitter is a fraction of it), when
+    the caller has it cheaper than M's trace. Under ``vmap`` on a GPU a trace reads the whole
+    matrix in a reduction of its own, and the symmetrisation ``(M + M^T) / 2`` a transpose:
+    given the mean diagonal, the batched Cholesky's path is the factorisation of ``M + jitter
+    mean_diag I`` as it is (cuSOLVER's potrf reads the lower triangle only: the symmetric
+    matrix it factors is the lower triangle's), with no pass over M before it. The CPU's
+    sweep still symmetrises (it reads both triangles)."""
+    if mean_diag is None:
+        return _spd_inverse(jitter)(M)
+    return _spd_inverse_given(jitter)(M, jnp.asarray(mean_diag, M.dtype))
 
 
 @functools.cache
@@ -147,6 +157,48 @@ def _spd_inverse(jitter: float):
     return differentiable
 
 
+def _tikhonov(M, jitter, mean_diag):
+    if jitter == 0.0:  # static: the caller has regularised M
+        return M
+    return M + (jitter * mean_diag) * jnp.eye(M.shape[-1], dtype=M.dtype)
+
+
+def _factor_inverse(R):
+    Li = cholesky_factor_inverse(R)
+    return jnp.dot(Li.T, Li, precision="highest")
+
+
+@functools.cache
+def _spd_inverse_given(jitter: float):
+    @jax.custom_batching.custom_vmap
+    def inverse(M, md):
+        return _factor_inverse(_tikhonov(M, jitter, md))
+
+    @inverse.def_vmap
+    def _rule(axis_size, in_batched, M, md):
+        Mb = M if in_batched[0] else jnp.broadcast_to(M, (axis_size,) + M.shape)
+        mb = md if in_batched[1] else jnp.broadcast_to(md, (axis_size,))
+        return jax.lax.platform_dependent(
+            Mb,
+            mb,
+            cpu=jax.vmap(lambda A, m: sweep_inverse(_tikhonov(A, jitter, m), 0.0)),
+            default=jax.vmap(lambda A, m: _factor_inverse(_tikhonov(A, jitter, m))),
+        ), True
+
+    @jax.custom_jvp
+    def differentiable(M, md):
+        return inverse(M, md)
+
+    @differentiable.defjvp
+    def _jvp(primals, tangents):
+        (M, md), (dM, dmd) = primals, tangents
+        X = inverse(M, md)
+        dR = _tikhonov(0.5 * (dM + dM.T), jitter, dmd)
+        return X, -jnp.dot(jnp.dot(X, dR, precision="highest"), X, precision="highest")
+
+    return differentiable
+
+
 GUARD_FACTOR = 10.0  # each retry of spd_inverse_guarded raises the Tikhonov term this much
 GUARD_RETRIES = 4  # ... this many times at most: from JITTER = 1e-7 to 1e-3 of the mean diagonal
 
@@ -157,7 +209,7 @@ def inverse_is_bad(X: jnp.ndarray) -> jnp.ndarray:
     return ~(jnp.all(jnp.isfinite(X)) & jnp.all(jnp.diag(X) > 0))
 
 
-def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
+def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) -> jnp.ndarray:
     """:func:`spd_inverse`, retried with a Tikhonov term GUARD_FACTOR times larger (at most
     GUARD_RETRIES times) while the inverse is not finite with a positive diagonal: for a
     matrix that is positive definite in exact arithmetic but not in float32 (a Schur
@@ -166,18 +218,20 @@ def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     nearly flat directions. The retries run in a ``lax.while_loop``: none where the first
     inverse is good (under ``vmap``: in the whole batch). Forward-mode differentiable;
     reverse mode is not (``while_loop``), unlike :func:`spd_inverse`: no caller needs it.
+    ``mean_diag``: as for :func:`spd_inverse` (the retries' terms are fractions of it too).
     """
     n = M.shape[-1]
-    mean_diag = jnp.trace(M) / n
-    eye = jnp.eye(n, dtype=M.dtype)
+    md = jnp.trace(M) / n if mean_diag is None else jnp.asarray(mean_diag, M.dtype)
+    given = None if mean_diag is None else md
 
     def retry(c):
-        _, k = c
-        k = k + 1
+        k = c[1] + 1
         j = jitter * GUARD_FACTOR ** k.astype(M.dtype)
-        return spd_inverse(M + j * mean_diag * eye, jitter), k
+        return spd_inverse(M + j * md * jnp.eye(n, dtype=M.dtype), jitter, given), k
 
-    X0 = spd_inverse(M, jitter)
+    # (M is kept for the retries: the batched Cholesky factors its operand in place, so a
+    # first try's matrix kept for them instead would be copied)
+    X0 = spd_inverse(M, jitter, given)
     X, _ = jax.lax.while_loop(
         lambda c: inverse_is_bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (X0, jnp.int32(0))
     )

@@ -58,15 +58,20 @@ class Metrics(NamedTuple):
     Phi_y share M_P).
 
     The inverses are formed once per refresh (:func:`jaxdmpc.linalg.spd_inverse`), so that
-    each iteration's directions are matrix-vector products.
+    each iteration's directions are matrix-vector products. Their Tikhonov terms are scaled by
+    mean diagonals formed from the Jacobians' diagonals (:func:`balance_schur`), so that under
+    ``vmap`` on a GPU no trace reads a whole matrix and the batched Cholesky factors each
+    matrix as it was formed.
 
     Attributes:
-      iA: shape=(n_b, n_b), A^-1. AiB: (A^-1 B_x, A^-1 B_y), shape=(n_b, n_b) each.
-      The axes' blocks are two arrays, not one stacked array: each is formed, and read by an
-      iteration's matrix-vector products, in its own row-major layout. Stacked (axis first)
-      XLA transposed AiB in every iteration (25.6 KB an instance on an H100, the two-metric
-      step's loop carries it); stacked rows first, the refresh concatenated, sliced and
-      stacked them (90 KB an instance of its 599; ``experiments/aot_kernels.py``).
+      iA: shape=(n_b, n_b), A^-1.
+      AiB: shape=(n_b, 2 n_b), [A^-1 B_x, A^-1 B_y] side by side: row-major, its rows (i, ax)
+        of the (2 n_b, n_b) view are what an iteration's one matrix-vector product
+        (A^-1 B_x v, A^-1 B_y v) reads, and the refresh forms it by one product A^-1 [B_x,
+        B_y] from [B_x, B_y] = J^T [K_x, K_y] (one product, K stored (k, ax, j)). The Schur
+        complement's sum_ax B_ax^T A^-1 B_ax is then one product over the rows (k, ax) of
+        both. (Two arrays an axis needed five more products a refresh; stacked axis first,
+        XLA transposed it in every iteration; ``experiments/aot_kernels.py``.)
       jac: shape=(6, n_b), the diagonals that make B_ax = 2 omega_b J^T K_ax from the
         condensed maps (:func:`balance_jacobian_diagonals`): an iteration applies B^T
         matrix-free (:func:`coupling_transpose`), two products with the constant maps in place
@@ -83,7 +88,7 @@ class Metrics(NamedTuple):
     """
 
     iA: jnp.ndarray
-    AiB: tuple[jnp.ndarray, jnp.ndarray]
+    AiB: jnp.ndarray
     jac: jnp.ndarray
     iS: jnp.ndarray
     iP: jnp.ndarray
@@ -181,25 +186,78 @@ def slippage_blocks(cfg, p, c: Trajectory, z: Trajectory):
 
 
 def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
-    """The balance metric up to its Schur complement: (A^-1, (A^-1 B_x, A^-1 B_y), the
-    diagonals of B (:func:`balance_jacobian_diagonals`, zero for ``preconditioner = "none"``),
-    S = C - sum B^T A^-1 B), shape=(n_b, n_b) but the diagonals' (6, n_b), with ``rho`` on the
-    coupled entries for ``scheme="admm"`` (:func:`build` inverts S, guarded)."""
+    """The balance metric up to its Schur complement: (A^-1, [A^-1 B_x, A^-1 B_y] shape=(n_b,
+    2 n_b), the diagonals of B (:func:`balance_jacobian_diagonals`, zero for ``preconditioner
+    = "none"``) shape=(6, n_b), S = C - sum B^T A^-1 B shape=(n_b, n_b), C's mean diagonal
+    shape=()), with ``rho`` on the coupled entries for ``scheme="admm"`` (:func:`build`
+    inverts S, guarded, its Tikhonov term scaled by C's mean diagonal).
+
+    A's and C's traces (the inverses' Tikhonov scales) come from the diagonals and the
+    condensed maps' row products (:func:`_frobenius_sq`), not from the formed matrices.
+    J and K are formed scaled by sqrt(2 omega_b), so that A, B and C are products with no
+    elementwise pass after them (under ``vmap`` on a GPU, 2 omega_b J^T K was a 25.6 KB pass
+    of its own).
+    """
     dtype = p.c0.dtype
     nb, n = cfg.n_b, cfg.n_couple
+    w = p.weights
     if cfg.preconditioner == "none":
         A, C = jnp.eye(nb, dtype=dtype), jnp.eye(nb, dtype=dtype)
-        B = (jnp.zeros((nb, nb), dtype),) * 2
+        B = jnp.zeros((nb, 2 * nb), dtype)
         jac = jnp.zeros((6, nb), dtype)
+        tr_A = tr_C = jnp.asarray(nb, dtype)
     else:
         jac = balance_jacobian_diagonals(cfg, p, c, z)
-        A, B, C = balance_blocks(cfg, p, c, z, Hz, jac)
+        m = condensed_maps(cfg.dt, nb)
+        Pp, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_acc))
+        s = jnp.sqrt(2 * w.omega_b)  # J and K scaled: A, B, C are then products alone
+        J = s * (jac[0][:, None] * Pp + jac[1][:, None] * Pa)
+        # K[k, ax, j] = (K_ax)_kj: rows (k, ax) of one (2 n_b, n_b) matrix for sum_ax K^T K,
+        # the columns (ax, j) of one (n_b, 2 n_b) matrix for [B_x, B_y] = J^T [K_x, K_y]
+        K = s * (jac[2:4].T[:, :, None] * Pa[:, None, :] + jac[4:6].T[:, :, None] * Pp[:, None, :])
+        A = _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=dtype)
+        K2 = K.reshape(2 * nb, nb)
+        C = Hz + _dot(K2.T, K2)
+        B = _dot(J.T, K.reshape(nb, 2 * nb))
+        # the traces of A and C from the diagonals (the jitter's scale, :func:`_frobenius_sq`)
+        tr_A = 2 * w.omega_b * _frobenius_sq(cfg.dt, nb, jac[0], jac[1]) + 2 * w.omega_u * nb
+        tr_K = sum(_frobenius_sq(cfg.dt, nb, jac[4 + ax], jac[2 + ax]) for ax in range(2))
+        tr_C = height_tracking_trace(cfg, p) + 2 * w.omega_b * tr_K
     if cfg.scheme == "admm":
         A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
-    iA = _spd_inverse(A)
-    AiB = tuple(_dot(iA, B[ax]) for ax in range(2))
-    S = C - sum(_dot(B[ax].T, AiB[ax]) for ax in range(2))
-    return iA, AiB, jac, S
+        tr_A, tr_C = tr_A + n * rho, tr_C + n * rho
+    iA = _spd_inverse(A, mean_diag=tr_A / nb)
+    AiB = _dot(iA, B)  # (n_b, 2 n_b): [A^-1 B_x, A^-1 B_y]
+    # sum_ax B_ax^T A^-1 B_ax: one product over the rows (k, ax) of both
+    S = C - _dot(B.reshape(2 * nb, nb).T, AiB.reshape(2 * nb, nb))
+    # S <= C (Loewner): C's mean diagonal bounds S's, 1.0-1.22x of it on 256 random pushed
+    # states at their first guess (measured: tr S / tr C from 0.822 to 1)
+    return iA, AiB, jac, S, tr_C / nb
+
+
+@functools.lru_cache(maxsize=64)
+def _row_products(dt: float, nb: int) -> np.ndarray:
+    """Per row k of the condensed maps: (|P^pos_k|^2, P^pos_k . P^acc_k, |P^acc_k|^2)."""
+    m = condensed_maps(dt, nb)
+    Pp, Pa = np.asarray(m.u_pos, np.float64), np.asarray(m.u_acc, np.float64)
+    out = np.stack([(Pp * Pp).sum(1), (Pp * Pa).sum(1), (Pa * Pa).sum(1)])
+    out.setflags(write=False)
+    return out
+
+
+def _frobenius_sq(dt, nb, d_pos, d_acc):
+    """||diag(d_pos) P^pos + diag(d_acc) P^acc||_F^2 from the diagonals, shape=(): under
+    ``vmap`` a few vectors read, where the trace of the formed product reads a whole matrix."""
+    r = jnp.asarray(_row_products(float(dt), int(nb)), d_pos.dtype)
+    return jnp.sum(d_pos * d_pos * r[0] + 2 * d_pos * d_acc * r[1] + d_acc * d_acc * r[2])
+
+
+def height_tracking_trace(cfg, p):
+    """trace of :func:`height_tracking_hessian`, from the maps' Frobenius norms."""
+    m = condensed_maps(cfg.dt, cfg.n_b)
+    fro = [float(np.sum(np.asarray(x, np.float64) ** 2)) for x in (m.u_pos, m.u_vel, m.u_acc)]
+    w = p.weights
+    return sum(2 * w.Omega_z[j] ** 2 * fro[j] for j in range(3))
 
 
 def build(
@@ -208,20 +266,23 @@ def build(
     """Metrics at an iterate: previews of (U, Theta) over n_b and (Phi, V) over n_s."""
     dtype = p.c0.dtype
     ns, n = cfg.n_s, cfg.n_couple
-    iA, AiB, jac, S = balance_schur(cfg, p, c_b, z_b, rho, Hz)
+    iA, AiB, jac, S, s_mean = balance_schur(cfg, p, c_b, z_b, rho, Hz)
     if cfg.preconditioner == "none":
         M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
         M_P, M_V = slippage_blocks(cfg, p, c_s, z_s)
     if cfg.scheme == "admm":
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
-    iS = spd_inverse_guarded(S)  # S is formed by a subtraction: see the function
+    # S is formed by a subtraction: see the function
+    iS = spd_inverse_guarded(S, mean_diag=s_mean)
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
         S_phi = S_theta = jnp.zeros((n, n), dtype)
     else:
         # n x n blocks of the inverse metrics: the dual step is their harmonic sum's inverse.
-        iU = sum(iA[:n, :n] + _dot(AiB[ax][:n], _dot(iS, AiB[ax][:n].T)) for ax in range(2))
+        nb = cfg.n_b
+        Ab = [AiB[:n, ax * nb : (ax + 1) * nb] for ax in range(2)]
+        iU = sum(iA[:n, :n] + _dot(Ab[ax], _dot(iS, Ab[ax].T)) for ax in range(2))
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
         S_theta = spd_inverse_guarded(iS[:n, :n] + iV[:n, :n])
@@ -301,8 +362,9 @@ def two_metric(K, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
 
 
 def _coupled(AiB, v):
-    """(A^-1 B_x v, A^-1 B_y v), shape=(n_b, 2)."""
-    return jnp.stack([_dot(AiB[ax], v) for ax in range(2)], axis=1)
+    """(A^-1 B_x v, A^-1 B_y v), shape=(n_b, 2): AiB's rows (i, ax) times v."""
+    nb = v.shape[0]
+    return _dot(AiB.reshape(2 * nb, nb), v).reshape(nb, 2)
 
 
 def _from_acc(zI, dt):

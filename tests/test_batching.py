@@ -144,3 +144,45 @@ def test_batched_inverse_takes_cholesky_off_the_cpu():
     cpu = export.export(f, platforms=["cpu"])(A).mlir_module()
     assert "cusolver_potrf" in gpu and "stablehlo.while" not in gpu
     assert "custom_call" not in cpu and "stablehlo.while" in cpu
+
+
+# float64 inverses of condition-~1e3 matrices against numpy's: rounding of ~1e3 eps
+GIVEN_RTOL = 1e-10
+
+
+def test_spd_inverse_with_a_given_mean_diagonal():
+    """``mean_diag``: the inverse of M + jitter mean_diag I, lone, vmapped (the CPU's sweep)
+    and guarded; lowered for a GPU, the batched potrf reads M as it is (no transpose pass of a
+    symmetrisation before it, no trace reduction), for the CPU still no LAPACK call."""
+    from jax import export
+
+    from jaxdmpc.linalg import spd_inverse, spd_inverse_guarded
+
+    rng = np.random.default_rng(5)
+    G = rng.normal(size=(2, 10, 10))
+    Ms = G @ G.transpose(0, 2, 1) + np.eye(10)
+    md = np.array([3.0, 0.5])
+    jit = 1e-3  # large enough that a term left out or doubled fails the check
+    with jax.enable_x64(True):
+        ref = np.linalg.inv(Ms + jit * md[:, None, None] * np.eye(10))
+        lone = np.asarray(spd_inverse(jnp.asarray(Ms[0]), jit, md[0]))
+        np.testing.assert_allclose(lone, ref[0], rtol=GIVEN_RTOL, atol=0)
+        f = jax.vmap(lambda M, m: spd_inverse(M, jit, m))
+        np.testing.assert_allclose(f(jnp.asarray(Ms), jnp.asarray(md)), ref, rtol=GIVEN_RTOL)
+        g = jax.vmap(lambda M, m: spd_inverse_guarded(M, jit, m))
+        np.testing.assert_allclose(g(jnp.asarray(Ms), jnp.asarray(md)), ref, rtol=GIVEN_RTOL)
+        # forward mode through the given path (the guarded inverse is forward-differentiable)
+        D = jnp.asarray(rng.normal(size=(10, 10)))
+        D = D + D.T
+        _, jv = jax.jvp(lambda M: spd_inverse(M, jit, md[0]), (jnp.asarray(Ms[0]),), (D,))
+        np.testing.assert_allclose(jv, -ref[0] @ np.asarray(D) @ ref[0], rtol=GIVEN_RTOL)
+        # a matrix that is not positive definite in float64 is retried with larger terms
+        bad = np.diag(np.r_[np.ones(9), -1e-6])
+        out = np.asarray(spd_inverse_guarded(jnp.asarray(bad), 1e-7, 1.0))
+        assert np.all(np.isfinite(out)) and np.all(np.diag(out) > 0)
+    A = jnp.broadcast_to(2.0 * jnp.eye(8), (4, 8, 8))
+    h = jax.jit(jax.vmap(lambda M: spd_inverse(M, mean_diag=2.0)))
+    gpu = export.export(h, platforms=["cuda"])(A).mlir_module()
+    cpu = export.export(h, platforms=["cpu"])(A).mlir_module()
+    assert "cusolver_potrf" in gpu and "stablehlo.transpose" not in gpu.split("cusolver_potrf")[0]
+    assert "custom_call" not in cpu and "stablehlo.while" in cpu

@@ -124,7 +124,14 @@ def test_line_searches_take_the_sequential_step(name, search):
     p = walking_problem(cfg, PUSHES[name])
     seq = jd.solve_jit(cfg, p)
     par = jd.solve_jit(dataclasses.replace(cfg, line_search=search), p)
-    assert bool(par.flags.converged) and not bool(par.flags.line_search_failed)
+    assert bool(par.flags.converged)
+    # The parallel search makes the sequential one's Armijo test on the same rounded values:
+    # where that one exhausts its halvings at J's rounding floor, so may it (the nominal
+    # state's last three iterations on the AMD EPYC host since 2026-12-24's seventh session:
+    # 13 trials each for both, where the rounding before gave 2, 2 and 5). The ray's closed
+    # form reads a change below J's rounding as none and never fails there.
+    if search == "ray" or not bool(seq.flags.line_search_failed):
+        assert not bool(par.flags.line_search_failed)
     assert abs(float(par.cost) - float(seq.cost)) <= OBJECTIVE_RTOL * abs(float(seq.cost))
     np.testing.assert_array_equal(np.asarray(par.log.ls_b[:3]), np.asarray(seq.log.ls_b[:3]))
     np.testing.assert_array_equal(np.asarray(par.log.ls_s[:3]), np.asarray(seq.log.ls_s[:3]))
@@ -458,6 +465,9 @@ def test_two_metric_direction_is_the_reduced_newton_step(name):
 # eps ~ 2e-10 bounds the direction's difference, B^T a's is a few eps of its largest entry.
 COUPLING_RTOL = 1e-12
 DIRECTION_RTOL = 1e-8
+# the traces from the diagonals and the constant maps' row products against the formed
+# matrices': sums of a few hundred positive float64 terms in other orders
+TRACE_RTOL = 1e-12
 
 
 @pytest.mark.parametrize("push", ["nominal", "lateral_0.6"])
@@ -482,11 +492,13 @@ def test_balance_direction_solves_the_dense_balance_metric(push):
             A, B, C = np.asarray(A), [np.asarray(b) for b in B], np.asarray(C)
             rho = np.diag(float(s.rho) * (np.arange(nb) < n))
             A, C = A + rho, C + rho
-            # the library's inverses regularise A and S (linalg.JITTER of the mean diagonal):
-            # the same metric here, S's term carried to C
+            # the library's inverses regularise A and S by linalg.JITTER of a mean diagonal,
+            # A's and C's (which bounds S's), both formed from the Jacobians' diagonals: the
+            # same metric here, S's term carried to C
+            *_, c_mean = preconditioning.balance_schur(cfg, p, c_b, z_b, s.rho, Hz)
+            np.testing.assert_allclose(float(c_mean) * nb, np.trace(C), rtol=TRACE_RTOL)
             A = A + JITTER * np.trace(A) / nb * np.eye(nb)
-            S = C - sum(B[ax].T @ np.linalg.solve(A, B[ax]) for ax in range(2))
-            C = C + JITTER * np.trace(S) / nb * np.eye(nb)
+            C = C + JITTER * np.trace(C) / nb * np.eye(nb)
             a = rng.normal(size=(nb, 2))
             got = np.asarray(preconditioning.coupling_transpose(
                 m, jnp.asarray(a), cfg.dt, p.weights.omega_b))  # fmt: skip

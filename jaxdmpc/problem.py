@@ -104,13 +104,13 @@ class DMPCConfig:
         (1: every iteration, >= max_iter: once at the first guess).
       metric_first_blocks: the lengths of the first metric blocks, after which the metrics
         are rebuilt every ``metric_period`` iterations: (f1, f2) rebuilds at 0, f1, f1 + f2,
-        then every ``metric_period``; () (the default): every ``metric_period`` from 0. The
-        balance metric moves most between the first two rebuilds
-        (experiments/metric_drift.py): (3,) with period 6 rebuilds a third less often in the
-        first 9 iterations than period 3, for 9.16 iterations a solve against 9.09. On an
-        H100 (batch 524288) it solved 1.15x faster, but left 1 state of 524288 unconverged
-        in 50 iterations, where period 3 left none (BENCHMARKS.md, "The first block apart").
-        (3, 6) with period 3 has the same first 9 iterations and then period 3's rebuilds.
+        then every ``metric_period``; (): every ``metric_period`` from 0. The default (3, 6)
+        with period 3 rebuilds at 0, 3, 9, 12, 15, ...: the balance metric moves most
+        between the first two rebuilds (experiments/metric_drift.py), and the one at 6 is
+        the least useful. On an H100 at batch 524288 it solved 1.17x faster than period 3
+        (5.875e5 against 5.007e5 solves/s, none unconverged either way; 9.14 iterations a
+        solve against 9.09; BENCHMARKS.md, "The default metric schedule"). The fused kernel
+        runs the same schedule.
       dual_step: factor on the dual Newton step of the paper's scheme (1: the full step).
         The default 0.5 damps the dual ascent: with the full step the iteration can cycle
         (one primal step per dual step on a nonconvex objective) and stop far from the
@@ -150,7 +150,7 @@ class DMPCConfig:
     accel_margin: float = 0.5
     preview_method: Literal["dense", "cumsum"] = "dense"
     metric_period: int = 3
-    metric_first_blocks: tuple[int, ...] = ()
+    metric_first_blocks: tuple[int, ...] = (3, 6)
     dual_step: float = 0.5
     admm_adaptive: bool = False
     admm_relaxation: float = 1.5
@@ -228,13 +228,6 @@ class DMPCConfig:
                 values = " or ".join(repr(v) for v in allowed)
                 why = f"{values} (the fused kernel's; otherwise dmpc.kernel = 'xla')"
                 _check(got in allowed, f"dmpc.{name}", got, why)
-            _check(
-                all(b == self.metric_period for b in self.metric_first_blocks),
-                "dmpc.metric_first_blocks",
-                self.metric_first_blocks,
-                f"[] or blocks of dmpc.metric_period = {self.metric_period} (the fused kernel "
-                "rebuilds its metrics every metric_period; otherwise dmpc.kernel = 'xla')",
-            )
         check_real("dmpc.ls_beta", self.ls_beta, 0.0, 1.0, what="a factor")
         check_real("dmpc.ls_sigma", self.ls_sigma, 0.0, 0.5, what="a constant")
         for name in ("tol_consensus", "tol_stationarity"):

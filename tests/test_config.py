@@ -261,8 +261,6 @@ _PUSH = "{t=0, duration=1, force=[0, 1, 0]}"
         (["dmpc.metric_first_blocks=[true]"], "dmpc.metric_first_blocks"),
         (["dmpc.metric_first_blocks=3"], "dmpc.metric_first_blocks"),  # a list, not a number
         (["dmpc.metric_first_blocks=[1, 1, 1, 1, 1, 1, 1, 1, 1]"], "dmpc.metric_first_blocks"),
-        # the fused kernel's blocks are all metric_period long
-        (["dmpc.kernel=fused", "dmpc.metric_first_blocks=[2]"], "dmpc.metric_first_blocks"),
     ],
 )
 def test_out_of_range(overrides, field):

@@ -98,7 +98,9 @@ def test_default_passes_fit_the_config():
     from jaxdmpc.many import default_passes
 
     assert default_passes(jd.DMPCConfig()) == (9, 12, 15)
-    assert default_passes(jd.DMPCConfig(metric_period=5)) == (15, 20, 25)
+    assert default_passes(jd.DMPCConfig(metric_first_blocks=())) == (9, 12, 15)
+    assert default_passes(jd.DMPCConfig(metric_period=5, metric_first_blocks=())) == (15, 20, 25)
+    assert default_passes(jd.DMPCConfig(metric_period=5)) == (9, 14, 19)  # 3, 6 then 5
     assert default_passes(jd.DMPCConfig(max_iter=13)) == (9, 12)
     assert default_passes(jd.DMPCConfig(max_iter=9)) == ()
     # a first block of 3, then 6: the block ends from 9 (3, 9, 15, 21, ...)
@@ -145,14 +147,14 @@ def test_passes_of_a_first_block_schedule_end_at_its_block_ends():
 )  # fmt: skip
 def test_bad_passes_name_the_field(passes, what):
     with pytest.raises(ConfigError, match="passes") as info:
-        pass_bounds(jd.DMPCConfig(), passes)
+        pass_bounds(jd.DMPCConfig(metric_first_blocks=()), passes)  # period 3 from 0
     assert what in str(info.value)
 
 
 def test_executed_iterations_count_what_each_pass_runs():
     from jaxdmpc.benchmarks.solver import executed_iterations, executed_work
 
-    cfg = jd.DMPCConfig()  # metric_period 3, max_iter 50
+    cfg = jd.DMPCConfig(metric_first_blocks=())  # metric_period 3 from 0, max_iter 50
     it = np.array([8, 9, 13, 30] * 64)  # 256 instances, half still running after 12
     # one pass: every instance runs the slowest's 30 iterations
     assert executed_iterations(cfg, it, ()) == 30
@@ -252,7 +254,7 @@ def test_xla_counts_are_per_instance_of_one_chunk_and_the_estimate_adds_the_loop
         # (rel 1e-2: lax.map's own counter and index arithmetic add a few FLOPs, 2 of 1087)
         assert per == pytest.approx(one, rel=1e-2), (chunk, n)
 
-    cfg = jd.DMPCConfig()
+    cfg = jd.DMPCConfig(metric_first_blocks=())  # period 3 from 0 (checked below)
     p = random_pushed_problems(cfg, 1, seed=0)
     counts = []
     for max_iter in (30, 60):

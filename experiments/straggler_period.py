@@ -20,8 +20,8 @@ the bytes a solve by the H100 kernel listing's model, ``LISTING_KB``: the top le
 (set-up, end), one block's refresh and one iteration, in KB an instance, from
 ``experiments/aot_kernels.py --what solver --batch 65536 --line-search ray`` (the current
 library's, BENCHMARKS.md "The metric refresh in fewer products"; loops these states never
-enter left out). On the CPU (chunked vmap); the GPU's rounding differs, so its unconverged states need
-not be these. Writes JSON::
+enter left out). On the CPU (chunked vmap); the GPU's rounding differs, so its unconverged
+states need not be these. Writes JSON::
 
     python3 experiments/straggler_period.py [--batch 524288] [--schedules 3 3,6 3,6,3]
         [--out FILE]

@@ -70,7 +70,7 @@ class Metrics(NamedTuple):
         (A^-1 B_x v, A^-1 B_y v) reads, and the refresh forms it by one product A^-1 [B_x,
         B_y] from [B_x, B_y] = J^T [K_x, K_y] (one product, K stored (k, ax, j)). The Schur
         complement's sum_ax B_ax^T A^-1 B_ax is then one product over the rows (k, ax) of
-        both. (Two arrays an axis needed five more products a refresh; stacked axis first,
+        both. (Two arrays an axis needed four more products a refresh; stacked axis first,
         XLA transposed it in every iteration; ``experiments/aot_kernels.py``.)
       jac: shape=(6, n_b), the diagonals that make B_ax = 2 omega_b J^T K_ax from the
         condensed maps (:func:`balance_jacobian_diagonals`): an iteration applies B^T

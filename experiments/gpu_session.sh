@@ -140,7 +140,8 @@ for step in "$@"; do
                # with the least device time left
                ray_solve 3,6,3 9,12,15 bench_solver_gpu_first3p6p3.json ;;
     solver_ab_batch) # the baseline (base.tgz, see solver_ab) and this tree at first blocks 3 and 6,
-               # then 3, batch 524288, then this tree at batch 1048576 (the best batch size)
+               # then 3, batch 524288, then this tree at batch 1048576 (out of memory on an
+               # H100's 80 GB, 2026-12-24: for an H200)
                mkdir -p /tmp/base && tar -C /tmp/base -xzf base.tgz || exit 1
                (cd /tmp/base && ray_solve 3,6,3 9,12,15 bench_solver_gpu_abb_base.json)
                ray_solve 3,6,3 9,12,15 bench_solver_gpu_abb_this.json

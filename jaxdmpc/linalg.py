@@ -101,10 +101,15 @@ def cholesky_factor_inverse(K: jnp.ndarray) -> jnp.ndarray:
     return jax.lax.linalg.triangular_solve(L, eye, left_side=True, lower=True)
 
 
+def _factor_inverse(R):
+    """R^-1 from the Cholesky factor of R as it is (its lower triangle)."""
+    Li = cholesky_factor_inverse(R)
+    return jnp.dot(Li.T, Li, precision="highest")
+
+
 def cholesky_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     """The same inverse through LAPACK's Cholesky (unbatched use only: see the module note)."""
-    Li = cholesky_factor_inverse(_regularise(M, jitter))
-    return jnp.dot(Li.T, Li, precision="highest")
+    return _factor_inverse(_regularise(M, jitter))
 
 
 def spd_inverse(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) -> jnp.ndarray:
@@ -158,14 +163,7 @@ def _spd_inverse(jitter: float):
 
 
 def _tikhonov(M, jitter, mean_diag):
-    if jitter == 0.0:  # static: the caller has regularised M
-        return M
     return M + (jitter * mean_diag) * jnp.eye(M.shape[-1], dtype=M.dtype)
-
-
-def _factor_inverse(R):
-    Li = cholesky_factor_inverse(R)
-    return jnp.dot(Li.T, Li, precision="highest")
 
 
 @functools.cache

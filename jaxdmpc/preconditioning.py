@@ -158,20 +158,26 @@ def balance_blocks(cfg, p, c: Trajectory, z: Trajectory, Hz, jac=None):
     :func:`balance_jacobian_diagonals`, formed here when not given).
     """
     w = p.weights
-    dtype = p.c0.dtype
     nb = cfg.n_b
-    m = condensed_maps(cfg.dt, nb)
-    Pp, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_acc))
     d = balance_jacobian_diagonals(cfg, p, c, z) if jac is None else jac
-    J = d[0][:, None] * Pp + d[1][:, None] * Pa
-    A = 2 * w.omega_b * _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=dtype)
+    J, K = _jacobians(cfg, d)
+    A = 2 * w.omega_b * _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=J.dtype)
     C = Hz
     Bs = []
     for ax in range(2):
-        K = d[2 + ax][:, None] * Pa + d[4 + ax][:, None] * Pp
-        C = C + 2 * w.omega_b * _dot(K.T, K)
-        Bs.append(2 * w.omega_b * _dot(J.T, K))
+        C = C + 2 * w.omega_b * _dot(K[:, ax].T, K[:, ax])
+        Bs.append(2 * w.omega_b * _dot(J.T, K[:, ax]))
     return A, tuple(Bs), C
+
+
+def _jacobians(cfg, d):
+    """(J, K) from the diagonals ``d`` (:func:`balance_jacobian_diagonals`): J shape=(n_b,
+    n_b); K shape=(n_b, 2, n_b), K[k, ax, j] = (K_ax)_kj."""
+    m = condensed_maps(cfg.dt, cfg.n_b)
+    Pp, Pa = (jnp.asarray(x, d.dtype) for x in (m.u_pos, m.u_acc))
+    J = d[0][:, None] * Pp + d[1][:, None] * Pa
+    K = d[2:4].T[:, :, None] * Pa[:, None, :] + d[4:6].T[:, :, None] * Pp[:, None, :]
+    return J, K
 
 
 def slippage_blocks(cfg, p, c: Trajectory, z: Trajectory):
@@ -208,13 +214,11 @@ def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
         tr_A = tr_C = jnp.asarray(nb, dtype)
     else:
         jac = balance_jacobian_diagonals(cfg, p, c, z)
-        m = condensed_maps(cfg.dt, nb)
-        Pp, Pa = (jnp.asarray(x, dtype) for x in (m.u_pos, m.u_acc))
+        J, K = _jacobians(cfg, jac)
         s = jnp.sqrt(2 * w.omega_b)  # J and K scaled: A, B, C are then products alone
-        J = s * (jac[0][:, None] * Pp + jac[1][:, None] * Pa)
-        # K[k, ax, j] = (K_ax)_kj: rows (k, ax) of one (2 n_b, n_b) matrix for sum_ax K^T K,
-        # the columns (ax, j) of one (n_b, 2 n_b) matrix for [B_x, B_y] = J^T [K_x, K_y]
-        K = s * (jac[2:4].T[:, :, None] * Pa[:, None, :] + jac[4:6].T[:, :, None] * Pp[:, None, :])
+        # K[k, ax, j]: rows (k, ax) of one (2 n_b, n_b) matrix for sum_ax K^T K, the
+        # columns (ax, j) of one (n_b, 2 n_b) matrix for [B_x, B_y] = J^T [K_x, K_y]
+        J, K = s * J, s * K
         A = _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=dtype)
         K2 = K.reshape(2 * nb, nb)
         C = Hz + _dot(K2.T, K2)

@@ -23,6 +23,7 @@ solver (``experiments/solver_bytes.py``).
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -127,6 +128,34 @@ def spd_inverse(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) -> jnp.n
     return _spd_inverse_given(jitter)(M, jnp.asarray(mean_diag, M.dtype))
 
 
+GPU_INVERSE_ENV = "JAXDMPC_GPU_INVERSE"  # "pallas" (default) or "cusolver", read when tracing
+GPU_INVERSES = ("pallas", "cusolver")
+
+
+def gpu_inverse_method() -> str:
+    """How a batched :func:`spd_inverse` runs on an NVIDIA GPU: ``"pallas"`` (the default:
+    :mod:`jaxdmpc.gpu_inverse`, one Triton program a matrix, the CPU's sweep) or ``"cusolver"``
+    (batched Cholesky, a triangular solve and a product), from the environment variable
+    ``JAXDMPC_GPU_INVERSE`` as it is when a program is traced."""
+    m = os.environ.get(GPU_INVERSE_ENV, "pallas").strip().lower() or "pallas"
+    if m not in GPU_INVERSES:
+        raise ValueError(f"{GPU_INVERSE_ENV}={m!r} is invalid: one of {GPU_INVERSES} allowed")
+    return m
+
+
+def _gpu_batched(cholesky_path, jitter: float, shape, given: bool = False):
+    """The CUDA branch of the batched inverse: the Pallas sweep for matrices of at most
+    :data:`jaxdmpc.gpu_inverse.MAX_N` rows (unless :func:`gpu_inverse_method` says
+    "cusolver"), else ``cholesky_path``. Same arguments as ``cholesky_path``."""
+    from . import gpu_inverse
+
+    if gpu_inverse_method() == "cusolver" or shape[-1] > gpu_inverse.MAX_N or len(shape) != 3:
+        return cholesky_path
+    if given:
+        return lambda A, m: gpu_inverse.batched_spd_inverse(A, jitter, m)
+    return lambda A: gpu_inverse.batched_spd_inverse(A, jitter)
+
+
 @functools.cache
 def _spd_inverse(jitter: float):
     @jax.custom_batching.custom_vmap
@@ -143,6 +172,7 @@ def _spd_inverse(jitter: float):
         return jax.lax.platform_dependent(
             M,
             cpu=jax.vmap(lambda A: sweep_inverse(A, jitter)),
+            cuda=_gpu_batched(jax.vmap(lambda A: cholesky_inverse(A, jitter)), jitter, M.shape),
             default=jax.vmap(lambda A: cholesky_inverse(A, jitter)),
         ), True
 
@@ -176,11 +206,13 @@ def _spd_inverse_given(jitter: float):
     def _rule(axis_size, in_batched, M, md):
         Mb = M if in_batched[0] else jnp.broadcast_to(M, (axis_size,) + M.shape)
         mb = md if in_batched[1] else jnp.broadcast_to(md, (axis_size,))
+        factor = jax.vmap(lambda A, m: _factor_inverse(_tikhonov(A, jitter, m)))
         return jax.lax.platform_dependent(
             Mb,
             mb,
             cpu=jax.vmap(lambda A, m: sweep_inverse(_tikhonov(A, jitter, m), 0.0)),
-            default=jax.vmap(lambda A, m: _factor_inverse(_tikhonov(A, jitter, m))),
+            cuda=_gpu_batched(factor, jitter, Mb.shape, given=True),
+            default=factor,
         ), True
 
     @jax.custom_jvp

@@ -130,13 +130,17 @@ def test_dmpc_solve_multiplies_in_true_float32_by_default():
         assert set(_dot_precisions(hlo)) == {"HIGHEST, HIGHEST"}
 
 
-def test_batched_inverse_takes_cholesky_off_the_cpu():
-    # The deadlock is the CPU's: lowered for a GPU, the vmapped inverse is one batched
-    # Cholesky (cuSOLVER), not the sweep's loop of n full-matrix updates; for the CPU, the
-    # sweep and no LAPACK call. jax.export lowers for a platform this machine lacks.
+def test_batched_inverse_takes_cholesky_off_the_cpu(monkeypatch):
+    # The deadlock is the CPU's: lowered for a GPU with JAXDMPC_GPU_INVERSE=cusolver, the
+    # vmapped inverse is one batched Cholesky (cuSOLVER), not the sweep's loop of n
+    # full-matrix updates; for the CPU, the sweep and no LAPACK call. jax.export lowers for a
+    # platform this machine lacks. (The GPU's default, the Pallas sweep, is
+    # tests/test_gpu_inverse.py's: export refuses its custom call.)
     from jax import export
 
-    from jaxdmpc.linalg import spd_inverse
+    from jaxdmpc.linalg import GPU_INVERSE_ENV, spd_inverse
+
+    monkeypatch.setenv(GPU_INVERSE_ENV, "cusolver")
 
     A = jnp.broadcast_to(2.0 * jnp.eye(8), (4, 8, 8))
     f = jax.jit(jax.vmap(spd_inverse))
@@ -150,13 +154,16 @@ def test_batched_inverse_takes_cholesky_off_the_cpu():
 GIVEN_RTOL = 1e-10
 
 
-def test_spd_inverse_with_a_given_mean_diagonal():
+def test_spd_inverse_with_a_given_mean_diagonal(monkeypatch):
     """``mean_diag``: the inverse of M + jitter mean_diag I, lone, vmapped (the CPU's sweep)
-    and guarded; lowered for a GPU, the batched potrf reads M as it is (no transpose pass of a
-    symmetrisation before it, no trace reduction), for the CPU still no LAPACK call."""
+    and guarded; lowered for a GPU with JAXDMPC_GPU_INVERSE=cusolver, the batched potrf reads
+    M as it is (no transpose pass of a symmetrisation before it, no trace reduction), for the
+    CPU still no LAPACK call."""
     from jax import export
 
-    from jaxdmpc.linalg import spd_inverse, spd_inverse_guarded
+    from jaxdmpc.linalg import GPU_INVERSE_ENV, spd_inverse, spd_inverse_guarded
+
+    monkeypatch.setenv(GPU_INVERSE_ENV, "cusolver")
 
     rng = np.random.default_rng(5)
     G = rng.normal(size=(2, 10, 10))

@@ -35,7 +35,7 @@ from .. import gait, planners, wbc
 from ..baselines import zmp_preview
 from ..batching import MJX_CPU_CHUNK, counted_width, default_chunk
 from ..errors import ConfigError
-from ..linalg import matmul_precision, true_float32
+from ..linalg import gpu_inverse_method, matmul_precision, true_float32
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
@@ -123,6 +123,7 @@ def run(
         "machine": f"{platform.machine()} {os.cpu_count()} cores",
         "jax": jax.__version__,
         "matmul_precision": matmul_precision(),
+        "gpu_inverse": gpu_inverse_method(),  # batched SPD inverses on a GPU
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "ceilings": ceil,
         "rows": rows,

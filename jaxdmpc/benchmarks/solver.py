@@ -35,7 +35,7 @@ from .. import fused
 from .. import objectives as obj
 from ..batching import chunked_vmap, counted_width, default_chunk
 from ..errors import ConfigError
-from ..linalg import matmul_precision
+from ..linalg import gpu_inverse_method, matmul_precision
 from ..many import pad_to_bucket, pass_bounds, solve_many
 from ..problem import MAX_FIRST_BLOCKS, DMPCConfig, block_end, blocks_for
 from . import roofline
@@ -78,6 +78,7 @@ def machine() -> dict:
         "python": platform.python_version(),
         "jax": jax.__version__,
         "matmul_precision": matmul_precision(),
+        "gpu_inverse": gpu_inverse_method(),  # batched SPD inverses on a GPU
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 

@@ -1,0 +1,123 @@
+"""The batched SPD inverse's Pallas kernel (jaxdmpc.gpu_inverse) and its use on a GPU.
+
+The kernel runs here in Pallas' interpret mode (the CPU has no Triton); its Triton lowering is
+checked without a GPU (``lowering_platforms=("cuda",)``), its speed needs the GPU
+(``experiments/gpu_inverse_bench.py``).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdmpc import gpu_inverse, linalg
+
+# float64, condition numbers ~1e3: rounding of a few thousand eps against numpy's inverse,
+# relative to each inverse's largest entry (its small entries carry the large ones' rounding)
+F64_RTOL = 1e-10
+# float32 against the CPU's sweep (the same algorithm and, up to FMA contraction, the same
+# operations): relative to the largest entry, a few float32 eps times the condition number
+F32_RTOL = 1e-4
+
+
+def _spd(rng, B, n, shift=1.0):
+    G = rng.normal(size=(B, n, n))
+    return G @ G.transpose(0, 2, 1) + shift * np.eye(n)
+
+
+@pytest.mark.parametrize("n", [5, 10, 16, 40])
+def test_kernel_is_the_regularised_inverse_in_float64(n):
+    rng = np.random.default_rng(n)
+    Ms = _spd(rng, 3, n)
+    Ms[0] += 1e-3 * rng.normal(size=(n, n))  # not symmetric: the kernel reads (M + M^T) / 2
+    md = np.array([3.0, 0.5, 2.0])
+    jit = 1e-3  # large enough that a term left out or doubled fails the check
+    sym = 0.5 * (Ms + Ms.transpose(0, 2, 1))
+    own = np.trace(sym, axis1=1, axis2=2) / n
+    with jax.enable_x64(True):
+        for given, scale in ((md, md), (None, own)):
+            ref = np.linalg.inv(sym + jit * scale[:, None, None] * np.eye(n))
+            arg = None if given is None else jnp.asarray(given)
+            got = gpu_inverse.batched_spd_inverse(jnp.asarray(Ms), jit, arg, interpret=True)
+            atol = F64_RTOL * np.abs(ref).max()
+            np.testing.assert_allclose(got, ref, rtol=F64_RTOL, atol=atol)
+            one = jax.vmap(gpu_inverse.reference(jit))
+            xla = one(jnp.asarray(Ms)) if given is None else one(jnp.asarray(Ms), arg)
+            np.testing.assert_allclose(xla, ref, rtol=F64_RTOL, atol=atol)
+
+
+def test_kernel_matches_the_cpu_sweep_in_float32():
+    rng = np.random.default_rng(1)
+    Ms = jnp.asarray(_spd(rng, 4, 40, 0.1), jnp.float32)
+    md = jnp.trace(Ms, axis1=1, axis2=2) / 40
+    got = gpu_inverse.batched_spd_inverse(Ms, linalg.JITTER, md, interpret=True)
+    ref = jax.vmap(lambda M, m: linalg.spd_inverse(M, linalg.JITTER, m))(Ms, md)  # CPU: sweep
+    err = jnp.max(jnp.abs(got - ref), axis=(1, 2)) / jnp.max(jnp.abs(ref), axis=(1, 2))
+    assert float(jnp.max(err)) < F32_RTOL
+
+
+def test_a_matrix_not_positive_definite_is_nan_alone():
+    rng = np.random.default_rng(2)
+    Ms = _spd(rng, 3, 12).astype(np.float32)
+    Ms[1] = -Ms[1]
+    got = np.asarray(gpu_inverse.batched_spd_inverse(jnp.asarray(Ms), 1e-7, interpret=True))
+    assert np.isnan(got[1]).all()
+    assert np.isfinite(got[[0, 2]]).all()
+    # the guard's retry test reads it as bad, as it reads Cholesky's NaN
+    assert bool(linalg.inverse_is_bad(jnp.asarray(got[1])))
+
+
+def test_bad_shapes_and_settings_are_named():
+    with pytest.raises(ValueError, match="shape=.*at most 64 rows"):
+        gpu_inverse.batched_spd_inverse(jnp.zeros((2, 65, 65)), 1e-7, interpret=True)
+    with pytest.raises(ValueError, match="shape=.*square"):
+        gpu_inverse.batched_spd_inverse(jnp.zeros((2, 4, 5)), 1e-7, interpret=True)
+
+
+def test_gpu_inverse_method_reads_the_environment(monkeypatch):
+    monkeypatch.delenv(linalg.GPU_INVERSE_ENV, raising=False)
+    assert linalg.gpu_inverse_method() == "pallas"
+    monkeypatch.setenv(linalg.GPU_INVERSE_ENV, "cuSOLVER")
+    assert linalg.gpu_inverse_method() == "cusolver"
+    monkeypatch.setenv(linalg.GPU_INVERSE_ENV, "magma")
+    with pytest.raises(ValueError, match="JAXDMPC_GPU_INVERSE='magma' is invalid"):
+        linalg.gpu_inverse_method()
+
+
+def _lower_for_h100(fn, *args) -> str:
+    """``fn``'s StableHLO for CUDA, lowered here without a GPU (as tests/test_fused.py)."""
+    from jax.sharding import AbstractDevice, AbstractMesh, use_abstract_mesh
+
+    h100 = AbstractMesh(
+        (), (), abstract_device=AbstractDevice("NVIDIA H100 80GB HBM3", None, "cuda")
+    )
+    with use_abstract_mesh(h100):
+        return fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+
+
+@pytest.mark.parametrize("given", [False, True])
+def test_vmapped_inverse_on_a_gpu_is_the_kernel(monkeypatch, given):
+    """Lowered for CUDA, a vmapped spd_inverse (40 x 40: the balance metric's) is one Triton
+    program a matrix, no cuSOLVER call; ``JAXDMPC_GPU_INVERSE=cusolver`` restores batched
+    Cholesky; above MAX_N rows it is Cholesky either way. For the CPU: the sweep's loop."""
+    A = jnp.broadcast_to(2.0 * jnp.eye(40), (4, 40, 40))
+    md = jnp.full((4,), 2.0)
+
+    def fn(n):
+        if given:
+            return jax.jit(jax.vmap(lambda M, m: linalg.spd_inverse(M[:n, :n], mean_diag=m)))
+        return jax.jit(jax.vmap(lambda M, m: linalg.spd_inverse(M[:n, :n])))
+
+    monkeypatch.delenv(linalg.GPU_INVERSE_ENV, raising=False)
+    gpu = _lower_for_h100(fn(40), A, md)
+    assert "__gpu$xla.gpu.triton" in gpu and "cusolver" not in gpu
+    assert "grid_x = 4 : i32" in gpu
+    cpu = jax.jit(fn(40)).trace(A, md).lower(lowering_platforms=("cpu",)).as_text()
+    assert "custom_call" not in cpu and "stablehlo.while" in cpu
+    monkeypatch.setenv(linalg.GPU_INVERSE_ENV, "cusolver")
+    gpu = _lower_for_h100(fn(40), A, md)
+    assert "cusolver_potrf" in gpu and "triton" not in gpu
+    monkeypatch.delenv(linalg.GPU_INVERSE_ENV)
+    big = jnp.broadcast_to(2.0 * jnp.eye(80), (2, 80, 80))
+    gpu = _lower_for_h100(fn(80), big, md[:2])
+    assert "cusolver_potrf" in gpu and "triton" not in gpu

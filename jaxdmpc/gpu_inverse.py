@@ -16,10 +16,13 @@ elimination on the diagonal pivots, Goodnight 1979) over its n pivots; a pivot t
 positive (a matrix not positive definite in float32) makes the whole inverse NaN, as
 LAPACK's and cuSOLVER's Cholesky paths do. So a GPU and the CPU run one algorithm.
 
-How. Triton needs power-of-two tiles: an n x n matrix sits in the top-left corner of a P x P
-tile (:func:`tile_size`, P >= 16), the padding an identity that is never swept (masked loads
-and stores read and write the n x n block only). A column of the tile is a masked sum (Triton
-has no slicing). ``interpret=True`` runs the kernel on the CPU (the tests).
+How. Triton needs power-of-two tensors: the matrix is held in power-of-two diagonal blocks
+(:func:`blocks`; n = 40 in blocks of 32 and 8, its 1600 entries exactly, where one 64 x 64
+tile would update 4096 a pivot), the padding of the last block an identity that is never
+swept, masked loads and stores reading and writing the n x n matrix only. A pivot is one
+rank-one update of each block (:func:`_sweep_blocks`), a column a masked sum (Triton has no
+slicing). ``interpret=True`` runs the kernel on the CPU (the tests); :func:`reference` is the
+same block code in plain XLA.
 """
 
 from __future__ import annotations
@@ -33,10 +36,10 @@ MAX_N = 64  # the largest n inverted here (one 64 x 64 float32 tile a program); 
 
 
 def default_warps(n: int) -> int:
-    """Triton warps a program: one per 1024 tile entries (a 64-step tile: 4 warps, 63
-    registers a thread, no spill; a 16-step tile: 1 warp; ptxas for sm_90a, BENCHMARKS.md)."""
-    P = tile_size(n)
-    return max(1, P * P // 1024)
+    """Triton warps a program (one matrix): 1 up to 2048 entries in its blocks (n = 40: 1600,
+    128 registers a thread and no spill), else 4 (a 64 x 64 tile spills at 1 warp: ptxas for
+    sm_90a, BENCHMARKS.md "The batched SPD inverse")."""
+    return 1 if sum(blocks(n)) ** 2 <= 2048 else 4
 
 
 def tile_size(n: int) -> int:
@@ -44,30 +47,106 @@ def tile_size(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
-def _sweep_tile(M, n: int, P: int, jitter: float, md):
-    """-(sweep of the regularised n x n block of the P x P tile M): its inverse, padding zero."""
-    i = jax.lax.broadcasted_iota(jnp.int32, (P, P), 0)
-    j = jax.lax.broadcasted_iota(jnp.int32, (P, P), 1)
-    r = jax.lax.broadcasted_iota(jnp.int32, (P,), 0)
-    inside = (i < n) & (j < n)
-    eye = jnp.where(i == j, 1.0, 0.0).astype(M.dtype)
-    M = 0.5 * (M + M.T)
+def blocks(n: int) -> tuple[int, ...]:
+    """The power-of-two diagonal blocks an n x n matrix is held in: (P1, P2) with P1 the
+    largest power of two below n and P2 the smallest that holds the rest (40: (32, 8), 1600
+    entries where one 64 x 64 tile has 4096), or one tile (:func:`tile_size`) where n is at
+    most 16, a power of two, or the rest would need a block as large as the first."""
+    n = int(n)
+    if n <= 16:
+        return (tile_size(n),)
+    P1 = 1 << (n.bit_length() - 1)
+    if P1 == n:
+        return (n,)
+    P2 = max(4, 1 << (n - P1 - 1).bit_length())
+    return (2 * P1,) if P2 >= P1 else (P1, P2)
+
+
+def _iota(P):
+    return jax.lax.broadcasted_iota(jnp.int32, (P,), 0)
+
+
+def _sym(L00, L10, L01, L11):
+    """The symmetrised blocks (M + M^T) / 2: diagonal blocks and the lower off-diagonal."""
+    A00 = 0.5 * (L00 + L00.T)
+    if L11 is None:
+        return A00, None, None
+    return A00, 0.5 * (L10 + L01.T), 0.5 * (L11 + L11.T)
+
+
+def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
+    """-(the sweep of all n pivots) of the symmetric matrix [[A00, A10^T], [A10, A11]] plus
+    ``jitter * md * I`` (``md`` None: its own mean diagonal): its inverse, as the blocks
+    (X00, X10, X11), zero outside the n x n matrix. A00 holds pivots 0..P1-1 (all of them
+    real, or the first n of a single tile), A11 (None for a single tile) the others.
+
+    Each pivot k is one rank-one update of every block, A - (c - e_k)(c - e_k)^T / p with
+    c = A[:, k] (a masked sum: Triton has no slicing; the matrix stays symmetric, so the
+    column serves as the row) and p = A_kk: the sweep operator (Goodnight 1979) in one
+    product a block, up to +2 on each swept diagonal entry, which no later pivot reads and
+    the end takes off. A pivot that is not positive (not positive definite in float32) makes
+    the whole result NaN, as Cholesky's paths do."""
+    P1 = A00.shape[0]
+    n1 = min(n, P1)
+    r1 = _iota(P1)
+    i0, j0 = r1[:, None], r1[None, :]
+    in00 = (i0 < n1) & (j0 < n1)
+    eye0 = jnp.where(i0 == j0, 1.0, 0.0).astype(A00.dtype)
+    if A11 is not None:
+        P2 = A11.shape[0]
+        n2 = n - P1
+        r2 = _iota(P2)
+        i2, j2 = r2[:, None], r2[None, :]
+        in11 = (i2 < n2) & (j2 < n2)
+        in10 = (i2 < n2) & (j0 < P1)
+        eye1 = jnp.where(i2 == j2, 1.0, 0.0).astype(A00.dtype)
     if md is None:
-        md = jnp.sum(jnp.where(inside, M * eye, 0.0)) / n
-    A = jnp.where(inside, M + (jitter * md) * eye, eye)
+        tr = jnp.sum(jnp.where(in00, A00 * eye0, 0.0))
+        if A11 is not None:
+            tr = tr + jnp.sum(jnp.where(in11, A11 * eye1, 0.0))
+        md = tr / n
+    t = jitter * md
+    A00 = jnp.where(in00, A00 + t * eye0, eye0)  # the padding: an identity, never swept
+    if A11 is not None:
+        A10 = jnp.where(in10, A10, 0.0)
+        A11 = jnp.where(in11, A11 + t * eye1, eye1)
 
-    def sweep(k, A):
-        ek = r == k
-        col = jnp.sum(jnp.where(ek[None, :], A, 0.0), axis=1)  # A[:, k]
-        row = jnp.sum(jnp.where(ek[:, None], A, 0.0), axis=0)  # A[k, :]
-        p = jnp.sum(jnp.where(ek, col, 0.0))
-        p = jnp.where(p > 0, p, jnp.nan)  # not positive definite: NaN, as Cholesky's paths
-        An = A - col[:, None] * row[None, :] / p
-        An = jnp.where(ek[:, None], row[None, :] / p, An)
-        An = jnp.where(ek[None, :], col[:, None] / p, An)
-        return jnp.where(ek[:, None] & ek[None, :], -1.0 / p, An)
+    def recip(p):
+        return 1.0 / jnp.where(p > 0, p, jnp.nan)  # not positive definite: NaN
 
-    return jnp.where(inside, -jax.lax.fori_loop(0, n, sweep, A), 0.0)
+    def first(k, c):
+        A00, A10, A11 = c
+        e = r1 == k
+        c0 = jnp.sum(jnp.where(e[None, :], A00, 0.0), axis=1)  # A[:, k], block 0
+        q = recip(jnp.sum(jnp.where(e, c0, 0.0)))
+        cm0 = c0 - jnp.where(e, 1.0, 0.0)
+        A00 = A00 - cm0[:, None] * (q * cm0)[None, :]
+        if A11 is not None:
+            c1 = jnp.sum(jnp.where(e[None, :], A10, 0.0), axis=1)  # A[:, k], block 1
+            A10 = A10 - c1[:, None] * (q * cm0)[None, :]
+            A11 = A11 - c1[:, None] * (q * c1)[None, :]
+        return A00, A10, A11
+
+    def second(k, c):
+        A00, A10, A11 = c
+        e = r2 == k
+        d0 = jnp.sum(jnp.where(e[:, None], A10, 0.0), axis=0)  # A[:, P1 + k], block 0
+        d1 = jnp.sum(jnp.where(e[None, :], A11, 0.0), axis=1)  # ..., block 1
+        q = recip(jnp.sum(jnp.where(e, d1, 0.0)))
+        dm1 = d1 - jnp.where(e, 1.0, 0.0)
+        A00 = A00 - d0[:, None] * (q * d0)[None, :]
+        A10 = A10 - dm1[:, None] * (q * d0)[None, :]
+        A11 = A11 - dm1[:, None] * (q * dm1)[None, :]
+        return A00, A10, A11
+
+    c = jax.lax.fori_loop(0, n1, first, (A00, A10, A11))
+    if A11 is not None:
+        c = jax.lax.fori_loop(0, n2, second, c)
+    A00, A10, A11 = c
+    X00 = jnp.where(in00, 2.0 * eye0 - A00, 0.0)
+    if A11 is None:
+        return X00, None, None
+    return X00, jnp.where(in10, -A10, 0.0), jnp.where(in11, 2.0 * eye1 - A11, 0.0)
 
 
 def batched_spd_inverse(
@@ -81,8 +160,9 @@ def batched_spd_inverse(
     """Inverses of ``(M + M^T) / 2 + jitter * mean_diag * I``, M shape=(B, n, n), n <= MAX_N.
 
     ``mean_diag`` shape=(B,): each matrix's Tikhonov scale (default: its own mean diagonal).
-    One Pallas program a matrix (``interpret``: Pallas' interpreter, for the CPU);
-    ``num_warps``: Triton's warps a program (default :func:`default_warps`).
+    One Pallas program a matrix, in the blocks of :func:`blocks` (``interpret``: Pallas'
+    interpreter, for the CPU); ``num_warps``: Triton's warps a program (default
+    :func:`default_warps`).
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
@@ -90,7 +170,8 @@ def batched_spd_inverse(
     B, n, n2 = M.shape
     if n != n2 or n > MAX_N:
         raise ValueError(f"M shape={M.shape}: square matrices of at most {MAX_N} rows allowed")
-    P = tile_size(n)
+    bs = blocks(n)
+    P = sum(bs)
     dtype = M.dtype
     given = mean_diag is not None
     # the scale rides in a (B, 16) block (Triton: power-of-two blocks), slot 0
@@ -98,17 +179,32 @@ def batched_spd_inverse(
     if given:
         md = md.at[:, 0].set(jnp.asarray(mean_diag, dtype))
 
+    def part(ref, r0, nr, c0, nc):
+        """Rows r0.. (nr of them) and columns c0.. of the block of ``ref``, outside n zero."""
+        i = r0 + jax.lax.broadcasted_iota(jnp.int32, (1, nr, nc), 1)
+        j = c0 + jax.lax.broadcasted_iota(jnp.int32, (1, nr, nc), 2)
+        return ref.at[pl.ds(0, 1), pl.ds(r0, nr), pl.ds(c0, nc)], (i < n) & (j < n)
+
     def kernel(m_ref, md_ref, o_ref):
-        i = jax.lax.broadcasted_iota(jnp.int32, (1, P, P), 1)
-        j = jax.lax.broadcasted_iota(jnp.int32, (1, P, P), 2)
-        inside = (i < n) & (j < n)
-        A = plt.load(m_ref, mask=inside, other=0.0)[0]
         s = None
         if given:
             sc = md_ref[0]
-            s = jnp.sum(jnp.where(jax.lax.broadcasted_iota(jnp.int32, (16,), 0) == 0, sc, 0.0))
-        X = _sweep_tile(A, n, P, jitter, s)
-        plt.store(o_ref, X[None], mask=inside)
+            s = jnp.sum(jnp.where(_iota(16) == 0, sc, 0.0))
+        P1 = bs[0]
+        shapes = {"00": (0, P1, 0, P1)}
+        if len(bs) == 2:
+            P2 = bs[1]
+            shapes.update({"10": (P1, P2, 0, P1), "01": (0, P1, P1, P2), "11": (P1, P2, P1, P2)})
+        L = {}
+        for key, sh in shapes.items():
+            ref, mask = part(m_ref, *sh)
+            L[key] = plt.load(ref, mask=mask, other=0.0)[0]
+        A = _sym(L["00"], L.get("10"), L.get("01"), L.get("11"))
+        X00, X10, X11 = _sweep_blocks(*A, n, jitter, s)
+        out = {"00": X00} if X10 is None else {"00": X00, "10": X10, "01": X10.T, "11": X11}
+        for key, val in out.items():
+            ref, mask = part(o_ref, *shapes[key])
+            plt.store(ref, val[None], mask=mask)
 
     return pl.pallas_call(
         kernel,
@@ -126,13 +222,20 @@ def batched_spd_inverse(
 
 @functools.cache
 def reference(jitter: float):
-    """The same inverse in plain XLA operations, one matrix (the kernel's own tile code, for
+    """The same inverse in plain XLA operations, one matrix (the kernel's own block code, for
     tests): ``reference(jitter)(M, mean_diag=None)``."""
 
     def one(M, md=None):
         n = M.shape[-1]
-        P = tile_size(n)
-        T = jnp.zeros((P, P), M.dtype).at[:n, :n].set(M)
-        return _sweep_tile(T, n, P, jitter, md)[:n, :n]
+        bs = blocks(n)
+        T = jnp.zeros((sum(bs),) * 2, M.dtype).at[:n, :n].set(M)
+        P1 = bs[0]
+        if len(bs) == 1:
+            X00, _, _ = _sweep_blocks(*_sym(T, None, None, None), n, jitter, md)
+            return X00[:n, :n]
+        A = _sym(T[:P1, :P1], T[P1:, :P1], T[:P1, P1:], T[P1:, P1:])
+        X00, X10, X11 = _sweep_blocks(*A, n, jitter, md)
+        X = jnp.block([[X00, X10.T], [X10, X11]])
+        return X[:n, :n]
 
     return one

@@ -25,7 +25,7 @@ def _spd(rng, B, n, shift=1.0):
     return G @ G.transpose(0, 2, 1) + shift * np.eye(n)
 
 
-@pytest.mark.parametrize("n", [5, 10, 16, 40])
+@pytest.mark.parametrize("n", [5, 10, 16, 20, 37, 40, 64])
 def test_kernel_is_the_regularised_inverse_in_float64(n):
     rng = np.random.default_rng(n)
     Ms = _spd(rng, 3, n)
@@ -44,6 +44,17 @@ def test_kernel_is_the_regularised_inverse_in_float64(n):
             one = jax.vmap(gpu_inverse.reference(jit))
             xla = one(jnp.asarray(Ms)) if given is None else one(jnp.asarray(Ms), arg)
             np.testing.assert_allclose(xla, ref, rtol=F64_RTOL, atol=atol)
+
+
+def test_blocks_hold_the_matrix():
+    """Power-of-two blocks that hold n, the first the largest power of two below it."""
+    assert gpu_inverse.blocks(40) == (32, 8)  # the paper's n_b: no padding
+    assert gpu_inverse.blocks(37) == (32, 8)  # the last block padded
+    assert gpu_inverse.blocks(10) == (16,) and gpu_inverse.blocks(64) == (64,)
+    assert gpu_inverse.blocks(63) == (64,)  # a second block as large as the first: one tile
+    for n in range(1, 65):
+        bs = gpu_inverse.blocks(n)
+        assert sum(bs) >= n and all(b & (b - 1) == 0 for b in bs)
 
 
 def test_kernel_matches_the_cpu_sweep_in_float32():

@@ -74,6 +74,17 @@ def _sym(L00, L10, L01, L11):
     return A00, 0.5 * (L10 + L01.T), 0.5 * (L11 + L11.T)
 
 
+def _add_diagonal(A, d0, d1):
+    """The symmetric blocks ``A`` (:func:`_sym`) plus diag(d), d in its blocks (d0, d1)."""
+    A00, A10, A11 = A
+    r = _iota(A00.shape[0])
+    A00 = A00 + jnp.where(r[:, None] == r[None, :], d0[:, None], 0.0)
+    if A11 is not None:
+        r = _iota(A11.shape[0])
+        A11 = A11 + jnp.where(r[:, None] == r[None, :], d1[:, None], 0.0)
+    return A00, A10, A11
+
+
 def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
     """-(the sweep of all n pivots) of the symmetric matrix [[A00, A10^T], [A10, A11]] plus
     ``jitter * md * I`` (``md`` None: its own mean diagonal): its inverse, as the blocks
@@ -154,15 +165,20 @@ def batched_spd_inverse(
     jitter: float,
     mean_diag: jnp.ndarray | None = None,
     *,
+    minus: jnp.ndarray | None = None,
+    diag: jnp.ndarray | None = None,
     interpret: bool = False,
     num_warps: int | None = None,
 ) -> jnp.ndarray:
-    """Inverses of ``(M + M^T) / 2 + jitter * mean_diag * I``, M shape=(B, n, n), n <= MAX_N.
+    """Inverses of ``(R + R^T) / 2 + jitter * mean_diag * I``, ``R = M - minus + diag(diag)``,
+    M shape=(B, n, n), n <= MAX_N.
 
-    ``mean_diag`` shape=(B,): each matrix's Tikhonov scale (default: its own mean diagonal).
-    One Pallas program a matrix, in the blocks of :func:`blocks` (``interpret``: Pallas'
-    interpreter, for the CPU); ``num_warps``: Triton's warps a program (default
-    :func:`default_warps`).
+    ``mean_diag`` shape=(B,): each matrix's Tikhonov scale (default: its own mean diagonal);
+    ``minus`` shape=(B, n, n) and ``diag`` shape=(B, n), optional: formed in the kernel, so
+    that a matrix made of a product and a correction (a Schur complement C - B^T A^-1 B, a
+    Gram matrix plus a diagonal) is not formed by a pass of its own. One Pallas program a
+    matrix, in the blocks of :func:`blocks` (``interpret``: Pallas' interpreter, for the
+    CPU); ``num_warps``: Triton's warps a program (default :func:`default_warps`).
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
@@ -178,6 +194,15 @@ def batched_spd_inverse(
     md = jnp.zeros((B, 16), dtype)
     if given:
         md = md.at[:, 0].set(jnp.asarray(mean_diag, dtype))
+    extras = []
+    if minus is not None:
+        if minus.shape != M.shape:
+            raise ValueError(f"minus shape={minus.shape}: M's shape {M.shape} allowed")
+        extras.append(jnp.asarray(minus, dtype))
+    if diag is not None:
+        if diag.shape != (B, n):
+            raise ValueError(f"diag shape={diag.shape}: shape {(B, n)} allowed")
+        extras.append(jnp.asarray(diag, dtype))
 
     def part(ref, r0, nr, c0, nc):
         """Rows r0.. (nr of them) and columns c0.. of the block of ``ref``, outside n zero."""
@@ -185,7 +210,15 @@ def batched_spd_inverse(
         j = c0 + jax.lax.broadcasted_iota(jnp.int32, (1, nr, nc), 2)
         return ref.at[pl.ds(0, 1), pl.ds(r0, nr), pl.ds(c0, nc)], (i < n) & (j < n)
 
-    def kernel(m_ref, md_ref, o_ref):
+    def vec(ref, r0, nr):
+        i = r0 + jax.lax.broadcasted_iota(jnp.int32, (1, nr), 1)
+        return plt.load(ref.at[pl.ds(0, 1), pl.ds(r0, nr)], mask=i < n, other=0.0)[0]
+
+    def kernel(m_ref, md_ref, *refs):
+        o_ref = refs[-1]
+        x_refs = list(refs[:-1])
+        minus_ref = x_refs.pop(0) if minus is not None else None
+        diag_ref = x_refs.pop(0) if diag is not None else None
         s = None
         if given:
             sc = md_ref[0]
@@ -199,7 +232,14 @@ def batched_spd_inverse(
         for key, sh in shapes.items():
             ref, mask = part(m_ref, *sh)
             L[key] = plt.load(ref, mask=mask, other=0.0)[0]
+            if minus_ref is not None:
+                ref, mask = part(minus_ref, *sh)
+                L[key] = L[key] - plt.load(ref, mask=mask, other=0.0)[0]
         A = _sym(L["00"], L.get("10"), L.get("01"), L.get("11"))
+        if diag_ref is not None:
+            A = _add_diagonal(
+                A, vec(diag_ref, 0, P1), vec(diag_ref, P1, bs[1]) if A[2] is not None else None
+            )
         X00, X10, X11 = _sweep_blocks(*A, n, jitter, s)
         out = {"00": X00} if X10 is None else {"00": X00, "10": X10, "01": X10.T, "11": X11}
         for key, val in out.items():
@@ -212,21 +252,25 @@ def batched_spd_inverse(
         in_specs=[
             pl.BlockSpec((1, P, P), lambda b: (b, 0, 0)),
             pl.BlockSpec((1, 16), lambda b: (b, 0)),
-        ],
+        ]
+        + ([pl.BlockSpec((1, P, P), lambda b: (b, 0, 0))] if minus is not None else [])
+        + ([pl.BlockSpec((1, P), lambda b: (b, 0))] if diag is not None else []),
         out_specs=pl.BlockSpec((1, P, P), lambda b: (b, 0, 0)),
         out_shape=jax.ShapeDtypeStruct((B, n, n), dtype),
         interpret=interpret,
         compiler_params=plt.CompilerParams(num_warps=num_warps or default_warps(n)),
-    )(M, md)
+    )(M, md, *extras)
 
 
 @functools.cache
 def reference(jitter: float):
     """The same inverse in plain XLA operations, one matrix (the kernel's own block code, for
-    tests): ``reference(jitter)(M, mean_diag=None)``."""
+    tests): ``reference(jitter)(M, mean_diag=None, minus=None, diag=None)``."""
 
-    def one(M, md=None):
+    def one(M, md=None, minus=None, diag=None):
         n = M.shape[-1]
+        M = M if minus is None else M - minus
+        M = M if diag is None else M + jnp.diag(diag)
         bs = blocks(n)
         T = jnp.zeros((sum(bs),) * 2, M.dtype).at[:n, :n].set(M)
         P1 = bs[0]

@@ -113,7 +113,9 @@ def cholesky_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     return _factor_inverse(_regularise(M, jitter))
 
 
-def spd_inverse(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) -> jnp.ndarray:
+def spd_inverse(
+    M: jnp.ndarray, jitter: float = JITTER, mean_diag=None, *, minus=None, diag=None
+) -> jnp.ndarray:
     """Inverse of an SPD matrix, shape=(n, n): Cholesky when unbatched, the sweep under vmap.
 
     ``mean_diag``: M's mean diagonal (or a bound of it: the jitter is a fraction of it), when
@@ -122,10 +124,18 @@ def spd_inverse(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) -> jnp.n
     given the mean diagonal, the batched Cholesky's path is the factorisation of ``M + jitter
     mean_diag I`` as it is (cuSOLVER's potrf reads the lower triangle only: the symmetric
     matrix it factors is the lower triangle's), with no pass over M before it. The CPU's
-    sweep still symmetrises (it reads both triangles)."""
+    sweep still symmetrises (it reads both triangles).
+    ``minus`` (n, n) and ``diag`` (n,), optional: the inverse is that of ``M - minus +
+    diag(diag)`` (plus the Tikhonov term), formed where it is inverted: on a GPU inside the
+    batched kernel (:mod:`jaxdmpc.gpu_inverse`), so that a Schur complement or a Gram matrix
+    plus a diagonal is not a pass over the batch of its own. Only with ``mean_diag``."""
+    extras = {k: v for k, v in (("minus", minus), ("diag", diag)) if v is not None}
     if mean_diag is None:
+        if extras:
+            raise ValueError("spd_inverse: minus and diag need mean_diag")
         return _spd_inverse(jitter)(M)
-    return _spd_inverse_given(jitter)(M, jnp.asarray(mean_diag, M.dtype))
+    md = jnp.asarray(mean_diag, M.dtype)
+    return _spd_inverse_given(jitter, tuple(extras))(M, md, *extras.values())
 
 
 GPU_INVERSE_ENV = "JAXDMPC_GPU_INVERSE"  # "pallas" (default) or "cusolver", read when tracing
@@ -143,16 +153,19 @@ def gpu_inverse_method() -> str:
     return m
 
 
-def _gpu_batched(cholesky_path, jitter: float, shape, given: bool = False):
+def _gpu_batched(cholesky_path, jitter: float, shape, given: bool = False, extras=()):
     """The CUDA branch of the batched inverse: the Pallas sweep for matrices of at most
     :data:`jaxdmpc.gpu_inverse.MAX_N` rows (unless :func:`gpu_inverse_method` says
-    "cusolver"), else ``cholesky_path``. Same arguments as ``cholesky_path``."""
+    "cusolver"), else ``cholesky_path``. Same arguments as ``cholesky_path`` (``extras``: the
+    names of the arguments after the mean diagonal, "minus" and "diag")."""
     from . import gpu_inverse
 
     if gpu_inverse_method() == "cusolver" or shape[-1] > gpu_inverse.MAX_N or len(shape) != 3:
         return cholesky_path
     if given:
-        return lambda A, m: gpu_inverse.batched_spd_inverse(A, jitter, m)
+        return lambda A, m, *ex: gpu_inverse.batched_spd_inverse(
+            A, jitter, m, **dict(zip(extras, ex, strict=True))
+        )
     return lambda A: gpu_inverse.batched_spd_inverse(A, jitter)
 
 
@@ -196,34 +209,53 @@ def _tikhonov(M, jitter, mean_diag):
     return M + (jitter * mean_diag) * jnp.eye(M.shape[-1], dtype=M.dtype)
 
 
+def _formed(jitter: float, extras: tuple[str, ...]):
+    """(M, md, *extras) -> M - minus + diag(diag) + jitter md I, as the given path inverts it
+    (``extras``: which of "minus", "diag" follow md)."""
+
+    def formed(M, md, *ex):
+        kw = dict(zip(extras, ex, strict=True))
+        R = M - kw["minus"] if "minus" in kw else M
+        R = R + jnp.diag(kw["diag"]) if "diag" in kw else R
+        return _tikhonov(R, jitter, md)
+
+    return formed
+
+
 @functools.cache
-def _spd_inverse_given(jitter: float):
+def _spd_inverse_given(jitter: float, extras: tuple[str, ...] = ()):
+    formed = _formed(jitter, extras)
+
     @jax.custom_batching.custom_vmap
-    def inverse(M, md):
-        return _factor_inverse(_tikhonov(M, jitter, md))
+    def inverse(M, md, *ex):
+        return _factor_inverse(formed(M, md, *ex))
 
     @inverse.def_vmap
-    def _rule(axis_size, in_batched, M, md):
-        Mb = M if in_batched[0] else jnp.broadcast_to(M, (axis_size,) + M.shape)
-        mb = md if in_batched[1] else jnp.broadcast_to(md, (axis_size,))
-        factor = jax.vmap(lambda A, m: _factor_inverse(_tikhonov(A, jitter, m)))
+    def _rule(axis_size, in_batched, M, md, *ex):
+        args = [
+            x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            for x, b in zip((M, md, *ex), in_batched, strict=True)
+        ]
+        factor = jax.vmap(lambda *a: _factor_inverse(formed(*a)))
         return jax.lax.platform_dependent(
-            Mb,
-            mb,
-            cpu=jax.vmap(lambda A, m: sweep_inverse(_tikhonov(A, jitter, m), 0.0)),
-            cuda=_gpu_batched(factor, jitter, Mb.shape, given=True),
+            *args,
+            cpu=jax.vmap(lambda *a: sweep_inverse(formed(*a), 0.0)),
+            cuda=_gpu_batched(factor, jitter, args[0].shape, given=True, extras=extras),
             default=factor,
         ), True
 
     @jax.custom_jvp
-    def differentiable(M, md):
-        return inverse(M, md)
+    def differentiable(M, md, *ex):
+        return inverse(M, md, *ex)
 
     @differentiable.defjvp
     def _jvp(primals, tangents):
-        (M, md), (dM, dmd) = primals, tangents
-        X = inverse(M, md)
-        dR = _tikhonov(0.5 * (dM + dM.T), jitter, dmd)
+        X = inverse(*primals)
+        dM, dmd, *dex = tangents
+        kw = dict(zip(extras, dex, strict=True))
+        dR = dM - kw["minus"] if "minus" in kw else dM
+        dR = dR + jnp.diag(kw["diag"]) if "diag" in kw else dR
+        dR = _tikhonov(0.5 * (dR + dR.T), jitter, dmd)
         return X, -jnp.dot(jnp.dot(X, dR, precision="highest"), X, precision="highest")
 
     return differentiable
@@ -239,7 +271,9 @@ def inverse_is_bad(X: jnp.ndarray) -> jnp.ndarray:
     return ~(jnp.all(jnp.isfinite(X)) & jnp.all(jnp.diag(X) > 0))
 
 
-def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) -> jnp.ndarray:
+def spd_inverse_guarded(
+    M: jnp.ndarray, jitter: float = JITTER, mean_diag=None, *, minus=None, diag=None
+) -> jnp.ndarray:
     """:func:`spd_inverse`, retried with a Tikhonov term GUARD_FACTOR times larger (at most
     GUARD_RETRIES times) while the inverse is not finite with a positive diagonal: for a
     matrix that is positive definite in exact arithmetic but not in float32 (a Schur
@@ -248,20 +282,28 @@ def spd_inverse_guarded(M: jnp.ndarray, jitter: float = JITTER, mean_diag=None) 
     nearly flat directions. The retries run in a ``lax.while_loop``: none where the first
     inverse is good (under ``vmap``: in the whole batch). Forward-mode differentiable;
     reverse mode is not (``while_loop``), unlike :func:`spd_inverse`: no caller needs it.
-    ``mean_diag``: as for :func:`spd_inverse` (the retries' terms are fractions of it too).
+    ``mean_diag``, ``minus``, ``diag``: as for :func:`spd_inverse` (the retries' terms are
+    fractions of the mean diagonal too; given it, a retry's term rides in ``diag``).
     """
     n = M.shape[-1]
-    md = jnp.trace(M) / n if mean_diag is None else jnp.asarray(mean_diag, M.dtype)
-    given = None if mean_diag is None else md
+    if mean_diag is None:
+        if minus is not None or diag is not None:
+            raise ValueError("spd_inverse_guarded: minus and diag need mean_diag")
+        md = jnp.trace(M) / n
+    else:
+        md = jnp.asarray(mean_diag, M.dtype)
+    zero = jnp.zeros((n,), M.dtype) if diag is None else diag
 
     def retry(c):
         k = c[1] + 1
         j = jitter * GUARD_FACTOR ** k.astype(M.dtype)
-        return spd_inverse(M + j * md * jnp.eye(n, dtype=M.dtype), jitter, given), k
+        if mean_diag is None:
+            return spd_inverse(M + j * md * jnp.eye(n, dtype=M.dtype), jitter), k
+        return spd_inverse(M, jitter, md, minus=minus, diag=zero + j * md), k
 
     # (M is kept for the retries: the batched Cholesky factors its operand in place, so a
     # first try's matrix kept for them instead would be copied)
-    X0 = spd_inverse(M, jitter, given)
+    X0 = spd_inverse(M, jitter, mean_diag, minus=minus, diag=diag)
     X, _ = jax.lax.while_loop(
         lambda c: inverse_is_bad(c[0]) & (c[1] < GUARD_RETRIES), retry, (X0, jnp.int32(0))
     )

@@ -196,19 +196,34 @@ def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
     2 n_b), the diagonals of B (:func:`balance_jacobian_diagonals`, zero for ``preconditioner
     = "none"``) shape=(6, n_b), S = C - sum B^T A^-1 B shape=(n_b, n_b), C's mean diagonal
     shape=()), with ``rho`` on the coupled entries for ``scheme="admm"`` (:func:`build`
-    inverts S, guarded, its Tikhonov term scaled by C's mean diagonal).
+    inverts S, guarded, its Tikhonov term scaled by C's mean diagonal; it takes S in the
+    parts of :func:`_balance_parts`, which form it inside the inversion)."""
+    iA, AiB, jac, C, dC, P, s_mean = _balance_parts(cfg, p, c, z, rho, Hz)
+    S = C - P if dC is None else C + jnp.diag(dC) - P
+    return iA, AiB, jac, S, s_mean
+
+
+def _balance_parts(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
+    """:func:`balance_schur` with S in parts: (iA, AiB, jac, C, dC, P, C's mean diagonal), S =
+    C + diag(dC) - P (dC None: no diagonal; rho's for ``scheme="admm"``), P = sum B^T A^-1 B.
 
     A's and C's traces (the inverses' Tikhonov scales) come from the diagonals and the
     condensed maps' row products (:func:`_frobenius_sq`), not from the formed matrices.
     J and K are formed scaled by sqrt(2 omega_b), so that A, B and C are products with no
     elementwise pass after them (under ``vmap`` on a GPU, 2 omega_b J^T K was a 25.6 KB pass
-    of its own).
+    of its own). A's diagonal terms (2 omega_u, rho) and S's subtraction are made inside the
+    inversions (:func:`jaxdmpc.linalg.spd_inverse`'s ``diag`` and ``minus``): on a GPU the
+    batched kernel forms them, where they were passes of 12.8 and 19.2 KB an instance a
+    refresh (the compile-only H100 listing, ``experiments/aot_kernels.py``).
     """
     dtype = p.c0.dtype
     nb, n = cfg.n_b, cfg.n_couple
     w = p.weights
+    couple = jnp.where(jnp.arange(nb) < n, rho, 0.0).astype(dtype)
+    admm = cfg.scheme == "admm"
     if cfg.preconditioner == "none":
         A, C = jnp.eye(nb, dtype=dtype), jnp.eye(nb, dtype=dtype)
+        dA = couple if admm else jnp.zeros((nb,), dtype)
         B = jnp.zeros((nb, 2 * nb), dtype)
         jac = jnp.zeros((6, nb), dtype)
         tr_A = tr_C = jnp.asarray(nb, dtype)
@@ -219,7 +234,8 @@ def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
         # K[k, ax, j]: rows (k, ax) of one (2 n_b, n_b) matrix for sum_ax K^T K, the
         # columns (ax, j) of one (n_b, 2 n_b) matrix for [B_x, B_y] = J^T [K_x, K_y]
         J, K = s * J, s * K
-        A = _dot(J.T, J) + 2 * w.omega_u * jnp.eye(nb, dtype=dtype)
+        A = _dot(J.T, J)
+        dA = jnp.full((nb,), 2 * w.omega_u, dtype) + (couple if admm else 0.0)
         K2 = K.reshape(2 * nb, nb)
         C = Hz + _dot(K2.T, K2)
         B = _dot(J.T, K.reshape(nb, 2 * nb))
@@ -227,16 +243,15 @@ def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
         tr_A = 2 * w.omega_b * _frobenius_sq(cfg.dt, nb, jac[0], jac[1]) + 2 * w.omega_u * nb
         tr_K = sum(_frobenius_sq(cfg.dt, nb, jac[4 + ax], jac[2 + ax]) for ax in range(2))
         tr_C = height_tracking_trace(cfg, p) + 2 * w.omega_b * tr_K
-    if cfg.scheme == "admm":
-        A, C = A + _couple(nb, n, rho, dtype), C + _couple(nb, n, rho, dtype)
+    if admm:
         tr_A, tr_C = tr_A + n * rho, tr_C + n * rho
-    iA = _spd_inverse(A, mean_diag=tr_A / nb)
+    iA = _spd_inverse(A, mean_diag=tr_A / nb, diag=dA)
     AiB = _dot(iA, B)  # (n_b, 2 n_b): [A^-1 B_x, A^-1 B_y]
     # sum_ax B_ax^T A^-1 B_ax: one product over the rows (k, ax) of both
-    S = C - _dot(B.reshape(2 * nb, nb).T, AiB.reshape(2 * nb, nb))
+    P = _dot(B.reshape(2 * nb, nb).T, AiB.reshape(2 * nb, nb))
     # S <= C (Loewner): C's mean diagonal bounds S's, 1.0-1.22x of it on 256 random pushed
     # states at their first guess (measured: tr S / tr C from 0.822 to 1)
-    return iA, AiB, jac, S, tr_C / nb
+    return iA, AiB, jac, C, (couple if admm else None), P, tr_C / nb
 
 
 @functools.lru_cache(maxsize=64)
@@ -270,15 +285,15 @@ def build(
     """Metrics at an iterate: previews of (U, Theta) over n_b and (Phi, V) over n_s."""
     dtype = p.c0.dtype
     ns, n = cfg.n_s, cfg.n_couple
-    iA, AiB, jac, S, s_mean = balance_schur(cfg, p, c_b, z_b, rho, Hz)
+    iA, AiB, jac, C, dC, P, s_mean = _balance_parts(cfg, p, c_b, z_b, rho, Hz)
     if cfg.preconditioner == "none":
         M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
         M_P, M_V = slippage_blocks(cfg, p, c_s, z_s)
     if cfg.scheme == "admm":
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
-    # S is formed by a subtraction: see the function
-    iS = spd_inverse_guarded(S, mean_diag=s_mean)
+    # S = C + diag(dC) - P, formed by a subtraction (see balance_schur) inside the inversion
+    iS = spd_inverse_guarded(C, mean_diag=s_mean, minus=P, diag=dC)
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
         S_phi = S_theta = jnp.zeros((n, n), dtype)

@@ -132,3 +132,62 @@ def test_vmapped_inverse_on_a_gpu_is_the_kernel(monkeypatch, given):
     big = jnp.broadcast_to(2.0 * jnp.eye(80), (2, 80, 80))
     gpu = _lower_for_h100(fn(80), big, md[:2])
     assert "cusolver_potrf" in gpu and "triton" not in gpu
+
+
+@pytest.mark.parametrize("n", [10, 40])
+def test_minus_and_diag_are_formed_in_the_inversion(n):
+    """inverse(M - minus + diag(d) + jitter md I): the kernel, the library's batched (the
+    CPU's sweep) and lone (LAPACK) paths, the guarded one and the forward derivative, against
+    numpy in float64."""
+    rng = np.random.default_rng(10 + n)
+    C = _spd(rng, 3, n, 5.0 * n)
+    G = rng.normal(size=(3, n, n)) * 0.5
+    Pm = G @ G.transpose(0, 2, 1)  # C - P stays positive definite (C's shift dominates)
+    d = rng.uniform(0.5, 2.0, size=(3, n))
+    md = np.array([1.0, 2.0, 3.0])
+    jit = 1e-3
+    R = C - Pm + d[:, :, None] * np.eye(n)
+    ref = np.linalg.inv(R + jit * md[:, None, None] * np.eye(n))
+    atol = F64_RTOL * np.abs(ref).max()
+    with jax.enable_x64(True):
+        Cj, Pj, dj, mj = (jnp.asarray(x) for x in (C, Pm, d, md))
+        got = gpu_inverse.batched_spd_inverse(Cj, jit, mj, minus=Pj, diag=dj, interpret=True)
+        np.testing.assert_allclose(got, ref, rtol=F64_RTOL, atol=atol)
+        xla = jax.vmap(gpu_inverse.reference(jit))(Cj, mj, Pj, dj)
+        np.testing.assert_allclose(xla, ref, rtol=F64_RTOL, atol=atol)
+        inv = lambda M, m, P, v: linalg.spd_inverse(M, jit, m, minus=P, diag=v)  # noqa: E731
+        np.testing.assert_allclose(jax.vmap(inv)(Cj, mj, Pj, dj), ref, rtol=F64_RTOL, atol=atol)
+        lone = inv(Cj[0], mj[0], Pj[0], dj[0])
+        np.testing.assert_allclose(lone, ref[0], rtol=F64_RTOL, atol=atol)
+        guarded = jax.vmap(
+            lambda M, m, P, v: linalg.spd_inverse_guarded(M, jit, m, minus=P, diag=v)
+        )(Cj, mj, Pj, dj)
+        np.testing.assert_allclose(guarded, ref, rtol=F64_RTOL, atol=atol)
+        D = rng.normal(size=(n, n))
+        D = jnp.asarray(D + D.T)
+        e = jnp.asarray(rng.normal(size=(n,)))
+        _, jv = jax.jvp(lambda M, v: inv(M, mj[0], Pj[0], v), (Cj[0], dj[0]), (D, e))
+        dR = np.asarray(D) + np.diag(np.asarray(e))
+        np.testing.assert_allclose(jv, -ref[0] @ dR @ ref[0], rtol=1e-8, atol=1e-8 * atol)
+        with pytest.raises(ValueError, match="minus shape="):
+            gpu_inverse.batched_spd_inverse(Cj, jit, mj, minus=Pj[:, :2], interpret=True)
+        with pytest.raises(ValueError, match="need mean_diag"):
+            linalg.spd_inverse(Cj[0], jit, minus=Pj[0])
+
+
+def test_guard_retries_with_the_parts():
+    """A Schur complement that is not positive definite in float64 (C - P with P > C on one
+    direction): the guarded inverse retries with larger terms on the parts and ends finite
+    with a positive diagonal, lone and vmapped."""
+    n = 10
+    C = np.eye(n)
+    P = np.zeros((n, n))
+    P[-1, -1] = 1.0 + 1e-6  # S = C - P has the eigenvalue -1e-6
+    with jax.enable_x64(True):
+        args = (jnp.asarray(C), 1e-7, 1.0)
+        out = linalg.spd_inverse_guarded(*args, minus=jnp.asarray(P), diag=jnp.zeros(n))
+        assert np.all(np.isfinite(out)) and np.all(np.diag(out) > 0)
+        vm = jax.vmap(
+            lambda M, Q: linalg.spd_inverse_guarded(M, 1e-7, 1.0, minus=Q, diag=jnp.zeros(n))
+        )(jnp.asarray(C)[None].repeat(2, 0), jnp.asarray(P)[None].repeat(2, 0))
+        assert np.all(np.isfinite(vm))

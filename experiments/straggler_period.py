@@ -19,7 +19,7 @@ It prints the iterations, the unconverged states, the work a GPU batch (one vmap
 the bytes a solve by the H100 kernel listing's model, ``LISTING_KB``: the top level
 (set-up, end), one block's refresh and one iteration, in KB an instance, from
 ``experiments/aot_kernels.py --what solver --batch 65536 --line-search ray`` (the current
-library's, BENCHMARKS.md "The metric refresh in fewer products"; loops these states never
+library's, BENCHMARKS.md "The batched SPD inverse by a Pallas kernel"; loops these states never
 enter left out). On the CPU (chunked vmap); the GPU's rounding differs, so its unconverged
 states need not be these. Writes JSON::
 
@@ -45,8 +45,10 @@ FIRST_PASS = 9  # "running after 9": the first pass of the default schedules her
 # KB an instance of the whole solve's compile-only H100 listing (experiments/aot_kernels.py):
 # its entry, the loop body with the refresh, the one with the iteration, with the refresh in
 # fewer products (2026-12-24, seventh session; ce146ed: 274.0, 506.7, 106.4; the JSONs in
-# experiments/results written before ce146ed used 274.0, 506.6 and 137.5)
-LISTING_KB = {"top": 279.2, "block": 385.8, "iteration": 106.6}
+# experiments/results written before ce146ed used 274.0, 506.6 and 137.5), then with the
+# batched inverses in the Pallas kernel and B dT applied matrix-free (2026-12-25, eighth
+# session; the seventh's: 279.2, 385.8, 106.6)
+LISTING_KB = {"top": 114.9, "block": 235.1, "iteration": 103.7}
 SCHEDULES = ("3", "3,6", "3,6,3")  # bench solver --metric-periods specs
 
 

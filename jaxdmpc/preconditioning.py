@@ -435,13 +435,31 @@ def coupling_transpose(m: Metrics, a: jnp.ndarray, dt: float, omega_b) -> jnp.nd
     return _dot(s, PS)
 
 
+def coupling(m: Metrics, v: jnp.ndarray, dt: float, omega_b) -> jnp.ndarray:
+    """(B_x v, B_y v), shape=(n_b, 2), from B_ax = 2 omega_b J^T K_ax without B (as
+    :func:`coupling_transpose`): K_ax v = diag(k_ax) P^acc v + diag(e_ax) P^pos v, then
+    J^T w = P^pos^T (d_a w) + P^acc^T (d_b w); products with the constant maps, vector-first
+    (the batch stays the leading dimension)."""
+    nb = v.shape[0]
+    PT, PS = (jnp.asarray(x, v.dtype) for x in _coupling_maps(float(dt), int(nb)))
+    d = m.jac
+    u = _dot(v, PT)  # (2 n_b,): [P^pos v, P^acc v]
+    k = jnp.stack([d[2] * u[nb:] + d[4] * u[:nb], d[3] * u[nb:] + d[5] * u[:nb]])  # K_ax v
+    w = 2 * omega_b * k  # (2, n_b)
+    # J^T w_ax = [d_b w; d_a w] . [P^acc; P^pos] (PS's rows; two products summed instead
+    # gave the iteration 2.9 KB more, the H100 listing)
+    return _dot(jnp.concatenate([d[1][None] * w, d[0][None] * w], axis=1), PS).T
+
+
 def balance_direction(m: Metrics, gU: jnp.ndarray, gT: jnp.ndarray, dt: float, omega_b):
     """-M_b^-1 (gU, gT) by block elimination; gU shape=(n_b, 2), gT shape=(n_b,); ``dt`` (s,
-    static) and ``omega_b`` give B from the metric's diagonals (:func:`coupling_transpose`)."""
+    static) and ``omega_b`` give B from the metric's diagonals (:func:`coupling_transpose`,
+    :func:`coupling`). The last step applies A^-1 to B dT (A^-1 read again, 6.4 KB a float32
+    instance under vmap) rather than the stored A^-1 B (12.8 KB)."""
     a = _dot(m.iA, gU)  # (n_b, 2): A^-1 g_x, A^-1 g_y
     rhs = gT - coupling_transpose(m, a, dt, omega_b)
     dT = _dot(m.iS, rhs)
-    dU = a - _coupled(m.AiB, dT)
+    dU = a - _dot(m.iA, coupling(m, dT, dt, omega_b))
     return -dU, -dT
 
 

@@ -14,7 +14,9 @@ matrix symmetrised, ``(M + M^T) / 2``, plus ``jitter * mean_diag * I`` (``mean_d
 the symmetrised matrix's own mean diagonal), inverted by the sweep operator (Gauss-Jordan
 elimination on the diagonal pivots, Goodnight 1979) over its n pivots; a pivot that is not
 positive (a matrix not positive definite in float32) makes the whole inverse NaN, as
-LAPACK's and cuSOLVER's Cholesky paths do. So a GPU and the CPU run one algorithm.
+LAPACK's and cuSOLVER's Cholesky paths do. So a GPU and the CPU run one algorithm, here in
+a rank-one form on the matrix scaled to a largest diagonal entry of 1 (:func:`_sweep_blocks`),
+as accurate as the CPU's in float32 at any scale (``tests/test_gpu_inverse.py``).
 
 How. Triton needs power-of-two tensors: the matrix is held in power-of-two diagonal blocks
 (:func:`blocks`; n = 40 in blocks of 32 and 8, its 1600 entries exactly, where one 64 x 64
@@ -95,8 +97,11 @@ def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
     c = A[:, k] (a masked sum: Triton has no slicing; the matrix stays symmetric, so the
     column serves as the row) and p = A_kk: the sweep operator (Goodnight 1979) in one
     product a block, up to +2 on each swept diagonal entry, which no later pivot reads and
-    the end takes off. A pivot that is not positive (not positive definite in float32) makes
-    the whole result NaN, as Cholesky's paths do."""
+    the end takes off; on the matrix scaled so that its largest diagonal entry is 1 (the
+    rank-one form's rounding is relative only for pivots of at most 1), scaled back at the
+    end. A pivot that is not
+    positive (not positive definite in float32) makes the whole result NaN, as Cholesky's
+    paths do."""
     P1 = A00.shape[0]
     n1 = min(n, P1)
     r1 = _iota(P1)
@@ -121,6 +126,20 @@ def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
     if A11 is not None:
         A10 = jnp.where(in10, A10, 0.0)
         A11 = jnp.where(in11, A11 + t * eye1, eye1)
+
+    # Scaled first, so that its largest diagonal entry is 1: the rank-one form's "1" of e_k
+    # has no units, so its rounding is eps p on a column and eps p^2 on a swept diagonal,
+    # relative; with every pivot at most 1 (a pivot is at most its diagonal entry) it is eps.
+    # (Found in review: at a scale of 1e3 the unscaled form lost 10 % on the diagonal in
+    # float32. One scalar: a diagonal scaling held 40 more registers a thread.)
+    top = jnp.max(jnp.where(in00, A00 * eye0, -jnp.inf))
+    if A11 is not None:
+        top = jnp.maximum(top, jnp.max(jnp.where(in11, A11 * eye1, -jnp.inf)))
+    sigma = 1.0 / jnp.where(top > 0, top, jnp.nan)
+    A00 = jnp.where(in00, A00 * sigma, eye0)
+    if A11 is not None:
+        A10 = A10 * sigma
+        A11 = jnp.where(in11, A11 * sigma, eye1)
 
     def recip(p):
         return 1.0 / jnp.where(p > 0, p, jnp.nan)  # not positive definite: NaN
@@ -154,10 +173,12 @@ def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
     if A11 is not None:
         c = jax.lax.fori_loop(0, n2, second, c)
     A00, A10, A11 = c
-    X00 = jnp.where(in00, 2.0 * eye0 - A00, 0.0)
+    # (sigma A)^-1 = A^-1 / sigma
+    X00 = jnp.where(in00, (2.0 * eye0 - A00) * sigma, 0.0)
     if A11 is None:
         return X00, None, None
-    return X00, jnp.where(in10, -A10, 0.0), jnp.where(in11, 2.0 * eye1 - A11, 0.0)
+    X10 = jnp.where(in10, -A10 * sigma, 0.0)
+    return X00, X10, jnp.where(in11, (2.0 * eye1 - A11) * sigma, 0.0)
 
 
 def batched_spd_inverse(

@@ -15,9 +15,15 @@ from jaxdmpc import gpu_inverse, linalg
 # float64, condition numbers ~1e3: rounding of a few thousand eps against numpy's inverse,
 # relative to each inverse's largest entry (its small entries carry the large ones' rounding)
 F64_RTOL = 1e-10
-# float32 against the CPU's sweep (the same algorithm and, up to FMA contraction, the same
-# operations): relative to the largest entry, a few float32 eps times the condition number
+# float32 against the CPU's sweep (the same algorithm; the kernel's rank-one form on the
+# matrix scaled to a unit diagonal): relative to the largest entry, a few float32 eps times
+# the condition number
 F32_RTOL = 1e-4
+# float32 against float64, entry (i, j) relative to sqrt(X_ii X_jj), on matrices D R D with R
+# of condition ~10 and D spanning 400x, at scales 1e-3 to 1e5: both sweeps measured at
+# 2e-7 to 7e-7 (the unscaled rank-one form lost 1e-1 at a scale of 1e3, eps p^2 on a swept
+# diagonal)
+F32_SCALED_RTOL = 1e-5
 
 
 def _spd(rng, B, n, shift=1.0):
@@ -67,6 +73,31 @@ def test_kernel_matches_the_cpu_sweep_in_float32():
     assert float(jnp.max(err)) < F32_RTOL
 
 
+@pytest.mark.parametrize("n", [10, 37, 40])
+def test_kernel_is_scale_invariant_in_float32(n):
+    """Badly scaled but well conditioned once equilibrated: the kernel's block code is as
+    accurate as the CPU's sweep at every scale (its rank-one form is exact only in relative
+    terms for pivots of at most 1, hence the unit diagonal it sweeps)."""
+    rng = np.random.default_rng(20 + n)
+    G = rng.normal(size=(3, n, n))
+    R = G @ G.transpose(0, 2, 1) / n + np.eye(n)
+    d = np.exp(rng.uniform(-3.0, 3.0, size=(3, n)))
+    for scale in (1e-3, 1e3, 1e5):
+        M = (scale * d[:, :, None] * R * d[:, None, :]).astype(np.float32)
+        md = np.trace(M, axis1=1, axis2=2) / n
+        ref = np.linalg.inv(M.astype(np.float64) + linalg.JITTER * md[:, None, None] * np.eye(n))
+        w = np.sqrt(np.einsum("bii->bi", ref))
+        w = w[:, :, None] * w[:, None, :]
+        Mj, mj = jnp.asarray(M), jnp.asarray(md, jnp.float32)
+        got = jax.vmap(gpu_inverse.reference(linalg.JITTER))(Mj, mj)
+        cpu = jax.vmap(lambda A, m: linalg.spd_inverse(A, linalg.JITTER, m))(Mj, mj)
+        for X in (got, cpu):
+            assert np.max(np.abs(np.asarray(X, np.float64) - ref) / w) < F32_SCALED_RTOL, scale
+    if n == 40:  # the kernel itself, once
+        X = gpu_inverse.batched_spd_inverse(Mj, linalg.JITTER, mj, interpret=True)
+        assert np.max(np.abs(np.asarray(X, np.float64) - ref) / w) < F32_SCALED_RTOL
+
+
 def test_a_matrix_not_positive_definite_is_nan_alone():
     rng = np.random.default_rng(2)
     Ms = _spd(rng, 3, 12).astype(np.float32)
@@ -76,6 +107,13 @@ def test_a_matrix_not_positive_definite_is_nan_alone():
     assert np.isfinite(got[[0, 2]]).all()
     # the guard's retry test reads it as bad, as it reads Cholesky's NaN
     assert bool(linalg.inverse_is_bad(jnp.asarray(got[1])))
+    # a pivot of the second block (n = 37: blocks of 32 and 8, padded) that is not positive
+    Ms = np.broadcast_to(np.eye(37, dtype=np.float32), (2, 37, 37)).copy()
+    Ms[0, 35, 35] = -1.0
+    Ms[1, 0, 0] = -1.0  # (and one of the first)
+    one = jnp.ones((2,), jnp.float32)
+    got = gpu_inverse.batched_spd_inverse(jnp.asarray(Ms), 1e-7, one, interpret=True)
+    assert np.isnan(np.asarray(got)).all()
 
 
 def test_bad_shapes_and_settings_are_named():
@@ -134,7 +172,7 @@ def test_vmapped_inverse_on_a_gpu_is_the_kernel(monkeypatch, given):
     assert "cusolver_potrf" in gpu and "triton" not in gpu
 
 
-@pytest.mark.parametrize("n", [10, 40])
+@pytest.mark.parametrize("n", [10, 20, 37, 40])
 def test_minus_and_diag_are_formed_in_the_inversion(n):
     """inverse(M - minus + diag(d) + jitter md I): the kernel, the library's batched (the
     CPU's sweep) and lone (LAPACK) paths, the guarded one and the forward derivative, against
@@ -187,7 +225,11 @@ def test_guard_retries_with_the_parts():
         args = (jnp.asarray(C), 1e-7, 1.0)
         out = linalg.spd_inverse_guarded(*args, minus=jnp.asarray(P), diag=jnp.zeros(n))
         assert np.all(np.isfinite(out)) and np.all(np.diag(out) > 0)
-        vm = jax.vmap(
-            lambda M, Q: linalg.spd_inverse_guarded(M, 1e-7, 1.0, minus=Q, diag=jnp.zeros(n))
-        )(jnp.asarray(C)[None].repeat(2, 0), jnp.asarray(P)[None].repeat(2, 0))
-        assert np.all(np.isfinite(vm))
+        for diag in (jnp.zeros(n), None):  # (None: the paper's scheme, build's S for it)
+            vm = jax.vmap(
+                lambda M, Q, diag=diag: linalg.spd_inverse_guarded(M, 1e-7, 1.0, minus=Q, diag=diag)
+            )(jnp.asarray(C)[None].repeat(2, 0), jnp.asarray(P)[None].repeat(2, 0))
+            assert np.all(np.isfinite(vm)) and np.all(np.einsum("bii->bi", vm) > 0)
+            # the retries' terms: the first try's 1e-7 leaves S_nn = -9e-7, the first retry's
+            # 1e-6 on top 1e-7, so X_nn = 1e7 (a term of another size gives another X_nn)
+            np.testing.assert_allclose(vm[:, -1, -1], 1e7, rtol=1e-3)

@@ -211,11 +211,9 @@ def batched_spd_inverse(
     P = sum(bs)
     dtype = M.dtype
     given = mean_diag is not None
-    # the scale rides in a (B, 16) block (Triton: power-of-two blocks), slot 0
-    md = jnp.zeros((B, 16), dtype)
-    if given:
-        md = md.at[:, 0].set(jnp.asarray(mean_diag, dtype))
     extras = []
+    if given:  # the scale rides in a (B, 16) block (Triton: power-of-two blocks), slot 0
+        extras.append(jnp.zeros((B, 16), dtype).at[:, 0].set(jnp.asarray(mean_diag, dtype)))
     if minus is not None:
         if minus.shape != M.shape:
             raise ValueError(f"minus shape={minus.shape}: M's shape {M.shape} allowed")
@@ -235,9 +233,10 @@ def batched_spd_inverse(
         i = r0 + jax.lax.broadcasted_iota(jnp.int32, (1, nr), 1)
         return plt.load(ref.at[pl.ds(0, 1), pl.ds(r0, nr)], mask=i < n, other=0.0)[0]
 
-    def kernel(m_ref, md_ref, *refs):
+    def kernel(m_ref, *refs):
         o_ref = refs[-1]
         x_refs = list(refs[:-1])
+        md_ref = x_refs.pop(0) if given else None
         minus_ref = x_refs.pop(0) if minus is not None else None
         diag_ref = x_refs.pop(0) if diag is not None else None
         s = None
@@ -270,17 +269,15 @@ def batched_spd_inverse(
     return pl.pallas_call(
         kernel,
         grid=(B,),
-        in_specs=[
-            pl.BlockSpec((1, P, P), lambda b: (b, 0, 0)),
-            pl.BlockSpec((1, 16), lambda b: (b, 0)),
-        ]
+        in_specs=[pl.BlockSpec((1, P, P), lambda b: (b, 0, 0))]
+        + ([pl.BlockSpec((1, 16), lambda b: (b, 0))] if given else [])
         + ([pl.BlockSpec((1, P, P), lambda b: (b, 0, 0))] if minus is not None else [])
         + ([pl.BlockSpec((1, P), lambda b: (b, 0))] if diag is not None else []),
         out_specs=pl.BlockSpec((1, P, P), lambda b: (b, 0, 0)),
         out_shape=jax.ShapeDtypeStruct((B, n, n), dtype),
         interpret=interpret,
         compiler_params=plt.CompilerParams(num_warps=num_warps or default_warps(n)),
-    )(M, md, *extras)
+    )(M, *extras)
 
 
 @functools.cache

@@ -182,11 +182,12 @@ def _spd_inverse(jitter: float):
         # The deadlock is the CPU's: there the sweep; elsewhere batched Cholesky (cuSOLVER on
         # a GPU), one factorisation in place of n sequential full-matrix updates. The branch
         # is chosen when the program is lowered for its platform.
+        factor = jax.vmap(lambda A: cholesky_inverse(A, jitter))
         return jax.lax.platform_dependent(
             M,
             cpu=jax.vmap(lambda A: sweep_inverse(A, jitter)),
-            cuda=_gpu_batched(jax.vmap(lambda A: cholesky_inverse(A, jitter)), jitter, M.shape),
-            default=jax.vmap(lambda A: cholesky_inverse(A, jitter)),
+            cuda=_gpu_batched(factor, jitter, M.shape),
+            default=factor,
         ), True
 
     # custom_vmap has no reverse mode: the derivative is given here, d(R^-1) = -R^-1 dR R^-1
@@ -251,11 +252,8 @@ def _spd_inverse_given(jitter: float, extras: tuple[str, ...] = ()):
     @differentiable.defjvp
     def _jvp(primals, tangents):
         X = inverse(*primals)
-        dM, dmd, *dex = tangents
-        kw = dict(zip(extras, dex, strict=True))
-        dR = dM - kw["minus"] if "minus" in kw else dM
-        dR = dR + jnp.diag(kw["diag"]) if "diag" in kw else dR
-        dR = _tikhonov(0.5 * (dR + dR.T), jitter, dmd)
+        dR = formed(*tangents)  # the formed matrix is linear in its parts: dR is their image
+        dR = 0.5 * (dR + dR.T)  # (both inversions read it symmetrised)
         return X, -jnp.dot(jnp.dot(X, dR, precision="highest"), X, precision="highest")
 
     return differentiable
@@ -292,14 +290,14 @@ def spd_inverse_guarded(
         md = jnp.trace(M) / n
     else:
         md = jnp.asarray(mean_diag, M.dtype)
-    zero = jnp.zeros((n,), M.dtype) if diag is None else diag
+    base = jnp.zeros((n,), M.dtype) if diag is None else diag  # a retry's term rides on it
 
     def retry(c):
         k = c[1] + 1
         j = jitter * GUARD_FACTOR ** k.astype(M.dtype)
         if mean_diag is None:
             return spd_inverse(M + j * md * jnp.eye(n, dtype=M.dtype), jitter), k
-        return spd_inverse(M, jitter, md, minus=minus, diag=zero + j * md), k
+        return spd_inverse(M, jitter, md, minus=minus, diag=base + j * md), k
 
     # (M is kept for the retries: the batched Cholesky factors its operand in place, so a
     # first try's matrix kept for them instead would be copied)

@@ -519,7 +519,8 @@ def _iterate(cfg: DMPCConfig, p: PreviewProblem, metrics, s: DMPCState):
 
     pc = preconditioning
     bal = lambda m, gU, gT: pc.balance_direction(m, gU, gT, cfg.dt, w.omega_b)  # noqa: E731
-    dir_b = scaled(bal, pc.balance_two_metric, s.Theta)
+    bal_two = functools.partial(pc.balance_two_metric, omega_b=w.omega_b)
+    dir_b = scaled(bal, bal_two, s.Theta)
     dir_s = scaled(pc.slippage_direction, pc.slippage_two_metric, s.V)
 
     def clip_free(v, dv, a0):

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .constraints import vertical_accelerations
-from .linalg import spd_inverse, spd_inverse_guarded, sweep_pivot
+from .linalg import JITTER, spd_inverse, spd_inverse_guarded, sweep_pivot
 from .objectives import friction_ratio_sq
 from .preview import Trajectory, condensed_maps, jerks_from_accelerations
 
@@ -59,23 +59,18 @@ class Metrics(NamedTuple):
 
     The inverses are formed once per refresh (:func:`jaxdmpc.linalg.spd_inverse`), so that
     each iteration's directions are matrix-vector products. Their Tikhonov terms are scaled by
-    mean diagonals formed from the Jacobians' diagonals (:func:`balance_schur`), so that under
+    mean diagonals formed from the Jacobians' diagonals (:func:`_balance_parts`), so that under
     ``vmap`` on a GPU no trace reads a whole matrix and the batched Cholesky factors each
     matrix as it was formed.
 
     Attributes:
       iA: shape=(n_b, n_b), A^-1.
-      AiB: shape=(n_b, 2 n_b), [A^-1 B_x, A^-1 B_y] side by side: row-major, its rows (i, ax)
-        of the (2 n_b, n_b) view are what an iteration's one matrix-vector product
-        (A^-1 B_x v, A^-1 B_y v) reads, and the refresh forms it by one product A^-1 [B_x,
-        B_y] from [B_x, B_y] = J^T [K_x, K_y] (one product, K stored (k, ax, j)). The Schur
-        complement's sum_ax B_ax^T A^-1 B_ax is then one product over the rows (k, ax) of
-        both. (Two arrays an axis needed four more products a refresh; stacked axis first,
-        XLA transposed it in every iteration; ``experiments/aot_kernels.py``.)
       jac: shape=(6, n_b), the diagonals that make B_ax = 2 omega_b J^T K_ax from the
         condensed maps (:func:`balance_jacobian_diagonals`): an iteration applies B^T
         matrix-free (:func:`coupling_transpose`), two products with the constant maps in place
-        of reading two n_b x n_b matrices an instance (12.8 KB a float32 instance).
+        of reading two n_b x n_b matrices an instance (12.8 KB a float32 instance), and B
+        the same way (:func:`coupling`), so that no A^-1 B is stored.
+      iS: shape=(n_b, n_b), S^-1, S formed without a subtraction (:func:`_balance_parts`).
       iP: shape=(n_s, n_s), M_P^-1. iV: shape=(n_s, n_s), M_V^-1.
       S_phi: shape=(n, n), dual step for phi. S_theta: shape=(n, n), for theta (both zero
         for ``scheme="admm"``, whose dual step is rho).
@@ -88,7 +83,6 @@ class Metrics(NamedTuple):
     """
 
     iA: jnp.ndarray
-    AiB: jnp.ndarray
     jac: jnp.ndarray
     iS: jnp.ndarray
     iP: jnp.ndarray
@@ -195,63 +189,121 @@ def balance_schur(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
     """The balance metric up to its Schur complement: (A^-1, [A^-1 B_x, A^-1 B_y] shape=(n_b,
     2 n_b), the diagonals of B (:func:`balance_jacobian_diagonals`, zero for ``preconditioner
     = "none"``) shape=(6, n_b), S = C - sum B^T A^-1 B shape=(n_b, n_b), C's mean diagonal
-    shape=()), with ``rho`` on the coupled entries for ``scheme="admm"`` (:func:`build`
-    inverts S, guarded, its Tikhonov term scaled by C's mean diagonal; it takes S in the
-    parts of :func:`_balance_parts`, which form it inside the inversion)."""
-    iA, AiB, jac, C, dC, P, s_mean = _balance_parts(cfg, p, c, z, rho, Hz)
-    S = C - P if dC is None else C + jnp.diag(dC) - P
-    return iA, AiB, jac, S, s_mean
+    shape=()), with ``rho`` on the coupled entries for ``scheme="admm"``. S is formed as
+    :func:`build` forms it (:func:`_balance_parts`: no subtraction); A^-1 B is formed here
+    only (the paper's dual step reads its first rows; an iteration applies B matrix-free)."""
+    iA, jac, S, dC, s_mean = _balance_parts(cfg, p, c, z, rho, Hz)
+    S = S if dC is None else S + jnp.diag(dC)
+    return iA, _dot(iA, _coupling_matrix(cfg, p, jac)), jac, S, s_mean
+
+
+def _coupling_matrix(cfg, p, jac):
+    """[B_x, B_y] = 2 omega_b J^T [K_x, K_y], shape=(n_b, 2 n_b) (zero for ``preconditioner =
+    "none"``)."""
+    nb = cfg.n_b
+    if cfg.preconditioner == "none":
+        return jnp.zeros((nb, 2 * nb), jac.dtype)
+    J, K = _jacobians(cfg, jac)
+    return 2 * p.weights.omega_b * _dot(J.T, K.reshape(nb, 2 * nb))
+
+
+@functools.lru_cache(maxsize=64)
+def _split_grams(dt: float, nb: int, n: int) -> np.ndarray:
+    """Per part s of the jerks (the first n, coupled, and the rest): P^m_s P^m'_s^T for
+    (m, m') = (pos, pos), (pos, acc), (acc, pos), (acc, acc), shape=(2, 4, n_b, n_b)."""
+    m = condensed_maps(dt, nb)
+    Pp, Pa = np.asarray(m.u_pos, np.float64), np.asarray(m.u_acc, np.float64)
+    out = np.stack([
+        np.stack([X[:, s] @ Y[:, s].T for X, Y in ((Pp, Pp), (Pp, Pa), (Pa, Pp), (Pa, Pa))])
+        for s in (slice(0, n), slice(n, nb))
+    ])  # fmt: skip
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _row_outer_products(dt: float, nb: int) -> np.ndarray:
+    """Per row k of the condensed maps: P^pos_k^T P^pos_k, P^pos_k^T P^acc_k + P^acc_k^T
+    P^pos_k, P^acc_k^T P^acc_k, flattened, shape=(3 n_b, n_b^2) (rows (k, term))."""
+    m = condensed_maps(dt, nb)
+    Pp, Pa = np.asarray(m.u_pos, np.float64), np.asarray(m.u_acc, np.float64)
+    pp = Pp[:, :, None] * Pp[:, None, :]
+    pa = Pp[:, :, None] * Pa[:, None, :]
+    aa = Pa[:, :, None] * Pa[:, None, :]
+    out = np.stack([pp, pa + pa.transpose(0, 2, 1), aa], axis=1).reshape(3 * nb, nb * nb)
+    out.setflags(write=False)
+    return out
 
 
 def _balance_parts(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
-    """:func:`balance_schur` with S in parts: (iA, AiB, jac, C, dC, P, C's mean diagonal), S =
-    C + diag(dC) - P (dC None: no diagonal; rho's for ``scheme="admm"``), P = sum B^T A^-1 B.
+    """(A^-1, jac, S without its diagonal term, that term dC, S's Tikhonov scale): S = S' +
+    diag(dC) is the Schur complement C - sum_ax B_ax^T A^-1 B_ax of the balance metric (dC:
+    rho on the coupled entries for ``scheme="admm"``, else None), formed with no subtraction.
+
+    With J' = sqrt(2 omega_b) J, K'_ax = sqrt(2 omega_b) K_ax and A = J'^T J' + D (D diagonal:
+    2 omega_u, plus rho on the coupled entries, plus A^-1's Tikhonov term), the Woodbury
+    identity I - J' A^-1 J'^T = N^-1, N = I + J' D^-1 J'^T, gives
+    S' = H_z + sum_ax K'_ax^T N^-1 K'_ax: a sum of positive semi-definite terms, where
+    C - B^T A^-1 B subtracts two nearly equal matrices (float32 against float64 on 64 random
+    pushed states: 3.0e-8 of ||S|| in place of 4.3e-6). N is formed elementwise: D takes two
+    values (the coupled steps and the rest), so J' D^-1 J'^T is the Jacobian's diagonals
+    times constant products of the condensed maps (:func:`_split_grams`); N >= I, of
+    condition about 3e3 on those states, is inverted with no Tikhonov term. Under ``vmap`` on
+    a GPU the refresh neither forms B nor A^-1 B (the compile-only H100 listing,
+    ``experiments/aot_kernels.py``).
 
     A's and C's traces (the inverses' Tikhonov scales) come from the diagonals and the
     condensed maps' row products (:func:`_frobenius_sq`), not from the formed matrices.
-    J and K are formed scaled by sqrt(2 omega_b), so that A, B and C are products with no
-    elementwise pass after them (under ``vmap`` on a GPU, 2 omega_b J^T K was a 25.6 KB pass
-    of its own). A's diagonal terms (2 omega_u, rho) and S's subtraction are made inside the
-    inversions (:func:`jaxdmpc.linalg.spd_inverse`'s ``diag`` and ``minus``): on a GPU the
-    batched kernel forms them, where they were passes of 12.8 and 19.2 KB an instance a
-    refresh (the compile-only H100 listing, ``experiments/aot_kernels.py``).
+    A's diagonal terms are added inside its inversion (:func:`jaxdmpc.linalg.spd_inverse`'s
+    ``diag``: on a GPU the batched kernel forms them).
     """
     dtype = p.c0.dtype
     nb, n = cfg.n_b, cfg.n_couple
     w = p.weights
     couple = jnp.where(jnp.arange(nb) < n, rho, 0.0).astype(dtype)
     admm = cfg.scheme == "admm"
+    dC = couple if admm else None
     if cfg.preconditioner == "none":
-        A, C = jnp.eye(nb, dtype=dtype), jnp.eye(nb, dtype=dtype)
+        eye = jnp.eye(nb, dtype=dtype)
         dA = couple if admm else jnp.zeros((nb,), dtype)
-        B = jnp.zeros((nb, 2 * nb), dtype)
-        jac = jnp.zeros((6, nb), dtype)
-        tr_A = tr_C = jnp.asarray(nb, dtype)
-    else:
-        jac = balance_jacobian_diagonals(cfg, p, c, z)
-        J, K = _jacobians(cfg, jac)
-        s = jnp.sqrt(2 * w.omega_b)  # J and K scaled: A, B, C are then products alone
-        # K[k, ax, j]: rows (k, ax) of one (2 n_b, n_b) matrix for sum_ax K^T K, the
-        # columns (ax, j) of one (n_b, 2 n_b) matrix for [B_x, B_y] = J^T [K_x, K_y]
-        J, K = s * J, s * K
-        A = _dot(J.T, J)
-        dA = jnp.full((nb,), 2 * w.omega_u, dtype) + (couple if admm else 0.0)
-        K2 = K.reshape(2 * nb, nb)
-        C = Hz + _dot(K2.T, K2)
-        B = _dot(J.T, K.reshape(nb, 2 * nb))
-        # the traces of A and C from the diagonals (the jitter's scale, :func:`_frobenius_sq`)
-        tr_A = 2 * w.omega_b * _frobenius_sq(cfg.dt, nb, jac[0], jac[1]) + 2 * w.omega_u * nb
-        tr_K = sum(_frobenius_sq(cfg.dt, nb, jac[4 + ax], jac[2 + ax]) for ax in range(2))
-        tr_C = height_tracking_trace(cfg, p) + 2 * w.omega_b * tr_K
+        tr = jnp.asarray(nb, dtype) + (n * rho if admm else 0.0)
+        iA = _spd_inverse(eye, mean_diag=tr / nb, diag=dA)
+        return iA, jnp.zeros((6, nb), dtype), eye, dC, tr / nb
+    jac = balance_jacobian_diagonals(cfg, p, c, z)
+    s = jnp.sqrt(2 * w.omega_b)  # K scaled: S is then products alone
+    d_u = 2 * w.omega_u
+    dA = jnp.full((nb,), d_u, dtype) + (couple if admm else 0.0)
+    # the traces of A and C from the diagonals (the jitter's scale, :func:`_frobenius_sq`)
+    tr_A = 2 * w.omega_b * _frobenius_sq(cfg.dt, nb, jac[0], jac[1]) + d_u * nb
+    tr_K = sum(_frobenius_sq(cfg.dt, nb, jac[4 + ax], jac[2 + ax]) for ax in range(2))
+    tr_C = height_tracking_trace(cfg, p) + 2 * w.omega_b * tr_K
     if admm:
         tr_A, tr_C = tr_A + n * rho, tr_C + n * rho
-    iA = _spd_inverse(A, mean_diag=tr_A / nb, diag=dA)
-    AiB = _dot(iA, B)  # (n_b, 2 n_b): [A^-1 B_x, A^-1 B_y]
-    # sum_ax B_ax^T A^-1 B_ax: one product over the rows (k, ax) of both
-    P = _dot(B.reshape(2 * nb, nb).T, AiB.reshape(2 * nb, nb))
+    # J'^T J' = sum_k (rows k of J')^T (rows k of J'), J'_k = a'_k P^pos_k + b'_k P^acc_k: the
+    # diagonals' products times constant outer products of the maps' rows (one product of
+    # an instance's 3 n_b weights with a constant (3 n_b, n_b^2) matrix: under vmap a GEMM
+    # with the batch as rows, where J^T J read a formed J twice)
+    a, b = jac[0], jac[1]
+    wts = (2 * w.omega_b) * jnp.stack([a * a, a * b, b * b], axis=1).reshape(3 * nb)
+    T = jnp.asarray(_row_outer_products(float(cfg.dt), nb), dtype)
+    iA = _spd_inverse(_dot(wts, T).reshape(nb, nb), mean_diag=tr_A / nb, diag=dA)
+    # N = I + J' D^-1 J'^T, D = A's diagonal terms with its Tikhonov term (as inverted above)
+    t = JITTER * tr_A / nb
+    scale = 2 * w.omega_b / jnp.stack([d_u + (rho if admm else 0.0) + t, d_u + t])
+    G = jnp.asarray(_split_grams(float(cfg.dt), nb, n), dtype)  # (2, 4, n_b, n_b)
+    # elementwise (one pass writing N under vmap: the maps' products are constants)
+    N = jnp.eye(nb, dtype=dtype)
+    for m, (u, v) in enumerate(((a, a), (a, b), (b, a), (b, b))):
+        N = N + (scale[0] * G[0, m] + scale[1] * G[1, m]) * (u[:, None] * v[None, :])
+    iN = _spd_inverse(N, 0.0, mean_diag=jnp.ones((), dtype))
+    # S' = H_z + sum_ax K'_ax^T N^-1 K'_ax: N^-1 [K'_x, K'_y], then one product over the
+    # rows (k, ax) of both (K stored (k, ax, j))
+    K = s * _jacobians(cfg, jac)[1]
+    Z = _dot(iN, K.reshape(nb, 2 * nb))
+    S = Hz + _dot(K.reshape(2 * nb, nb).T, Z.reshape(2 * nb, nb))
     # S <= C (Loewner): C's mean diagonal bounds S's, 1.0-1.22x of it on 256 random pushed
     # states at their first guess (measured: tr S / tr C from 0.822 to 1)
-    return iA, AiB, jac, C, (couple if admm else None), P, tr_C / nb
+    return iA, jac, S, dC, tr_C / nb
 
 
 @functools.lru_cache(maxsize=64)
@@ -285,27 +337,28 @@ def build(
     """Metrics at an iterate: previews of (U, Theta) over n_b and (Phi, V) over n_s."""
     dtype = p.c0.dtype
     ns, n = cfg.n_s, cfg.n_couple
-    iA, AiB, jac, C, dC, P, s_mean = _balance_parts(cfg, p, c_b, z_b, rho, Hz)
+    iA, jac, S, dC, s_mean = _balance_parts(cfg, p, c_b, z_b, rho, Hz)
     if cfg.preconditioner == "none":
         M_P, M_V = jnp.eye(ns, dtype=dtype), jnp.eye(ns, dtype=dtype)
     else:
         M_P, M_V = slippage_blocks(cfg, p, c_s, z_s)
     if cfg.scheme == "admm":
         M_P, M_V = M_P + _couple(ns, n, rho, dtype), M_V + _couple(ns, n, rho, dtype)
-    # S = C + diag(dC) - P, formed by a subtraction (see balance_schur) inside the inversion
-    iS = spd_inverse_guarded(C, mean_diag=s_mean, minus=P, diag=dC)
+    # S = S' + diag(dC), its diagonal term added inside the inversion
+    iS = spd_inverse_guarded(S, mean_diag=s_mean, diag=dC)
     iP, iV = _spd_inverse(M_P), _spd_inverse(M_V)
     if cfg.scheme == "admm":
         S_phi = S_theta = jnp.zeros((n, n), dtype)
     else:
         # n x n blocks of the inverse metrics: the dual step is their harmonic sum's inverse.
         nb = cfg.n_b
+        AiB = _dot(iA, _coupling_matrix(cfg, p, jac))
         Ab = [AiB[:n, ax * nb : (ax + 1) * nb] for ax in range(2)]
         iU = sum(iA[:n, :n] + _dot(Ab[ax], _dot(iS, Ab[ax].T)) for ax in range(2))
         iU = 0.5 * iU
         S_phi = _spd_inverse(iU + iP[:n, :n])
         S_theta = spd_inverse_guarded(iS[:n, :n] + iV[:n, :n])
-    return Metrics(iA, AiB, jac, iS, iP, iV, S_phi, S_theta)
+    return Metrics(iA, jac, iS, iP, iV, S_phi, S_theta)
 
 
 def in_acceleration_coordinates(K, dt):
@@ -380,23 +433,18 @@ def two_metric(K, z_acc0, v, gv, dh, dv, dt, lower_bound, couple=None):
     return dh, dv
 
 
-def _coupled(AiB, v):
-    """(A^-1 B_x v, A^-1 B_y v), shape=(n_b, 2): AiB's rows (i, ax) times v."""
-    nb = v.shape[0]
-    return _dot(AiB.reshape(2 * nb, nb), v).reshape(nb, 2)
-
-
 def _from_acc(zI, dt):
     """dt T^T zI: an acceleration-coordinate multiplier carried back to jerks."""
     return dt * jnp.cumsum(zI[::-1])[::-1]
 
 
-def balance_two_metric(m: Metrics, dU, dT, z_acc0, T, gT, dt, lower_bound):
-    """:func:`two_metric` on Theta, the horizontal jerks corrected through the coupling."""
+def balance_two_metric(m: Metrics, dU, dT, z_acc0, T, gT, dt, lower_bound, omega_b):
+    """:func:`two_metric` on Theta, the horizontal jerks corrected through the coupling
+    (A^-1 B applied as A^-1 (B v), B matrix-free: :func:`coupling`)."""
 
     def couple(dU, zI):
         dTh = _dot(m.iS, _from_acc(zI, dt))  # K_{Theta, I} zI in jerks
-        return dU + _coupled(m.AiB, dTh)
+        return dU + _dot(m.iA, coupling(m, dTh, dt, omega_b))
 
     return two_metric(m.iS, z_acc0, T, gT, dU, dT, dt, lower_bound, couple)
 

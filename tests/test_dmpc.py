@@ -431,7 +431,8 @@ def test_two_metric_direction_is_the_reduced_newton_step(name):
         blocks = {
             "balance": (s.U, s.Theta, functools.partial(
                 preconditioning.balance_direction, dt=cfg.dt, omega_b=p.weights.omega_b),
-                        preconditioning.balance_two_metric),
+                        functools.partial(preconditioning.balance_two_metric,
+                                          omega_b=p.weights.omega_b)),
             "slippage": (s.Phi, s.V, preconditioning.slippage_direction,
                          preconditioning.slippage_two_metric),
         }  # fmt: skip
@@ -523,7 +524,9 @@ def test_two_metric_changes_nothing_where_the_bound_is_inactive():
     lb = -p.weights.gravity + cfg.accel_margin
     gU, gT = jnp.ones_like(s.U), jnp.ones_like(s.Theta)
     dU, dT = preconditioning.balance_direction(m, gU, gT, cfg.dt, p.weights.omega_b)
-    dU2, dT2 = preconditioning.balance_two_metric(m, dU, dT, p.z0[2], s.Theta, gT, cfg.dt, lb)
+    dU2, dT2 = preconditioning.balance_two_metric(
+        m, dU, dT, p.z0[2], s.Theta, gT, cfg.dt, lb, p.weights.omega_b
+    )
     # the correction is skipped altogether: the same arrays, bit for bit
     np.testing.assert_array_equal(np.asarray(dU2), np.asarray(dU))
     np.testing.assert_array_equal(np.asarray(dT2), np.asarray(dT))

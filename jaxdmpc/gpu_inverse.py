@@ -30,6 +30,7 @@ same block code in plain XLA.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +43,16 @@ def default_warps(n: int) -> int:
     128 registers a thread and no spill), else 4 (a 64 x 64 tile spills at 1 warp: ptxas for
     sm_90a, BENCHMARKS.md "The batched SPD inverse")."""
     return 1 if sum(blocks(n)) ** 2 <= 2048 else 4
+
+
+def default_unroll(n: int) -> int:
+    """Pivots a trip of the kernel's pivot loops (1: a loop of n trips)."""
+    return int(os.environ.get("JAXDMPC_INVERSE_UNROLL", "1"))
+
+
+def default_row() -> str:
+    """How a pivot's row is had: "column" (the column, by symmetry) or "reduce"."""
+    return os.environ.get("JAXDMPC_INVERSE_ROW", "column")
 
 
 def tile_size(n: int) -> int:
@@ -87,7 +98,26 @@ def _add_diagonal(A, d0, d1):
     return A00, A10, A11
 
 
-def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
+def _pivots(step, n: int, c, unroll: int):
+    """``step(k, c)`` for k = 0..n-1: a loop of trips of ``unroll`` pivots each (Pallas'
+    Triton lowering unrolls no loop itself), the pivots of a last partial trip and all of
+    them where ``unroll >= n`` as straight-line code with static k."""
+    u = max(1, min(int(unroll), n))
+    trips = n // u if u < n else 0
+    if trips:
+
+        def trip(t, c):
+            for j in range(u):
+                c = step(t * u + j, c)
+            return c
+
+        c = jax.lax.fori_loop(0, trips, trip, c)
+    for k in range(trips * u, n):
+        c = step(k, c)
+    return c
+
+
+def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md, unroll: int = 1, row: str = "column"):
     """-(the sweep of all n pivots) of the symmetric matrix [[A00, A10^T], [A10, A11]] plus
     ``jitter * md * I`` (``md`` None: its own mean diagonal): its inverse, as the blocks
     (X00, X10, X11), zero outside the n x n matrix. A00 holds pivots 0..P1-1 (all of them
@@ -150,10 +180,14 @@ def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
         c0 = jnp.sum(jnp.where(e[None, :], A00, 0.0), axis=1)  # A[:, k], block 0
         q = recip(jnp.sum(jnp.where(e, c0, 0.0)))
         cm0 = c0 - jnp.where(e, 1.0, 0.0)
-        A00 = A00 - cm0[:, None] * (q * cm0)[None, :]
+        if row == "reduce":  # A[k, :] by a reduction of its own, in the row's layout
+            rm0 = jnp.sum(jnp.where(e[:, None], A00, 0.0), axis=0) - jnp.where(e, 1.0, 0.0)
+        else:  # the column serves as the row (a layout conversion on a GPU)
+            rm0 = cm0
+        A00 = A00 - cm0[:, None] * (q * rm0)[None, :]
         if A11 is not None:
             c1 = jnp.sum(jnp.where(e[None, :], A10, 0.0), axis=1)  # A[:, k], block 1
-            A10 = A10 - c1[:, None] * (q * cm0)[None, :]
+            A10 = A10 - c1[:, None] * (q * rm0)[None, :]
             A11 = A11 - c1[:, None] * (q * c1)[None, :]
         return A00, A10, A11
 
@@ -169,9 +203,9 @@ def _sweep_blocks(A00, A10, A11, n: int, jitter: float, md):
         A11 = A11 - dm1[:, None] * (q * dm1)[None, :]
         return A00, A10, A11
 
-    c = jax.lax.fori_loop(0, n1, first, (A00, A10, A11))
+    c = _pivots(first, n1, (A00, A10, A11), unroll)
     if A11 is not None:
-        c = jax.lax.fori_loop(0, n2, second, c)
+        c = _pivots(second, n2, c, unroll)
     A00, A10, A11 = c
     # (sigma A)^-1 = A^-1 / sigma
     X00 = jnp.where(in00, (2.0 * eye0 - A00) * sigma, 0.0)
@@ -190,6 +224,8 @@ def batched_spd_inverse(
     diag: jnp.ndarray | None = None,
     interpret: bool = False,
     num_warps: int | None = None,
+    unroll: int | None = None,
+    row: str | None = None,
 ) -> jnp.ndarray:
     """Inverses of ``(R + R^T) / 2 + jitter * mean_diag * I``, ``R = M - minus + diag(diag)``,
     M shape=(B, n, n), n <= MAX_N.
@@ -260,7 +296,9 @@ def batched_spd_inverse(
             A = _add_diagonal(
                 A, vec(diag_ref, 0, P1), vec(diag_ref, P1, bs[1]) if A[2] is not None else None
             )
-        X00, X10, X11 = _sweep_blocks(*A, n, jitter, s)
+        X00, X10, X11 = _sweep_blocks(
+            *A, n, jitter, s, unroll or default_unroll(n), row or default_row()
+        )
         out = {"00": X00} if X10 is None else {"00": X00, "10": X10, "01": X10.T, "11": X11}
         for key, val in out.items():
             ref, mask = part(o_ref, *shapes[key])

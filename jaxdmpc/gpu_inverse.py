@@ -46,13 +46,29 @@ def default_warps(n: int) -> int:
 
 
 def default_unroll(n: int) -> int:
-    """Pivots a trip of the kernel's pivot loops (1: a loop of n trips)."""
-    return int(os.environ.get("JAXDMPC_INVERSE_UNROLL", "1"))
+    """Pivots a trip of the kernel's pivot loops: 4 for a single tile, 2 for two blocks (the
+    fastest of 1, 2 and 4 alone on an H100 at n = 10 and n = 40, 2026-12-25:
+    ``experiments/inverse_variants.py``; ptxas for sm_90a at the default warps: no spill at
+    n = 10, 16, 20, 32, 40 and 64, a 16-byte one at 37).
+    ``JAXDMPC_INVERSE_UNROLL`` (read when a program is traced) overrides it."""
+    env = os.environ.get("JAXDMPC_INVERSE_UNROLL", "").strip()
+    if not env:
+        return 4 if len(blocks(n)) == 1 else 2
+    if not (env.isdigit() and int(env) >= 1):
+        raise ValueError(f"JAXDMPC_INVERSE_UNROLL={env!r} is invalid: an integer >= 1 allowed")
+    return int(env)
 
 
-def default_row() -> str:
-    """How a pivot's row is had: "column" (the column, by symmetry) or "reduce"."""
-    return os.environ.get("JAXDMPC_INVERSE_ROW", "column")
+def default_row(n: int) -> str:
+    """How a pivot's row is had in the first block: "column" (the column serves as the row,
+    by symmetry: a layout conversion on a GPU) or "reduce" (a masked reduction of its own,
+    in the row's layout): "reduce" for two blocks, "column" for a single tile (the faster
+    of the two on an H100 at n = 40 and n = 10 with :func:`default_unroll`'s trips).
+    ``JAXDMPC_INVERSE_ROW`` (read when a program is traced) overrides it."""
+    env = os.environ.get("JAXDMPC_INVERSE_ROW", "").strip()
+    if env and env not in ("column", "reduce"):
+        raise ValueError(f"JAXDMPC_INVERSE_ROW={env!r} is invalid: 'column' or 'reduce' allowed")
+    return env or ("column" if len(blocks(n)) == 1 else "reduce")
 
 
 def tile_size(n: int) -> int:
@@ -235,7 +251,9 @@ def batched_spd_inverse(
     that a matrix made of a product and a correction (a Schur complement C - B^T A^-1 B, a
     Gram matrix plus a diagonal) is not formed by a pass of its own. One Pallas program a
     matrix, in the blocks of :func:`blocks` (``interpret``: Pallas' interpreter, for the
-    CPU); ``num_warps``: Triton's warps a program (default :func:`default_warps`).
+    CPU); ``num_warps``: Triton's warps a program (default :func:`default_warps`);
+    ``unroll``, ``row``: the pivot loop's code (defaults :func:`default_unroll`,
+    :func:`default_row`; the same inverse up to rounding).
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
@@ -243,6 +261,10 @@ def batched_spd_inverse(
     B, n, n2 = M.shape
     if n != n2 or n > MAX_N:
         raise ValueError(f"M shape={M.shape}: square matrices of at most {MAX_N} rows allowed")
+    if row not in (None, "column", "reduce"):
+        raise ValueError(f"row={row!r}: 'column' or 'reduce' allowed")
+    if unroll is not None and not (isinstance(unroll, int) and unroll >= 1):
+        raise ValueError(f"unroll={unroll!r}: an integer >= 1 allowed")
     bs = blocks(n)
     P = sum(bs)
     dtype = M.dtype
@@ -297,7 +319,7 @@ def batched_spd_inverse(
                 A, vec(diag_ref, 0, P1), vec(diag_ref, P1, bs[1]) if A[2] is not None else None
             )
         X00, X10, X11 = _sweep_blocks(
-            *A, n, jitter, s, unroll or default_unroll(n), row or default_row()
+            *A, n, jitter, s, unroll or default_unroll(n), row or default_row(n)
         )
         out = {"00": X00} if X10 is None else {"00": X00, "10": X10, "01": X10.T, "11": X11}
         for key, val in out.items():

@@ -52,6 +52,44 @@ def test_kernel_is_the_regularised_inverse_in_float64(n):
             np.testing.assert_allclose(xla, ref, rtol=F64_RTOL, atol=atol)
 
 
+@pytest.mark.parametrize("n", [10, 37, 40])
+@pytest.mark.parametrize("unroll", [1, 2, 3, 64])
+@pytest.mark.parametrize("row", ["column", "reduce"])
+def test_every_pivot_loop_variant_is_the_inverse_in_float64(n, unroll, row):
+    # unroll 3 leaves a partial last trip (32 = 3 * 10 + 2), 64 unrolls every pivot
+    rng = np.random.default_rng(n + unroll)
+    Ms = _spd(rng, 2, n)
+    md = np.array([3.0, 0.5])
+    with jax.enable_x64(True):
+        ref = np.linalg.inv(Ms + 1e-3 * md[:, None, None] * np.eye(n))
+        got = gpu_inverse.batched_spd_inverse(
+            jnp.asarray(Ms), 1e-3, jnp.asarray(md), unroll=unroll, row=row, interpret=True
+        )
+        atol = F64_RTOL * np.abs(ref).max()
+        np.testing.assert_allclose(got, ref, rtol=F64_RTOL, atol=atol)
+
+
+def test_pivot_loop_settings_are_checked(monkeypatch):
+    M = jnp.eye(10)[None]
+    with pytest.raises(ValueError, match="row='rows'"):
+        gpu_inverse.batched_spd_inverse(M, 1e-7, row="rows", interpret=True)
+    with pytest.raises(ValueError, match="unroll=0"):
+        gpu_inverse.batched_spd_inverse(M, 1e-7, unroll=0, interpret=True)
+    monkeypatch.setenv("JAXDMPC_INVERSE_ROW", "diagonal")
+    with pytest.raises(ValueError, match="JAXDMPC_INVERSE_ROW='diagonal'"):
+        gpu_inverse.default_row(40)
+    monkeypatch.setenv("JAXDMPC_INVERSE_ROW", "column")
+    monkeypatch.setenv("JAXDMPC_INVERSE_UNROLL", "two")
+    with pytest.raises(ValueError, match="JAXDMPC_INVERSE_UNROLL='two'"):
+        gpu_inverse.default_unroll(40)
+    monkeypatch.setenv("JAXDMPC_INVERSE_UNROLL", "3")
+    assert gpu_inverse.default_row(40) == "column" and gpu_inverse.default_unroll(40) == 3
+    monkeypatch.delenv("JAXDMPC_INVERSE_ROW")
+    monkeypatch.delenv("JAXDMPC_INVERSE_UNROLL")
+    assert (gpu_inverse.default_row(40), gpu_inverse.default_unroll(40)) == ("reduce", 2)
+    assert (gpu_inverse.default_row(10), gpu_inverse.default_unroll(10)) == ("column", 4)
+
+
 def test_blocks_hold_the_matrix():
     """Power-of-two blocks that hold n, the first the largest power of two below it."""
     assert gpu_inverse.blocks(40) == (32, 8)  # the paper's n_b: no padding

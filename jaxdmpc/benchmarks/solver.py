@@ -404,6 +404,9 @@ EST_BASIS = (
 )
 
 
+PIECE_WIDTH = 65536  # instances at most in piece_costs' programs (its counts are per instance)
+
+
 def piece_costs(c: DMPCConfig, batch) -> tuple[dict, dict]:
     """XLA's count per instance of one metric refresh (:func:`dual_decomposition._metrics_at`,
     the height-tracking Hessian given) and of one iteration (``_iterate``, each line search's
@@ -452,7 +455,11 @@ def _xla_throughput(cfg, combos, batch_sizes, repeats, ceil, rows, on_row):
             else:
                 t = _median_time(f, batch, repeats=max(3, repeats // 4))
             executed, blocks = executed_work(c, it, passes, chunk)
-            refresh, iteration = piece_costs(c, jax.tree.map(lambda x, w=width: x[:w], batch))
+            # the pieces' counts per instance do not depend on the batch: at most
+            # PIECE_WIDTH instances (at batch 786432 their eager refresh beside the solve's
+            # buffers ran an H100 out of memory, 2026-12-25)
+            w = min(width, PIECE_WIDTH)
+            refresh, iteration = piece_costs(c, jax.tree.map(lambda x, w=w: x[:w], batch))
             fl, by = (
                 estimate_per_solve(cost[k], refresh[k], iteration[k], executed, blocks)
                 for k in ("flops", "bytes")

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: solver_last kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -153,6 +153,10 @@ for step in "$@"; do
                (cd /tmp/base && ray_solve 3,6,3 9,12,15 bench_solver_gpu_fin_base.json)
                ray_solve 3,6,3 9,12,15 bench_solver_gpu_fin_this.json
                ray_solve 3,6,3 9,12,15 bench_solver_gpu_fin_this_786432.json 786432 ;;
+    solver_last) # this tree at the default schedule, batch 524288, then 786432, then 524288 again
+               ray_solve 3,6,3 9,12,15 bench_solver_gpu_last_this.json
+               ray_solve 3,6,3 9,12,15 bench_solver_gpu_last_786432.json 786432
+               ray_solve 3,6,3 9,12,15 bench_solver_gpu_last_this2.json ;;
     kernel_variants) # the batched inverse kernel's variants alone (experiments/inverse_variants.py),
                # then this tree's solve at batch 524288 by default and with the fastest n = 40
                # variant (its settings as JAXDMPC_INVERSE_* variables), then at 786432

@@ -391,7 +391,9 @@ def _metrics(ctx: _Ctx, q: _Problem, Hz, U, T, F, V, rho) -> _Metrics:
     c = _preview(ctx, gb, q.c0, U)
     z = _preview(ctx, gb, q.z0, T)
     Pp, Pa = jnp.where(mb2, gb.Pp, 0.0), jnp.where(mb2, gb.Pa, 0.0)
-    # J and K scaled by sqrt(2 omega_b), as preconditioning.balance_schur forms them
+    # J and K scaled by sqrt(2 omega_b). S by the subtraction C - sum B^T A^-1 B: the library
+    # forms it by the Woodbury identity (preconditioning._balance_parts, 2026-12-25), equal in
+    # exact arithmetic (float64: within the tests' FLOAT64_RTOL)
     sb = jnp.sqrt(2 * q.omega_b)
     J = sb * (-(q.g + z.acc)[:, None] * Pp + z.pos[:, None] * Pa)
     A = _mm(ctx, J.T, J) + 2 * q.omega_u * jnp.where(mb2, gb.eye, 0.0)

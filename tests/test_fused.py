@@ -41,8 +41,10 @@ CLEAN_SHARE = 0.75  # at least this share of the states without a failed line se
 # and chunks of 16 (rounding alone); the miscomputed vmap of the kernel's code had +3.3
 MEAN_ITERATION_SLACK = 0.5
 COST_RTOL = 1e-4  # (11a) at the two solutions: flat near the optimum
-# float64: the same operations in other orders; measured 1.8e-13 after 50 iterations on the
-# bound-active states, whose S^-1 (condition ~1e9) amplifies rounding the most
+# float64: the same operations in other orders (the library forms S by the Woodbury identity,
+# the kernel by the subtraction: equal in exact arithmetic); measured 1.8e-13 after 50
+# iterations on the bound-active states, whose S^-1 (condition ~1e9) amplifies rounding the
+# most, and 2.4e-13 with the Woodbury form (2026-12-25)
 FLOAT64_RTOL = 1e-9
 
 

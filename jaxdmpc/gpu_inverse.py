@@ -352,11 +352,12 @@ def reference(jitter: float):
         bs = blocks(n)
         T = jnp.zeros((sum(bs),) * 2, M.dtype).at[:n, :n].set(M)
         P1 = bs[0]
+        loop = (default_unroll(n), default_row(n))  # the kernel's pivot loop
         if len(bs) == 1:
-            X00, _, _ = _sweep_blocks(*_sym(T, None, None, None), n, jitter, md)
+            X00, _, _ = _sweep_blocks(*_sym(T, None, None, None), n, jitter, md, *loop)
             return X00[:n, :n]
         A = _sym(T[:P1, :P1], T[P1:, :P1], T[:P1, P1:], T[P1:, P1:])
-        X00, X10, X11 = _sweep_blocks(*A, n, jitter, md)
+        X00, X10, X11 = _sweep_blocks(*A, n, jitter, md, *loop)
         X = jnp.block([[X00, X10.T], [X10, X11]])
         return X[:n, :n]
 

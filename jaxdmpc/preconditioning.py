@@ -245,12 +245,12 @@ def _balance_parts(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
     identity I - J' A^-1 J'^T = N^-1, N = I + J' D^-1 J'^T, gives
     S' = H_z + sum_ax K'_ax^T N^-1 K'_ax: a sum of positive semi-definite terms, where
     C - B^T A^-1 B subtracts two nearly equal matrices (float32 against float64 on 64 random
-    pushed states: 3.0e-8 of ||S|| in place of 4.3e-6). N is formed elementwise: D takes two
-    values (the coupled steps and the rest), so J' D^-1 J'^T is the Jacobian's diagonals
-    times constant products of the condensed maps (:func:`_split_grams`); N >= I, of
-    condition about 3e3 on those states, is inverted with no Tikhonov term. Under ``vmap`` on
-    a GPU the refresh neither forms B nor A^-1 B (the compile-only H100 listing,
-    ``experiments/aot_kernels.py``).
+    pushed states: 5.6e-8 of ||S|| in place of 3.8e-6, ``experiments/schur_forms.py``).
+    N is formed elementwise: D takes two values (the coupled steps and the rest), so
+    J' D^-1 J'^T is the Jacobian's diagonals times constant products of the condensed maps
+    (:func:`_split_grams`); N >= I, of condition about 3e3 on those states, is inverted with
+    no Tikhonov term. Under ``vmap`` on a GPU the refresh neither forms B nor A^-1 B (the
+    compile-only H100 listing, ``experiments/aot_kernels.py``).
 
     A's and C's traces (the inverses' Tikhonov scales) come from the diagonals and the
     condensed maps' row products (:func:`_frobenius_sq`), not from the formed matrices.
@@ -286,7 +286,7 @@ def _balance_parts(cfg, p, c: Trajectory, z: Trajectory, rho, Hz):
     a, b = jac[0], jac[1]
     wts = (2 * w.omega_b) * jnp.stack([a * a, a * b, b * b], axis=1).reshape(3 * nb)
     T = jnp.asarray(_row_outer_products(float(cfg.dt), nb), dtype)
-    iA = _spd_inverse(_dot(wts, T).reshape(nb, nb), mean_diag=tr_A / nb, diag=dA)
+    iA = _spd_inverse(_dot(wts, T).reshape(nb, nb), JITTER, mean_diag=tr_A / nb, diag=dA)
     # N = I + J' D^-1 J'^T, D = A's diagonal terms with its Tikhonov term (as inverted above)
     t = JITTER * tr_A / nb
     scale = 2 * w.omega_b / jnp.stack([d_u + (rho if admm else 0.0) + t, d_u + t])

@@ -1,5 +1,6 @@
 """The kernels XLA compiles for an H100, counted without a GPU: the DMPC iteration, its metric
-refresh and the whole solve (and plain MJX's step), vmapped over a batch.
+refresh and the whole solve (and plain MJX's step, and the whole-body QP's solvers), vmapped
+over a batch.
 
 Reproduces no paper figure; issue 5's static half of ``kernel_profile.py`` (which times the
 kernels on a GPU). XLA compiles for a card it does not have (``aot_h100.compile_for_h100``:
@@ -119,6 +120,26 @@ def _programs(what: str, batch: int, line_search: str = "sequential"):
             "the whole solve (bench solver's, passes none)": (jax.jit(jax.vmap(
                 lambda p: _solve_u_it(c, p))), (p,)),
         }, sds  # fmt: skip
+    if what == "wbc":
+        # the whole-body QP's two null-space solvers at its shapes (74 variables, 18
+        # equalities, 92 inequality rows; the ADMM's 72 rows), each wbc.factor the GPU can
+        # take: cuSOLVER's Cholesky against the explicit inverse (the Pallas kernel)
+        from jaxdmpc import admmqp, ipqp
+
+        n, m, p, r = 74, 18, 92, 72  # only the shapes are compiled for: zeros
+        q = [jnp.zeros(s, jnp.float32) for s in ((n, n), (n,), (m, n), (m,), (p, n), (p,))]
+        box = (*q[:4], jnp.zeros((r, n), jnp.float32), jnp.zeros((r,)), jnp.zeros((r,)))
+        progs = {}
+        for f in ("cholesky", "inverse"):
+            progs[f"interior point, 12 iterations, factor {f}"] = (
+                jax.jit(jax.vmap(lambda *a, f=f: ipqp.solve_qp(*a, iters=12, factor=f).x)),
+                tuple(q),
+            )
+            progs[f"ADMM, 40 iterations, factor {f}"] = (
+                jax.jit(jax.vmap(lambda *a, f=f: admmqp.solve_eq_box(*a, iters=40, factor=f).x)),
+                box,
+            )
+        return progs, sds
     from jaxdmpc.benchmarks.rollout import held_step
     from jaxdmpc.sim import closed_loop as cl
 
@@ -132,7 +153,7 @@ def _programs(what: str, batch: int, line_search: str = "sequential"):
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--what", choices=("solver", "physics"), default="solver")
+    ap.add_argument("--what", choices=("solver", "physics", "wbc"), default="solver")
     ap.add_argument("--batch", type=int, default=65536)
     ap.add_argument(
         "--line-search",

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: solver_last kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: wbc_factor rollout_factor solver_last kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -72,6 +72,15 @@ for step in "$@"; do
                timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \
                --wbc-solvers admm:40 --dmpc-kernels xla fused --repeats 2 \
                --out "$OUT/bench_rollout_gpu_admm40.json" ;;
+    wbc_factor) # the whole-body QP's solvers alone at batch 8192, wbc.factor cholesky
+               # (cuSOLVER) against inverse (the Pallas kernel), 2026-12-25: ~1.5 min
+               timeout "$limit" python3 experiments/wbc_factor_bench.py --batch 8192 \
+               --out "$OUT/wbc_factor_bench_h100.json" ;;
+    rollout_factor) # the closed loop with each solver by each factor, one run (four
+               # closed-loop compiles: ~7 min cold)
+               timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 --wbc-solvers \
+               nullspace/cholesky nullspace admm:40/cholesky admm:40 --repeats 2 \
+               --out "$OUT/bench_rollout_gpu_factor.json" ;;
     rollout_a40x) # rollout_admm40 without the fused kernel's row: one closed-loop compile,
                # for a call with the least device time left
                timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 \

@@ -23,7 +23,12 @@ Cholesky floors the error at qdd 3.3e-3 (its float64 setup reaches 7.8e-6; BENCH
 one row gives the form before 2026-12-16 (two one-sided rows a torque limit).
 
     python experiments/wbc_admm_accuracy.py [--iters 25 50 100 200 400] [--ip-iters 12]
-        [--rho 0.03] [--out FILE]
+        [--rho 0.03] [--factor auto] [--kernel] [--out FILE]
+
+``--factor`` is ``wbc.factor`` for the interior point and the library's ADMM: "inverse" is a
+GPU's path under "auto" (the explicit inverse of each SPD system); with ``--kernel`` that
+inverse is the Pallas kernel of ``jaxdmpc.gpu_inverse`` itself, in Pallas' interpreter: the
+GPU's arithmetic, on the CPU.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdmpc import admmqp, gait, ipqp, wbc
+from jaxdmpc import admmqp, gait, gpu_inverse, ipqp, linalg, wbc
 from jaxdmpc.baselines import zmp_preview
 from jaxdmpc.benchmarks.states import rollout_wbc_inputs
 from jaxdmpc.problem import DMPCConfig, default_weights
@@ -105,8 +110,26 @@ def main(argv=None):
                     help="the library ADMM's step (wbc.admm_rho)")  # fmt: skip
     ap.add_argument("--instants", type=int, nargs="+",
                     default=[10, 40, 60, 80, 100, 120, 140, 160, 200])  # fmt: skip
+    ap.add_argument("--factor", default="auto", choices=linalg.FACTORS,
+                    help="wbc.factor of the interior point and the library's ADMM")  # fmt: skip
+    ap.add_argument("--kernel", action="store_true",
+                    help="with --factor inverse: the Pallas kernel (interpreted)")  # fmt: skip
     ap.add_argument("--out", default="experiments/results/wbc_admm_accuracy.json")
     args = ap.parse_args(argv)
+    if args.kernel:
+        if args.factor != "inverse":
+            ap.error("--kernel needs --factor inverse")
+
+        library_inverse = linalg.spd_inverse
+
+        def kernel(M, jitter=0.0, mean_diag=None):
+            if M.shape[-1] > gpu_inverse.MAX_N:  # as on a GPU: cuSOLVER above the kernel's size
+                return library_inverse(M, jitter, mean_diag)
+            md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
+            return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]
+
+        linalg.spd_inverse = admmqp.spd_inverse = kernel
+    factor = args.factor
     robot = cl.make_robot(cl.SimConfig(), Z_C)
     # each instant's QP and the one a planner period before it (its warm start), one rollout
     every = walking_qps(robot, sorted({k for j in args.instants for k in (j - 1, j)}))
@@ -114,7 +137,9 @@ def main(argv=None):
     nu = robot.idx.nu
 
     def lib(q, **kw):  # the library's form (wbc.admm_form, null space of the equalities)
-        return admmqp.solve_eq_box(*wbc.admm_form(wbc.QP(*q), nu), rho=args.rho, **kw)
+        return admmqp.solve_eq_box(
+            *wbc.admm_form(wbc.QP(*q), nu), rho=args.rho, factor=factor, **kw
+        )
 
     def stacked(q, **kw):  # the equalities as rows (before 2026-12-17)
         return admmqp.solve_box(*stacked_form(wbc.QP(*q), nu), **kw)
@@ -125,7 +150,9 @@ def main(argv=None):
     starts = (prev(lib), prev(stacked), prev(lambda q, **kw: admmqp.solve_stacked(*q, **kw)))
     warm = [tuple(f(tuple(every[j - 1][0])) for f in starts) for j in args.instants]
     solvers = {
-        f"nullspace IP, {n} iterations": jax.jit(lambda q, n=n: ipqp.solve_qp(*q, iters=n)[0])
+        f"nullspace IP, {n} iterations": jax.jit(
+            lambda q, n=n: ipqp.solve_qp(*q, iters=n, factor=factor)[0]
+        )
         for n in args.ip_iters
     }
     ips = set(solvers.values())
@@ -175,8 +202,8 @@ def main(argv=None):
             f"| {s['max_violation']:.1e} | {s['r_prim']:.1e}, {s['r_dual']:.1e} |"
         )
     with open(args.out, "w") as f:
-        json.dump({"device": jax.devices()[0].device_kind, "rows": rows, "max": summary},
-                  f, indent=2)  # fmt: skip
+        json.dump({"device": jax.devices()[0].device_kind, "factor": factor,
+                   "kernel": args.kernel, "rows": rows, "max": summary}, f, indent=2)  # fmt: skip
     print(f"wrote {args.out}")
 
 

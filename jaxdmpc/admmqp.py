@@ -9,7 +9,9 @@ times larger on equality rows, OSQP's rule) and over-relaxation :math:`\alpha`. 
 each iteration is the matrix-vector product :math:`z \mapsto C K^{-1} C^\top w`
 (precomputed as one square matrix, a row and a column per row of :math:`C`) and a clip: no
 factorisation inside the loop, which the interior point of :mod:`jaxdmpc.ipqp` needs at
-every iteration.
+every iteration. :math:`K^{-1}` is had by the inverse of K's Cholesky factor or, on a GPU
+(``factor``, ``wbc.factor``), as K's explicit inverse by the Pallas kernel of
+:mod:`jaxdmpc.gpu_inverse`, without a Tikhonov term (it would move the fixed point).
 
 Equalities on the null space. :func:`solve_eq_box` (and :func:`solve_qp`, qpax's form
 :math:`Ax = b,\; Gx \le h`) eliminates :math:`Ax = b` first, as the interior point does
@@ -49,7 +51,7 @@ import jax
 import jax.numpy as jnp
 
 from . import ipqp
-from .linalg import cholesky_factor_inverse, true_float32
+from .linalg import check_factor, cholesky_factor_inverse, spd_inverse, true_float32
 
 EQ_SCALE = 1e3  # rho on equality rows relative to inequality rows (OSQP's choice)
 INFEASIBLE_EPS = 1e-4  # primal_infeasible's relative tolerance (OSQP's eps_pinf default)
@@ -84,25 +86,48 @@ def cold_start(m: int, p: int = 0, dtype=jnp.float32):
     return jnp.zeros((m + p,), dtype), jnp.zeros((m + p,), dtype)
 
 
-@true_float32
-def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
-              warm=None) -> ADMMResult:  # fmt: skip
-    """``iters`` ADMM iterations on ``min ½xᵀQx + cᵀx  s.t.  lo <= Cx <= hi`` (OSQP's form:
-    rows with ``lo == hi`` are equalities, ``±inf`` bounds are absent); ``warm = (z, y)``
-    from a previous solve of the same shapes, default zeros."""
-    dtype = Q.dtype
-    nc = C.shape[0]
-    r = jnp.where(lo == hi, EQ_SCALE * rho, rho).astype(dtype)
-    K = 0.5 * (Q + Q.T) + C.T @ (r[:, None] * C)
+def _setup_cholesky(K, C, c, md):
     # K = L Lᵀ; with Li = L^-1 (one triangular solve of n columns) the rest are products:
     # M = C K^-1 Cᵀ = (Li Cᵀ)ᵀ (Li Cᵀ), P = K^-1 Cᵀ = Liᵀ (Li Cᵀ). Why not cho_solve(K, Cᵀ):
     # two triangular solves of nc columns cost 2.2 ms at batch 8192 on an H100 where one
     # Cholesky is 0.9 ms (BENCHMARKS.md, 2026-12-21); the products are cheap there.
     Li = cholesky_factor_inverse(K)
     Wt = Li @ C.T  # (n, nc)
-    P = Li.T @ Wt  # K^-1 C^T
-    a = -(Li.T @ (Li @ c))  # K^-1 (-c)
-    M = Wt.T @ Wt
+    return Wt.T @ Wt, Li.T @ Wt, -(Li.T @ (Li @ c))  # M, P = K^-1 Cᵀ, a = K^-1 (-c)
+
+
+def _setup_inverse(K, C, c, md):
+    # K^-1 itself (linalg.spd_inverse: the Pallas kernel under vmap on a GPU), then products.
+    # No Tikhonov term: K is the x-step's matrix, so a term would move the fixed point (by
+    # 1e-7 of the solution in float64 with linalg.JITTER, measured), where the Cholesky path
+    # inverts K as it is; K = Q + Cᵀ R C is positive definite with Q
+    X = spd_inverse(K, 0.0, md)
+    P = X @ C.T
+    return C @ P, P, -(X @ c)
+
+
+@true_float32
+def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
+              warm=None, factor: str = "auto") -> ADMMResult:  # fmt: skip
+    """``iters`` ADMM iterations on ``min ½xᵀQx + cᵀx  s.t.  lo <= Cx <= hi`` (OSQP's form:
+    rows with ``lo == hi`` are equalities, ``±inf`` bounds are absent); ``warm = (z, y)``
+    from a previous solve of the same shapes, default zeros. ``factor`` (one of
+    :data:`jaxdmpc.linalg.FACTORS`): how the setup's ``K^-1`` is had, the inverse of the
+    Cholesky factor (``"cholesky"``, as before 2026-12-25) or ``K^-1`` itself (``"inverse"``);
+    ``"auto"``: the inverse on a GPU, the factor elsewhere."""
+    check_factor("factor", factor)
+    dtype = Q.dtype
+    nc = C.shape[0]
+    r = jnp.where(lo == hi, EQ_SCALE * rho, rho).astype(dtype)
+    K = 0.5 * (Q + Q.T) + C.T @ (r[:, None] * C)
+    md = (jnp.trace(Q) + r @ jnp.sum(C * C, axis=1)) / K.shape[0]  # K's mean diagonal
+    setups = {"cholesky": _setup_cholesky, "inverse": _setup_inverse}
+    if factor == "auto":
+        M, P, a = jax.lax.platform_dependent(
+            K, C, c, md, cuda=_setup_inverse, default=_setup_cholesky
+        )
+    else:
+        M, P, a = setups[factor](K, C, c, md)
     ca = C @ a
     z, y = cold_start(nc, dtype=dtype) if warm is None else warm
 
@@ -152,7 +177,7 @@ def primal_infeasible(C, lo, hi, dy, eps: float = INFEASIBLE_EPS) -> jnp.ndarray
 
 @true_float32
 def solve_eq_box(Q, c, A, b, C, lo, hi, iters: int = 40, rho: float = 0.03, alpha: float = 1.6,
-                 warm=None, qr=None) -> ADMMResult:  # fmt: skip
+                 warm=None, qr=None, factor: str = "auto") -> ADMMResult:  # fmt: skip
     """``iters`` ADMM iterations on ``min ½xᵀQx + cᵀx  s.t.  Ax = b, lo <= Cx <= hi`` with
     the equalities eliminated first (the module docstring's null-space form): A (m, n) of
     full row rank, C (p, n), ``lo``/``hi`` (p,) with ``±inf`` for absent bounds.
@@ -166,33 +191,36 @@ def solve_eq_box(Q, c, A, b, C, lo, hi, iters: int = 40, rho: float = 0.03, alph
     (10 ms apart) they moved less than ``C x`` did at 7 of 9 instants (max change 1.4e-2
     against 2.6e-2 in double support), and warm 40 iterations from them reached qdd 6.5e-5
     of quadprog's, from ``C x`` 1.6e-4 (``experiments/wbc_admm_accuracy.py``, 2026-12-17).
-    ``qr``: :func:`jaxdmpc.ipqp.null_space`'s."""
+    ``qr``: :func:`jaxdmpc.ipqp.null_space`'s; ``factor``: :func:`solve_box`'s."""
     ns = ipqp.null_space(Q, c, A, b, qr=qr)
     shift = C @ ns.xp
     r = solve_box(ns.H, ns.g, C @ ns.Z, lo - shift, hi - shift, iters=iters, rho=rho,
-                  alpha=alpha, warm=warm)  # fmt: skip
+                  alpha=alpha, warm=warm, factor=factor)  # fmt: skip
     return r._replace(x=ns.xp + ns.Z @ r.x)
 
 
 def solve_qp(Q, c, A, b, G, h, iters: int = 40, rho: float = 0.03, alpha: float = 1.6,
-             warm=None) -> ADMMResult:  # fmt: skip
+             warm=None, factor: str = "auto") -> ADMMResult:  # fmt: skip
     """``iters`` ADMM iterations on the QP ``Ax = b, Gx <= h`` (:func:`solve_eq_box` with
     ``C = G``, no lower bounds); ``warm = (z, y)`` from a previous solve (of a QP of the
-    same shapes), default :func:`cold_start` of G's rows."""
+    same shapes), default :func:`cold_start` of G's rows; ``factor``: :func:`solve_box`'s."""
     lo = jnp.full((G.shape[0],), -jnp.inf, Q.dtype)
-    return solve_eq_box(Q, c, A, b, G, lo, h, iters=iters, rho=rho, alpha=alpha, warm=warm)
+    return solve_eq_box(Q, c, A, b, G, lo, h, iters=iters, rho=rho, alpha=alpha, warm=warm,
+                        factor=factor)  # fmt: skip
 
 
 def solve_stacked(Q, c, A, b, G, h, iters: int = 50, rho: float = 0.1, alpha: float = 1.6,
-                  warm=None) -> ADMMResult:  # fmt: skip
+                  warm=None, factor: str = "auto") -> ADMMResult:  # fmt: skip
     """The equalities kept as rows: :func:`solve_box` with ``C = [A; G]`` (122 rows on the
     whole-body QP), their step ``EQ_SCALE`` times ``rho`` (OSQP's form; ``solver="admm"``
     before 2026-12-16, when each torque limit became one two-sided row, and before
     2026-12-17, when the equalities moved to the null space; kept for the experiments that
-    compare with it). ``warm = (z, y)``, (m + p,) each, equalities first."""
+    compare with it). ``warm = (z, y)``, (m + p,) each, equalities first; ``factor``:
+    :func:`solve_box`'s."""
     dtype = Q.dtype
     p = G.shape[0]
     C = jnp.concatenate([A, G], 0)
     lo = jnp.concatenate([b, jnp.full((p,), -jnp.inf, dtype)])
     hi = jnp.concatenate([b, h])
-    return solve_box(Q, c, C, lo, hi, iters=iters, rho=rho, alpha=alpha, warm=warm)
+    return solve_box(Q, c, C, lo, hi, iters=iters, rho=rho, alpha=alpha, warm=warm,
+                     factor=factor)  # fmt: skip

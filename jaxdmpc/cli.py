@@ -294,7 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--wbc-solvers", nargs="+", default=["nullspace"], metavar="SOLVER",
                    help="rollout: whole-body QP solvers to time (wbc.solver: qpax, nullspace, "
-                   "admm; SOLVER:N for N iterations, e.g. admm:40, nullspace:8)")  # fmt: skip
+                   "admm; SOLVER:N for N iterations, e.g. admm:40, nullspace:8; a suffix "
+                   "/F for wbc.factor F: auto, cholesky, inverse: nullspace/cholesky)")  # fmt: skip
     b.add_argument("--physics-impls", nargs="+", default=["jax"], metavar="IMPL",
                    help="rollout: MJX implementations of plain physics (jax, the closed "
                    "loop's and the ratio's; warp: MuJoCo Warp, needs jaxdmpc[warp])")  # fmt: skip

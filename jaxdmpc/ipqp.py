@@ -30,6 +30,20 @@ that the float32 Cholesky stays well conditioned (without it the iterate stalled
 from quadprog's solution on two double-support QPs). The equality multipliers :math:`y`
 come from the stationarity rows at the end, through :math:`R_1`.
 
+The Newton matrix's factor (``factor``, ``wbc.factor``, one of
+:data:`jaxdmpc.linalg.FACTORS`): LAPACK's Cholesky and two triangular solves a right-hand
+side (``"cholesky"``), or its explicit inverse and a product (``"inverse"``: under ``vmap``
+on a GPU the Pallas kernel of :mod:`jaxdmpc.gpu_inverse`, one program a 56-row matrix,
+where the Cholesky path is cuSOLVER's batched factorisation and four batched triangular
+solves an iteration, five custom calls in the compile-only H100 listing against the
+kernel's one, ``experiments/results/aot_kernels_h100_wbc.json``). ``"auto"``, the default,
+is the inverse on CUDA and Cholesky elsewhere, so the CPU's iterates are those of before
+2026-12-25 to the bit. The inverse reaches the Cholesky path's accuracy: on the 9 walking
+QPs of ``experiments/wbc_admm_accuracy.py`` joint accelerations 7.0e-5 of quadprog's both
+ways (the kernel's own arithmetic, interpreted on the CPU, alike; BENCHMARKS.md); the
+Tikhonov term of :func:`jaxdmpc.linalg.spd_inverse` changes the step, not the fixed point
+(the residuals are formed from the QP itself).
+
 Why beside qpax. The whole-body QP's equalities (the floating-base dynamics and the stance
 soles, :mod:`jaxdmpc.wbc`) do not change during the iterations, yet qpax's KKT solve
 treats them afresh in every iteration; here they cost one QR per QP. Measured on the 2-core
@@ -51,7 +65,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from .linalg import householder_qr, true_float32
+from .linalg import check_factor, householder_qr, spd_factor, spd_factor_solve, true_float32
 
 FLOOR = 3.5e-4  # sqrt(float32 eps): slacks and duals floored at each iteration
 
@@ -115,19 +129,31 @@ def equality_multipliers(ns: NullSpace, c, x, Ct_y):
 
 
 @true_float32
-def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
+def solve_qp(Q, c, A, b, G, h, iters: int = 12, factor: str = "auto") -> IPResult:
     """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
     docstring): Q (n, n), c (n,), A (m, n) of full row rank, b (m,), G (p, n), h (p,).
+    ``factor``: how each iteration's Newton matrix is factored, one of
+    :data:`jaxdmpc.linalg.FACTORS` (``"auto"``: its explicit inverse on a GPU, by the Pallas
+    kernel under ``vmap``; LAPACK's Cholesky elsewhere, as before 2026-12-25).
 
     No convergence test (the iterations are fixed): judge the result by its KKT residual
     (:func:`jaxdmpc.wbc.kkt_residual`).
     """
+    check_factor("factor", factor)
     ns = null_space(Q, c, A, b)
     xp, Z, Hr, gr = ns.xp, ns.Z, ns.H, ns.g
     Gr = G @ Z
     hr = h - G @ xp
-    L0 = jsl.cho_factor(Hr + Gr.T @ Gr)
-    u = jsl.cho_solve(L0, -gr + Gr.T @ hr)
+    # the Newton matrices' mean diagonals, (tr Hr + sum_i w_i |Gr_i|^2) / n for weights w,
+    # from two reductions done once: no pass over each matrix for its trace on a GPU
+    n_u = Hr.shape[0]
+    tr_h, row_sq = jnp.trace(Hr), jnp.sum(Gr * Gr, axis=1)
+
+    def solver(w):
+        F = spd_factor(Hr + Gr.T @ (w[:, None] * Gr), factor, (tr_h + w @ row_sq) / n_u)
+        return lambda r: spd_factor_solve(F, r, factor)
+
+    u = solver(jnp.ones_like(hr))(-gr + Gr.T @ hr)
     r0 = Gr @ u - hr
     s = jnp.where(jnp.max(r0) < 0, -r0, -r0 + 1.0 + jnp.max(r0))  # CVXOPT's start
     z = jnp.where(jnp.min(r0) <= 0, r0 + 1.0 - jnp.min(r0), r0)
@@ -139,10 +165,10 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12) -> IPResult:
         rd = Hr @ u + gr + Gr.T @ z
         rp = Gr @ u + s - hr
         W = z / s
-        L = jsl.cho_factor(Hr + Gr.T @ (W[:, None] * Gr))
+        solve = solver(W)
 
         def newton(rc):
-            du = jsl.cho_solve(L, -rd - Gr.T @ ((z * rp - rc) / s))
+            du = solve(-rd - Gr.T @ ((z * rp - rc) / s))
             ds = -rp - Gr @ du
             return du, ds, (-rc - z * ds) / s
 

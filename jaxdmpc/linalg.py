@@ -28,6 +28,8 @@ import os
 import jax
 import jax.numpy as jnp
 
+from .errors import ConfigError
+
 JITTER = 1e-7  # relative to the mean diagonal
 
 
@@ -311,6 +313,72 @@ def spd_inverse_guarded(
 def spd_solve(M: jnp.ndarray, b: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
     """M^-1 b for SPD M, shape=(n, n), b shape=(n,) or (n, k)."""
     return jnp.dot(spd_inverse(M, jitter), b, precision="highest")
+
+
+FACTORS = ("auto", "cholesky", "inverse")
+"""How :func:`spd_factor` factors an SPD system that is solved several times: ``"cholesky"``
+(LAPACK's or cuSOLVER's factor, two triangular solves a right-hand side), ``"inverse"`` (the
+explicit inverse, :func:`spd_inverse`: under ``vmap`` on a GPU the Pallas kernel of
+:mod:`jaxdmpc.gpu_inverse`, one program a matrix; a right-hand side is then a product), or
+``"auto"``: ``"inverse"`` on CUDA, ``"cholesky"`` elsewhere (chosen when the program is
+lowered for its platform)."""
+
+
+def check_factor(field: str, how) -> str:
+    """``how`` if it is one of :data:`FACTORS`, else a ConfigError naming ``field``."""
+    if not (isinstance(how, str) and how in FACTORS):
+        raise ConfigError(field, how, "one of " + ", ".join(map(repr, FACTORS)))
+    return how
+
+
+def _cholesky_factor(K):
+    return jax.scipy.linalg.cho_factor(K)[0]
+
+
+def _cholesky_apply(F, r):
+    return jax.scipy.linalg.cho_solve((F, False), r)
+
+
+def spd_factor(K: jnp.ndarray, how: str = "auto", mean_diag=None) -> jnp.ndarray:
+    """The factor of an SPD matrix K, shape=(n, n), that :func:`spd_factor_solve` applies:
+    for ``how = "cholesky"`` the upper Cholesky factor of ``jax.scipy.linalg.cho_factor`` (K
+    read as given), for ``"inverse"`` :func:`spd_inverse` of K (its Tikhonov term ``JITTER``
+    times ``mean_diag``, K's mean diagonal, or its trace's when not given), for ``"auto"`` the
+    one :data:`FACTORS` says. Both are (n, n), so ``"auto"`` is one
+    :func:`jax.lax.platform_dependent` choice; pass the same ``how`` to
+    :func:`spd_factor_solve`. A matrix that is not positive definite in float32 gives NaN
+    either way.
+
+    Why. Under ``vmap`` on a GPU a batched Cholesky and each batched triangular solve are
+    cuSOLVER or XLA kernels that pass over the whole batch's matrices; the kernel of
+    :mod:`jaxdmpc.gpu_inverse` reads a matrix once and writes its inverse once (6x cuSOLVER's
+    inverse at n = 40 on an H100, BENCHMARKS.md), and every solve after it is a product. On
+    the CPU the systems are solved one environment at a time, where LAPACK's factor is the
+    cheaper (and the batched one deadlocks: the module note)."""
+    how = check_factor("how", how)
+
+    def inverse(K):
+        return spd_inverse(K, JITTER, mean_diag)
+
+    if how == "cholesky":
+        return _cholesky_factor(K)
+    if how == "inverse":
+        return inverse(K)
+    return jax.lax.platform_dependent(K, cuda=inverse, default=_cholesky_factor)
+
+
+def spd_factor_solve(F: jnp.ndarray, r: jnp.ndarray, how: str = "auto") -> jnp.ndarray:
+    """K^-1 r for ``F = spd_factor(K, how)``, r shape=(n,) or (n, k), with the same ``how``."""
+    how = check_factor("how", how)
+
+    def product(F, r):
+        return jnp.dot(F, r, precision="highest")
+
+    if how == "cholesky":
+        return _cholesky_apply(F, r)
+    if how == "inverse":
+        return product(F, r)
+    return jax.lax.platform_dependent(F, r, cuda=product, default=_cholesky_apply)
 
 
 def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:

@@ -72,6 +72,12 @@ ADMM, pure JAX and ``vmap``-able:
   step's (:attr:`WBCResult.warm`): one factorisation per QP and none in the loop, for the
   GPU, where the interior point's batched Cholesky per iteration is the closed loop's cost.
 
+``WBCConfig.factor`` (:data:`jaxdmpc.linalg.FACTORS`) says how ``"nullspace"`` and ``"admm"``
+factor their SPD systems: ``"auto"`` (the default) takes the explicit inverse on a GPU (the
+Pallas kernel of :mod:`jaxdmpc.gpu_inverse` under ``vmap``, in place of cuSOLVER's batched
+Cholesky and triangular solves) and LAPACK's Cholesky on the CPU, where results are those
+of before 2026-12-25 to the bit; ``"cholesky"`` or ``"inverse"`` force one.
+
 Convergence is judged here on the KKT residual (:func:`kkt_residual`) for the interior
 points, on ADMM's primal and dual residuals (``admm_tol``) for the ADMM.
 The problem is scaled so that its KKT residual is O(1): the cost is divided by ``w_com``, the
@@ -92,7 +98,7 @@ import qpax
 
 from . import admmqp, ipqp
 from .errors import ConfigError, check_real
-from .linalg import true_float32
+from .linalg import check_factor, true_float32
 from .sim.icub import SOLE_HALF_SIZE
 from .sim.measure import Measurement, RobotIndex
 
@@ -146,6 +152,10 @@ class WBCConfig:
     admm_iter: int = 40
     admm_rho: float = 0.03
     admm_tol: float = 1e-3
+    # how "nullspace" factors its Newton matrices and "admm" its KKT matrix, one of
+    # jaxdmpc.linalg.FACTORS: "auto" = the explicit inverse on a GPU (the Pallas kernel under
+    # vmap), LAPACK's Cholesky on the CPU (where results are as before 2026-12-25)
+    factor: str = "auto"
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -153,6 +163,9 @@ class WBCConfig:
             if f.name == "solver":
                 if not (isinstance(v, str) and v in SOLVERS):
                     raise ConfigError(f"wbc.{f.name}", v, "one of " + ", ".join(map(repr, SOLVERS)))
+                continue
+            if f.name == "factor":
+                check_factor(f"wbc.{f.name}", v)
                 continue
             if f.name == "dmpc_height_pd":
                 if not isinstance(v, bool):
@@ -455,7 +468,11 @@ def _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm=None):
         if warm is None:
             warm = cold_start(idx, qp.Q.dtype)
         r = admmqp.solve_eq_box(
-            *admm_form(qp, idx.nu), iters=cfg.admm_iter, rho=cfg.admm_rho, warm=warm
+            *admm_form(qp, idx.nu),
+            iters=cfg.admm_iter,
+            rho=cfg.admm_rho,
+            warm=warm,
+            factor=cfg.factor,
         )
         ok = jnp.all(jnp.isfinite(r.x)) & jnp.all(jnp.isfinite(r.z)) & jnp.all(jnp.isfinite(r.y))
         # a non-finite solve (NaN data: the closed loop's safe mode) hands on the warm start
@@ -470,7 +487,9 @@ def _solve(cfg, idx, meas, targets, q_posture, mu_hat, warm=None):
     # max_iter iterations (measured: 10 reach 1e-5 of quadprog's solution on standing QPs) and
     # judge convergence here on the unfloored residuals. ipqp floors alike and has no stop.
     if cfg.solver == "nullspace":
-        x, s, z, y, iters = ipqp.solve_qp(qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, iters=cfg.max_iter)
+        x, s, z, y, iters = ipqp.solve_qp(
+            qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, iters=cfg.max_iter, factor=cfg.factor
+        )
     else:
         x, s, z, y, _, iters = qpax.solve_qp(
             qp.Q, qp.c, qp.A, qp.b, qp.G, qp.h, solver_tol=_NEVER, max_iter=cfg.max_iter

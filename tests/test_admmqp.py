@@ -43,6 +43,50 @@ def test_random_qp_float64_reaches_quadprog(seed, form):
     assert r.z.shape == ((p,) if form == "null space" else (m + p,))
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_random_qp_float64_by_the_explicit_inverse(seed):
+    """``factor="inverse"`` (a GPU's path under "auto"): the setup's K^-1 formed explicitly,
+    without a Tikhonov term, reaches the same fixed point as the Cholesky path (measured
+    max 3.3e-15 over the four, Cholesky 3.4e-15; with linalg.JITTER's term it was 3.3e-7)."""
+    qp = random_qp(seed, *SIZES[seed % 2])
+    with jax.enable_x64(True):
+        r = jax.jit(lambda *a: admmqp.solve_qp(*a, iters=4000, factor="inverse"))(
+            *(jnp.asarray(a, jnp.float64) for a in qp)
+        )
+        x = np.asarray(r.x)
+    x_ref = wbc.solve_reference(qp)
+    assert np.max(np.abs(x - x_ref)) / max(1.0, np.max(np.abs(x_ref))) < F64_TOL
+
+
+@pytest.mark.parametrize("inverse", ["library", "gpu kernel"])
+def test_float32_explicit_inverse_follows_the_cholesky_path(inverse, monkeypatch):
+    """In float32 at the whole-body QP's size (74 variables, 56 on the null space) 400 cold
+    iterations by the explicit inverse (the library's, or the Pallas kernel's in Pallas'
+    interpreter, as a GPU computes it) reach quadprog's solution as the Cholesky path's do:
+    within 2e-6 (measured: Cholesky 4.6e-7, the library's inverse 5.2e-7, the kernel's
+    6.1e-7; a margin of 3); ``"auto"`` is ``"cholesky"`` on the CPU, to the bit."""
+    if inverse == "gpu kernel":
+
+        def kernel(M, jitter=0.0, mean_diag=None):
+            from jaxdmpc import gpu_inverse
+
+            md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
+            return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]
+
+        monkeypatch.setattr(admmqp, "spd_inverse", kernel)
+    qp = [jnp.asarray(a, jnp.float32) for a in random_qp(3, *SIZES[1])]
+    runs = {
+        f: jax.jit(lambda *a, f=f: admmqp.solve_qp(*a, iters=400, factor=f))(*qp)
+        for f in ("auto", "cholesky", "inverse")
+    }
+    for a, b in zip(runs["auto"], runs["cholesky"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    x_ref = wbc.solve_reference(random_qp(3, *SIZES[1]))
+    for f in ("cholesky", "inverse"):
+        x = np.asarray(runs[f].x, np.float64)
+        assert np.max(np.abs(x - x_ref)) / max(1.0, np.max(np.abs(x_ref))) < 2e-6, f
+
+
 def test_null_space_parametrises_the_equalities_and_keeps_the_cost():
     """x_p + Z u satisfies A x = b for every u, Z spans A's null space orthonormally, and
     the reduced quadratic H, g is the cost along it (up to a constant)."""
@@ -245,9 +289,15 @@ def test_bench_rollout_names_an_iteration_count():
     assert _wbc_config("admm:40") == wbc.WBCConfig(solver="admm", admm_iter=40)
     assert _wbc_config("nullspace") == wbc.WBCConfig(solver="nullspace")
     assert _wbc_config("nullspace:8") == wbc.WBCConfig(solver="nullspace", max_iter=8)
+    assert _wbc_config("nullspace/cholesky") == wbc.WBCConfig(factor="cholesky")
+    assert _wbc_config("admm:40/inverse") == wbc.WBCConfig(
+        solver="admm", admm_iter=40, factor="inverse"
+    )
     for bad, field in (("admm:x", "wbc_solvers"), ("ipqp:3", "wbc_solvers"),
                        ("admm:\u00b2", "wbc_solvers"), ("admm:0", "wbc.admm_iter"),
-                       ("nullspace:0", "wbc.max_iter"), ("foo", "wbc.solver")):  # fmt: skip
+                       ("nullspace:0", "wbc.max_iter"), ("foo", "wbc.solver"),
+                       ("admm/lu", "wbc_solvers"), ("admm:40/", "wbc_solvers"),
+                       ("foo/inverse", "wbc.solver")):  # fmt: skip
         with pytest.raises(ConfigError) as info:
             _wbc_config(bad)
         assert info.value.field == field

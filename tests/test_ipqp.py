@@ -143,3 +143,71 @@ def test_wbc_solver_validated():
             wbc.WBCConfig(solver=bad)
         assert info.value.field == "wbc.solver" and "wbc.solver" in str(info.value)
         assert "nullspace" in info.value.allowed
+
+
+# --- the Newton matrices' factorisation (wbc.factor, linalg.FACTORS) -------------------
+
+
+def _kernel_inverse(M, jitter=0.0, mean_diag=None):
+    """linalg.spd_inverse as a GPU's batched call computes it: the Pallas kernel of
+    jaxdmpc.gpu_inverse, here in Pallas' interpreter."""
+    from jaxdmpc import gpu_inverse
+
+    md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
+    return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]
+
+
+def test_auto_factor_is_the_cholesky_path_on_the_cpu():
+    """``factor="auto"`` (the default) runs LAPACK's Cholesky on the CPU: the iterates are those
+    of ``"cholesky"`` to the bit, so CPU results did not move with the GPU's inverse path."""
+    qp = [jnp.asarray(a, jnp.float32) for a in random_qp(3, *SIZES[3])]
+    auto = jax.jit(ipqp.solve_qp)(*qp)
+    chol = jax.jit(lambda *a: ipqp.solve_qp(*a, factor="cholesky"))(*qp)
+    for a, b in zip(auto, chol, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("inverse", ["library", "gpu kernel"])
+@pytest.mark.parametrize("seed", [1, 3, 7, 11])
+def test_random_qp_float32_by_the_explicit_inverse(seed, inverse, monkeypatch):
+    """``factor="inverse"`` (a GPU's path under "auto"): each Newton system solved by the
+    explicit inverse, a product a right-hand side, reaches quadprog within the Cholesky path's
+    F32_TOL (measured max over these four: the library's inverse 4.8e-7, the kernel's 6.6e-7,
+    Cholesky 6.6e-7). "gpu kernel": the inverse by the Pallas kernel itself (Pallas'
+    interpreter), at the whole-body QP's sizes (seeds 3, 7, 11: 74 variables, 56 on the null
+    space: the kernel's 64 x 64 tile)."""
+    from jaxdmpc import linalg
+
+    if inverse == "gpu kernel":
+        monkeypatch.setattr(linalg, "spd_inverse", _kernel_inverse)
+    qp = random_qp(seed, *SIZES[seed % 4])
+    r = jax.jit(lambda *a: ipqp.solve_qp(*a, factor="inverse"))(
+        *(jnp.asarray(a, jnp.float32) for a in qp)
+    )
+    assert _error(qp, np.asarray(r.x, np.float64), wbc.solve_reference(qp)) < F32_TOL
+
+
+def test_the_explicit_inverse_has_no_batched_cholesky():
+    """Under ``vmap`` ``factor="inverse"`` factors nothing: on the CPU its inverses are the
+    sweep (plain XLA), not LAPACK's batched Cholesky (potrf), which ``"cholesky"`` calls.
+    Lowered only: the null space's two small triangular solves stay batched LAPACK calls
+    (the deadlock of batching.py), as in test_vmap_traces."""
+    qps = [random_qp(s, *SIZES[0]) for s in (0, 4)]
+    batch = [jnp.asarray(np.stack(a), jnp.float32) for a in zip(*qps, strict=True)]
+
+    def text(factor):
+        fn = jax.jit(jax.vmap(lambda *a: ipqp.solve_qp(*a, iters=3, factor=factor)))
+        return fn.lower(*batch).as_text().lower()
+
+    assert "potrf" in text("cholesky")
+    assert "potrf" not in text("inverse")
+
+
+def test_factor_validated():
+    assert wbc.WBCConfig().factor == "auto"
+    with pytest.raises(ConfigError, match=r"wbc\.factor = 'lu' is invalid: one of 'auto'"):
+        wbc.WBCConfig(factor="lu")
+    qp = [jnp.asarray(a, jnp.float32) for a in random_qp(0, *SIZES[0])]
+    with pytest.raises(ConfigError, match=r"factor = 'qr' is invalid"):
+        ipqp.solve_qp(*qp, factor="qr")

@@ -35,7 +35,7 @@ from .. import gait, planners, wbc
 from ..baselines import zmp_preview
 from ..batching import MJX_CPU_CHUNK, counted_width, default_chunk
 from ..errors import ConfigError
-from ..linalg import gpu_inverse_method, matmul_precision, true_float32
+from ..linalg import FACTORS, gpu_inverse_method, matmul_precision, true_float32
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
@@ -58,7 +58,7 @@ def run(
     ``wbc_solvers``: the whole-body QP solvers (``WBCConfig.solver``) to time, one closed-loop
     row each per batch size, all against the same plain-physics time of that batch;
     ``"admm:N"`` is ``solver="admm"`` with ``admm_iter=N``, ``"nullspace:N"`` the interior
-    point with ``max_iter=N``.
+    point with ``max_iter=N``; a suffix ``"/F"`` sets ``wbc.factor`` (``"nullspace/cholesky"``).
 
     ``physics_impls``: MJX implementations of the plain-physics rows. ``"jax"`` (always run:
     the closed loop's own implementation, the reference of its ratio) and ``"warp"`` (MuJoCo
@@ -184,6 +184,7 @@ def run(
             row = {
                 "batch": B,
                 "wbc_solver": solver,
+                "wbc_factor": wcfg.factor,
                 "dmpc_kernel": kern,
                 "steps": T,
                 "closed_loop_steps_per_s": cl_rate,
@@ -301,18 +302,27 @@ def held_physics(robot, d0, hold, n_steps: int):
 def _wbc_config(name: str) -> wbc.WBCConfig:
     """``"admm:40"`` -> ``WBCConfig(solver="admm", admm_iter=40)``; ``"nullspace:8"`` (or
     ``"qpax:8"``) -> that solver with ``max_iter=8`` interior-point iterations; a plain name ->
-    its solver."""
-    solver, sep, iters = name.partition(":")
-    if not sep:
-        return wbc.WBCConfig(solver=solver)
+    its solver; a suffix ``"/F"`` sets ``factor=F`` (``"nullspace/cholesky"``,
+    ``"admm:40/inverse"``: the two factorisations of :data:`jaxdmpc.linalg.FACTORS` timed in
+    one run)."""
     allowed = (
         f"one of {', '.join(map(repr, wbc.SOLVERS))}, or 'SOLVER:N' with N a positive integer "
-        "(ADMM or interior-point iterations)"
+        "(ADMM or interior-point iterations), either followed by '/FACTOR' with FACTOR one of "
+        + ", ".join(map(repr, FACTORS))
     )
+    head, slash, factor = name.partition("/")
+    extra = {}
+    if slash:
+        if factor not in FACTORS:
+            raise ConfigError("wbc_solvers", name, allowed)
+        extra["factor"] = factor
+    solver, sep, iters = head.partition(":")
+    if not sep:
+        return wbc.WBCConfig(solver=solver, **extra)
     if solver not in wbc.SOLVERS or not (iters.isascii() and iters.isdecimal()):
         raise ConfigError("wbc_solvers", name, allowed)
     field = "admm_iter" if solver == "admm" else "max_iter"
-    return wbc.WBCConfig(solver=solver, **{field: int(iters)})
+    return wbc.WBCConfig(solver=solver, **{field: int(iters)}, **extra)
 
 
 def _write(result: dict, out: str | None) -> None:

@@ -41,6 +41,18 @@ def random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:
     return wbc.QP(Q, c, A, A @ x0, G, G @ x0 + rng.uniform(0.1, 1.0, p))
 
 
+def kernel_inverse(M, jitter=0.0, mean_diag=None):
+    """``linalg.spd_inverse(M, jitter, mean_diag)`` as a GPU's batched call computes it: the
+    Pallas kernel of :mod:`jaxdmpc.gpu_inverse` on one matrix, in Pallas' interpreter (for a
+    monkeypatch of a solver's ``spd_inverse``)."""
+    import jax.numpy as jnp
+
+    from jaxdmpc import gpu_inverse
+
+    md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
+    return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]
+
+
 def synthetic_rollout(T, ref, **kw):
     """A closed-loop rollout record (:class:`jaxdmpc.sim.closed_loop.Rollout`'s numpy leaves)
     of T steps with known signals: the CoP 10 mm of noise about ``ref.zmp``, nu 0.2, loaded

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from known_problems import random_qp
+from known_problems import kernel_inverse, random_qp
 
 from jaxdmpc import admmqp, ipqp, wbc
 from jaxdmpc.errors import ConfigError
@@ -66,14 +66,7 @@ def test_float32_explicit_inverse_follows_the_cholesky_path(inverse, monkeypatch
     within 2e-6 (measured: Cholesky 4.6e-7, the library's inverse 5.2e-7, the kernel's
     6.1e-7; a margin of 3); ``"auto"`` is ``"cholesky"`` on the CPU, to the bit."""
     if inverse == "gpu kernel":
-
-        def kernel(M, jitter=0.0, mean_diag=None):
-            from jaxdmpc import gpu_inverse
-
-            md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
-            return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]
-
-        monkeypatch.setattr(admmqp, "spd_inverse", kernel)
+        monkeypatch.setattr(admmqp, "spd_inverse", kernel_inverse)
     qp = [jnp.asarray(a, jnp.float32) for a in random_qp(3, *SIZES[1])]
     runs = {
         f: jax.jit(lambda *a, f=f: admmqp.solve_qp(*a, iters=400, factor=f))(*qp)

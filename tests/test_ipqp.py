@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from known_problems import random_qp
+from known_problems import kernel_inverse, random_qp
 
 from jaxdmpc import ipqp, wbc
 from jaxdmpc.benchmarks.states import standing_wbc_inputs
@@ -148,15 +148,6 @@ def test_wbc_solver_validated():
 # --- the Newton matrices' factorisation (wbc.factor, linalg.FACTORS) -------------------
 
 
-def _kernel_inverse(M, jitter=0.0, mean_diag=None):
-    """linalg.spd_inverse as a GPU's batched call computes it: the Pallas kernel of
-    jaxdmpc.gpu_inverse, here in Pallas' interpreter."""
-    from jaxdmpc import gpu_inverse
-
-    md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
-    return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]
-
-
 def test_auto_factor_is_the_cholesky_path_on_the_cpu():
     """``factor="auto"`` (the default) runs LAPACK's Cholesky on the CPU: the iterates are those
     of ``"cholesky"`` to the bit, so CPU results did not move with the GPU's inverse path."""
@@ -180,7 +171,7 @@ def test_random_qp_float32_by_the_explicit_inverse(seed, inverse, monkeypatch):
     from jaxdmpc import linalg
 
     if inverse == "gpu kernel":
-        monkeypatch.setattr(linalg, "spd_inverse", _kernel_inverse)
+        monkeypatch.setattr(linalg, "spd_inverse", kernel_inverse)
     qp = random_qp(seed, *SIZES[seed % 4])
     r = jax.jit(lambda *a: ipqp.solve_qp(*a, factor="inverse"))(
         *(jnp.asarray(a, jnp.float32) for a in qp)

@@ -28,7 +28,7 @@ one row gives the form before 2026-12-16 (two one-sided rows a torque limit).
 ``--factor`` is ``wbc.factor`` for the interior point and the library's ADMM: "inverse" is a
 GPU's path under "auto" (the explicit inverse of each SPD system); with ``--kernel`` that
 inverse is the Pallas kernel of ``jaxdmpc.gpu_inverse`` itself, in Pallas' interpreter: the
-GPU's arithmetic, on the CPU.
+kernel's own code (its order of operations, not a GPU's rounding), on the CPU.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def main(argv=None):
 
         library_inverse = linalg.spd_inverse
 
-        def kernel(M, jitter=0.0, mean_diag=None):
+        def kernel(M, jitter=linalg.JITTER, mean_diag=None):
             if M.shape[-1] > gpu_inverse.MAX_N:  # as on a GPU: cuSOLVER above the kernel's size
                 return library_inverse(M, jitter, mean_diag)
             md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))

@@ -34,14 +34,15 @@ DISTINCT = 64  # distinct random QPs, tiled over the batch
 
 
 def random_qps(count: int, seed: int = 0):
-    """(Q, c, A, b, G, h) batches of strictly convex QPs with a strict interior."""
+    """(Q, c, A, b, G, h, G x0) batches of strictly convex QPs with a strict interior at x0
+    (a point of the equalities; G x0 for the ADMM's lower bounds)."""
     rng = np.random.default_rng(seed)
-    out = [[] for _ in range(6)]
+    out = [[] for _ in range(7)]
     for _ in range(count):
         W = rng.standard_normal((N, N))
         A, G, x0 = rng.standard_normal((M, N)), rng.standard_normal((P, N)), rng.standard_normal(N)
         parts = (W @ W.T / N + 0.1 * np.eye(N), rng.standard_normal(N), A, A @ x0, G,
-                 G @ x0 + rng.uniform(0.1, 1.0, P))  # fmt: skip
+                 G @ x0 + rng.uniform(0.1, 1.0, P), G @ x0)  # fmt: skip
         for k, a in enumerate(parts):
             out[k].append(a)
     return [np.stack(a).astype(np.float32) for a in out]
@@ -69,8 +70,10 @@ def main(argv=None):
     reps = -(-a.batch // DISTINCT)
     dev = jax.devices()[0]
     batch = [jax.device_put(np.tile(x, (reps,) + (1,) * (x.ndim - 1))[: a.batch], dev) for x in qp]
-    Q, c, A, b, G, h = batch
-    box = (Q, c, A, b, G[:, :ROWS], -h[:, :ROWS] - 1.0, h[:, :ROWS])
+    Q, c, A, b, G, h, gx0 = batch
+    batch = batch[:6]
+    # two-sided rows about x0, as the whole-body QP's torque limits: lo < G x0 < hi
+    box = (Q, c, A, b, G[:, :ROWS], 2 * gx0[:, :ROWS] - h[:, :ROWS], h[:, :ROWS])
     progs = {
         "interior point, 12 iterations": (
             lambda f: jax.jit(jax.vmap(lambda *q: ipqp.solve_qp(*q, iters=12, factor=f).x)),

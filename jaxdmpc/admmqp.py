@@ -9,7 +9,7 @@ times larger on equality rows, OSQP's rule) and over-relaxation :math:`\alpha`. 
 each iteration is the matrix-vector product :math:`z \mapsto C K^{-1} C^\top w`
 (precomputed as one square matrix, a row and a column per row of :math:`C`) and a clip: no
 factorisation inside the loop, which the interior point of :mod:`jaxdmpc.ipqp` needs at
-every iteration. :math:`K^{-1}` is had by the inverse of K's Cholesky factor or, on a GPU
+every iteration. :math:`K^{-1}` is had by the inverse of K's Cholesky factor or, on CUDA
 (``factor``, ``wbc.factor``), as K's explicit inverse by the Pallas kernel of
 :mod:`jaxdmpc.gpu_inverse`, without a Tikhonov term (it would move the fixed point).
 
@@ -86,7 +86,7 @@ def cold_start(m: int, p: int = 0, dtype=jnp.float32):
     return jnp.zeros((m + p,), dtype), jnp.zeros((m + p,), dtype)
 
 
-def _setup_cholesky(K, C, c, md):
+def _setup_cholesky(K, C, c):
     # K = L Lᵀ; with Li = L^-1 (one triangular solve of n columns) the rest are products:
     # M = C K^-1 Cᵀ = (Li Cᵀ)ᵀ (Li Cᵀ), P = K^-1 Cᵀ = Liᵀ (Li Cᵀ). Why not cho_solve(K, Cᵀ):
     # two triangular solves of nc columns cost 2.2 ms at batch 8192 on an H100 where one
@@ -96,12 +96,13 @@ def _setup_cholesky(K, C, c, md):
     return Wt.T @ Wt, Li.T @ Wt, -(Li.T @ (Li @ c))  # M, P = K^-1 Cᵀ, a = K^-1 (-c)
 
 
-def _setup_inverse(K, C, c, md):
-    # K^-1 itself (linalg.spd_inverse: the Pallas kernel under vmap on a GPU), then products.
+def _setup_inverse(K, C, c):
+    # K^-1 itself (linalg.spd_inverse: the Pallas kernel under vmap on CUDA), then products.
     # No Tikhonov term: K is the x-step's matrix, so a term would move the fixed point (by
-    # 1e-7 of the solution in float64 with linalg.JITTER, measured), where the Cholesky path
-    # inverts K as it is; K = Q + Cᵀ R C is positive definite with Q
-    X = spd_inverse(K, 0.0, md)
+    # 3.3e-7 of the solution in float64 with linalg.JITTER's, tests/test_admmqp.py), where the
+    # Cholesky path inverts K as it is; K = Q + Cᵀ R C is positive definite since Q is. With
+    # jitter 0 the mean diagonal scales nothing: zero (no reduction over C for it on a GPU)
+    X = spd_inverse(K, 0.0, jnp.zeros((), K.dtype))
     P = X @ C.T
     return C @ P, P, -(X @ c)
 
@@ -114,20 +115,17 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
     from a previous solve of the same shapes, default zeros. ``factor`` (one of
     :data:`jaxdmpc.linalg.FACTORS`): how the setup's ``K^-1`` is had, the inverse of the
     Cholesky factor (``"cholesky"``, as before 2026-12-25) or ``K^-1`` itself (``"inverse"``);
-    ``"auto"``: the inverse on a GPU, the factor elsewhere."""
+    ``"auto"``: the inverse on CUDA, the factor elsewhere."""
     check_factor("factor", factor)
     dtype = Q.dtype
     nc = C.shape[0]
     r = jnp.where(lo == hi, EQ_SCALE * rho, rho).astype(dtype)
     K = 0.5 * (Q + Q.T) + C.T @ (r[:, None] * C)
-    md = (jnp.trace(Q) + r @ jnp.sum(C * C, axis=1)) / K.shape[0]  # K's mean diagonal
     setups = {"cholesky": _setup_cholesky, "inverse": _setup_inverse}
     if factor == "auto":
-        M, P, a = jax.lax.platform_dependent(
-            K, C, c, md, cuda=_setup_inverse, default=_setup_cholesky
-        )
+        M, P, a = jax.lax.platform_dependent(K, C, c, cuda=_setup_inverse, default=_setup_cholesky)
     else:
-        M, P, a = setups[factor](K, C, c, md)
+        M, P, a = setups[factor](K, C, c)
     ca = C @ a
     z, y = cold_start(nc, dtype=dtype) if warm is None else warm
 

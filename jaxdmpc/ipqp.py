@@ -33,14 +33,15 @@ come from the stationarity rows at the end, through :math:`R_1`.
 The Newton matrix's factor (``factor``, ``wbc.factor``, one of
 :data:`jaxdmpc.linalg.FACTORS`): LAPACK's Cholesky and two triangular solves a right-hand
 side (``"cholesky"``), or its explicit inverse and a product (``"inverse"``: under ``vmap``
-on a GPU the Pallas kernel of :mod:`jaxdmpc.gpu_inverse`, one program a 56-row matrix,
+on CUDA the Pallas kernel of :mod:`jaxdmpc.gpu_inverse`, one program a 56-row matrix,
 where the Cholesky path is cuSOLVER's batched factorisation and four batched triangular
 solves an iteration, five custom calls in the compile-only H100 listing against the
 kernel's one, ``experiments/results/aot_kernels_h100_wbc.json``). ``"auto"``, the default,
 is the inverse on CUDA and Cholesky elsewhere, so the CPU's iterates are those of before
 2026-12-25 to the bit. The inverse reaches the Cholesky path's accuracy: on the 9 walking
 QPs of ``experiments/wbc_admm_accuracy.py`` joint accelerations 7.0e-5 of quadprog's both
-ways (the kernel's own arithmetic, interpreted on the CPU, alike; BENCHMARKS.md); the
+ways (the kernel's own code, interpreted on the CPU, alike; not yet checked on a GPU;
+BENCHMARKS.md); the
 Tikhonov term of :func:`jaxdmpc.linalg.spd_inverse` changes the step, not the fixed point
 (the residuals are formed from the QP itself).
 
@@ -133,7 +134,7 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12, factor: str = "auto") -> IPResul
     """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
     docstring): Q (n, n), c (n,), A (m, n) of full row rank, b (m,), G (p, n), h (p,).
     ``factor``: how each iteration's Newton matrix is factored, one of
-    :data:`jaxdmpc.linalg.FACTORS` (``"auto"``: its explicit inverse on a GPU, by the Pallas
+    :data:`jaxdmpc.linalg.FACTORS` (``"auto"``: its explicit inverse on CUDA, by the Pallas
     kernel under ``vmap``; LAPACK's Cholesky elsewhere, as before 2026-12-25).
 
     No convergence test (the iterations are fixed): judge the result by its KKT residual

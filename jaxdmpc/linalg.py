@@ -331,6 +331,18 @@ def check_factor(field: str, how) -> str:
     return how
 
 
+def resolved_factor(how: str, device=None) -> str:
+    """What ``how`` (one of :data:`FACTORS`) runs as on ``device`` (default JAX's first
+    device): "auto" is "inverse" on an NVIDIA GPU (CUDA), else "cholesky" (for records)."""
+    how = check_factor("how", how)
+    if how != "auto":
+        return how
+    dev = device if device is not None else jax.devices()[0]
+    version = str(getattr(getattr(dev, "client", None), "platform_version", "")).lower()
+    cuda = dev.platform == "gpu" and "rocm" not in version and "hip" not in version
+    return "inverse" if cuda else "cholesky"
+
+
 def _cholesky_factor(K):
     return jax.scipy.linalg.cho_factor(K)[0]
 
@@ -353,8 +365,10 @@ def spd_factor(K: jnp.ndarray, how: str = "auto", mean_diag=None) -> jnp.ndarray
     cuSOLVER or XLA kernels that pass over the whole batch's matrices; the kernel of
     :mod:`jaxdmpc.gpu_inverse` reads a matrix once and writes its inverse once (6x cuSOLVER's
     inverse at n = 40 on an H100, BENCHMARKS.md), and every solve after it is a product. On
-    the CPU the systems are solved one environment at a time, where LAPACK's factor is the
-    cheaper (and the batched one deadlocks: the module note)."""
+    the CPU the library solves these systems one environment at a time, where LAPACK's
+    factor is the cheaper. Under ``vmap`` on the CPU ``"cholesky"`` (and so ``"auto"``) is
+    LAPACK's batched Cholesky, the deadlock of the module note, as before; ``"inverse"`` is
+    the sweep there, plain XLA."""
     how = check_factor("how", how)
 
     def inverse(K):

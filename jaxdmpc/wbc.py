@@ -73,7 +73,7 @@ ADMM, pure JAX and ``vmap``-able:
   GPU, where the interior point's batched Cholesky per iteration is the closed loop's cost.
 
 ``WBCConfig.factor`` (:data:`jaxdmpc.linalg.FACTORS`) says how ``"nullspace"`` and ``"admm"``
-factor their SPD systems: ``"auto"`` (the default) takes the explicit inverse on a GPU (the
+factor their SPD systems: ``"auto"`` (the default) takes the explicit inverse on CUDA (the
 Pallas kernel of :mod:`jaxdmpc.gpu_inverse` under ``vmap``, in place of cuSOLVER's batched
 Cholesky and triangular solves) and LAPACK's Cholesky on the CPU, where results are those
 of before 2026-12-25 to the bit; ``"cholesky"`` or ``"inverse"`` force one.
@@ -153,7 +153,7 @@ class WBCConfig:
     admm_rho: float = 0.03
     admm_tol: float = 1e-3
     # how "nullspace" factors its Newton matrices and "admm" its KKT matrix, one of
-    # jaxdmpc.linalg.FACTORS: "auto" = the explicit inverse on a GPU (the Pallas kernel under
+    # jaxdmpc.linalg.FACTORS: "auto" = the explicit inverse on CUDA (the Pallas kernel under
     # vmap), LAPACK's Cholesky on the CPU (where results are as before 2026-12-25)
     factor: str = "auto"
 

@@ -41,13 +41,16 @@ def random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:
     return wbc.QP(Q, c, A, A @ x0, G, G @ x0 + rng.uniform(0.1, 1.0, p))
 
 
-def kernel_inverse(M, jitter=0.0, mean_diag=None):
-    """``linalg.spd_inverse(M, jitter, mean_diag)`` as a GPU's batched call computes it: the
-    Pallas kernel of :mod:`jaxdmpc.gpu_inverse` on one matrix, in Pallas' interpreter (for a
-    monkeypatch of a solver's ``spd_inverse``)."""
+def kernel_inverse(M, jitter=None, mean_diag=None):
+    """``linalg.spd_inverse(M, jitter, mean_diag)`` by the code a GPU's batched call runs: the
+    Pallas kernel of :mod:`jaxdmpc.gpu_inverse` on one matrix, in Pallas' interpreter (its
+    order of operations, not a GPU's rounding; for a monkeypatch of a solver's
+    ``spd_inverse``). ``jitter`` defaults to ``linalg.JITTER``, as ``spd_inverse``'s."""
     import jax.numpy as jnp
 
-    from jaxdmpc import gpu_inverse
+    from jaxdmpc import gpu_inverse, linalg
+
+    jitter = linalg.JITTER if jitter is None else jitter
 
     md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
     return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]

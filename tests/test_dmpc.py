@@ -146,9 +146,9 @@ def test_line_searches_take_the_sequential_step(name, search):
 def test_ray_line_search_where_constraint_2_binds(name, scheme):
     """Where (2) binds on the search ray the ray search runs the exact trials one after another
     (the projector acts there, and the trials are not the ray's): the first iterations take
-    the sequential search's steps, and the solve ends where the sequential one does, or, the
-    states being unconverged at max_iter except the dual scheme's ``falling`` (the iterates
-    then drift apart by rounding, BOUND_COST_RTOL), no worse. Two converged solves are
+    the sequential search's steps, and the solve ends where the sequential one does. The
+    states are unconverged at max_iter except the dual scheme's ``falling`` (the iterates then
+    drift apart by rounding: BOUND_COST_RTOL, UNCONVERGED_COST_RTOL). Two converged solves are
     compared by their cost (11a); otherwise by the last subproblem costs J^b + J^s: (11a) at
     an unconverged iterate is evaluated on the assembled plan, which moves with the consensus
     residual (2e-3 there) by more than the iterates' costs do, and may even leave the friction
@@ -166,10 +166,11 @@ def test_ray_line_search_where_constraint_2_binds(name, scheme):
     else:  # finite: a line search accepts only trials of finite J
         c_seq, c_ray = (float(s.log.J_b[-1] + s.log.J_s[-1]) for s in (seq, ray))
     assert np.isfinite(c_seq) and np.isfinite(c_ray), (c_seq, c_ray)
-    if converged:
-        assert abs(c_ray - c_seq) <= BOUND_COST_RTOL * abs(c_seq), (c_ray, c_seq)
-    else:  # unconverged: the ray ends no worse than the sequential search (see the note)
-        assert c_ray - c_seq <= BOUND_COST_RTOL * abs(c_seq), (c_ray, c_seq)
+    rtol = BOUND_COST_RTOL if converged else UNCONVERGED_COST_RTOL
+    assert abs(c_ray - c_seq) <= rtol * abs(c_seq), (c_ray, c_seq)
+    if not converged:  # ... and no farther from consensus: a lower J is progress, not a collapse
+        res = [max(float(s.log.res_u[-1]), float(s.log.res_v[-1])) for s in (seq, ray)]
+        assert res[1] <= RESIDUAL_FACTOR * res[0], res
     lb = -p.weights.gravity + cfg.accel_margin
     acc = float(p.z0[2]) + cfg.dt * np.cumsum(np.asarray(ray.V))
     assert acc.min() >= lb - ACCEL_ATOL
@@ -181,13 +182,17 @@ def test_ray_line_search_where_constraint_2_binds(name, scheme):
 # (AVX-512, 2026-12-24) (11a) of the unconverged "dropping" differed by 5.6e-4 (dual) and
 # 2.1e-4 (admm) while its J^b + J^s agreed within 1.4e-6 (what the test compares there), and
 # the converged dual "falling" by 1.9e-7.
-# Unconverged, the comparison is one-sided: the ray's last J^b + J^s at most this much above
-# the sequential search's. Why: since the Schur complement by the Woodbury identity (e516af0)
-# the sequential search's iterates on the ADMM's "dropping" swing (J^b + J^s from 1308 to
-# 2242 over iterations 12-27, then 1821-1836), where the ray's descend steadily to 1818.85:
-# its last value 1823.95 is a phase of that swing, 2.8e-3 above the ray's (AMD EPYC host,
-# 2026-12-25); the first three iterations' trial counts still agree exactly (asserted).
 BOUND_COST_RTOL = 2.5e-4
+# Unconverged since the Schur complement by the Woodbury identity (e516af0), the ADMM's
+# "dropping" separates further: the sequential search's iterates swing (J^b + J^s from 1308 to
+# 2242 over iterations 12-27, then 1821-1836) and end at 1823.95 with consensus residual
+# 0.122, where the ray's descend steadily to 1818.85 at 0.024: 2.8e-3 apart, the ray further
+# along (AMD EPYC host, 2026-12-25; the other unconverged cases within 2e-6 there). So the
+# unconverged comparison allows 5e-3 (a margin of 1.8) and asks the ray's last residual
+# max(res_u, res_v) to be at most twice the sequential search's (measured 0.20x on
+# "dropping", 0.98x on the ADMM's "falling", 1x on the dual's "dropping").
+UNCONVERGED_COST_RTOL = 5e-3
+RESIDUAL_FACTOR = 2.0
 
 
 def test_full_problem_9_is_close_to_sequential_split():

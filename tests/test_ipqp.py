@@ -43,7 +43,7 @@ def _active(qp: wbc.QP, x: np.ndarray) -> int:
     return int(np.sum(np.asarray(qp.G) @ x >= np.asarray(qp.h) - 1e-9))
 
 
-_solve = jax.jit(ipqp.solve_qp, static_argnames="iters")
+_solve = jax.jit(ipqp.solve_qp, static_argnames=("iters", "factor"))
 
 
 def _error(qp: wbc.QP, x: np.ndarray, x_ref: np.ndarray) -> float:
@@ -51,14 +51,17 @@ def _error(qp: wbc.QP, x: np.ndarray, x_ref: np.ndarray) -> float:
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.parametrize("factor", ["auto", "inverse"])  # auto: Cholesky on the CPU
 @pytest.mark.parametrize("seed, n, m, p", CASES)
-def test_random_qp_float64(seed, n, m, p):
-    # float64 so that quadprog's float64 solution is reachable (not float32 rounding)
+def test_random_qp_float64(seed, n, m, p, factor):
+    # float64 so that quadprog's float64 solution is reachable (not float32 rounding); the
+    # explicit inverse's Tikhonov term changes the Newton steps, not the fixed point (measured
+    # max error 1.0e-7 over the twelve both ways)
     qp = random_qp(seed, n, m, p)
     x_ref = wbc.solve_reference(qp)
     assert _active(qp, x_ref) >= 5  # the inequalities matter: not an equality-only QP
     with jax.enable_x64(True):
-        r = _solve(*(jnp.asarray(a, jnp.float64) for a in qp), iters=30)
+        r = _solve(*(jnp.asarray(a, jnp.float64) for a in qp), iters=30, factor=factor)
         assert r.x.dtype == jnp.float64
         res = float(wbc.kkt_residual(wbc.QP(*(jnp.asarray(a) for a in qp)), *r[:4]))
     x = np.asarray(r.x)
@@ -165,9 +168,9 @@ def test_random_qp_float32_by_the_explicit_inverse(seed, inverse, monkeypatch):
     """``factor="inverse"`` (a GPU's path under "auto"): each Newton system solved by the
     explicit inverse, a product a right-hand side, reaches quadprog within the Cholesky path's
     F32_TOL (measured max over these four: the library's inverse 4.8e-7, the kernel's 6.6e-7,
-    Cholesky 6.6e-7). "gpu kernel": the inverse by the Pallas kernel itself (Pallas'
-    interpreter), at the whole-body QP's sizes (seeds 3, 7, 11: 74 variables, 56 on the null
-    space: the kernel's 64 x 64 tile)."""
+    Cholesky 6.6e-7). "gpu kernel": the inverse by the Pallas kernel's own code in Pallas'
+    interpreter (its order of operations, not a GPU's rounding), at the whole-body QP's
+    sizes (seeds 3, 7, 11: 74 variables, 56 on the null space: the kernel's 64 x 64 tile)."""
     from jaxdmpc import linalg
 
     if inverse == "gpu kernel":
@@ -195,8 +198,40 @@ def test_the_explicit_inverse_has_no_batched_cholesky():
     assert "potrf" not in text("inverse")
 
 
+def test_batched_inverse_factor_solves_as_unbatched():
+    """``linalg.spd_factor(K, "inverse")`` under ``vmap`` on the CPU (the sweep: plain XLA, no
+    LAPACK call, so safe to run batched here) solves as the unbatched factor (LAPACK's
+    Cholesky inverse) and as ``"cholesky"`` do, within float32 rounding of matrices of
+    condition 730 and 800 (measured, relative to max |x|: 2.0e-5 from float64's solution,
+    8.2e-6 from the unbatched inverse's, 2.0e-5 from Cholesky's; 1e-4 allowed, eps times
+    the condition number with a margin)."""
+    from jaxdmpc import linalg
+
+    rng = np.random.default_rng(0)
+    W = rng.standard_normal((2, 56, 56))
+    K = jnp.asarray(W @ np.swapaxes(W, 1, 2) / 56 + 0.005 * np.eye(56), jnp.float32)
+    r = jnp.asarray(rng.standard_normal((2, 56)), jnp.float32)
+
+    def solve(how):
+        return lambda K, r: linalg.spd_factor_solve(linalg.spd_factor(K, how), r, how)
+
+    batched = jax.jit(jax.vmap(solve("inverse")))
+    assert "lapack" not in batched.lower(K, r).as_text().lower()
+    xb = np.asarray(batched(K, r))
+    x64 = np.linalg.solve(np.asarray(K, np.float64), np.asarray(r, np.float64)[..., None])[..., 0]
+    for k in range(2):
+        for how in ("inverse", "cholesky"):
+            x1 = np.asarray(jax.jit(solve(how))(K[k], r[k]))
+            assert np.max(np.abs(xb[k] - x1)) <= 1e-4 * np.max(np.abs(x64[k])), how
+        assert np.max(np.abs(xb[k] - x64[k])) <= 1e-4 * np.max(np.abs(x64[k]))
+
+
 def test_factor_validated():
+    from jaxdmpc import linalg
+
     assert wbc.WBCConfig().factor == "auto"
+    assert linalg.resolved_factor("auto") == "cholesky"  # what the CPU runs (the records' field)
+    assert linalg.resolved_factor("inverse") == "inverse"
     with pytest.raises(ConfigError, match=r"wbc\.factor = 'lu' is invalid: one of 'auto'"):
         wbc.WBCConfig(factor="lu")
     qp = [jnp.asarray(a, jnp.float32) for a in random_qp(0, *SIZES[0])]

@@ -35,7 +35,7 @@ from .. import gait, planners, wbc
 from ..baselines import zmp_preview
 from ..batching import MJX_CPU_CHUNK, counted_width, default_chunk
 from ..errors import ConfigError
-from ..linalg import FACTORS, gpu_inverse_method, matmul_precision, true_float32
+from ..linalg import FACTORS, gpu_inverse_method, matmul_precision, resolved_factor, true_float32
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
@@ -185,6 +185,7 @@ def run(
                 "batch": B,
                 "wbc_solver": solver,
                 "wbc_factor": wcfg.factor,
+                "wbc_factor_ran": resolved_factor(wcfg.factor),
                 "dmpc_kernel": kern,
                 "steps": T,
                 "closed_loop_steps_per_s": cl_rate,

@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 
 from . import ipqp
-from .linalg import check_factor, cholesky_factor_inverse, spd_inverse, true_float32
+from .linalg import by_factor, check_factor, cholesky_factor_inverse, spd_inverse, true_float32
 
 EQ_SCALE = 1e3  # rho on equality rows relative to inequality rows (OSQP's choice)
 INFEASIBLE_EPS = 1e-4  # primal_infeasible's relative tolerance (OSQP's eps_pinf default)
@@ -121,11 +121,7 @@ def solve_box(Q, c, C, lo, hi, iters: int = 50, rho: float = 0.1, alpha: float =
     nc = C.shape[0]
     r = jnp.where(lo == hi, EQ_SCALE * rho, rho).astype(dtype)
     K = 0.5 * (Q + Q.T) + C.T @ (r[:, None] * C)
-    setups = {"cholesky": _setup_cholesky, "inverse": _setup_inverse}
-    if factor == "auto":
-        M, P, a = jax.lax.platform_dependent(K, C, c, cuda=_setup_inverse, default=_setup_cholesky)
-    else:
-        M, P, a = setups[factor](K, C, c)
+    M, P, a = by_factor(factor, _setup_cholesky, _setup_inverse, K, C, c)
     ca = C @ a
     z, y = cold_start(nc, dtype=dtype) if warm is None else warm
 

@@ -41,9 +41,8 @@ is the inverse on CUDA and Cholesky elsewhere, so the CPU's iterates are those o
 2026-12-25 to the bit. The inverse reaches the Cholesky path's accuracy: on the 9 walking
 QPs of ``experiments/wbc_admm_accuracy.py`` joint accelerations 7.0e-5 of quadprog's both
 ways (the kernel's own code, interpreted on the CPU, alike; not yet checked on a GPU;
-BENCHMARKS.md); the
-Tikhonov term of :func:`jaxdmpc.linalg.spd_inverse` changes the step, not the fixed point
-(the residuals are formed from the QP itself).
+BENCHMARKS.md); the Tikhonov term of :func:`jaxdmpc.linalg.spd_inverse` changes the step,
+not the fixed point (the residuals are formed from the QP itself).
 
 Why beside qpax. The whole-body QP's equalities (the floating-base dynamics and the stance
 soles, :mod:`jaxdmpc.wbc`) do not change during the iterations, yet qpax's KKT solve

@@ -343,6 +343,17 @@ def resolved_factor(how: str, device=None) -> str:
     return "inverse" if cuda else "cholesky"
 
 
+def by_factor(how: str, cholesky, inverse, *args):
+    """``cholesky(*args)`` or ``inverse(*args)`` as ``how`` (one of :data:`FACTORS`) says;
+    ``"auto"`` is one :func:`jax.lax.platform_dependent` choice, ``inverse`` on CUDA, so both
+    must return the same shapes. The one dispatch of :func:`spd_factor`,
+    :func:`spd_factor_solve` and the ADMM's setup (:func:`jaxdmpc.admmqp.solve_box`)."""
+    how = check_factor("how", how)
+    if how == "auto":
+        return jax.lax.platform_dependent(*args, cuda=inverse, default=cholesky)
+    return (cholesky if how == "cholesky" else inverse)(*args)
+
+
 def _cholesky_factor(K):
     return jax.scipy.linalg.cho_factor(K)[0]
 
@@ -369,30 +380,20 @@ def spd_factor(K: jnp.ndarray, how: str = "auto", mean_diag=None) -> jnp.ndarray
     factor is the cheaper. Under ``vmap`` on the CPU ``"cholesky"`` (and so ``"auto"``) is
     LAPACK's batched Cholesky, the deadlock of the module note, as before; ``"inverse"`` is
     the sweep there, plain XLA."""
-    how = check_factor("how", how)
 
     def inverse(K):
         return spd_inverse(K, JITTER, mean_diag)
 
-    if how == "cholesky":
-        return _cholesky_factor(K)
-    if how == "inverse":
-        return inverse(K)
-    return jax.lax.platform_dependent(K, cuda=inverse, default=_cholesky_factor)
+    return by_factor(how, _cholesky_factor, inverse, K)
 
 
 def spd_factor_solve(F: jnp.ndarray, r: jnp.ndarray, how: str = "auto") -> jnp.ndarray:
     """K^-1 r for ``F = spd_factor(K, how)``, r shape=(n,) or (n, k), with the same ``how``."""
-    how = check_factor("how", how)
 
     def product(F, r):
         return jnp.dot(F, r, precision="highest")
 
-    if how == "cholesky":
-        return _cholesky_apply(F, r)
-    if how == "inverse":
-        return product(F, r)
-    return jax.lax.platform_dependent(F, r, cuda=product, default=_cholesky_apply)
+    return by_factor(how, _cholesky_apply, product, F, r)
 
 
 def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:

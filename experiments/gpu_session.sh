@@ -77,9 +77,10 @@ for step in "$@"; do
                timeout "$limit" python3 experiments/wbc_factor_bench.py --batch 8192 \
                --out "$OUT/wbc_factor_bench_h100.json" ;;
     rollout_factor) # the closed loop with each solver by each factor, one run (four
-               # closed-loop compiles: ~7 min cold)
+               # closed-loop compiles: ~7 min cold); the defaults (factor "auto": the inverse
+               # on CUDA) first, so that a run cut short keeps them (rows are written as made)
                timeout "$limit" $J bench rollout --batch-sizes 8192 --duration 0.1 --wbc-solvers \
-               nullspace/cholesky nullspace admm:40/cholesky admm:40 --repeats 2 \
+               nullspace admm:40 nullspace/cholesky admm:40/cholesky --repeats 2 \
                --out "$OUT/bench_rollout_gpu_factor.json" ;;
     rollout_a40x) # rollout_admm40 without the fused kernel's row: one closed-loop compile,
                # for a call with the least device time left

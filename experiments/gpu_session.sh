@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: wbc_factor rollout_factor solver_last kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: rollout_tg_pair wbc_factor rollout_factor solver_last kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -93,6 +93,15 @@ for step in "$@"; do
                XLA_FLAGS="--xla_gpu_triton_gemm_any=true" timeout "$limit" $J bench rollout \
                --batch-sizes 8192 --duration 0.1 --wbc-solvers admm:40 --repeats 2 \
                --out "$OUT/bench_rollout_gpu_tg.json" ;;
+    rollout_tg_pair) # rollout_tg with its own reference: without then with the flag, two
+               # processes of one call, plain MJX and both closed loops (default factor) in each
+               # (~6 min cold): whether the JAX implementation's plain physics reaches 1e6 at
+               # 8192 with it, and the closed loops' ratios against that same reference
+               for tg in false true; do
+                 XLA_FLAGS="--xla_gpu_triton_gemm_any=$tg" timeout "$(left)" $J bench rollout \
+                   --batch-sizes 8192 --duration 0.1 --wbc-solvers admm:40 nullspace --repeats 2 \
+                   --out "$OUT/bench_rollout_gpu_tg_$tg.json"
+               done ;;
     solver_tg) # the same flag on the DMPC (the library's solve, passes 9,12,15), with and
                # without, in two processes of one call
                for tg in false true; do

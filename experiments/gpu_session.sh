@@ -94,12 +94,12 @@ for step in "$@"; do
                --batch-sizes 8192 --duration 0.1 --wbc-solvers admm:40 --repeats 2 \
                --out "$OUT/bench_rollout_gpu_tg.json" ;;
     rollout_tg_pair) # rollout_tg with its own reference: without then with the flag, two
-               # processes of one call, plain MJX and both closed loops (default factor) in each
-               # (~6 min cold): whether the JAX implementation's plain physics reaches 1e6 at
-               # 8192 with it, and the closed loops' ratios against that same reference
+               # processes of one call, plain MJX and the admm:40 closed loop (default factor)
+               # in each (~4 min cold): whether the JAX implementation's plain physics reaches
+               # 1e6 at 8192 with it, and the closed loop's ratio against that same reference
                for tg in false true; do
                  XLA_FLAGS="--xla_gpu_triton_gemm_any=$tg" timeout "$(left)" $J bench rollout \
-                   --batch-sizes 8192 --duration 0.1 --wbc-solvers admm:40 nullspace --repeats 2 \
+                   --batch-sizes 8192 --duration 0.1 --wbc-solvers admm:40 --repeats 2 \
                    --out "$OUT/bench_rollout_gpu_tg_$tg.json"
                done ;;
     solver_tg) # the same flag on the DMPC (the library's solve, passes 9,12,15), with and

@@ -57,9 +57,12 @@ def computations(hlo_text: str) -> dict[str, list[str]]:
     return comps
 
 
-def launching_kernels(hlo_text: str, batch: int) -> dict[str, dict]:
+def launching_kernels(hlo_text: str, batch: int, every: bool = False) -> dict[str, dict]:
     """Per computation that launches kernels: the kernel-launching instructions, their
-    opcodes and buffer bytes per instance (see the module note)."""
+    opcodes and buffer bytes per instance (see the module note); the five largest, or with
+    ``every`` all of them in program order (``"kernels_in_order"``, with each one's result
+    type and operands: what a kernel reads and writes, for a by-hand reading of where a loop
+    body's bytes go)."""
     comps = computations(hlo_text)
     table = kernel_profile.hlo_buffer_bytes(hlo_text)
     inner = set()  # fused computations and reducers: run inside another kernel
@@ -75,14 +78,19 @@ def launching_kernels(hlo_text: str, batch: int) -> dict[str, dict]:
         for line in lines:
             m = kernel_profile._INSTR.match(line)
             if m and m[3] not in NO_KERNEL:
-                ops.append((m[1], m[3], table[m[1]]["bytes"] / batch))
+                ops.append((m[1], m[3], table[m[1]]["bytes"] / batch, m[2], m[4]))
         if ops:
-            by_op = Counter(op for _, op, _ in ops)
-            out[name] = {"kernels": len(ops), "bytes_per_instance": sum(b for *_, b in ops),
-                         "by_opcode": dict(by_op.most_common()),
-                         "largest": sorted(({"hlo_op": n, "opcode": o, "bytes_per_instance": b}
-                                            for n, o, b in ops),
-                                           key=lambda r: -r["bytes_per_instance"])[:5]}  # fmt: skip
+            by_op = Counter(op for _, op, *_ in ops)
+            rows = [{"hlo_op": n, "opcode": o, "bytes_per_instance": b} for n, o, b, *_ in ops]
+            largest = sorted(rows, key=lambda r: -r["bytes_per_instance"])[:5]
+            out[name] = {"kernels": len(ops), "bytes_per_instance": sum(r[2] for r in ops),
+                         "by_opcode": dict(by_op.most_common()), "largest": largest}  # fmt: skip
+            if every:
+                reads = kernel_profile._OPERAND.findall
+                out[name]["kernels_in_order"] = [
+                    {**r, "result": rt, "operands": reads(kernel_profile._operand_text(rest))}
+                    for r, (*_, rt, rest) in zip(rows, ops, strict=True)
+                ]
     return out
 
 
@@ -161,6 +169,11 @@ def main(argv=None) -> dict:
         choices=("sequential", "parallel", "ray"),
         help="solver: dmpc.line_search",
     )
+    ap.add_argument(
+        "--every-kernel",
+        action="store_true",
+        help="record every kernel of each computation in order, not only the five largest",
+    )
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     for k, v in aot_h100._ENV.items():
@@ -175,7 +188,7 @@ def main(argv=None) -> dict:
     for name, (fn, args) in progs.items():
         t0 = time.perf_counter()
         text = aot_h100.compile_for_h100(fn, *sds(args)).as_text()
-        comps = launching_kernels(text, a.batch)
+        comps = launching_kernels(text, a.batch, a.every_kernel)
         total = sum(r["kernels"] for r in comps.values())
         result["programs"][name] = {"compile_s": time.perf_counter() - t0,
                                     "kernels_listed": total, "computations": comps}  # fmt: skip

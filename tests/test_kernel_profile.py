@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import pathlib
+import re
 
 import jax
 import jax.numpy as jnp
@@ -87,3 +88,12 @@ def test_aot_kernel_listing_counts_loop_bodies_and_skips_fused_computations():
     for r in listed.values():
         assert r["kernels"] == sum(r["by_opcode"].values()) > 0
         assert not set(r["by_opcode"]) & ak.NO_KERNEL
+    # every kernel in order: the same kernels and bytes as the summary, each with its result
+    # type and the instructions it reads (names defined in the module)
+    every = ak.launching_kernels(text, batch=1, every=True)
+    defined = set(re.findall(r"%([\w.\-]+)\s*=", text))
+    for name, r in every.items():
+        order = r["kernels_in_order"]
+        assert len(order) == r["kernels"] == listed[name]["kernels"]
+        assert sum(k["bytes_per_instance"] for k in order) == pytest.approx(r["bytes_per_instance"])
+        assert all(k["result"] and set(k["operands"]) <= defined for k in order), order

@@ -12,6 +12,10 @@
 # ignores) together exceeded. With uncommitted changes, a snap/ (git archive of HEAD, not
 # git-ignored; nothing else untracked) is the alternative:
 #   cd snap && ln -sfn ../.whl .whl && bash experiments/gpu_session.sh STEP...
+# Since 2026-12-25 the tracked tree is 10.0 MiB and tree + .whl are over the limit (the tool
+# refuses at once, no device time): move the largest stored output out for the call and back
+# after it (never commit between):
+#   mv experiments/results/ten_thousand_h100/results.{csv,parquet} /tmp/  (4.6 MB)
 set -u
 if ls .whl/*.whl > /dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \

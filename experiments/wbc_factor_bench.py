@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from jaxdmpc import admmqp, ipqp
+from jaxdmpc import admmqp, ipqp, linalg
 
 N, M, P, ROWS = 74, 18, 92, 72  # the whole-body QP's sizes (wbc.n_constraints, n_admm_rows)
 DISTINCT = 64  # distinct random QPs, tiled over the batch
@@ -85,8 +85,10 @@ def main(argv=None):
         ),
     }
     result = {"device": dev.device_kind, "jax": jax.__version__, "batch": a.batch,
+              "gram_in_kernel": linalg.gram_in_kernel(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rows": []}  # fmt: skip
-    print(f"# {dev.device_kind}, batch {a.batch}, best of {a.repeats} after a first call")
+    print(f"# {dev.device_kind}, batch {a.batch}, best of {a.repeats} after a first call, "
+          f"JAXDMPC_GRAM_IN_KERNEL={int(linalg.gram_in_kernel())}")  # fmt: skip
     print("| solver | factor | ms per batched call | first call s | max |x - x_cholesky| |")
     print("|---|---|---|---|---|")
     for name, (make, args) in progs.items():

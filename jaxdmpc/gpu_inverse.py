@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 
 MAX_N = 64  # the largest n inverted here (one 64 x 64 float32 tile a program); above: cuSOLVER
+GRAM_CHUNK = 8  # rows of G a product of the Gram term (``gram``): at 4 warps for n = 56, 128
+# registers a thread and no spill (16: 166; 32: 255 and a spill; ptxas for sm_90a)
 
 
 def default_warps(n: int) -> int:
@@ -238,18 +240,25 @@ def batched_spd_inverse(
     *,
     minus: jnp.ndarray | None = None,
     diag: jnp.ndarray | None = None,
+    gram: tuple[jnp.ndarray, jnp.ndarray] | None = None,
     interpret: bool = False,
     num_warps: int | None = None,
     unroll: int | None = None,
     row: str | None = None,
+    gram_chunk: int = GRAM_CHUNK,
 ) -> jnp.ndarray:
-    """Inverses of ``(R + R^T) / 2 + jitter * mean_diag * I``, ``R = M - minus + diag(diag)``,
-    M shape=(B, n, n), n <= MAX_N.
+    """Inverses of ``(R + R^T) / 2 + jitter * mean_diag * I``, ``R = M - minus + diag(diag)
+    + Gᵀ diag(w) G``, M shape=(B, n, n), n <= MAX_N.
 
     ``mean_diag`` shape=(B,): each matrix's Tikhonov scale (default: its own mean diagonal);
     ``minus`` shape=(B, n, n) and ``diag`` shape=(B, n), optional: formed in the kernel, so
     that a matrix made of a product and a correction (a Schur complement C - B^T A^-1 B, a
-    Gram matrix plus a diagonal) is not formed by a pass of its own. One Pallas program a
+    Gram matrix plus a diagonal) is not formed by a pass of its own; ``gram = (G, w)``, G
+    shape=(B, p, n) and w shape=(B, p), likewise: the interior point's Newton matrix ``Hr +
+    Grᵀ diag(w) Gr`` (:mod:`jaxdmpc.ipqp`) from its parts, G read in chunks of ``gram_chunk``
+    rows (a power of two; 8: no more registers than the plain inverse at n = 56,
+    BENCHMARKS.md), for matrices held in one tile (:func:`blocks`; else a ValueError). One
+    Pallas program a
     matrix, in the blocks of :func:`blocks` (``interpret``: Pallas' interpreter, for the
     CPU); ``num_warps``: Triton's warps a program (default :func:`default_warps`);
     ``unroll``, ``row``: the pivot loop's code (defaults :func:`default_unroll`,
@@ -281,6 +290,21 @@ def batched_spd_inverse(
             raise ValueError(f"diag shape={diag.shape}: shape {(B, n)} allowed")
         extras.append(jnp.asarray(diag, dtype))
 
+    if gram is not None:
+        G, w = (jnp.asarray(x, dtype) for x in gram)
+        if len(bs) != 1:
+            raise ValueError(f"gram with M shape={M.shape}: matrices held in one tile allowed")
+        if G.ndim != 3 or G.shape[0] != B or G.shape[2] != n or w.shape != G.shape[:2]:
+            raise ValueError(
+                f"gram shapes G={G.shape}, w={w.shape}: G (B, p, n) and w (B, p) with "
+                f"(B, n) = {(B, n)} allowed"
+            )
+        if gram_chunk < 1 or gram_chunk & (gram_chunk - 1):
+            raise ValueError(f"gram_chunk={gram_chunk}: a power of two allowed")
+        extras += [G, w]
+    p = 0 if gram is None else gram[0].shape[1]
+    chunks = -(-p // gram_chunk)
+
     def part(ref, r0, nr, c0, nc):
         """Rows r0.. (nr of them) and columns c0.. of the block of ``ref``, outside n zero."""
         i = r0 + jax.lax.broadcasted_iota(jnp.int32, (1, nr, nc), 1)
@@ -297,6 +321,7 @@ def batched_spd_inverse(
         md_ref = x_refs.pop(0) if given else None
         minus_ref = x_refs.pop(0) if minus is not None else None
         diag_ref = x_refs.pop(0) if diag is not None else None
+        g_ref, w_ref = (x_refs.pop(0), x_refs.pop(0)) if gram is not None else (None, None)
         s = None
         if given:
             sc = md_ref[0]
@@ -313,6 +338,18 @@ def batched_spd_inverse(
             if minus_ref is not None:
                 ref, mask = part(minus_ref, *sh)
                 L[key] = L[key] - plt.load(ref, mask=mask, other=0.0)[0]
+        for c in range(chunks):  # (one tile: L is L["00"] alone)
+            r0, C = c * gram_chunk, gram_chunk
+            i = r0 + jax.lax.broadcasted_iota(jnp.int32, (1, C, P1), 1)
+            j = jax.lax.broadcasted_iota(jnp.int32, (1, C, P1), 2)
+            rows = g_ref.at[pl.ds(0, 1), pl.ds(r0, C), pl.ds(0, P1)]
+            Gc = plt.load(rows, mask=(i < p) & (j < n), other=0.0)[0]
+            k = r0 + jax.lax.broadcasted_iota(jnp.int32, (1, C), 1)
+            wc = plt.load(w_ref.at[pl.ds(0, 1), pl.ds(r0, C)], mask=k < p, other=0.0)[0]
+            L["00"] = L["00"] + jnp.dot(
+                (Gc * wc[:, None]).T, Gc, precision=jax.lax.Precision.HIGHEST,
+                preferred_element_type=dtype,
+            )  # fmt: skip
         A = _sym(L["00"], L.get("10"), L.get("01"), L.get("11"))
         if diag_ref is not None:
             A = _add_diagonal(
@@ -332,7 +369,15 @@ def batched_spd_inverse(
         in_specs=[pl.BlockSpec((1, P, P), lambda b: (b, 0, 0))]
         + ([pl.BlockSpec((1, 16), lambda b: (b, 0))] if given else [])
         + ([pl.BlockSpec((1, P, P), lambda b: (b, 0, 0))] if minus is not None else [])
-        + ([pl.BlockSpec((1, P), lambda b: (b, 0))] if diag is not None else []),
+        + ([pl.BlockSpec((1, P), lambda b: (b, 0))] if diag is not None else [])
+        + (
+            [
+                pl.BlockSpec((1, chunks * gram_chunk, P), lambda b: (b, 0, 0)),
+                pl.BlockSpec((1, chunks * gram_chunk), lambda b: (b, 0)),
+            ]
+            if gram is not None
+            else []
+        ),
         out_specs=pl.BlockSpec((1, P, P), lambda b: (b, 0, 0)),
         out_shape=jax.ShapeDtypeStruct((B, n, n), dtype),
         interpret=interpret,

@@ -36,7 +36,10 @@ side (``"cholesky"``), or its explicit inverse and a product (``"inverse"``: und
 on CUDA the Pallas kernel of :mod:`jaxdmpc.gpu_inverse`, one program a 56-row matrix,
 where the Cholesky path is cuSOLVER's batched factorisation and four batched triangular
 solves an iteration, five custom calls in the compile-only H100 listing against the
-kernel's one, ``experiments/results/aot_kernels_h100_wbc.json``). ``"auto"``, the default,
+kernel's one, ``experiments/results/aot_kernels_h100_wbc.json``). The Newton matrix goes to
+:func:`jaxdmpc.linalg.spd_factor` as its parts ``Hr`` and ``(Gr, w)``: formed there as
+before, or with ``JAXDMPC_GRAM_IN_KERNEL=1`` on a GPU inside the kernel (the iteration's
+listing 273.6 -> 207.3 KB a QP; not yet timed). ``"auto"``, the default,
 is the inverse on CUDA and Cholesky elsewhere, so the CPU's iterates are those of before
 2026-12-25 to the bit. The inverse reaches the Cholesky path's accuracy: on the 9 walking
 QPs of ``experiments/wbc_admm_accuracy.py`` joint accelerations 7.0e-5 of quadprog's both
@@ -149,8 +152,8 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12, factor: str = "auto") -> IPResul
     n_u = Hr.shape[0]
     tr_h, row_sq = jnp.trace(Hr), jnp.sum(Gr * Gr, axis=1)
 
-    def solver(w):
-        F = spd_factor(Hr + Gr.T @ (w[:, None] * Gr), factor, (tr_h + w @ row_sq) / n_u)
+    def solver(w):  # the Newton matrix Hr + Grᵀ diag(w) Gr, formed where it is factored
+        F = spd_factor(Hr, factor, (tr_h + w @ row_sq) / n_u, gram=(Gr, w))
         return lambda r: spd_factor_solve(F, r, factor)
 
     u = solver(jnp.ones_like(hr))(-gr + Gr.T @ hr)

@@ -116,7 +116,7 @@ def cholesky_inverse(M: jnp.ndarray, jitter: float = JITTER) -> jnp.ndarray:
 
 
 def spd_inverse(
-    M: jnp.ndarray, jitter: float = JITTER, mean_diag=None, *, minus=None, diag=None
+    M: jnp.ndarray, jitter: float = JITTER, mean_diag=None, *, minus=None, diag=None, gram=None
 ) -> jnp.ndarray:
     """Inverse of an SPD matrix, shape=(n, n): Cholesky when unbatched, the sweep under vmap.
 
@@ -130,11 +130,18 @@ def spd_inverse(
     ``minus`` (n, n) and ``diag`` (n,), optional: the inverse is that of ``M - minus +
     diag(diag)`` (plus the Tikhonov term), formed where it is inverted: on a GPU inside the
     batched kernel (:mod:`jaxdmpc.gpu_inverse`), so that a Schur complement or a Gram matrix
-    plus a diagonal is not a pass over the batch of its own. Only with ``mean_diag``."""
-    extras = {k: v for k, v in (("minus", minus), ("diag", diag)) if v is not None}
+    plus a diagonal is not a pass over the batch of its own. ``gram = (G, w)``, G (p, n) and
+    w (p,), optional: plus ``Gᵀ diag(w) G`` (the interior point's Newton matrix from its
+    parts, :func:`spd_factor`), in the kernel where :func:`gram_in_kernel` says so and the
+    matrix is held in one tile (:func:`jaxdmpc.gpu_inverse.blocks`), else formed before it.
+    Only with ``mean_diag``."""
+    parts = (("minus", minus), ("diag", diag))
+    if gram is not None:
+        parts += (("gram_G", gram[0]), ("gram_w", gram[1]))
+    extras = {k: v for k, v in parts if v is not None}
     if mean_diag is None:
         if extras:
-            raise ValueError("spd_inverse: minus and diag need mean_diag")
+            raise ValueError("spd_inverse: minus, diag and gram need mean_diag")
         return _spd_inverse(jitter)(M)
     md = jnp.asarray(mean_diag, M.dtype)
     return _spd_inverse_given(jitter, tuple(extras))(M, md, *extras.values())
@@ -155,19 +162,46 @@ def gpu_inverse_method() -> str:
     return m
 
 
+GRAM_IN_KERNEL_ENV = "JAXDMPC_GRAM_IN_KERNEL"  # "0" (default) or "1", read when tracing
+
+
+def gram_in_kernel() -> bool:
+    """Whether a batched :func:`spd_inverse` with ``gram`` forms ``Gᵀ diag(w) G`` inside the
+    Pallas kernel on a GPU (``JAXDMPC_GRAM_IN_KERNEL=1``, as it is when a program is traced)
+    or by XLA before it ("0", the default). Inside, the interior point's iteration moves 207
+    KB a QP instead of 274 (compile-only H100 listing) but the kernel does the product's 0.6
+    MFLOP itself on the CUDA cores; which is faster is not measured yet (BENCHMARKS.md). The
+    CPU ignores it (no kernel there: its bits are the same either way)."""
+    v = os.environ.get(GRAM_IN_KERNEL_ENV, "0").strip() or "0"
+    if v not in ("0", "1"):
+        raise ValueError(f"{GRAM_IN_KERNEL_ENV}={v!r} is invalid: '0' or '1' allowed")
+    return v == "1"
+
+
 def _gpu_batched(cholesky_path, jitter: float, shape, given: bool = False, extras=()):
     """The CUDA branch of the batched inverse: the Pallas sweep for matrices of at most
     :data:`jaxdmpc.gpu_inverse.MAX_N` rows (unless :func:`gpu_inverse_method` says
     "cusolver"), else ``cholesky_path``. Same arguments as ``cholesky_path`` (``extras``: the
-    names of the arguments after the mean diagonal, "minus" and "diag")."""
+    names of the arguments after the mean diagonal, "minus", "diag", "gram_G" and "gram_w";
+    the Gram term goes into the kernel where :func:`gram_in_kernel` says so and the matrix is
+    one tile, else it is formed by XLA before it)."""
     from . import gpu_inverse
 
     if gpu_inverse_method() == "cusolver" or shape[-1] > gpu_inverse.MAX_N or len(shape) != 3:
         return cholesky_path
     if given:
-        return lambda A, m, *ex: gpu_inverse.batched_spd_inverse(
-            A, jitter, m, **dict(zip(extras, ex, strict=True))
-        )
+
+        def kernel(A, m, *ex):
+            kw = dict(zip(extras, ex, strict=True))
+            if "gram_G" in kw:
+                G, w = kw.pop("gram_G"), kw.pop("gram_w")
+                if gram_in_kernel() and len(gpu_inverse.blocks(shape[-1])) == 1:
+                    kw["gram"] = (G, w)
+                else:
+                    A = A + _gram(G, w)
+            return gpu_inverse.batched_spd_inverse(A, jitter, m, **kw)
+
+        return kernel
     return lambda A: gpu_inverse.batched_spd_inverse(A, jitter)
 
 
@@ -212,14 +246,20 @@ def _tikhonov(M, jitter, mean_diag):
     return M + (jitter * mean_diag) * jnp.eye(M.shape[-1], dtype=M.dtype)
 
 
+def _gram(G, w):
+    """Gᵀ diag(w) G (batched over leading axes), as :func:`jaxdmpc.ipqp` formed it."""
+    return jnp.swapaxes(G, -1, -2) @ (w[..., None] * G)
+
+
 def _formed(jitter: float, extras: tuple[str, ...]):
-    """(M, md, *extras) -> M - minus + diag(diag) + jitter md I, as the given path inverts it
-    (``extras``: which of "minus", "diag" follow md)."""
+    """(M, md, *extras) -> M - minus + diag(diag) + Gᵀ diag(w) G + jitter md I, as the given
+    path inverts it (``extras``: which of "minus", "diag", "gram_G", "gram_w" follow md)."""
 
     def formed(M, md, *ex):
         kw = dict(zip(extras, ex, strict=True))
         R = M - kw["minus"] if "minus" in kw else M
         R = R + jnp.diag(kw["diag"]) if "diag" in kw else R
+        R = R + _gram(kw["gram_G"], kw["gram_w"]) if "gram_G" in kw else R
         return _tikhonov(R, jitter, md)
 
     return formed
@@ -254,7 +294,10 @@ def _spd_inverse_given(jitter: float, extras: tuple[str, ...] = ()):
     @differentiable.defjvp
     def _jvp(primals, tangents):
         X = inverse(*primals)
-        dR = formed(*tangents)  # the formed matrix is linear in its parts: dR is their image
+        if "gram_G" in extras:  # quadratic in G: the formed matrix's own derivative
+            dR = jax.jvp(formed, primals, tangents)[1]
+        else:  # the formed matrix is linear in its parts: dR is their image
+            dR = formed(*tangents)
         dR = 0.5 * (dR + dR.T)  # (both inversions read it symmetrised)
         return X, -jnp.dot(jnp.dot(X, dR, precision="highest"), X, precision="highest")
 
@@ -362,7 +405,7 @@ def _cholesky_apply(F, r):
     return jax.scipy.linalg.cho_solve((F, False), r)
 
 
-def spd_factor(K: jnp.ndarray, how: str = "auto", mean_diag=None) -> jnp.ndarray:
+def spd_factor(K: jnp.ndarray, how: str = "auto", mean_diag=None, gram=None) -> jnp.ndarray:
     """The factor of an SPD matrix K, shape=(n, n), that :func:`spd_factor_solve` applies:
     for ``how = "cholesky"`` the upper Cholesky factor of ``jax.scipy.linalg.cho_factor`` (K
     read as given), for ``"inverse"`` :func:`spd_inverse` of K (its Tikhonov term ``JITTER``
@@ -379,12 +422,31 @@ def spd_factor(K: jnp.ndarray, how: str = "auto", mean_diag=None) -> jnp.ndarray
     the CPU the library solves these systems one environment at a time, where LAPACK's
     factor is the cheaper. Under ``vmap`` on the CPU ``"cholesky"`` (and so ``"auto"``) is
     LAPACK's batched Cholesky, the deadlock of the module note, as before; ``"inverse"`` is
-    the sweep there, plain XLA."""
+    the sweep there, plain XLA.
 
-    def inverse(K):
-        return spd_inverse(K, JITTER, mean_diag)
+    ``gram = (G, w)``, G (p, n) and w (p,), optional: the factor of ``K + Gᵀ diag(w) G``
+    (the interior point's Newton matrix), formed as :mod:`jaxdmpc.ipqp` did for the Cholesky
+    path (so its bits are those of before), and for the inverse inside the kernel from its
+    parts (:func:`spd_inverse`'s ``gram``): on a GPU with :func:`gram_in_kernel` no pass of
+    XLA's writes ``w G`` and the matrix for the kernel to read back (BENCHMARKS.md: 66 of an
+    iteration's 274 KB)."""
+    if gram is None:
 
-    return by_factor(how, _cholesky_factor, inverse, K)
+        def inverse(K):
+            return spd_inverse(K, JITTER, mean_diag)
+
+        return by_factor(how, _cholesky_factor, inverse, K)
+    G, w = gram
+    if mean_diag is None:
+        mean_diag = (jnp.trace(K) + w @ jnp.sum(G * G, axis=-1)) / K.shape[-1]
+
+    def cholesky_gram(K, G, w):
+        return _cholesky_factor(K + _gram(G, w))
+
+    def inverse_gram(K, G, w):
+        return spd_inverse(K, JITTER, mean_diag, gram=(G, w))
+
+    return by_factor(how, cholesky_gram, inverse_gram, K, G, w)
 
 
 def spd_factor_solve(F: jnp.ndarray, r: jnp.ndarray, how: str = "auto") -> jnp.ndarray:

@@ -41,11 +41,13 @@ def random_qp(seed: int, n: int, m: int, p: int) -> wbc.QP:
     return wbc.QP(Q, c, A, A @ x0, G, G @ x0 + rng.uniform(0.1, 1.0, p))
 
 
-def kernel_inverse(M, jitter=None, mean_diag=None):
-    """``linalg.spd_inverse(M, jitter, mean_diag)`` by the code a GPU's batched call runs: the
-    Pallas kernel of :mod:`jaxdmpc.gpu_inverse` on one matrix, in Pallas' interpreter (its
-    order of operations, not a GPU's rounding; for a monkeypatch of a solver's
-    ``spd_inverse``). ``jitter`` defaults to ``linalg.JITTER``, as ``spd_inverse``'s."""
+def kernel_inverse(M, jitter=None, mean_diag=None, gram=None):
+    """``linalg.spd_inverse(M, jitter, mean_diag, gram=gram)`` by the code a GPU's batched
+    call runs: the Pallas kernel of :mod:`jaxdmpc.gpu_inverse` on one matrix, in Pallas'
+    interpreter (its order of operations, not a GPU's rounding; for a monkeypatch of a
+    solver's ``spd_inverse``), the Gram term ``(G, w)`` formed inside it
+    (``JAXDMPC_GRAM_IN_KERNEL=1``'s path). ``jitter`` defaults to ``linalg.JITTER``, as
+    ``spd_inverse``'s."""
     import jax.numpy as jnp
 
     from jaxdmpc import gpu_inverse, linalg
@@ -53,7 +55,8 @@ def kernel_inverse(M, jitter=None, mean_diag=None):
     jitter = linalg.JITTER if jitter is None else jitter
 
     md = None if mean_diag is None else jnp.reshape(mean_diag, (1,))
-    return gpu_inverse.batched_spd_inverse(M[None], jitter, md, interpret=True)[0]
+    g = None if gram is None else (gram[0][None], gram[1][None])
+    return gpu_inverse.batched_spd_inverse(M[None], jitter, md, gram=g, interpret=True)[0]
 
 
 def synthetic_rollout(T, ref, **kw):

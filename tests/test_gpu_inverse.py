@@ -271,3 +271,72 @@ def test_guard_retries_with_the_parts():
             # the retries' terms: the first try's 1e-7 leaves S_nn = -9e-7, the first retry's
             # 1e-6 on top 1e-7, so X_nn = 1e7 (a term of another size gives another X_nn)
             np.testing.assert_allclose(vm[:, -1, -1], 1e7, rtol=1e-3)
+
+
+@pytest.mark.parametrize("n,p,chunk", [(10, 5, 8), (56, 92, 8), (56, 92, 16), (64, 33, 32)])
+def test_gram_is_formed_in_the_inversion(n, p, chunk):
+    """inverse(H + Gᵀ diag(w) G + jitter md I), the interior point's Newton matrix from its
+    parts: the kernel (G read in chunks, the last one masked), the library's lone (LAPACK)
+    and batched (the CPU's sweep) paths and the forward derivative in G, w and H, against
+    numpy in float64; the shapes and settings it refuses, named."""
+    rng = np.random.default_rng(100 + n + p)
+    H = _spd(rng, 3, n, 1.0)
+    G = rng.normal(size=(3, p, n))
+    w = 10.0 ** rng.uniform(-2.0, 1.0, size=(3, p))  # the interior point's z / s spread
+    md = np.array([1.0, 2.0, 3.0])
+    jit = 1e-3
+    R = H + np.einsum("bpi,bp,bpj->bij", G, w, G)
+    ref = np.linalg.inv(R + jit * md[:, None, None] * np.eye(n))
+    atol = F64_RTOL * np.abs(ref).max()
+    with jax.enable_x64(True):
+        Hj, Gj, wj, mj = (jnp.asarray(x) for x in (H, G, w, md))
+        got = gpu_inverse.batched_spd_inverse(
+            Hj, jit, mj, gram=(Gj, wj), gram_chunk=chunk, interpret=True
+        )
+        np.testing.assert_allclose(got, ref, rtol=F64_RTOL, atol=atol)
+        inv = lambda M, m, G, v: linalg.spd_inverse(M, jit, m, gram=(G, v))  # noqa: E731
+        np.testing.assert_allclose(jax.vmap(inv)(Hj, mj, Gj, wj), ref, rtol=F64_RTOL, atol=atol)
+        np.testing.assert_allclose(inv(Hj[0], mj[0], Gj[0], wj[0]), ref[0], rtol=F64_RTOL,
+                                   atol=atol)  # fmt: skip
+        D, e = jnp.asarray(rng.normal(size=(p, n))), jnp.asarray(rng.normal(size=(p,)))
+        E = rng.normal(size=(n, n))
+        E = jnp.asarray(E + E.T)
+        _, jv = jax.jvp(lambda M, G, v: inv(M, mj[0], G, v), (Hj[0], Gj[0], wj[0]), (E, D, e))
+        W, G0 = np.diag(w[0]), G[0]
+        dR = np.asarray(E) + D.T @ W @ G0 + G0.T @ W @ D + G0.T @ np.diag(np.asarray(e)) @ G0
+        np.testing.assert_allclose(jv, -ref[0] @ dR @ ref[0], rtol=1e-8, atol=1e-8 * atol)
+        with pytest.raises(ValueError, match="gram shapes"):
+            gpu_inverse.batched_spd_inverse(Hj, jit, mj, gram=(Gj, wj[:, :2]), interpret=True)
+        with pytest.raises(ValueError, match="gram_chunk=12"):
+            gpu_inverse.batched_spd_inverse(Hj, jit, mj, gram=(Gj, wj), gram_chunk=12)
+        with pytest.raises(ValueError, match="need mean_diag"):
+            linalg.spd_inverse(Hj[0], jit, gram=(Gj[0], wj[0]))
+    two = jnp.broadcast_to(jnp.eye(40), (2, 40, 40))  # held in two blocks (32, 8)
+    with pytest.raises(ValueError, match="one tile allowed"):
+        gpu_inverse.batched_spd_inverse(two, jit, jnp.ones(2), gram=(jnp.ones((2, 3, 40)),
+                                                                     jnp.ones((2, 3))))  # fmt: skip
+
+
+def test_gram_in_the_kernel_on_a_gpu_by_the_environment(monkeypatch):
+    """Lowered for CUDA, a vmapped spd_inverse with ``gram`` forms Gᵀ diag(w) G by XLA
+    (a dot_general) before the kernel by default, inside the kernel (no dot_general outside
+    it) with ``JAXDMPC_GRAM_IN_KERNEL=1``; in two blocks (n = 40) by XLA either way; a bad
+    value is named."""
+
+    def lowered(n):  # a new jit each time: the variable is read when a program is traced
+        fn = jax.jit(jax.vmap(lambda H, G, w, m: linalg.spd_inverse(H, mean_diag=m, gram=(G, w))))
+        args = (jnp.broadcast_to(jnp.eye(n), (4, n, n)), jnp.ones((4, 92, n)), jnp.ones((4, 92)),
+                jnp.ones((4,)))  # fmt: skip
+        return _lower_for_h100(fn, *args)
+
+    monkeypatch.delenv(linalg.GRAM_IN_KERNEL_ENV, raising=False)
+    assert not linalg.gram_in_kernel()
+    text = lowered(56)
+    assert "__gpu$xla.gpu.triton" in text and "stablehlo.dot_general" in text
+    monkeypatch.setenv(linalg.GRAM_IN_KERNEL_ENV, "1")
+    text = lowered(56)
+    assert "__gpu$xla.gpu.triton" in text and "stablehlo.dot_general" not in text
+    assert "stablehlo.dot_general" in lowered(40)
+    monkeypatch.setenv(linalg.GRAM_IN_KERNEL_ENV, "yes")
+    with pytest.raises(ValueError, match="JAXDMPC_GRAM_IN_KERNEL='yes'"):
+        lowered(56)

@@ -35,7 +35,14 @@ from .. import gait, planners, wbc
 from ..baselines import zmp_preview
 from ..batching import MJX_CPU_CHUNK, counted_width, default_chunk
 from ..errors import ConfigError
-from ..linalg import FACTORS, gpu_inverse_method, matmul_precision, resolved_factor, true_float32
+from ..linalg import (
+    FACTORS,
+    gpu_inverse_method,
+    gram_in_kernel,
+    matmul_precision,
+    resolved_factor,
+    true_float32,
+)
 from ..problem import DMPCConfig, default_weights
 from ..sim import closed_loop as cl
 from . import roofline
@@ -124,6 +131,7 @@ def run(
         "jax": jax.__version__,
         "matmul_precision": matmul_precision(),
         "gpu_inverse": gpu_inverse_method(),  # batched SPD inverses on a GPU
+        "gram_in_kernel": gram_in_kernel(),  # the interior point's Newton matrix, on a GPU
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "ceilings": ceil,
         "rows": rows,

@@ -290,6 +290,8 @@ def batched_spd_inverse(
             raise ValueError(f"diag shape={diag.shape}: shape {(B, n)} allowed")
         extras.append(jnp.asarray(diag, dtype))
 
+    if gram is not None and gram[0].shape[-2] == 0:
+        gram = None  # no rows: no term
     if gram is not None:
         G, w = (jnp.asarray(x, dtype) for x in gram)
         if len(bs) != 1:

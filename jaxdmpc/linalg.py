@@ -247,8 +247,10 @@ def _tikhonov(M, jitter, mean_diag):
 
 
 def _gram(G, w):
-    """Gᵀ diag(w) G (batched over leading axes), as :func:`jaxdmpc.ipqp` formed it."""
-    return jnp.swapaxes(G, -1, -2) @ (w[..., None] * G)
+    """Gᵀ diag(w) G (batched over leading axes), as :func:`jaxdmpc.ipqp` formed it, in true
+    float32 whatever the context: the batching and derivative rules that call it may run
+    after the caller's :func:`true_float32` has returned (a ``vmap`` of a ``jit``)."""
+    return jnp.matmul(jnp.swapaxes(G, -1, -2), w[..., None] * G, precision="highest")
 
 
 def _formed(jitter: float, extras: tuple[str, ...]):

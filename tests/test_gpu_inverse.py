@@ -337,6 +337,19 @@ def test_gram_in_the_kernel_on_a_gpu_by_the_environment(monkeypatch):
     text = lowered(56)
     assert "__gpu$xla.gpu.triton" in text and "stablehlo.dot_general" not in text
     assert "stablehlo.dot_general" in lowered(40)
+    # formed by XLA, the product is true float32 even where the batching rule runs after the
+    # caller's true_float32 (a vmap of a jit), not TF32
+    monkeypatch.delenv(linalg.GRAM_IN_KERNEL_ENV)
+
+    def inverse(H, G, w, m):
+        return linalg.spd_inverse(H, mean_diag=m, gram=(G, w))
+
+    one = jax.jit(linalg.true_float32(inverse))
+    args = (jnp.broadcast_to(jnp.eye(56), (4, 56, 56)), jnp.ones((4, 92, 56)),
+            jnp.ones((4, 92)), jnp.ones((4,)))  # fmt: skip
+    dots = [ln for ln in _lower_for_h100(jax.jit(jax.vmap(one)), *args).splitlines()
+            if "stablehlo.dot_general" in ln]  # fmt: skip
+    assert dots and all("HIGHEST, HIGHEST" in ln for ln in dots), dots
     monkeypatch.setenv(linalg.GRAM_IN_KERNEL_ENV, "yes")
     with pytest.raises(ValueError, match="JAXDMPC_GRAM_IN_KERNEL='yes'"):
         lowered(56)

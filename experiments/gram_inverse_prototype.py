@@ -1,25 +1,23 @@
-"""Prototype, not library code: the inverse kernel forming the interior point's Newton matrix
-``Hr + Grᵀ diag(w) Gr`` itself, from Hr, Gr and w, and writing only its inverse.
+"""The inverse kernel forming the interior point's Newton matrix ``Hr + Grᵀ diag(w) Gr``
+itself, from Hr, Gr and w, and writing only its inverse: its accuracy and ptxas' report.
 
 Reproduces no paper figure; issue 5's next lever for the default closed loop (BENCHMARKS.md,
 "The whole-body QP's SPD systems by the inverse kernel": in an interior-point iteration
 XLA writes w * Gr, forms the matrix by a GEMM and the kernel reads it back, 66.3 + 25.2 KB
-and a 20.6 KB write of the iteration's 273.6 KB a QP). Here the kernel loads Gr in chunks of
-``chunk`` rows (Triton tiles are powers of two: 92 rows in chunks of 8, 16 or 32, masked),
-adds each chunk's ``(w Gc)ᵀ Gc`` to Hr in its 64 x 64 tile, then sweeps as
-``jaxdmpc.gpu_inverse.batched_spd_inverse`` does (the same private block code).
+and a 20.6 KB write of the iteration's 273.6 KB a QP). Written first as a prototype kernel
+of its own; that kernel is now the library's (``jaxdmpc.gpu_inverse.batched_spd_inverse``'s
+``gram``: G loaded in chunks of ``gram_chunk`` rows, masked, each chunk's ``(w Gc)ᵀ Gc``
+added to Hr in its 64 x 64 tile before the sweep), and this script measures that.
 
     python experiments/gram_inverse_prototype.py check
         the kernel in Pallas' interpreter against float64's inverse (random SPD problems of
-        the QP's shapes), beside the library kernel on the formed matrix
+        the QP's shapes), beside the kernel on the formed matrix
     PYTHONPATH=$PWD:$PWD/experiments /tmp/v11/bin/python experiments/gram_inverse_prototype.py \\
         ptxas base:4 gram:4:8 gram:4:16 gram:8:32 --out FILE
         compile-only H100 (``aot_h100``): ptxas' registers and spills of each variant
-        (``base:WARPS`` the library kernel on the formed matrix, ``gram:WARPS:CHUNK`` this)
+        (``base:WARPS`` the kernel on the formed matrix, ``gram:WARPS:CHUNK`` the Gram term)
 
-Not timed on a GPU yet. Becoming library code needs ``linalg.spd_factor``'s "inverse" path
-to take (Hr, Gr, w) under ``vmap`` (its custom batching rule) and the CPU path to stay the
-Cholesky of the formed matrix, bit for bit.
+Not timed on a GPU yet (``JAXDMPC_GRAM_IN_KERNEL=1`` turns it on in the library).
 """
 
 from __future__ import annotations
@@ -43,52 +41,10 @@ N, P, BATCH = 56, 92, 8192  # the Newton matrix's rows, Gr's rows, the closed lo
 
 def gram_inverse(H, G, w, md, *, interpret=False, warps=4, chunk=16):
     """Inverses of ``H + Gᵀ diag(w) G`` (symmetrised, Tikhonov ``JITTER * md``): H (B, n, n),
-    G (B, p, n), w (B, p), md (B,), n <= 64."""
-    from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as plt
-
-    B, n, _ = H.shape
-    p = G.shape[1]
-    T = gi.tile_size(n)
-    if gi.blocks(n) != (T,):
-        raise ValueError(f"n={n}: one tile only in this prototype")
-    chunks = -(-p // chunk)
-    mdb = jnp.zeros((B, 16), H.dtype).at[:, 0].set(md)
-
-    def kernel(h_ref, g_ref, w_ref, md_ref, o_ref):
-        i = jax.lax.broadcasted_iota(jnp.int32, (1, T, T), 1)
-        j = jax.lax.broadcasted_iota(jnp.int32, (1, T, T), 2)
-        inside = (i < n) & (j < n)
-        A = plt.load(h_ref.at[pl.ds(0, 1), pl.ds(0, T), pl.ds(0, T)], mask=inside, other=0.0)[0]
-        for c in range(chunks):
-            r = c * chunk + jax.lax.broadcasted_iota(jnp.int32, (1, chunk, T), 1)
-            col = jax.lax.broadcasted_iota(jnp.int32, (1, chunk, T), 2)
-            rows = g_ref.at[pl.ds(0, 1), pl.ds(c * chunk, chunk), pl.ds(0, T)]
-            Gc = plt.load(rows, mask=(r < p) & (col < n), other=0.0)[0]
-            rw = c * chunk + jax.lax.broadcasted_iota(jnp.int32, (1, chunk), 1)
-            wc = plt.load(w_ref.at[pl.ds(0, 1), pl.ds(c * chunk, chunk)], mask=rw < p, other=0.0)
-            A = A + jnp.dot((Gc * wc[0][:, None]).T, Gc, precision=jax.lax.Precision.HIGHEST,
-                            preferred_element_type=jnp.float32)  # fmt: skip
-        s = jnp.sum(jnp.where(gi._iota(16) == 0, md_ref[0], 0.0))
-        A00, _, _ = gi._sym(A, None, None, None)
-        loop = (gi.default_unroll(n), gi.default_row(n))
-        X, _, _ = gi._sweep_blocks(A00, None, None, n, JITTER, s, *loop)
-        plt.store(o_ref.at[pl.ds(0, 1), pl.ds(0, T), pl.ds(0, T)], X[None], mask=inside)
-
-    return pl.pallas_call(
-        kernel,
-        grid=(B,),
-        in_specs=[
-            pl.BlockSpec((1, T, T), lambda b: (b, 0, 0)),
-            pl.BlockSpec((1, chunks * chunk, T), lambda b: (b, 0, 0)),
-            pl.BlockSpec((1, chunks * chunk), lambda b: (b, 0)),
-            pl.BlockSpec((1, 16), lambda b: (b, 0)),
-        ],
-        out_specs=pl.BlockSpec((1, T, T), lambda b: (b, 0, 0)),
-        out_shape=jax.ShapeDtypeStruct((B, n, n), H.dtype),
-        interpret=interpret,
-        compiler_params=plt.CompilerParams(num_warps=warps),
-    )(H, G, w, mdb)
+    G (B, p, n), w (B, p), md (B,): the library kernel's Gram term (it began here as a
+    prototype, now ``gpu_inverse.batched_spd_inverse(..., gram=)``)."""
+    return gi.batched_spd_inverse(H, JITTER, md, gram=(G, w), interpret=interpret,
+                                  num_warps=warps, gram_chunk=chunk)  # fmt: skip
 
 
 def problems(B: int, seed: int = 0):

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 MAX_N = 64  # the largest n inverted here (one 64 x 64 float32 tile a program); above: cuSOLVER
 GRAM_CHUNK = 8  # rows of G a product of the Gram term (``gram``): at 4 warps for n = 56, 128
-# registers a thread and no spill (16: 166; 32: 255 and a spill; ptxas for sm_90a)
+# registers a thread and no spill (16: 166; 32: 243; ptxas for sm_90a)
 
 
 def default_warps(n: int) -> int:

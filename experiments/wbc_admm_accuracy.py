@@ -106,6 +106,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, nargs="+", default=[25, 50, 100, 200, 400])
     ap.add_argument("--ip-iters", type=int, nargs="+", default=[wbc.WBCConfig().max_iter],
                     help="interior-point iteration counts (wbc.max_iter) to compare")  # fmt: skip
+    ap.add_argument("--ip-residuals", nargs="+", default=["tracked"], choices=ipqp.RESIDUALS,
+                    help="the interior point's residuals (ipqp.solve_qp's residuals)")  # fmt: skip
     ap.add_argument("--rho", type=float, default=wbc.WBCConfig().admm_rho,
                     help="the library ADMM's step (wbc.admm_rho)")  # fmt: skip
     ap.add_argument("--instants", type=int, nargs="+",
@@ -150,10 +152,11 @@ def main(argv=None):
     starts = (prev(lib), prev(stacked), prev(lambda q, **kw: admmqp.solve_stacked(*q, **kw)))
     warm = [tuple(f(tuple(every[j - 1][0])) for f in starts) for j in args.instants]
     solvers = {
-        f"nullspace IP, {n} iterations": jax.jit(
-            lambda q, n=n: ipqp.solve_qp(*q, iters=n, factor=factor)[0]
+        f"nullspace IP, {n} iterations" + ("" if r == "tracked" else f", {r} residuals"): jax.jit(
+            lambda q, n=n, r=r: ipqp.solve_qp(*q, iters=n, factor=factor, residuals=r)[0]
         )
         for n in args.ip_iters
+        for r in args.ip_residuals
     }
     ips = set(solvers.values())
     for n in args.iters:

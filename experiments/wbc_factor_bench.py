@@ -9,7 +9,10 @@ triangular solves an iteration (cuSOLVER and XLA custom calls: the compile-only 
 program a matrix and products. This times both solvers at the QP's shapes (74 variables, 18
 equalities, 92 inequality rows; the ADMM's 72 two-sided rows), on random strictly convex QPs
 of those shapes (``tests/known_problems.random_qp``'s construction, inlined: no mujoco or
-qpax needed), and prints how far each factor's solution is from the other's.
+qpax needed), and prints how far each factor's solution is from the other's. The interior
+point runs a third time with the inverse and its residuals formed each iteration
+(``ipqp.solve_qp(residuals="formed")``, the form before 2026-12-25), the reference of the
+tracked residuals' two products fewer an iteration.
 
     python experiments/wbc_factor_bench.py [--batch 8192] [--repeats 5] [--out FILE]
 
@@ -76,7 +79,9 @@ def main(argv=None):
     box = (Q, c, A, b, G[:, :ROWS], 2 * gx0[:, :ROWS] - h[:, :ROWS], h[:, :ROWS])
     progs = {
         "interior point, 12 iterations": (
-            lambda f: jax.jit(jax.vmap(lambda *q: ipqp.solve_qp(*q, iters=12, factor=f).x)),
+            lambda f, r="tracked": jax.jit(
+                jax.vmap(lambda *q: ipqp.solve_qp(*q, iters=12, factor=f, residuals=r).x)
+            ),
             batch,
         ),
         "ADMM, 40 iterations": (
@@ -93,20 +98,31 @@ def main(argv=None):
     print("|---|---|---|---|---|")
     for name, (make, args) in progs.items():
         xs = {}
-        for f in ("cholesky", "inverse"):
-            x, first, best = time_fn(make(f), args, a.repeats)
-            xs[f] = np.asarray(x)
-            diff = float(np.max(np.abs(xs[f] - xs["cholesky"])))
-            finite = bool(np.all(np.isfinite(xs[f])))
+        # the interior point also with its residuals formed each iteration (ipqp.RESIDUALS)
+        runs = [("cholesky", None), ("inverse", None)]
+        runs += [("inverse", "formed")] if name.startswith("interior") else []
+        for f, r in runs:
+            x, first, best = time_fn(make(f) if r is None else make(f, r), args, a.repeats)
+            key = f if r is None else f"{f}, {r} residuals"
+            xs[key] = np.asarray(x)
+            diff = float(np.max(np.abs(xs[key] - xs["cholesky"])))
+            finite = bool(np.all(np.isfinite(xs[key])))
             row = {"solver": name, "factor": f, "ms": 1e3 * best, "first_call_s": first,
                    "max_abs_diff_vs_cholesky": diff, "finite": finite}  # fmt: skip
+            if name.startswith("interior"):
+                row["residuals"] = r or "tracked"
             result["rows"].append(row)
-            print(f"| {name} | {f} | {1e3 * best:.3f} | {first:.1f} | {diff:.1e}"
+            print(f"| {name} | {key} | {1e3 * best:.3f} | {first:.1f} | {diff:.1e}"
                   f"{'' if finite else ' (non-finite!)'} |", flush=True)  # fmt: skip
             with open(a.out, "w") as fh:
                 json.dump(result, fh, indent=2)
-        ms = {r["factor"]: r["ms"] for r in result["rows"] if r["solver"] == name}
+        ms = {r["factor"]: r["ms"] for r in result["rows"]
+              if r["solver"] == name and r.get("residuals") != "formed"}  # fmt: skip
         print(f"  {name}: cholesky / inverse = {ms['cholesky'] / ms['inverse']:.2f}x", flush=True)
+        formed = [r["ms"] for r in result["rows"] if r["solver"] == name
+                  and r.get("residuals") == "formed"]  # fmt: skip
+        if formed:
+            print(f"  {name}: formed / tracked residuals = {formed[0] / ms['inverse']:.2f}x")
     print(f"wrote {a.out}")
 
 

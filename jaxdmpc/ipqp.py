@@ -56,6 +56,18 @@ error median 4.3e-5, max 2.6e-4 (qpax: 2e-5, 3e-4); on the closed loop 1.79x qpa
 per second (BENCHMARKS.md). ``WBCConfig(solver="nullspace")``, the default; qpax stays
 selectable and is the tests' second reference.
 
+The residuals (``residuals``, :data:`RESIDUALS`). ``"tracked"`` (the default since
+2026-12-25) carries the primal residual's ``t = Gr u - hr`` through the iterations as
+``t + a Gr du``, the product the step needs anyway, and folds the dual residual's
+``Grᵀ z`` into the Newton right-hand side (predictor ``-(Hr u + gr) - Grᵀ(W rp)``, corrector
+the same with ``W rp - delta / s``): the same Newton steps in exact arithmetic, one
+product over ``Gr`` fewer an iteration in the compile-only H100 listing (XLA had already
+fused ``Grᵀ z`` with the predictor's product: 273.6 -> 252.8 KB a QP, 186.5 KB with
+``JAXDMPC_GRAM_IN_KERNEL=1``; ``experiments/aot_kernels.py --what wbc --every-kernel``).
+``"formed"`` forms both from the QP each iteration, as before: the reference. On the 9
+walking QPs of ``experiments/wbc_admm_accuracy.py`` both give joint accelerations 6.9e-5 of
+quadprog's (``experiments/results/wbc_accuracy_ip_residuals.json``).
+
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
 batched Cholesky is the deadlock of :mod:`jaxdmpc.batching`, as for qpax.
 """
@@ -68,9 +80,14 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from .errors import ConfigError
 from .linalg import check_factor, householder_qr, spd_factor, spd_factor_solve, true_float32
 
 FLOOR = 3.5e-4  # sqrt(float32 eps): slacks and duals floored at each iteration
+# solve_qp's primal residual Gr u + s - hr: "tracked" carries t = Gr u - hr through the
+# iterations (t + a Gr du, the product the step already needs); "formed" recomputes it and
+# the dual residual's Gr^T z from the QP each iteration (before 2026-12-25, the reference)
+RESIDUALS = ("tracked", "formed")
 
 
 class IPResult(NamedTuple):
@@ -132,7 +149,9 @@ def equality_multipliers(ns: NullSpace, c, x, Ct_y):
 
 
 @true_float32
-def solve_qp(Q, c, A, b, G, h, iters: int = 12, factor: str = "auto") -> IPResult:
+def solve_qp(
+    Q, c, A, b, G, h, iters: int = 12, factor: str = "auto", residuals: str = "tracked"
+) -> IPResult:
     """``min ½xᵀQx + cᵀx  s.t.  Ax = b, Gx <= h`` after ``iters`` iterations (see the module
     docstring): Q (n, n), c (n,), A (m, n) of full row rank, b (m,), G (p, n), h (p,).
     ``factor``: how each iteration's Newton matrix is factored, one of
@@ -143,6 +162,8 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12, factor: str = "auto") -> IPResul
     (:func:`jaxdmpc.wbc.kkt_residual`).
     """
     check_factor("factor", factor)
+    if residuals not in RESIDUALS:
+        raise ConfigError("residuals", residuals, "one of " + ", ".join(map(repr, RESIDUALS)))
     ns = null_space(Q, c, A, b)
     xp, Z, Hr, gr = ns.xp, ns.Z, ns.H, ns.g
     Gr = G @ Z
@@ -162,8 +183,8 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12, factor: str = "auto") -> IPResul
     z = jnp.where(jnp.min(r0) <= 0, r0 + 1.0 - jnp.min(r0), r0)
     p = s.shape[0]
 
-    def body(_, st):
-        u, s, z = st
+    def formed(_, st):  # the residuals formed from the QP each iteration (the reference)
+        u, s, z, t = st
         s, z = jnp.maximum(s, FLOOR), jnp.maximum(z, FLOOR)  # as qpax: f32 Cholesky stays sane
         rd = Hr @ u + gr + Gr.T @ z
         rp = Gr @ u + s - hr
@@ -181,9 +202,34 @@ def solve_qp(Q, c, A, b, G, h, iters: int = 12, factor: str = "auto") -> IPResul
         sigma = (jnp.dot(s + a * ds_a, z + a * dz_a) / jnp.dot(s, z)) ** 3
         du, ds, dz = newton(s * z + ds_a * dz_a - sigma * mu)
         a = 0.99 * jnp.minimum(_step_to_boundary(s, ds), _step_to_boundary(z, dz))
-        return u + a * du, s + a * ds, z + a * dz
+        return u + a * du, s + a * ds, z + a * dz, t
 
-    u, s, z = jax.lax.fori_loop(0, iters, body, (u, s, z))
+    def tracked(_, st):  # t = Gr u - hr carried; the same Newton step, two Gr products fewer
+        u, s, z, t = st
+        s, z = jnp.maximum(s, FLOOR), jnp.maximum(z, FLOOR)
+        q = Hr @ u + gr
+        rp = t + s
+        W = z / s
+        solve = solver(W)
+
+        def newton(v):  # formed's newton(s z + delta) with v = W rp - delta / s
+            du = solve(-q - Gr.T @ v)
+            g_du = Gr @ du
+            return du, g_du, -rp - g_du
+
+        _, _, ds_a = newton(W * rp)
+        dz_a = -z - W * ds_a
+        a = jnp.minimum(_step_to_boundary(s, ds_a), _step_to_boundary(z, dz_a))
+        mu = jnp.dot(s, z) / p
+        sigma = (jnp.dot(s + a * ds_a, z + a * dz_a) / jnp.dot(s, z)) ** 3
+        delta = ds_a * dz_a - sigma * mu
+        du, g_du, ds = newton(W * rp - delta / s)
+        dz = -z - (delta + z * ds) / s
+        a = 0.99 * jnp.minimum(_step_to_boundary(s, ds), _step_to_boundary(z, dz))
+        return u + a * du, s + a * ds, z + a * dz, t + a * g_du
+
+    body = tracked if residuals == "tracked" else formed
+    u, s, z, _ = jax.lax.fori_loop(0, iters, body, (u, s, z, r0))
     x = xp + Z @ u
     y = equality_multipliers(ns, c, x, G.T @ z)
     return IPResult(x=x, s=s, z=z, y=y, iterations=jnp.asarray(iters, jnp.int32))

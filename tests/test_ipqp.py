@@ -237,3 +237,55 @@ def test_factor_validated():
     qp = [jnp.asarray(a, jnp.float32) for a in random_qp(0, *SIZES[0])]
     with pytest.raises(ConfigError, match=r"factor = 'qr' is invalid"):
         ipqp.solve_qp(*qp, factor="qr")
+
+
+# --- the residuals carried through the iterations (ipqp.RESIDUALS) ---------------------
+
+# "tracked" (the default) and "formed" take the same Newton steps; they differ by float32
+# rounding in the residuals (t = Gr u - hr carried as t + a Gr du, against Gr u formed).
+# Measured, the four seeds below at 3 and 12 iterations, relative to max(1, |.|_inf): x at
+# most 1.6e-6, s 3.6e-6, z 4.1e-6 (seed 3, 3 iterations); 1e-4 leaves a margin of 24.
+RESIDUALS_TOL = 1e-4
+
+
+@pytest.mark.parametrize("iters", [3, 12])
+@pytest.mark.parametrize("seed", [1, 3, 7, 11])
+def test_tracked_residuals_take_the_formed_steps(seed, iters):
+    """``residuals="tracked"`` (the primal residual carried, the dual residual's Grᵀz folded
+    into the Newton right-hand side: two products over Gr fewer an iteration) reproduces the
+    reference ``"formed"`` iterate by iterate, not only at convergence (3 iterations), and both
+    reach quadprog within F32_TOL at 12."""
+    qp = random_qp(seed, *SIZES[seed % 4])
+    args = [jnp.asarray(a, jnp.float32) for a in qp]
+    run = {
+        r: jax.jit(lambda *a, r=r: ipqp.solve_qp(*a, iters=iters, residuals=r))(*args)
+        for r in ipqp.RESIDUALS
+    }
+    t, f = run["tracked"], run["formed"]
+    scale = max(1.0, float(np.max(np.abs(f.x))))
+    assert float(np.max(np.abs(t.x - f.x))) / scale < RESIDUALS_TOL
+    for a, b in ((t.s, f.s), (t.z, f.z)):
+        assert float(np.max(np.abs(a - b))) / max(1.0, float(np.max(np.abs(b)))) < RESIDUALS_TOL
+    if iters == 12:
+        x_ref = wbc.solve_reference(qp)
+        for r in (t, f):
+            assert _error(qp, np.asarray(r.x, np.float64), x_ref) < F32_TOL
+
+
+def test_tracked_residuals_have_two_products_fewer_an_iteration():
+    """The lever itself: the loop body of ``"tracked"`` lowers two ``dot_general`` fewer than
+    ``"formed"``'s (Gr u and Grᵀ z, each a read of the 92 x 56 Gr on a GPU)."""
+    qp = [jnp.asarray(a, jnp.float32) for a in random_qp(3, *SIZES[3])]
+
+    def body_dots(r):
+        text = jax.jit(lambda *a: ipqp.solve_qp(*a, iters=3, residuals=r)).lower(*qp).as_text()
+        body = text[text.index("stablehlo.while") :]
+        return body.count("stablehlo.dot_general")
+
+    assert body_dots("formed") - body_dots("tracked") == 2
+
+
+def test_residuals_validated():
+    qp = [jnp.asarray(a, jnp.float32) for a in random_qp(0, *SIZES[0])]
+    with pytest.raises(ConfigError, match=r"residuals = 'direct' is invalid: one of 'tracked'"):
+        ipqp.solve_qp(*qp, residuals="direct")

@@ -2,7 +2,7 @@
 # One device-tool call (GPU machine): install the carried wheels, then run the GPU
 # measurements in order, each under its own time limit, and pack what they wrote into $OUT.
 #   bash experiments/gpu_session.sh STEP[:SECONDS]...
-# steps: wbc_gram rollout_gram rollout_tg_pair wbc_factor rollout_factor solver_last kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
+# steps: rollout_levers wbc_levers wbc_gram rollout_gram rollout_tg_pair wbc_factor rollout_factor solver_last kernel_variants solver_schur solver_final inverse_ab solver_ab solver_ab_batch solver_ab_first solver_ab_lead solver_lead1 solver_split solver_period solver_first solver_lead solver_p3 solver_p6 guard warp_keep solver_ray kernels_ray kernels kernels_tg admm_setup solver_fused solver_fq rollout_a40x rollout_tg solver_tg sweep_fall warp_install rollout_warp solver_cb_pair solver_bytes rollout rollout_ns rollout_admm rollout_admm40 rollout_ip rollout_cb solver_cb rollout_tf32 rollout1 profile solver solver_mp solver_ls solver_all paper horizons ten render (render: carry .gl, the EGL debs)
 # Wheels: .whl (mujoco, mujoco-mjx, icub-models, qpax, glfw, pyopengl, trimesh, websockets).
 # Carried folders are read from the working directory: run it from the repository root of a
 # clean tree (carry [".whl"]). The device tool sends at most 64 MiB (the tracked tree, 8.8
@@ -97,6 +97,23 @@ for step in "$@"; do
                XLA_FLAGS="--xla_gpu_triton_gemm_any=true" timeout "$limit" $J bench rollout \
                --batch-sizes 8192 --duration 0.1 --wbc-solvers admm:40 --repeats 2 \
                --out "$OUT/bench_rollout_gpu_tg.json" ;;
+    rollout_levers) # the twelfth session's levers in the closed loop, two processes of one call:
+               # today's default (the Newton matrix by XLA, the QR by XLA's loop), then both
+               # levers on (JAXDMPC_GRAM_IN_KERNEL=1, JAXDMPC_GPU_QR=pallas); plain MJX, the
+               # default closed loop and admm:40 in each (~5 min cold); 2026-12-25
+               for c in 0:xla 1:pallas; do
+                 JAXDMPC_GRAM_IN_KERNEL=${c%%:*} JAXDMPC_GPU_QR=${c##*:} timeout "$(left)" \
+                   $J bench rollout --batch-sizes 8192 --duration 0.1 \
+                   --wbc-solvers nullspace admm:40 --repeats 2 \
+                   --out "$OUT/bench_rollout_gpu_levers_${c%%:*}_${c##*:}.json"
+               done ;;
+    wbc_levers) # the QPs alone (wbc_factor_bench, the formed residuals' row included) with each
+               # lever added in turn: XLA / XLA, Gram term in the kernel, and the QR kernel too
+               for c in 0:xla 1:xla 1:pallas; do
+                 JAXDMPC_GRAM_IN_KERNEL=${c%%:*} JAXDMPC_GPU_QR=${c##*:} timeout "$(left)" \
+                   python3 experiments/wbc_factor_bench.py --batch 8192 \
+                   --out "$OUT/wbc_factor_bench_levers_${c%%:*}_${c##*:}.json"
+               done ;;
     rollout_gram) # the interior point's Newton matrix formed by XLA (JAXDMPC_GRAM_IN_KERNEL=0,
                # the default) then inside the inverse kernel (=1), two processes of one call,
                # plain MJX and the default closed loop in each (~4 min cold); 2026-12-25

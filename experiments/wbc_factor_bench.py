@@ -90,10 +90,11 @@ def main(argv=None):
         ),
     }
     result = {"device": dev.device_kind, "jax": jax.__version__, "batch": a.batch,
-              "gram_in_kernel": linalg.gram_in_kernel(),
+              "gram_in_kernel": linalg.gram_in_kernel(), "gpu_qr": linalg.gpu_qr_method(),
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rows": []}  # fmt: skip
     print(f"# {dev.device_kind}, batch {a.batch}, best of {a.repeats} after a first call, "
-          f"JAXDMPC_GRAM_IN_KERNEL={int(linalg.gram_in_kernel())}")  # fmt: skip
+          f"JAXDMPC_GRAM_IN_KERNEL={int(linalg.gram_in_kernel())}, "
+          f"JAXDMPC_GPU_QR={linalg.gpu_qr_method()}")  # fmt: skip
     print("| solver | factor | ms per batched call | first call s | max |x - x_cholesky| |")
     print("|---|---|---|---|---|")
     for name, (make, args) in progs.items():

@@ -474,7 +474,57 @@ def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:
     return jax.lax.fori_loop(0, n, row, jnp.zeros_like(L))
 
 
+GPU_QR_ENV = "JAXDMPC_GPU_QR"  # how a vmapped householder_qr runs on CUDA, read when tracing
+GPU_QRS = ("xla", "pallas")
+
+
+def gpu_qr_method() -> str:
+    """How a ``vmap`` of :func:`householder_qr` runs on an NVIDIA GPU: ``"xla"`` (the default:
+    its reflections as XLA's loop, batched) or ``"pallas"`` (:mod:`jaxdmpc.gpu_qr`, one
+    Triton program a matrix, the same algorithm; built 2026-12-25, not yet timed on a GPU),
+    from ``JAXDMPC_GPU_QR`` as it is when a program is traced. The CPU runs the XLA loop
+    either way (its bits do not change)."""
+    m = os.environ.get(GPU_QR_ENV, "xla").strip().lower() or "xla"
+    if m not in GPU_QRS:
+        raise ValueError(f"{GPU_QR_ENV}={m!r} is invalid: one of {GPU_QRS} allowed")
+    return m
+
+
+@functools.cache
+def _householder_qr_batched(unroll: bool):
+    """:func:`householder_qr` with a ``vmap`` rule: the Pallas kernel on CUDA, the XLA
+    reflections elsewhere (the branch chosen when the program is lowered)."""
+    from . import gpu_qr
+
+    @jax.custom_batching.custom_vmap
+    def qr(A):
+        return _householder_qr_xla(A, unroll)
+
+    @qr.def_vmap
+    def _rule(axis_size, in_batched, A):
+        if not in_batched[0]:
+            return _householder_qr_xla(A, unroll), (False, False)
+        xla = jax.vmap(lambda a: _householder_qr_xla(a, unroll))
+        return jax.lax.platform_dependent(
+            A, cpu=xla, cuda=gpu_qr.batched_householder_qr, default=xla
+        ), (True, True)
+
+    return qr
+
+
 def householder_qr(A: jnp.ndarray, unroll: bool = False) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Complete QR of a tall matrix (see :func:`_householder_qr_xla`, the algorithm). With
+    ``JAXDMPC_GPU_QR=pallas`` (:func:`gpu_qr_method`) a ``vmap`` of it on CUDA is one Pallas
+    program a matrix (:mod:`jaxdmpc.gpu_qr`, n <= 128, m <= 32; no derivative through that
+    path); otherwise, and always on the CPU, the XLA reflections, differentiable."""
+    from . import gpu_qr
+
+    if gpu_qr_method() == "pallas" and A.ndim == 2 and gpu_qr.fits(*A.shape):
+        return _householder_qr_batched(bool(unroll))(A)
+    return _householder_qr_xla(A, unroll)
+
+
+def _householder_qr_xla(A: jnp.ndarray, unroll: bool = False) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Complete QR of a tall matrix, shape=(n, m) with n >= m: ``A = Q R`` with Q (n, n)
     orthogonal and R (n, m) upper triangular (rows m and below zero), by m Householder
     reflections in plain XLA operations, so that a ``vmap`` of it is batched elementwise

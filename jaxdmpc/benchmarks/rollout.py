@@ -38,6 +38,7 @@ from ..errors import ConfigError
 from ..linalg import (
     FACTORS,
     gpu_inverse_method,
+    gpu_qr_method,
     gram_in_kernel,
     matmul_precision,
     resolved_factor,
@@ -132,6 +133,7 @@ def run(
         "matmul_precision": matmul_precision(),
         "gpu_inverse": gpu_inverse_method(),  # batched SPD inverses on a GPU
         "gram_in_kernel": gram_in_kernel(),  # the interior point's Newton matrix, on a GPU
+        "gpu_qr": gpu_qr_method(),  # the null space's batched QR on a GPU
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "ceilings": ceil,
         "rows": rows,

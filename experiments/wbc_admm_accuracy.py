@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdmpc import admmqp, gait, gpu_inverse, ipqp, linalg, wbc
+from jaxdmpc import admmqp, gait, gpu_inverse, gpu_qr, ipqp, linalg, wbc
 from jaxdmpc.baselines import zmp_preview
 from jaxdmpc.benchmarks.states import rollout_wbc_inputs
 from jaxdmpc.problem import DMPCConfig, default_weights
@@ -116,8 +116,17 @@ def main(argv=None):
                     help="wbc.factor of the interior point and the library's ADMM")  # fmt: skip
     ap.add_argument("--kernel", action="store_true",
                     help="with --factor inverse: the Pallas kernel (interpreted)")  # fmt: skip
+    ap.add_argument("--qr-kernel", action="store_true",
+                    help="the null space's QR by gpu_qr's kernel (interpreted)")  # fmt: skip
     ap.add_argument("--out", default="experiments/results/wbc_admm_accuracy.json")
     args = ap.parse_args(argv)
+    if args.qr_kernel:  # as JAXDMPC_GPU_QR=pallas on a GPU, the kernel's own code
+
+        def qr_kernel(A, unroll=False):
+            Q, R = gpu_qr.batched_householder_qr(A[None], interpret=True)
+            return Q[0], R[0]
+
+        ipqp.householder_qr = qr_kernel
     if args.kernel:
         if args.factor != "inverse":
             ap.error("--kernel needs --factor inverse")

@@ -37,9 +37,9 @@ on CUDA the Pallas kernel of :mod:`jaxdmpc.gpu_inverse`, one program a 56-row ma
 where the Cholesky path is cuSOLVER's batched factorisation and four batched triangular
 solves an iteration, five custom calls in the compile-only H100 listing against the
 kernel's one, ``experiments/results/aot_kernels_h100_wbc.json``). The Newton matrix goes to
-:func:`jaxdmpc.linalg.spd_factor` as its parts ``Hr`` and ``(Gr, w)``: formed there as
-before, or with ``JAXDMPC_GRAM_IN_KERNEL=1`` on a GPU inside the kernel (the iteration's
-listing 273.6 -> 207.3 KB a QP; not yet timed). ``"auto"``, the default,
+:func:`jaxdmpc.linalg.spd_factor` as its parts ``Hr`` and ``(Gr, w)``: on a GPU formed
+inside the kernel (the default since 2026-12-25; on an H200 at batch 8192 the QP 19.33 ->
+17.94 ms), or by XLA before it with ``JAXDMPC_GRAM_IN_KERNEL=0``. ``"auto"``, the default,
 is the inverse on CUDA and Cholesky elsewhere, so the CPU's iterates are those of before
 2026-12-25 to the bit. The inverse reaches the Cholesky path's accuracy: on the 9 walking
 QPs of ``experiments/wbc_admm_accuracy.py`` joint accelerations 7.0e-5 of quadprog's both
@@ -66,7 +66,8 @@ fused ``Grᵀ z`` with the predictor's product: 273.6 -> 252.8 KB a QP, 186.5 KB
 ``JAXDMPC_GRAM_IN_KERNEL=1``; ``experiments/aot_kernels.py --what wbc --every-kernel``).
 ``"formed"`` forms both from the QP each iteration, as before: the reference. On the 9
 walking QPs of ``experiments/wbc_admm_accuracy.py`` both give joint accelerations 6.9e-5 of
-quadprog's (``experiments/results/wbc_accuracy_ip_residuals.json``).
+quadprog's (``experiments/results/wbc_accuracy_ip_residuals.json``); on an H200 at batch
+8192 the QP 1.04x faster tracked (1.09x with the Gram term in the kernel, BENCHMARKS.md).
 
 Pure JAX, fixed iteration count and static shapes: ``jit``- and ``vmap``-able. On the CPU,
 batched Cholesky is the deadlock of :mod:`jaxdmpc.batching`, as for qpax.

@@ -162,17 +162,18 @@ def gpu_inverse_method() -> str:
     return m
 
 
-GRAM_IN_KERNEL_ENV = "JAXDMPC_GRAM_IN_KERNEL"  # "0" (default) or "1", read when tracing
+GRAM_IN_KERNEL_ENV = "JAXDMPC_GRAM_IN_KERNEL"  # "1" (default) or "0", read when tracing
 
 
 def gram_in_kernel() -> bool:
     """Whether a batched :func:`spd_inverse` with ``gram`` forms ``Gᵀ diag(w) G`` inside the
-    Pallas kernel on a GPU (``JAXDMPC_GRAM_IN_KERNEL=1``, as it is when a program is traced)
-    or by XLA before it ("0", the default). Inside, the interior point's iteration moves 207
-    KB a QP instead of 274 (compile-only H100 listing) but the kernel does the product's 0.6
-    MFLOP itself on the CUDA cores; which is faster is not measured yet (BENCHMARKS.md). The
-    CPU ignores it (no kernel there: its bits are the same either way)."""
-    v = os.environ.get(GRAM_IN_KERNEL_ENV, "0").strip() or "0"
+    Pallas kernel on a GPU ("1", the default since 2026-12-25) or by XLA before it
+    (``JAXDMPC_GRAM_IN_KERNEL=0``), as the variable is when a program is traced. Inside, the
+    interior point's iteration moves 186.5 KB a QP instead of 252.8 (compile-only H100
+    listing); measured on an H200 at batch 8192, the interior point's QP 19.33 -> 17.94 ms
+    (BENCHMARKS.md). The CPU ignores it (no kernel there: its bits are the same either
+    way)."""
+    v = os.environ.get(GRAM_IN_KERNEL_ENV, "1").strip() or "1"
     if v not in ("0", "1"):
         raise ValueError(f"{GRAM_IN_KERNEL_ENV}={v!r} is invalid: '0' or '1' allowed")
     return v == "1"
@@ -479,12 +480,13 @@ GPU_QRS = ("xla", "pallas")
 
 
 def gpu_qr_method() -> str:
-    """How a ``vmap`` of :func:`householder_qr` runs on an NVIDIA GPU: ``"xla"`` (the default:
-    its reflections as XLA's loop, batched) or ``"pallas"`` (:mod:`jaxdmpc.gpu_qr`, one
-    Triton program a matrix, the same algorithm; built 2026-12-25, not yet timed on a GPU),
-    from ``JAXDMPC_GPU_QR`` as it is when a program is traced. The CPU runs the XLA loop
-    either way (its bits do not change)."""
-    m = os.environ.get(GPU_QR_ENV, "xla").strip().lower() or "xla"
+    """How a ``vmap`` of :func:`householder_qr` runs on an NVIDIA GPU: ``"pallas"`` (the
+    default since 2026-12-25: :mod:`jaxdmpc.gpu_qr`, one Triton program a matrix, the same
+    algorithm; on an H200 at batch 8192 the interior point's QP 17.94 -> 16.63 ms and the
+    ADMM's 8.38 -> 6.98 ms, BENCHMARKS.md) or ``"xla"`` (its reflections as XLA's loop,
+    batched), from ``JAXDMPC_GPU_QR`` as it is when a program is traced. The CPU runs the XLA
+    loop either way (its bits do not change)."""
+    m = os.environ.get(GPU_QR_ENV, "pallas").strip().lower() or "pallas"
     if m not in GPU_QRS:
         raise ValueError(f"{GPU_QR_ENV}={m!r} is invalid: one of {GPU_QRS} allowed")
     return m
@@ -509,14 +511,23 @@ def _householder_qr_batched(unroll: bool):
             A, cpu=xla, cuda=gpu_qr.batched_householder_qr, default=xla
         ), (True, True)
 
-    return qr
+    # custom_vmap has no derivative rule: the XLA reflections' own (the same algorithm)
+    @jax.custom_jvp
+    def differentiable(A):
+        return qr(A)
+
+    @differentiable.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(lambda a: _householder_qr_xla(a, unroll), primals, tangents)
+
+    return differentiable
 
 
 def householder_qr(A: jnp.ndarray, unroll: bool = False) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Complete QR of a tall matrix (see :func:`_householder_qr_xla`, the algorithm). With
-    ``JAXDMPC_GPU_QR=pallas`` (:func:`gpu_qr_method`) a ``vmap`` of it on CUDA is one Pallas
-    program a matrix (:mod:`jaxdmpc.gpu_qr`, n <= 128, m <= 32; no derivative through that
-    path); otherwise, and always on the CPU, the XLA reflections, differentiable."""
+    """Complete QR of a tall matrix (see :func:`_householder_qr_xla`, the algorithm). Under
+    ``vmap`` on CUDA one Pallas program a matrix (:mod:`jaxdmpc.gpu_qr`, n <= 128, m <= 32;
+    :func:`gpu_qr_method`, ``JAXDMPC_GPU_QR=xla`` for the XLA loop); on the CPU always the
+    XLA reflections. Differentiable either way (the derivative is the XLA loop's)."""
     from . import gpu_qr
 
     if gpu_qr_method() == "pallas" and A.ndim == 2 and gpu_qr.fits(*A.shape):

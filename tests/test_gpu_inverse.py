@@ -318,10 +318,10 @@ def test_gram_is_formed_in_the_inversion(n, p, chunk):
 
 
 def test_gram_in_the_kernel_on_a_gpu_by_the_environment(monkeypatch):
-    """Lowered for CUDA, a vmapped spd_inverse with ``gram`` forms Gᵀ diag(w) G by XLA
-    (a dot_general) before the kernel by default, inside the kernel (no dot_general outside
-    it) with ``JAXDMPC_GRAM_IN_KERNEL=1``; in two blocks (n = 40) by XLA either way; a bad
-    value is named."""
+    """Lowered for CUDA, a vmapped spd_inverse with ``gram`` forms Gᵀ diag(w) G inside the
+    kernel by default (no dot_general outside it), by XLA (a dot_general) before the kernel
+    with ``JAXDMPC_GRAM_IN_KERNEL=0``; in two blocks (n = 40) by XLA either way; a bad value
+    is named."""
 
     def lowered(n):  # a new jit each time: the variable is read when a program is traced
         fn = jax.jit(jax.vmap(lambda H, G, w, m: linalg.spd_inverse(H, mean_diag=m, gram=(G, w))))
@@ -330,16 +330,15 @@ def test_gram_in_the_kernel_on_a_gpu_by_the_environment(monkeypatch):
         return _lower_for_h100(fn, *args)
 
     monkeypatch.delenv(linalg.GRAM_IN_KERNEL_ENV, raising=False)
-    assert not linalg.gram_in_kernel()
-    text = lowered(56)
-    assert "__gpu$xla.gpu.triton" in text and "stablehlo.dot_general" in text
-    monkeypatch.setenv(linalg.GRAM_IN_KERNEL_ENV, "1")
+    assert linalg.gram_in_kernel()
     text = lowered(56)
     assert "__gpu$xla.gpu.triton" in text and "stablehlo.dot_general" not in text
     assert "stablehlo.dot_general" in lowered(40)
+    monkeypatch.setenv(linalg.GRAM_IN_KERNEL_ENV, "0")
+    text = lowered(56)
+    assert "__gpu$xla.gpu.triton" in text and "stablehlo.dot_general" in text
     # formed by XLA, the product is true float32 even where the batching rule runs after the
     # caller's true_float32 (a vmap of a jit), not TF32
-    monkeypatch.delenv(linalg.GRAM_IN_KERNEL_ENV)
 
     def inverse(H, G, w, m):
         return linalg.spd_inverse(H, mean_diag=m, gram=(G, w))

@@ -45,21 +45,20 @@ def test_bad_shapes_are_named():
 
 
 def test_dispatch_by_the_environment(monkeypatch):
-    """Lowered for CUDA, a vmapped householder_qr (the whole-body QP's 74 x 18) is the XLA
-    loop by default and one Triton program a matrix with ``JAXDMPC_GPU_QR=pallas``; on the
-    CPU the XLA loop either way, its results bit for bit the default's; a bad value is
-    named."""
+    """Lowered for CUDA, a vmapped householder_qr (the whole-body QP's 74 x 18) is one
+    Triton program a matrix by default and the XLA loop with ``JAXDMPC_GPU_QR=xla``; on the
+    CPU the XLA loop either way, its results bit for bit the same; a bad value is named."""
     A = jnp.asarray(np.random.default_rng(0).standard_normal((4, 74, 18)), jnp.float32)
 
     def fn():  # a new jit each time: the variable is read when a program is traced
         return jax.jit(jax.vmap(linalg.householder_qr))
 
-    monkeypatch.delenv(linalg.GPU_QR_ENV, raising=False)
-    assert linalg.gpu_qr_method() == "xla"
+    monkeypatch.setenv(linalg.GPU_QR_ENV, "xla")
     text = _lower_for_h100(fn(), A)
     assert "triton" not in text and "stablehlo.while" in text
     before = fn()(A)
-    monkeypatch.setenv(linalg.GPU_QR_ENV, "pallas")
+    monkeypatch.delenv(linalg.GPU_QR_ENV)
+    assert linalg.gpu_qr_method() == "pallas"
     text = _lower_for_h100(fn(), A)
     assert "__gpu$xla.gpu.triton" in text and "grid_x = 4 : i32" in text
     for a, b in zip(fn()(A), before, strict=True):
@@ -71,3 +70,23 @@ def test_dispatch_by_the_environment(monkeypatch):
     monkeypatch.setenv(linalg.GPU_QR_ENV, "magma")
     with pytest.raises(ValueError, match="JAXDMPC_GPU_QR='magma' is invalid"):
         fn().lower(A)
+
+
+def test_the_kernel_path_is_differentiable(monkeypatch):
+    """With the kernel's dispatch (the default) householder_qr keeps a derivative: the XLA
+    reflections' own, the same numbers as with ``JAXDMPC_GPU_QR=xla``."""
+    rng = np.random.default_rng(1)
+    A, D = (jnp.asarray(rng.standard_normal((20, 5)), jnp.float32) for _ in range(2))
+
+    def jvp():
+        return jax.jit(lambda a, d: jax.jvp(linalg.householder_qr, (a,), (d,)))(A, D)
+
+    def grad():
+        return jax.grad(lambda a: jnp.sum(linalg.householder_qr(a)[0][:, 5:] ** 3))(A)
+
+    monkeypatch.delenv(linalg.GPU_QR_ENV, raising=False)
+    kernel_path, g = jvp(), grad()
+    monkeypatch.setenv(linalg.GPU_QR_ENV, "xla")
+    for a, b in zip(jax.tree.leaves(kernel_path), jax.tree.leaves(jvp()), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(g, grad())

@@ -100,7 +100,9 @@ for step in "$@"; do
     rollout_levers) # the twelfth session's levers in the closed loop, two processes of one call:
                # today's default (the Newton matrix by XLA, the QR by XLA's loop), then both
                # levers on (JAXDMPC_GRAM_IN_KERNEL=1, JAXDMPC_GPU_QR=pallas); plain MJX, the
-               # default closed loop and admm:40 in each (~5 min cold); 2026-12-25
+               # default closed loop and admm:40 in each; ~10 min cold, a call of its own (on an
+               # H200, 2026-12-25, the first process alone took over 380 s: nullspace compiled
+               # in 146 s, plain physics in 42 s, admm:40 did not finish); 2026-12-25
                for c in 0:xla 1:pallas; do
                  JAXDMPC_GRAM_IN_KERNEL=${c%%:*} JAXDMPC_GPU_QR=${c##*:} timeout "$(left)" \
                    $J bench rollout --batch-sizes 8192 --duration 0.1 \

@@ -5,7 +5,11 @@ both its solvers) runs its m reflections as an XLA loop: under ``vmap`` on a GPU
 its 18 trips is 9 kernels that read and write the n x m iterate and the reflectors (38.8 KB
 a QP a trip in the compile-only H100 listing, ``experiments/aot_kernels.py --what wbc``:
 about 700 KB a QP, more than an interior-point iteration). Here one program holds a matrix
-in registers: it reads A once and writes Q and R once, about 33 KB a QP for 74 x 18.
+in registers: it reads A once and writes R, the reflectors V and WY's T once (about 20 KB a
+QP for 74 x 18); Q = I - (V T) Vᵀ is one XLA product after it. Measured on an H200 at batch
+8192 (2026-12-25, BENCHMARKS.md): the interior point's QP 17.94 -> 16.63 ms, the ADMM's
+8.38 -> 6.98 ms, the default closed loop 0.288 -> 0.315 of plain physics with the Gram term
+in the inverse kernel beside it. The default on CUDA (:func:`jaxdmpc.linalg.gpu_qr_method`).
 
 What. The same algorithm as :func:`jaxdmpc.linalg.householder_qr`, step for step: m
 Householder reflections on the n x m matrix (``v = x - alpha e_k``, ``alpha = -sign(x_k)

@@ -98,8 +98,8 @@ for step in "$@"; do
                --batch-sizes 8192 --duration 0.1 --wbc-solvers admm:40 --repeats 2 \
                --out "$OUT/bench_rollout_gpu_tg.json" ;;
     rollout_levers) # the twelfth session's levers in the closed loop, two processes of one call:
-               # today's default (the Newton matrix by XLA, the QR by XLA's loop), then both
-               # levers on (JAXDMPC_GRAM_IN_KERNEL=1, JAXDMPC_GPU_QR=pallas); plain MJX, the
+               # the Newton matrix by XLA and the QR by XLA's loop (the GPU default before
+               # 1c803e0), then both kernels (the default since); plain MJX, the
                # default closed loop and admm:40 in each; ~10 min cold, a call of its own (on an
                # H200, 2026-12-25, the first process alone took over 380 s: nullspace compiled
                # in 146 s, plain physics in 42 s, admm:40 did not finish); 2026-12-25

@@ -77,16 +77,22 @@ def main(argv=None):
     batch = batch[:6]
     # two-sided rows about x0, as the whole-body QP's torque limits: lo < G x0 < hi
     box = (Q, c, A, b, G[:, :ROWS], 2 * gx0[:, :ROWS] - h[:, :ROWS], h[:, :ROWS])
+    # each solver: its program for (factor, residuals), its QPs, and the runs timed (the
+    # interior point also with its residuals formed each iteration, ipqp.RESIDUALS)
     progs = {
         "interior point, 12 iterations": (
-            lambda f, r="tracked": jax.jit(
+            lambda f, r: jax.jit(
                 jax.vmap(lambda *q: ipqp.solve_qp(*q, iters=12, factor=f, residuals=r).x)
             ),
             batch,
+            [("cholesky", "tracked"), ("inverse", "tracked"), ("inverse", "formed")],
         ),
         "ADMM, 40 iterations": (
-            lambda f: jax.jit(jax.vmap(lambda *q: admmqp.solve_eq_box(*q, iters=40, factor=f).x)),
+            lambda f, r: jax.jit(
+                jax.vmap(lambda *q: admmqp.solve_eq_box(*q, iters=40, factor=f).x)
+            ),
             box,
+            [("cholesky", None), ("inverse", None)],
         ),
     }
     result = {"device": dev.device_kind, "jax": jax.__version__, "batch": a.batch,
@@ -97,33 +103,27 @@ def main(argv=None):
           f"JAXDMPC_GPU_QR={linalg.gpu_qr_method()}")  # fmt: skip
     print("| solver | factor | ms per batched call | first call s | max |x - x_cholesky| |")
     print("|---|---|---|---|---|")
-    for name, (make, args) in progs.items():
-        xs = {}
-        # the interior point also with its residuals formed each iteration (ipqp.RESIDUALS)
-        runs = [("cholesky", None), ("inverse", None)]
-        runs += [("inverse", "formed")] if name.startswith("interior") else []
+    for name, (make, args, runs) in progs.items():
+        xs, ms = {}, {}
         for f, r in runs:
-            x, first, best = time_fn(make(f) if r is None else make(f, r), args, a.repeats)
-            key = f if r is None else f"{f}, {r} residuals"
-            xs[key] = np.asarray(x)
+            x, first, best = time_fn(make(f, r), args, a.repeats)
+            key = f if r in (None, "tracked") else f"{f}, {r} residuals"
+            xs[key], ms[key] = np.asarray(x), 1e3 * best
             diff = float(np.max(np.abs(xs[key] - xs["cholesky"])))
             finite = bool(np.all(np.isfinite(xs[key])))
             row = {"solver": name, "factor": f, "ms": 1e3 * best, "first_call_s": first,
                    "max_abs_diff_vs_cholesky": diff, "finite": finite}  # fmt: skip
-            if name.startswith("interior"):
-                row["residuals"] = r or "tracked"
+            if r is not None:
+                row["residuals"] = r
             result["rows"].append(row)
             print(f"| {name} | {key} | {1e3 * best:.3f} | {first:.1f} | {diff:.1e}"
                   f"{'' if finite else ' (non-finite!)'} |", flush=True)  # fmt: skip
             with open(a.out, "w") as fh:
                 json.dump(result, fh, indent=2)
-        ms = {r["factor"]: r["ms"] for r in result["rows"]
-              if r["solver"] == name and r.get("residuals") != "formed"}  # fmt: skip
         print(f"  {name}: cholesky / inverse = {ms['cholesky'] / ms['inverse']:.2f}x", flush=True)
-        formed = [r["ms"] for r in result["rows"] if r["solver"] == name
-                  and r.get("residuals") == "formed"]  # fmt: skip
-        if formed:
-            print(f"  {name}: formed / tracked residuals = {formed[0] / ms['inverse']:.2f}x")
+        if "inverse, formed residuals" in ms:
+            ratio = ms["inverse, formed residuals"] / ms["inverse"]
+            print(f"  {name}: formed / tracked residuals = {ratio:.2f}x")
     print(f"wrote {a.out}")
 
 

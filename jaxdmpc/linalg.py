@@ -147,6 +147,15 @@ def spd_inverse(
     return _spd_inverse_given(jitter, tuple(extras))(M, md, *extras.values())
 
 
+def _env_choice(name: str, allowed: tuple[str, ...]) -> str:
+    """The environment variable ``name`` (stripped, lower case; unset or empty: ``allowed[0]``,
+    the default), or a ValueError naming it, its value and ``allowed``."""
+    m = os.environ.get(name, "").strip().lower() or allowed[0]
+    if m not in allowed:
+        raise ValueError(f"{name}={m!r} is invalid: one of {allowed} allowed")
+    return m
+
+
 GPU_INVERSE_ENV = "JAXDMPC_GPU_INVERSE"  # "pallas" (default) or "cusolver", read when tracing
 GPU_INVERSES = ("pallas", "cusolver")
 
@@ -156,10 +165,7 @@ def gpu_inverse_method() -> str:
     :mod:`jaxdmpc.gpu_inverse`, one Triton program a matrix, the CPU's sweep) or ``"cusolver"``
     (batched Cholesky, a triangular solve and a product), from the environment variable
     ``JAXDMPC_GPU_INVERSE`` as it is when a program is traced."""
-    m = os.environ.get(GPU_INVERSE_ENV, "pallas").strip().lower() or "pallas"
-    if m not in GPU_INVERSES:
-        raise ValueError(f"{GPU_INVERSE_ENV}={m!r} is invalid: one of {GPU_INVERSES} allowed")
-    return m
+    return _env_choice(GPU_INVERSE_ENV, GPU_INVERSES)
 
 
 GRAM_IN_KERNEL_ENV = "JAXDMPC_GRAM_IN_KERNEL"  # "1" (default) or "0", read when tracing
@@ -476,7 +482,7 @@ def tril_inverse(L: jnp.ndarray) -> jnp.ndarray:
 
 
 GPU_QR_ENV = "JAXDMPC_GPU_QR"  # how a vmapped householder_qr runs on CUDA, read when tracing
-GPU_QRS = ("xla", "pallas")
+GPU_QRS = ("pallas", "xla")  # the first is the default
 
 
 def gpu_qr_method() -> str:
@@ -486,10 +492,7 @@ def gpu_qr_method() -> str:
     ADMM's 8.38 -> 6.98 ms, BENCHMARKS.md) or ``"xla"`` (its reflections as XLA's loop,
     batched), from ``JAXDMPC_GPU_QR`` as it is when a program is traced. The CPU runs the XLA
     loop either way (its bits do not change)."""
-    m = os.environ.get(GPU_QR_ENV, "pallas").strip().lower() or "pallas"
-    if m not in GPU_QRS:
-        raise ValueError(f"{GPU_QR_ENV}={m!r} is invalid: one of {GPU_QRS} allowed")
-    return m
+    return _env_choice(GPU_QR_ENV, GPU_QRS)
 
 
 @functools.cache
